@@ -1,0 +1,50 @@
+"""Benchmarks: ``python -m physiflow.bench NAME --json PATH``.
+
+Each benchmark is a function ``run(args) -> BenchResult`` registered under a name with
+:func:`register`; the entry point prints its table and writes its figures (plus the machine and
+package versions) to the JSON file.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+BENCHMARKS: dict[str, tuple[Callable[[argparse.Namespace], BenchResult], Callable[[argparse.ArgumentParser], None]]] = {}
+
+
+@dataclass
+class BenchResult:
+    """Named figures (what goes to the JSON) and table rows (what goes to stdout)."""
+
+    figures: dict[str, float | int | str | None]
+    rows: list[dict[str, object]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def register(name: str, add_arguments: Callable[[argparse.ArgumentParser], None] = lambda parser: None):
+    """Decorator registering ``run(args) -> BenchResult`` as benchmark ``name``."""
+
+    def wrap(fn: Callable[[argparse.Namespace], BenchResult]):
+        BENCHMARKS[name] = (fn, add_arguments)
+        return fn
+
+    return wrap
+
+
+def format_table(rows: list[dict[str, object]]) -> str:
+    """Plain-text table of dict rows (columns in first-seen order, floats to 4 significant digits)."""
+    if not rows:
+        return ""
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+
+    def cell(value: object) -> str:
+        return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+    cells = [[cell(row.get(c, "")) for c in columns] for row in rows]
+    widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(columns, widths, strict=True))]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in cells]
+    return "\n".join(lines)
