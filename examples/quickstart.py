@@ -16,12 +16,12 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import mujoco
+import numpy as np
+from tqdm import tqdm
 
-from physiflow.render import fast_renderer, render_view, write_image, write_video  # noqa: E402
-from physiflow.robot import EGO_CAMERA, TRACK_CAMERA, add_ground_plane, attach_pd_servos, g1_spec  # noqa: E402
+from physiflow.render import fast_renderer, render_view, write_image, write_video
+from physiflow.robot import EGO_CAMERA, TRACK_CAMERA, add_ground_plane, attach_pd_servos, g1_spec
 
 
 # %%

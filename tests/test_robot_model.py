@@ -97,7 +97,7 @@ def test_loading_a_model_with_missing_or_extra_joints_names_them(tmp_path):
     path.write_text(xml)
     with pytest.raises(ValueError, match=r"not_g1\.xml.*missing joints \['left_hip_roll_joint'.*tail_joint"):
         load_g1_model(path)
-    with pytest.raises(FileNotFoundError, match="nowhere.xml"):
+    with pytest.raises(FileNotFoundError, match=r"nowhere\.xml"):
         load_g1_model(tmp_path / "nowhere.xml")
 
 

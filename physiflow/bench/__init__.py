@@ -11,7 +11,9 @@ import argparse
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-BENCHMARKS: dict[str, tuple[Callable[[argparse.Namespace], BenchResult], Callable[[argparse.ArgumentParser], None]]] = {}
+RunFn = Callable[[argparse.Namespace], "BenchResult"]
+ArgsFn = Callable[[argparse.ArgumentParser], None]
+BENCHMARKS: dict[str, tuple[RunFn, ArgsFn]] = {}
 
 
 @dataclass
