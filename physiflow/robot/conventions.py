@@ -83,6 +83,36 @@ def quat_apply(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return v + w * t + torch.linalg.cross(xyz, t, dim=-1)
 
 
+def quat_to_axis_angle(q: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors ``[..., 3]`` (axis * angle, angle in [0, pi]) of wxyz quaternions ``[..., 4]``."""
+    _check_last_dim(q, 4, "quaternion")
+    q = torch.where(q[..., :1] < 0, -q, q)
+    sin_half = q[..., 1:].norm(dim=-1, keepdim=True)
+    angle = 2.0 * torch.atan2(sin_half, q[..., :1])
+    # angle / sin(angle / 2) -> 2 as the angle -> 0
+    scale = torch.where(sin_half > 1e-8, angle / sin_half.clamp_min(1e-12), torch.full_like(angle, 2.0))
+    return q[..., 1:] * scale
+
+
+def axis_angle_to_quat(v: torch.Tensor) -> torch.Tensor:
+    """wxyz quaternions ``[..., 4]`` of rotation vectors ``v [..., 3]`` (axis * angle)."""
+    _check_last_dim(v, 3, "rotation vector")
+    angle = v.norm(dim=-1, keepdim=True)
+    half = 0.5 * angle
+    # sin(angle / 2) / angle -> 1 / 2 as the angle -> 0
+    scale = torch.where(angle > 1e-8, torch.sin(half) / angle.clamp_min(1e-12), torch.full_like(angle, 0.5))
+    return torch.cat([torch.cos(half), v * scale], dim=-1)
+
+
+def quat_slerp(q0: torch.Tensor, q1: torch.Tensor, t: torch.Tensor | float) -> torch.Tensor:
+    """Spherical interpolation of wxyz quaternions ``[..., 4]`` at fractions ``t [...]`` (shortest arc)."""
+    t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)
+    dot = (q0 * q1).sum(-1, keepdim=True)
+    q1 = torch.where(dot < 0, -q1, q1)
+    delta = quat_to_axis_angle(quat_mul(q1, quat_conjugate(q0)))
+    return quat_normalize(quat_mul(axis_angle_to_quat(delta * t[..., None]), q0))
+
+
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """Rotation matrices ``[..., 3, 3]`` of wxyz quaternions ``[..., 4]`` (normalised first)."""
     w, x, y, z = quat_normalize(q).unbind(-1)

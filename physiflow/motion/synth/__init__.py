@@ -1,0 +1,214 @@
+"""Synthesizer of task motions for the nine tasks (the built-in data of physiflow).
+
+``synthesize(task, seed=..., **params)`` returns a :class:`SynthesizedMotion`: a 50 Hz
+:class:`~physiflow.motion.MotionClip`, an instruction (one of several phrasings, chosen by the seed) and
+the task metadata (target positions, item and seat poses, turn angles, arm side...). Parameters are
+randomised from the seed; any of them can be fixed through ``params``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from physiflow.motion.clip import MotionClip
+from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET
+from physiflow.motion.synth.builder import GaitParams, MotionBuilder, seat_back_offset
+from physiflow.motion.tasks import TASKS, check_task, instruction_for
+
+ITEMS = ("box", "ball", "bottle", "cone", "plant", "lamp", "bucket", "backpack")
+COLORS = ("red", "green", "blue", "yellow", "orange", "purple", "white", "black")
+MAX_IK_RESIDUAL = 1e-3
+
+
+@dataclass
+class SynthesizedMotion:
+    """A synthesized task motion: clip, instruction and metadata (JSON-serialisable values)."""
+
+    clip: MotionClip
+    instruction: str
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+def _gait(rng: np.random.Generator, params: dict[str, Any]) -> GaitParams:
+    gait = GaitParams(
+        step_length=rng.uniform(0.16, 0.25), step_time=rng.uniform(0.38, 0.46),
+        double_support=rng.uniform(0.08, 0.14), clearance=rng.uniform(0.05, 0.08),
+        pelvis_height=rng.uniform(0.74, 0.765), sway=rng.uniform(0.015, 0.03), arm_swing=rng.uniform(0.6, 1.1),
+    )  # fmt: skip
+    for f in fields(GaitParams):
+        if f.name in params:
+            setattr(gait, f.name, float(params.pop(f.name)))
+    return gait
+
+
+def _bezier(start: np.ndarray, heading: float, end: np.ndarray, n: int = 64) -> np.ndarray:
+    """Quadratic Bezier from ``start`` (tangent along ``heading``) to ``end``."""
+    control = start + 0.5 * np.linalg.norm(end - start) * np.array([math.cos(heading), math.sin(heading)])
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    return (1 - s) ** 2 * start + 2 * (1 - s) * s * control + s**2 * end
+
+
+def _face(builder: MotionBuilder, point: np.ndarray) -> None:
+    c = builder.center
+    builder.turn_in_place(_wrap(math.atan2(point[1] - c[1], point[0] - c[0]) - c[2]))
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _polar(rng, distance: tuple[float, float], bearing_deg: float) -> tuple[np.ndarray, float, float]:
+    d = rng.uniform(*distance)
+    bearing = math.radians(rng.uniform(-bearing_deg, bearing_deg))
+    return d * np.array([math.cos(bearing), math.sin(bearing)]), d, bearing
+
+
+def _navigation(rng, p, distance: tuple[float, float], bearing_deg: float):
+    item, d, _ = _polar(rng, distance, bearing_deg)
+    item = np.asarray(p.pop("item_position", item), dtype=float)
+    stop = float(p.pop("stop_distance", rng.uniform(0.45, 0.7)))
+    target = item - stop * item / np.linalg.norm(item)
+    b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
+    b.walk_path(_bezier(np.zeros(2), 0.0, target), face_path=False)
+    _face(b, item)
+    b.idle(rng.uniform(0.4, 0.8))
+    meta = {"item_position": item.tolist(), "target_position": target.tolist(), "stop_distance": stop}
+    return b, meta
+
+
+def _nav_long(rng, p):
+    return _navigation(rng, p, (3.0, 6.0), 45.0)
+
+
+def _nav_short(rng, p):
+    return _navigation(rng, p, (1.0, 2.5), 75.0)
+
+
+def _navigate_sit(rng, p):
+    chair_center, d, bearing = _polar(rng, (1.5, 4.0), 45.0)
+    seat = float(p.pop("seat_height", rng.uniform(0.3, 0.4)))
+    # the chair faces back toward the start, give or take 50 degrees
+    chair_yaw = float(p.pop("chair_yaw", _wrap(bearing + math.pi + math.radians(rng.uniform(-50, 50)))))
+    back = seat_back_offset(seat)
+    seat_xy = np.asarray(p.pop("seat_position", chair_center), dtype=float)
+    stand_xy = seat_xy + back * np.array([math.cos(chair_yaw), math.sin(chair_yaw)])
+    b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
+    b.walk_path(_bezier(np.zeros(2), 0.0, stand_xy), face_path=False)
+    b.turn_in_place(_wrap(chair_yaw - b.center[2]))
+    b.sit_down(seat, seconds=rng.uniform(1.6, 2.4)).idle(rng.uniform(0.5, 1.0))
+    meta = {"seat_position": seat_xy.tolist(), "seat_height": seat, "chair_yaw": chair_yaw,
+            "target_position": stand_xy.tolist()}
+    return b, meta
+
+
+def _navigate_circle(rng, p):
+    item, d, _ = _polar(rng, (1.5, 3.5), 45.0)
+    item = np.asarray(p.pop("item_position", item), dtype=float)
+    radius = float(p.pop("radius", rng.uniform(0.6, 1.0)))
+    direction = int(p.pop("direction", rng.choice([-1, 1])))
+    start_angle = math.atan2(-item[1], -item[0])
+    approach = item + radius * np.array([math.cos(start_angle), math.sin(start_angle)])
+    b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
+    b.walk_path(_bezier(np.zeros(2), 0.0, approach), face_path=False)
+    b.turn_in_place(_wrap(start_angle + direction * math.pi / 2 - b.center[2]))
+    angles = start_angle + direction * np.linspace(0.0, 2 * math.pi, 73)
+    b.walk_path(item + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1), face_path=False)
+    _face(b, item)
+    b.idle(rng.uniform(0.4, 0.8))
+    meta = {"item_position": item.tolist(), "radius": radius, "direction": direction,
+            "target_position": approach.tolist()}
+    return b, meta
+
+
+def _stand_up(rng, p):
+    seat = float(p.pop("seat_height", rng.uniform(0.3, 0.4)))
+    b = MotionBuilder(seated_height=seat, gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.5, 1.0))
+    seat_xy = b.pelvis[:2].copy()
+    b.stand_up(seconds=rng.uniform(1.6, 2.4)).idle(rng.uniform(0.5, 1.0))
+    meta = {"seat_position": seat_xy.tolist(), "seat_height": seat, "chair_yaw": 0.0,
+            "stand_height": b.stand_height}
+    return b, meta
+
+
+def _locomotion(rng, p):
+    distance = float(p.pop("distance", rng.uniform(1.5, 4.0)))
+    direction = float(p.pop("direction", math.radians(rng.uniform(-10, 10))))
+    end = distance * np.array([math.cos(direction), math.sin(direction)])
+    b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
+    b.walk_path(np.stack([np.zeros(2), end]), face_path=False).idle(rng.uniform(0.3, 0.6))
+    meta = {"distance": distance, "direction": direction, "target_position": end.tolist(),
+            "speed": b.gait.step_length / (b.gait.step_time + b.gait.double_support)}
+    return b, meta
+
+
+def _turn(rng, p, angle: float):
+    angle = float(p.pop("turn_angle", angle))
+    b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
+    b.turn_in_place(angle).idle(rng.uniform(0.4, 0.8))
+    return b, {"turn_angle": angle}
+
+
+def _turn_around(rng, p):
+    return _turn(rng, p, float(rng.choice([-1, 1])) * math.pi)
+
+
+def _turn_left(rng, p):
+    return _turn(rng, p, math.radians(rng.uniform(60, 120)))
+
+
+def _raise_arm(rng, p):
+    side = str(p.pop("side", rng.choice(["left", "right"])))
+    if side not in ("left", "right"):
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    outward = 1.0 if side == "left" else -1.0
+    pose = {"shoulder_pitch": rng.uniform(-2.9, -2.6), "shoulder_roll": outward * rng.uniform(0.1, 0.3),
+            "shoulder_yaw": 0.0, "elbow": rng.uniform(0.0, 0.3)}
+    b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.5, 1.0))
+    b.move_arm(side, pose, seconds=rng.uniform(1.0, 1.6)).idle(rng.uniform(1.0, 2.0))
+    return b, {"side": side}
+
+
+_GENERATORS: dict[str, Callable] = {
+    "navigation_long": _nav_long,
+    "navigation_short": _nav_short,
+    "navigate_sit": _navigate_sit,
+    "navigate_circle": _navigate_circle,
+    "stand_up": _stand_up,
+    "locomotion": _locomotion,
+    "turn_around": _turn_around,
+    "turn_left": _turn_left,
+    "raise_arm": _raise_arm,
+}
+
+
+def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
+    """Synthesize one motion of ``task`` (one of :data:`TASKS`) from ``seed``.
+
+    ``params`` fix what would otherwise be randomised: gait fields of :class:`GaitParams`
+    (``step_length``, ``pelvis_height``...), and per task e.g. ``item_position``, ``stop_distance``,
+    ``seat_height``, ``radius``, ``direction``, ``distance``, ``turn_angle``, ``side``, ``color``, ``item``.
+    Unknown parameters raise a ``ValueError``.
+    """
+    check_task(task)
+    rng = np.random.default_rng([seed, TASKS.index(task)])
+    p = dict(params)
+    words = {"color": str(p.pop("color", rng.choice(COLORS))), "item": str(p.pop("item", rng.choice(ITEMS)))}
+    builder, meta = _GENERATORS[task](rng, p)
+    if p:
+        raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
+    clip, residual = builder.build(name=f"{task}_{seed}")
+    if residual > MAX_IK_RESIDUAL:
+        raise RuntimeError(f"{task} seed {seed}: leg IK residual {residual:.2e} exceeds {MAX_IK_RESIDUAL}")
+    words["side"] = meta.get("side", "")
+    meta.update(task=task, seed=seed, duration=clip.duration, stand_height=builder.stand_height,
+                color=words["color"], item=words["item"] if task not in ("navigate_sit", "stand_up") else "chair",
+                pelvis_seat_offset=PELVIS_SEAT_OFFSET)
+    return SynthesizedMotion(clip, instruction_for(task, rng, **words), meta)
+
+
+__all__ = ["COLORS", "ITEMS", "TASKS", "GaitParams", "MotionBuilder", "SynthesizedMotion", "synthesize"]
