@@ -55,9 +55,9 @@ class TorchForwardKinematics(nn.Module):
             axes.append(model.jnt_axis[jid])
         self.parents = parents
         self.joints = joints
-        self.register_buffer("offsets", torch.as_tensor(model.body_pos[body_ids[1:]], dtype=torch.float32))
-        self.register_buffer("rest_quats", torch.as_tensor(model.body_quat[body_ids[1:]], dtype=torch.float32))
-        self.register_buffer("axes", torch.as_tensor(np.array(axes), dtype=torch.float32))
+        self.register_buffer("offsets", torch.as_tensor(model.body_pos[body_ids[1:]], dtype=torch.float64))
+        self.register_buffer("rest_quats", torch.as_tensor(model.body_quat[body_ids[1:]], dtype=torch.float64))
+        self.register_buffer("axes", torch.as_tensor(np.array(axes), dtype=torch.float64))
 
     def forward(
         self, root_pos: torch.Tensor, root_quat: torch.Tensor, joint_pos: torch.Tensor

@@ -251,6 +251,8 @@ class MotionBuilder:
         t = self._frames(seconds)
         s = min_jerk(t / t[-1])
         start = self.pelvis
+        target = target.copy()
+        target[4] = start[4] + _wrap(target[4] - start[4])  # yaw the short way round
         pelvis = start[None] + (target - start)[None] * s[:, None]
         pelvis[:, 3] += lean * np.sin(np.pi * s)
         n = len(t)
@@ -304,7 +306,7 @@ class MotionBuilder:
 
 
 def _upper_slot(joint: str) -> int:
-    return int(np.flatnonzero(UPPER_BODY == G1_JOINT_NAMES.index(joint))[0])
+    return int(np.flatnonzero(G1_JOINT_NAMES.index(joint) == UPPER_BODY)[0])
 
 
 def _pitch_quat(pitch: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,68 @@
+"""The task-motion synthesizer: every task over many seeds passes the plausibility checks."""
+
+import numpy as np
+import pytest
+
+from physiflow.motion import TASKS, MotionClip, check_motion, evaluate_task, synthesize
+from physiflow.motion.quality import QualityLimits
+
+SEEDS = range(6)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_every_task_is_plausible_and_achieves_its_metadata(task):
+    instructions = set()
+    for seed in SEEDS:
+        motion = synthesize(task, seed=seed)
+        assert motion.clip.fps == 50
+        assert motion.metadata["task"] == task and motion.metadata["seed"] == seed
+        report = check_motion(motion.clip, motion.metadata)
+        assert report.passed, (seed, report.failures)
+        assert report.max_penetration_m <= 0.01 and report.max_stance_slide_m <= 0.02
+        instructions.add(motion.instruction)
+    assert len(instructions) >= 2  # several phrasings, chosen by the seed
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASKS)
+def test_every_task_over_fifty_seeds(task):
+    failures = {seed: check_motion(m.clip, m.metadata).failures
+                for seed in range(50) for m in [synthesize(task, seed=seed)]}
+    assert not {s: f for s, f in failures.items() if f}
+
+
+def test_synthesis_is_deterministic_and_seeds_differ():
+    a, b = synthesize("navigation_short", seed=7), synthesize("navigation_short", seed=7)
+    np.testing.assert_array_equal(a.clip.qpos, b.clip.qpos)
+    assert a.instruction == b.instruction and a.metadata == b.metadata
+    c = synthesize("navigation_short", seed=8)
+    assert c.metadata["item_position"] != a.metadata["item_position"]
+
+
+def test_parameters_can_be_fixed_and_unknown_ones_are_refused():
+    motion = synthesize("turn_left", seed=0, turn_angle=np.pi / 2, step_length=0.2)
+    assert motion.metadata["turn_angle"] == pytest.approx(np.pi / 2)
+    assert evaluate_task("turn_left", motion.clip, motion.metadata)["turn_error_deg"] < 10
+    sit = synthesize("navigate_sit", seed=0, seat_height=0.36, color="red")
+    assert sit.metadata["seat_height"] == 0.36 and "red" in sit.instruction
+    with pytest.raises(ValueError, match=r"unknown parameters for task 'locomotion': \['wings'\]"):
+        synthesize("locomotion", seed=0, wings=2)
+    with pytest.raises(ValueError, match="unknown task 'fly'"):
+        synthesize("fly", seed=0)
+
+
+def test_checks_catch_implausible_motion():
+    good = synthesize("locomotion", seed=0).clip
+    sunk = MotionClip(good.fps, good.root_pos - [0, 0, 0.05], good.root_quat, good.joint_pos)
+    assert any("ground penetration" in f for f in check_motion(sunk).failures)
+    joints = good.joint_pos.copy()
+    joints[100, 3] = 3.5  # knee beyond its range, and a jerk spike
+    bad = MotionClip(good.fps, good.root_pos, good.root_quat, joints)
+    failures = " ".join(check_motion(bad).failures)
+    assert "joint limits" in failures and "jerk max" in failures
+    slid = good.root_pos.copy()
+    slid[:, 0] += np.linspace(0, 0.5, good.num_frames)  # the whole body drifts: stance feet slide
+    assert any("sliding" in f for f in check_motion(MotionClip(good.fps, slid, good.root_quat, good.joint_pos)).failures)
+    meta = dict(synthesize("turn_left", seed=0).metadata, turn_angle=3.0)
+    assert any("not achieved" in f for f in check_motion(synthesize("turn_left", seed=0).clip, meta).failures)
+    assert QualityLimits().penetration_m == 0.01
