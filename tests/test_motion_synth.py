@@ -62,7 +62,8 @@ def test_checks_catch_implausible_motion():
     assert "joint limits" in failures and "jerk max" in failures
     slid = good.root_pos.copy()
     slid[:, 0] += np.linspace(0, 0.5, good.num_frames)  # the whole body drifts: stance feet slide
-    assert any("sliding" in f for f in check_motion(MotionClip(good.fps, slid, good.root_quat, good.joint_pos)).failures)
+    drifting = MotionClip(good.fps, slid, good.root_quat, good.joint_pos)
+    assert any("sliding" in f for f in check_motion(drifting).failures)
     meta = dict(synthesize("turn_left", seed=0).metadata, turn_angle=3.0)
     assert any("not achieved" in f for f in check_motion(synthesize("turn_left", seed=0).clip, meta).failures)
     assert QualityLimits().penetration_m == 0.01

@@ -268,10 +268,7 @@ class MotionClip:
         steps = np.arange(self.num_frames)[:, None] + np.arange(horizon + 1)[None, :]  # [T, H+1] incl. current
         valid = steps < self.num_frames
         idx = np.minimum(steps, self.num_frames - 1)
-        if frame == "world":
-            states = self.state[idx]
-        else:
-            states = self._states_in_heading_of(np.arange(self.num_frames), idx)
+        states = self.state[idx] if frame == "world" else self._states_in_heading_of(np.arange(self.num_frames), idx)
         if increments:
             states = np.diff(states, axis=1)
             valid = valid[:, 1:]

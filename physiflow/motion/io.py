@@ -1,10 +1,11 @@
 """Readers and writers for retargeted G1 motion files.
 
-| format | layout | reader / writer |
-| --- | --- | --- |
-| CSV (Unitree / LAFAN1 retarget, g1-moves) | no header, 36 columns: root xyz, quaternion **xyzw**, 29 joints | :func:`read_csv` / :func:`write_csv` |
-| NPZ (BeyondMimic / holosoma) | ``fps``, ``joint_pos [T, 36]`` = MuJoCo qpos (quaternion wxyz), optional ``joint_names`` | :func:`read_npz` / :func:`write_npz` |
-| PKL (GMR) | dict ``fps``, ``root_pos [T, 3]``, ``root_rot [T, 4]`` xyzw, ``dof_pos [T, 29]`` | :func:`read_pkl` / :func:`write_pkl` |
+* CSV (Unitree / LAFAN1 retarget, g1-moves; :func:`read_csv` / :func:`write_csv`): no header,
+  36 columns: root xyz, quaternion **xyzw**, 29 joints.
+* NPZ (BeyondMimic / holosoma; :func:`read_npz` / :func:`write_npz`): ``fps``, ``joint_pos [T, 36]``
+  = MuJoCo qpos (quaternion wxyz), optional ``joint_names``.
+* PKL (GMR; :func:`read_pkl` / :func:`write_pkl`): dict ``fps``, ``root_pos [T, 3]``,
+  ``root_rot [T, 4]`` xyzw, ``dof_pos [T, 29]``.
 
 Pickles are read with a restricted unpickler that only rebuilds numpy arrays and plain containers.
 Every error names the file and, where it applies, the row or key.
@@ -15,6 +16,7 @@ from __future__ import annotations
 import io
 import pickle
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -105,7 +107,7 @@ def write_npz(clip: MotionClip, path: str | Path) -> Path:
 class RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that rebuilds only numpy arrays/scalars and plain Python containers."""
 
-    ALLOWED = {
+    ALLOWED: ClassVar[set[tuple[str, str]]] = {
         ("numpy", "ndarray"), ("numpy", "dtype"),
         ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
         ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),

@@ -100,12 +100,13 @@ class MotionLibrary:
         w = weight.reshape(-1)
         out = {}
         for key in _LINEAR_KEYS:
-            if key in a.keys():
+            if key in a:
                 wk = w.reshape(-1, *([1] * (a[key].dim() - 1)))
                 out[key] = a[key] + (b[key] - a[key]) * wk
         out["root_quat"] = quat_slerp(a["root_quat"], b["root_quat"], w)
         if self.with_bodies:
-            out["body_quat"] = quat_slerp(a["body_quat"], b["body_quat"], w[:, None].expand(-1, a["body_quat"].shape[1]))
+            per_body = w[:, None].expand(-1, a["body_quat"].shape[1])
+            out["body_quat"] = quat_slerp(a["body_quat"], b["body_quat"], per_body)
         out["state"] = pack_state(out["root_pos"], out["root_quat"], out["joint_pos"])
         result = TensorDict(out, batch_size=[w.shape[0]]).reshape(times.shape)
         result["in_range"] = in_range

@@ -69,7 +69,7 @@ def _polar(rng, distance: tuple[float, float], bearing_deg: float) -> tuple[np.n
 
 
 def _navigation(rng, p, distance: tuple[float, float], bearing_deg: float):
-    item, d, _ = _polar(rng, distance, bearing_deg)
+    item, _d, _ = _polar(rng, distance, bearing_deg)
     item = np.asarray(p.pop("item_position", item), dtype=float)
     stop = float(p.pop("stop_distance", rng.uniform(0.45, 0.7)))
     target = item - stop * item / np.linalg.norm(item)
@@ -90,7 +90,7 @@ def _nav_short(rng, p):
 
 
 def _navigate_sit(rng, p):
-    chair_center, d, bearing = _polar(rng, (1.5, 4.0), 45.0)
+    chair_center, _d, bearing = _polar(rng, (1.5, 4.0), 45.0)
     seat = float(p.pop("seat_height", rng.uniform(0.3, 0.4)))
     # the chair faces back toward the start, give or take 50 degrees
     chair_yaw = float(p.pop("chair_yaw", _wrap(bearing + math.pi + math.radians(rng.uniform(-50, 50)))))
@@ -107,7 +107,7 @@ def _navigate_sit(rng, p):
 
 
 def _navigate_circle(rng, p):
-    item, d, _ = _polar(rng, (1.5, 3.5), 45.0)
+    item, _d, _ = _polar(rng, (1.5, 3.5), 45.0)
     item = np.asarray(p.pop("item_position", item), dtype=float)
     radius = float(p.pop("radius", rng.uniform(0.6, 1.0)))
     direction = int(p.pop("direction", rng.choice([-1, 1])))

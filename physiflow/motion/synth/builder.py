@@ -53,7 +53,7 @@ def min_jerk(s: np.ndarray) -> np.ndarray:
 
 def gaussian_smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
     """Gaussian smoothing along axis 0 with edge values repeated beyond both ends."""
-    radius = int(math.ceil(3 * sigma_frames))
+    radius = math.ceil(3 * sigma_frames)
     kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_frames) ** 2)
     kernel /= kernel.sum()
     padded = np.concatenate([np.repeat(x[:1], radius, 0), x, np.repeat(x[-1:], radius, 0)])
@@ -233,7 +233,8 @@ class MotionBuilder:
     def _arm_swing(self, pelvis: np.ndarray, feet: np.ndarray) -> np.ndarray:
         """Upper-body joints with shoulders swinging opposite to the legs."""
         cos, sin = np.cos(pelvis[:, 4]), np.sin(pelvis[:, 4])
-        fore_aft = (feet[:, :, 0] - pelvis[:, None, 0]) * cos[:, None] + (feet[:, :, 1] - pelvis[:, None, 1]) * sin[:, None]
+        dx, dy = feet[:, :, 0] - pelvis[:, None, 0], feet[:, :, 1] - pelvis[:, None, 1]
+        fore_aft = dx * cos[:, None] + dy * sin[:, None]
         separation = fore_aft[:, 0] - fore_aft[:, 1]  # > 0 when the left foot is ahead
         upper = np.repeat(self.upper[None], len(pelvis), 0)
         left, right = _upper_slot("left_shoulder_pitch_joint"), _upper_slot("right_shoulder_pitch_joint")
