@@ -86,3 +86,11 @@ def test_split_holds_out_whole_clips(library):
     assert not set(train.names) & set(val.names)
     with pytest.raises(ValueError):
         library.split(1.5)
+
+
+def test_lookup_of_selected_keys(library, clips):
+    out = library.lookup(torch.tensor([0]), torch.tensor([[0.0, 0.02]]), keys=("state",))
+    assert set(out.keys()) == {"state", "in_range"}
+    np.testing.assert_allclose(out["state"][0, 1].numpy(), clips[0].state[1], atol=1e-9)
+    with pytest.raises(KeyError, match="unknown lookup keys"):
+        library.lookup(torch.tensor([0]), torch.tensor([0.0]), keys=("wings",))

@@ -9,9 +9,14 @@ import torch
 from tensordict import TensorDict
 
 from physiflow.motion.clip import MotionClip
-from physiflow.robot.conventions import pack_state, quat_slerp
+from physiflow.robot.conventions import pack_state
 
-_LINEAR_KEYS = ("root_pos", "joint_pos", "joint_vel", "root_lin_vel", "root_ang_vel", "body_pos")
+
+def _sign_continuous(quat: np.ndarray) -> np.ndarray:
+    """Quaternions ``[T, ..., 4]`` with signs flipped so that neighbouring frames have a positive dot product."""
+    dots = (quat[1:] * quat[:-1]).sum(-1, keepdims=True)
+    signs = np.concatenate([np.ones_like(dots[:1]), np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)])
+    return quat * signs
 
 
 class MotionLibrary:
@@ -52,10 +57,10 @@ class MotionLibrary:
         self.bin_failure = torch.zeros(len(self.bin_clip), dtype=torch.float64, device=self.device)
         self.clip_weights = torch.ones(len(clips), dtype=torch.float64, device=self.device)
 
-    def _stack_frames(self) -> TensorDict:
+    def _stack_frames(self) -> dict[str, torch.Tensor]:
         fields = {
             "root_pos": [c.root_pos for c in self.clips],
-            "root_quat": [c.root_quat for c in self.clips],
+            "root_quat": [_sign_continuous(c.root_quat) for c in self.clips],
             "joint_pos": [c.joint_pos for c in self.clips],
             "joint_vel": [c.joint_vel for c in self.clips],
             "root_lin_vel": [c.root_lin_vel for c in self.clips],
@@ -63,27 +68,28 @@ class MotionLibrary:
         }
         if self.with_bodies:
             fields["body_pos"] = [c.body_pos for c in self.clips]
-            fields["body_quat"] = [c.body_quat for c in self.clips]
-        data = {k: torch.as_tensor(np.concatenate(v), dtype=self.dtype) for k, v in fields.items()}
-        total = int(self.clip_frames.sum())
-        return TensorDict(data, batch_size=[total]).to(self.device)
+            fields["body_quat"] = [_sign_continuous(c.body_quat) for c in self.clips]
+        return {k: torch.as_tensor(np.concatenate(v), dtype=self.dtype, device=self.device) for k, v in fields.items()}
 
     def __len__(self) -> int:
         return len(self.clips)
 
     @property
     def num_frames(self) -> int:
-        return int(self.frames.batch_size[0])
+        return int(self.clip_frames.sum())
 
     # ----------------------------------------------------------------- lookup
-    def lookup(self, clip_ids: torch.Tensor, times: torch.Tensor) -> TensorDict:
+    def lookup(self, clip_ids: torch.Tensor, times: torch.Tensor, *, keys: Sequence[str] | None = None) -> TensorDict:
         """Reference frames of clips ``clip_ids [N]`` at ``times [N]`` (s), interpolated: a TensorDict [N].
 
-        Keys: ``root_pos``, ``root_quat`` (slerp), ``joint_pos``, ``joint_vel``, ``root_lin_vel``,
+        Keys: ``root_pos``, ``root_quat`` (normalised lerp of neighbouring frames, within 1e-4 rad of
+        slerp), ``joint_pos``, ``joint_vel``, ``root_lin_vel``,
         ``root_ang_vel``, ``state`` (38-d), with bodies ``body_pos`` and ``body_quat``, and ``in_range``:
         ``False`` where the time lay outside ``[0, duration]`` and the frame was held at the clip's end.
-        ``times`` may have extra trailing dimensions (e.g. ``[N, K]`` for K future offsets).
+        ``times`` may have extra trailing dimensions (e.g. ``[N, K]`` for K future offsets). ``keys``
+        restricts the output to those entries (cheaper, e.g. ``("state",)`` for future frames).
         """
+        wanted = self._frame_keys(keys)
         clip_ids = clip_ids.to(self.device)
         times = times.to(self.device, torch.float64)
         while clip_ids.dim() < times.dim():
@@ -96,21 +102,31 @@ class MotionLibrary:
         hi = (lo + 1).minimum(self.clip_frames[clip_ids] - 1)
         weight = (position - lo).to(self.dtype)
         start = self.clip_start[clip_ids]
-        a, b = self.frames[(start + lo).reshape(-1)], self.frames[(start + hi).reshape(-1)]
-        w = weight.reshape(-1)
+        ia, ib, w = (start + lo).reshape(-1), (start + hi).reshape(-1), weight.reshape(-1)
         out = {}
-        for key in _LINEAR_KEYS:
-            if key in a:
-                wk = w.reshape(-1, *([1] * (a[key].dim() - 1)))
-                out[key] = a[key] + (b[key] - a[key]) * wk
-        out["root_quat"] = quat_slerp(a["root_quat"], b["root_quat"], w)
-        if self.with_bodies:
-            per_body = w[:, None].expand(-1, a["body_quat"].shape[1])
-            out["body_quat"] = quat_slerp(a["body_quat"], b["body_quat"], per_body)
-        out["state"] = pack_state(out["root_pos"], out["root_quat"], out["joint_pos"])
+        for key in wanted:
+            frames = self.frames[key]
+            a, b = frames.index_select(0, ia), frames.index_select(0, ib)
+            value = torch.lerp(a, b, w.reshape(-1, *([1] * (a.dim() - 1))))
+            if key.endswith("quat"):  # neighbouring frames share a hemisphere: normalised lerp ~ slerp
+                value = value * torch.rsqrt((value * value).sum(-1, keepdim=True))
+            out[key] = value
+        if keys is None or "state" in keys:
+            out["state"] = pack_state(out["root_pos"], out["root_quat"], out["joint_pos"])
+            out = out if keys is None else {k: out[k] for k in keys}
         result = TensorDict(out, batch_size=[w.shape[0]]).reshape(times.shape)
         result["in_range"] = in_range
         return result
+
+    def _frame_keys(self, keys: Sequence[str] | None) -> list[str]:
+        if keys is None:
+            return list(self.frames)
+        known = [*self.frames, "state"]
+        unknown = [k for k in keys if k not in known]
+        if unknown:
+            raise KeyError(f"unknown lookup keys {unknown}; available: {known}")
+        needed = set(keys) | ({"root_pos", "root_quat", "joint_pos"} if "state" in keys else set())
+        return [k for k in self.frames if k in needed]
 
     # ----------------------------------------------------------------- sampling
     def sample(self, n: int, *, adaptive: bool = True, generator: torch.Generator | None = None

@@ -105,12 +105,21 @@ def axis_angle_to_quat(v: torch.Tensor) -> torch.Tensor:
 
 
 def quat_slerp(q0: torch.Tensor, q1: torch.Tensor, t: torch.Tensor | float) -> torch.Tensor:
-    """Spherical interpolation of wxyz quaternions ``[..., 4]`` at fractions ``t [...]`` (shortest arc)."""
-    t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)
+    """Spherical interpolation of wxyz quaternions ``[..., 4]`` at fractions ``t [...]`` (shortest arc).
+
+    Falls back to normalised linear interpolation below 1e-4 rad, where the two agree to ~1e-9.
+    """
+    t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)[..., None]
     dot = (q0 * q1).sum(-1, keepdim=True)
     q1 = torch.where(dot < 0, -q1, q1)
-    delta = quat_to_axis_angle(quat_mul(q1, quat_conjugate(q0)))
-    return quat_normalize(quat_mul(axis_angle_to_quat(delta * t[..., None]), q0))
+    dot = dot.abs().clamp(max=1.0)
+    theta = torch.acos(dot)
+    sin_theta = torch.sin(theta)
+    small = sin_theta < 1e-4
+    safe = torch.where(small, torch.ones_like(sin_theta), sin_theta)
+    w0 = torch.where(small, 1.0 - t, torch.sin((1.0 - t) * theta) / safe)
+    w1 = torch.where(small, t, torch.sin(t * theta) / safe)
+    return quat_normalize(w0 * q0 + w1 * q1)
 
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
