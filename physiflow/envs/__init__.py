@@ -1,0 +1,33 @@
+"""dm_control-style G1 environments (motion tracking, VLA scenes) and their TorchRL wrapper.
+
+Importing this package sets ``MUJOCO_GL=egl`` unless it is already set (headless rendering).
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from physiflow.envs.base import ControlConfig, G1Environment, G1Task
+from physiflow.envs.physics import G1Physics, build_physics
+from physiflow.envs.randomization import NO_RANDOMIZATION, DomainRandomization
+from physiflow.envs.suite import make_dm_env, make_env, tracking_env
+from physiflow.envs.torchrl_env import G1Env
+from physiflow.envs.tracking import KEY_BODIES, TrackingConfig, TrackingRewards, TrackingTask
+
+__all__ = [
+    "KEY_BODIES",
+    "NO_RANDOMIZATION",
+    "ControlConfig",
+    "DomainRandomization",
+    "G1Env",
+    "G1Environment",
+    "G1Physics",
+    "G1Task",
+    "TrackingConfig",
+    "TrackingRewards",
+    "TrackingTask",
+    "build_physics",
+    "make_dm_env",
+    "make_env",
+    "tracking_env",
+]

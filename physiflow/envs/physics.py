@@ -1,0 +1,95 @@
+"""``G1Physics``: dm_control ``Physics`` of the G1 (plus props) with named accessors for its state.
+
+Control and physics rates: the policy acts every ``control_dt`` (default 0.02 s = 50 Hz) by setting the
+joint-position targets of the PD servos (:func:`physiflow.robot.attach_pd_servos`); the servos run inside
+``mj_step`` at the physics rate (default ``timestep`` 0.001 s = 1 kHz), so one control step is
+``control_dt / timestep`` physics steps in C with no Python in between. 1 kHz matches the real G1's PD
+loop and keeps the stiff ankle servos (kp 200) stable with the implicitfast integrator; 500 Hz
+(``timestep=0.002``) roughly doubles throughput for training and stays stable with the default gains.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from dm_control import mujoco as dm_mujoco
+from dm_control.mujoco.wrapper import core
+
+from physiflow.robot.g1 import G1_BODY_NAMES, G1_JOINT_NAMES
+
+
+class G1Physics(dm_mujoco.Physics):
+    """Physics with G1 accessors. Body/joint indices are resolved once per model (``_index``)."""
+
+    def _index(self):
+        cache = getattr(self, "_g1_index", None)
+        if cache is None or cache[0] is not self.model.ptr:
+            m = self.model.ptr
+            cache = (m, {
+                "bodies": np.array([m.body(b).id for b in G1_BODY_NAMES]),
+                "qpos": _as_slice(np.array([m.jnt_qposadr[m.joint(j).id] for j in G1_JOINT_NAMES])),
+                "qvel": _as_slice(np.array([m.jnt_dofadr[m.joint(j).id] for j in G1_JOINT_NAMES])),
+                "actuators": np.array([m.actuator(j.removesuffix("_joint")).id for j in G1_JOINT_NAMES]),
+                "pelvis": m.body("pelvis").id,
+                "torso": m.body("torso_link").id,
+            })  # fmt: skip
+            self._g1_index = cache
+        return cache[1]
+
+    # root (free joint: qpos[0:7], qvel[0:6] with angular velocity in the pelvis frame)
+    def root_pos(self) -> np.ndarray:
+        return self.data.qpos[0:3]
+
+    def root_quat(self) -> np.ndarray:
+        return self.data.qpos[3:7]
+
+    def root_lin_vel_world(self) -> np.ndarray:
+        return self.data.qvel[0:3]
+
+    def root_ang_vel_local(self) -> np.ndarray:
+        """Pelvis angular velocity in the pelvis frame (what the IMU gyro measures)."""
+        return self.data.qvel[3:6]
+
+    def joint_pos(self) -> np.ndarray:
+        return self.data.qpos[self._index()["qpos"]]
+
+    def joint_vel(self) -> np.ndarray:
+        return self.data.qvel[self._index()["qvel"]]
+
+    def is_diverged(self, max_speed: float = 100.0) -> bool:
+        """True when the state holds NaN/inf or a joint or root speed above ``max_speed`` (rad/s or m/s)."""
+        qvel = self.data.qvel
+        return not (np.isfinite(self.data.qpos).all() and np.abs(qvel).max() < max_speed)
+
+    def body_pos(self, indices: np.ndarray | None = None) -> np.ndarray:
+        """World positions ``[K, 3]`` of G1 bodies (``indices`` into G1_BODY_NAMES; all 30 by default)."""
+        bodies = self._index()["bodies"]
+        return self.data.xpos[bodies if indices is None else bodies[indices]]
+
+    def pelvis_rotation(self) -> np.ndarray:
+        """Pelvis rotation matrix ``[3, 3]`` (world from pelvis)."""
+        return self.data.xmat[self._index()["pelvis"]].reshape(3, 3)
+
+    def torso_rotation(self) -> np.ndarray:
+        return self.data.xmat[self._index()["torso"]].reshape(3, 3)
+
+    def set_joint_targets(self, targets: np.ndarray) -> None:
+        """PD servo targets (rad) in G1_JOINT_NAMES order."""
+        self.data.ctrl[self._index()["actuators"]] = targets
+
+    def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        self.data.qpos[:] = qpos
+        self.data.qvel[:] = qvel
+        mujoco.mj_forward(self.model.ptr, self.data.ptr)
+
+
+def _as_slice(indices: np.ndarray) -> slice | np.ndarray:
+    """A slice when ``indices`` are contiguous (cheap views), else the index array."""
+    if np.all(np.diff(indices) == 1):
+        return slice(int(indices[0]), int(indices[-1]) + 1)
+    return indices
+
+
+def build_physics(spec: mujoco.MjSpec) -> G1Physics:
+    """Compile ``spec`` and wrap it as a :class:`G1Physics`."""
+    return G1Physics.from_model(core.MjModel(spec.compile()))

@@ -1,0 +1,160 @@
+"""``G1Env``: a batch of dm_control G1 environments as one TorchRL ``EnvBase``.
+
+The N environments step in-process, one after the other (each one's 20 physics steps run in C inside
+``mj_step``); their observations are gathered into preallocated buffers and handed to TorchRL as one
+TensorDict ``[N]``. Observation names of the dm_control task with ``/`` become nested keys
+(``"observation/student"`` -> ``("observation", "student")``); string observations (the instruction)
+become non-tensor entries. Partial resets follow TorchRL's ``"_reset"`` mask.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import dm_env
+import numpy as np
+import torch
+from tensordict import NonTensorData, NonTensorStack, TensorDict
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from physiflow.envs.base import NUM_JOINTS
+
+
+def _nested(name: str) -> tuple[str, ...]:
+    return tuple(name.split("/"))
+
+
+def _tensordict(tree: dict, batch_size: torch.Size, device: torch.device) -> TensorDict:
+    """A TensorDict from a nested dict of tensors of the right batch size (no checks: built internally)."""
+    return TensorDict._new_unsafe(
+        {k: _tensordict(v, batch_size, device) if isinstance(v, dict) else v for k, v in tree.items()},
+        batch_size=batch_size, device=device,
+    )
+
+
+def _insert(tree: dict, key: tuple[str, ...], value) -> None:
+    for part in key[:-1]:
+        tree = tree.setdefault(part, {})
+    tree[key[-1]] = value
+
+
+class G1Env(EnvBase):
+    """TorchRL view of ``num_envs`` dm_control environments made by ``factory(seed)``.
+
+    Args:
+        factory: builds one ``dm_env.Environment`` from an integer seed.
+        num_envs: batch size.
+        seed: env ``i`` is built with seed ``seed + i``.
+        device: device of the output tensors.
+    """
+
+    def __init__(self, factory: Callable[[int], dm_env.Environment], *, num_envs: int = 1, seed: int = 0,
+                 device: str | torch.device = "cpu"):
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self._factory = factory
+        self.envs = [factory(seed + i) for i in range(num_envs)]
+        first = self.envs[0].reset()
+        self._last = [first.observation] + [env.reset().observation for env in self.envs[1:]]
+        self._names = [k for k, v in first.observation.items() if not isinstance(v, str)]
+        self._text = [k for k, v in first.observation.items() if isinstance(v, str)]
+        self._make_specs(first.observation)
+        floats = [n for n in self._names if np.asarray(first.observation[n]).dtype.kind == "f"]
+        self._other = [n for n in self._names if n not in floats]
+        sizes = [np.asarray(first.observation[n]).size for n in floats]
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        self._flat_layout = [(n, int(a), int(b)) for n, a, b in zip(floats, offsets[:-1], offsets[1:], strict=True)]
+        self._flat_shapes = [np.asarray(first.observation[n]).shape for n in floats]
+        self._flat_size = int(offsets[-1])
+
+    # ----------------------------------------------------------------- specs
+    def _make_specs(self, observation: dict) -> None:
+        n = self.batch_size
+        entries = {}
+        for name in self._names:
+            value = np.asarray(observation[name])
+            if value.dtype == np.uint8:
+                entries[_nested(name)] = Bounded(0, 255, shape=(*n, *value.shape), dtype=torch.uint8, device=self.device)
+            elif value.dtype == np.bool_:
+                entries[_nested(name)] = Categorical(2, shape=(*n, *value.shape), dtype=torch.bool, device=self.device)
+            else:
+                entries[_nested(name)] = Unbounded(shape=(*n, *value.shape), dtype=torch.float32, device=self.device)
+        for name in self._text:
+            entries[_nested(name)] = NonTensor(shape=n, device=self.device, example_data="")
+        entries[("diverged",)] = Categorical(2, shape=(*n, 1), dtype=torch.bool, device=self.device)
+        spec = Composite(shape=n, device=self.device)
+        for key, leaf in entries.items():
+            spec[key] = leaf
+        self.observation_spec = spec
+        self.action_spec = Unbounded(shape=(*n, NUM_JOINTS), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=(*n, 1), dtype=torch.float32, device=self.device)
+        flag = Categorical(2, shape=(*n, 1), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=n,
+                                   device=self.device)
+
+    # ----------------------------------------------------------------- helpers
+    def _gather(self, observations: Sequence[dict], diverged: Sequence[bool]) -> TensorDict:
+        """One TensorDict [N] from N observation dicts (copied out of the envs' buffers).
+
+        Float entries are packed into one buffer and converted once; the TensorDict holds views of it.
+        """
+        flat = np.empty((len(observations), self._flat_size), dtype=np.float32)
+        for i, obs in enumerate(observations):
+            for name, start, stop in self._flat_layout:
+                flat[i, start:stop] = obs[name].reshape(-1)
+        buffer = torch.from_numpy(flat).to(self.device)
+        tree: dict = {}
+        for (name, start, stop), shape in zip(self._flat_layout, self._flat_shapes, strict=True):
+            _insert(tree, _nested(name), buffer[:, start:stop].view(len(observations), *shape))
+        for name in self._other:
+            _insert(tree, _nested(name), torch.from_numpy(np.stack([o[name] for o in observations])).to(self.device))
+        for name in self._text:
+            texts = NonTensorStack(*(NonTensorData(o[name]) for o in observations), batch_size=self.batch_size)
+            _insert(tree, _nested(name), texts)
+        tree["diverged"] = torch.tensor(list(diverged), dtype=torch.bool, device=self.device).unsqueeze(-1)
+        return _tensordict(tree, self.batch_size, self.device)
+
+    def _diverged(self) -> list[bool]:
+        return [bool(getattr(env.task, "diverged", False)) for env in self.envs]
+
+    # ----------------------------------------------------------------- EnvBase
+    def _reset(self, tensordict: TensorDict | None = None, **kwargs) -> TensorDict:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(-1).cpu().numpy()
+        for i, env in enumerate(self.envs):
+            if mask is None or mask[i]:
+                self._last[i] = env.reset().observation
+        out = self._gather(self._last, self._diverged())
+        done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update({"done": done, "terminated": done.clone(), "truncated": done.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDict) -> TensorDict:
+        action = tensordict["action"]
+        if action.shape != (*self.batch_size, NUM_JOINTS):
+            raise ValueError(f"key 'action' must have shape {(*self.batch_size, NUM_JOINTS)}, got {tuple(action.shape)}")
+        actions = action.detach().cpu().to(torch.float64).numpy()
+        if not np.all(np.isfinite(actions)):
+            bad = sorted({int(i) for i in np.argwhere(~np.isfinite(actions))[:, 0]})
+            raise ValueError(f"key 'action' holds non-finite values for envs {bad}")
+        rewards = np.zeros(len(self.envs))
+        terminated = np.zeros(len(self.envs), dtype=bool)
+        truncated = np.zeros(len(self.envs), dtype=bool)
+        for i, env in enumerate(self.envs):
+            timestep = env.step(actions[i])
+            self._last[i] = timestep.observation
+            rewards[i] = timestep.reward or 0.0
+            if timestep.last():
+                terminated[i] = timestep.discount == 0.0
+                truncated[i] = timestep.discount != 0.0
+        out = self._gather(self._last, self._diverged())
+        flags = torch.from_numpy(np.stack([terminated, truncated, terminated | truncated], axis=-1)).to(self.device)
+        out.update({"reward": torch.from_numpy(rewards[:, None]).to(self.device, torch.float32),
+                    "terminated": flags[:, 0:1], "truncated": flags[:, 1:2], "done": flags[:, 2:3]})
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        seed = 0 if seed is None else int(seed)
+        self.envs = [self._factory(seed + i) for i in range(len(self.envs))]
+        self._last = [env.reset().observation for env in self.envs]
