@@ -12,6 +12,8 @@ import torch
 
 from physiflow.envs.base import G1Environment
 from physiflow.envs.physics import build_physics
+from physiflow.envs.scene import SceneConfig, SceneTask
+from physiflow.envs.scene_layout import add_scene
 from physiflow.envs.torchrl_env import G1Env
 from physiflow.envs.tracking import TrackingConfig, TrackingTask, default_tracking_clips
 from physiflow.motion.clip import MotionClip
@@ -82,6 +84,19 @@ def tracking_env(*, seed: int = 0, motions=None, **cfg) -> G1Environment:
     return G1Environment(physics, task, n_sub_steps=config.substeps)
 
 
+def scene_env(*, seed: int = 0, motion_source=None, **cfg) -> G1Environment:
+    """The VLA scene dm_control environment (see :class:`SceneConfig`); ``motion_source(task, seed)`` may
+    replace the synthesizer (it returns a :class:`~physiflow.motion.SynthesizedMotion`)."""
+    config = _split_config(SceneConfig, cfg)
+    spec = g1_spec()
+    add_scene(spec, num_exo=config.num_exo, image_size=config.image_size)
+    attach_pd_servos(spec)
+    spec.option.timestep = config.timestep
+    physics = build_physics(spec)
+    task = SceneTask(config, random=np.random.RandomState(seed), motion_source=motion_source)
+    return G1Environment(physics, task, n_sub_steps=config.substeps)
+
+
 def make_dm_env(task: str, *, seed: int = 0, **cfg) -> dm_env.Environment:
     """The dm_control ``control.Environment`` of ``task`` (``"tracking"`` or ``"scene"``).
 
@@ -90,6 +105,8 @@ def make_dm_env(task: str, *, seed: int = 0, **cfg) -> dm_env.Environment:
     """
     if task == "tracking":
         return tracking_env(seed=seed, **cfg)
+    if task == "scene":
+        return scene_env(seed=seed, **cfg)
     raise ValueError(f"unknown task {task!r}; expected one of {list(TASK_NAMES)}")
 
 
@@ -100,6 +117,10 @@ def make_env(task: str, *, num_envs: int = 1, from_pixels: bool = False, device:
     Keys (tracking): ``("observation", "student")``, ``("observation", "teacher")``,
     ``("observation", "reference_joint_pos")``, ``("metrics", ...)``, ``"diverged"``; actions are the 29
     joint targets (residual on the reference by default, see :class:`TrackingConfig`).
+    Keys (scene): ``("observation", "proprio")``, ``("observation", "state")``, ``("reference", "state")``,
+    ``("reference", "future")``, ``"instruction"`` (text), ``"task_id"``, ``"success"``, ``"fallen"``,
+    ``"diverged"`` and with ``from_pixels`` ``("pixels", "ego")``, ``("pixels", "exo")``; actions are 29
+    absolute joint targets, or 38-d states with ``mode="kinematic"``.
     """
     if task == "tracking" and from_pixels:
         raise ValueError("the tracking task has no cameras; use task='scene' for pixels")
@@ -107,4 +128,7 @@ def make_env(task: str, *, num_envs: int = 1, from_pixels: bool = False, device:
         library = _library(cfg.pop("motions", None))  # one library shared by the batch (adaptive sampling)
         return G1Env(lambda s: _FlatObservation(tracking_env(seed=s, motions=library, **cfg)),
                      num_envs=num_envs, seed=seed, device=device)
+    if task == "scene":
+        return G1Env(lambda s: scene_env(seed=s, from_pixels=from_pixels, **cfg), num_envs=num_envs, seed=seed,
+                     device=device)
     raise ValueError(f"unknown task {task!r}; expected one of {list(TASK_NAMES)}")

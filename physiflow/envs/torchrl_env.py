@@ -18,8 +18,6 @@ from tensordict import NonTensorData, NonTensorStack, TensorDict
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
-from physiflow.envs.base import NUM_JOINTS
-
 
 def _nested(name: str) -> tuple[str, ...]:
     return tuple(name.split("/"))
@@ -74,7 +72,8 @@ class G1Env(EnvBase):
         for name in self._names:
             value = np.asarray(observation[name])
             if value.dtype == np.uint8:
-                entries[_nested(name)] = Bounded(0, 255, shape=(*n, *value.shape), dtype=torch.uint8, device=self.device)
+                entries[_nested(name)] = Bounded(0, 255, shape=(*n, *value.shape), dtype=torch.uint8,
+                                                 device=self.device)
             elif value.dtype == np.bool_:
                 entries[_nested(name)] = Categorical(2, shape=(*n, *value.shape), dtype=torch.bool, device=self.device)
             else:
@@ -86,7 +85,8 @@ class G1Env(EnvBase):
         for key, leaf in entries.items():
             spec[key] = leaf
         self.observation_spec = spec
-        self.action_spec = Unbounded(shape=(*n, NUM_JOINTS), dtype=torch.float32, device=self.device)
+        self._action_size = int(self.envs[0].action_spec().shape[0])
+        self.action_spec = Unbounded(shape=(*n, self._action_size), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=(*n, 1), dtype=torch.float32, device=self.device)
         flag = Categorical(2, shape=(*n, 1), dtype=torch.bool, device=self.device)
         self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=n,
@@ -120,7 +120,7 @@ class G1Env(EnvBase):
     # ----------------------------------------------------------------- EnvBase
     def _reset(self, tensordict: TensorDict | None = None, **kwargs) -> TensorDict:
         mask = None
-        if tensordict is not None and "_reset" in tensordict.keys():
+        if tensordict is not None and "_reset" in tensordict.keys():  # noqa: SIM118 (TensorDict keys)
             mask = tensordict["_reset"].reshape(-1).cpu().numpy()
         for i, env in enumerate(self.envs):
             if mask is None or mask[i]:
@@ -132,8 +132,9 @@ class G1Env(EnvBase):
 
     def _step(self, tensordict: TensorDict) -> TensorDict:
         action = tensordict["action"]
-        if action.shape != (*self.batch_size, NUM_JOINTS):
-            raise ValueError(f"key 'action' must have shape {(*self.batch_size, NUM_JOINTS)}, got {tuple(action.shape)}")
+        expected = (*self.batch_size, self._action_size)
+        if action.shape != expected:
+            raise ValueError(f"key 'action' must have shape {expected}, got {tuple(action.shape)}")
         actions = action.detach().cpu().to(torch.float64).numpy()
         if not np.all(np.isfinite(actions)):
             bad = sorted({int(i) for i in np.argwhere(~np.isfinite(actions))[:, 0]})
