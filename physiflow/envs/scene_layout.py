@@ -95,7 +95,8 @@ def _add_item(world, kind: str) -> None:
 
 def add_scene(spec: mujoco.MjSpec, *, num_exo: int = 1, image_size: int = 224) -> None:
     """Add the room, the prop pool, materials, lights and exo cameras to a G1 spec (in place)."""
-    chk, grad, flat = mujoco.mjtBuiltin.mjBUILTIN_CHECKER, mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, mujoco.mjtBuiltin.mjBUILTIN_FLAT
+    builtin = mujoco.mjtBuiltin
+    chk, grad, flat = builtin.mjBUILTIN_CHECKER, builtin.mjBUILTIN_GRADIENT, builtin.mjBUILTIN_FLAT
     _material(spec, "floor_tile", chk, [0.8, 0.8, 0.78], [0.6, 0.6, 0.62], (10, 10), mark=[0.3, 0.3, 0.3])
     _material(spec, "floor_wood", grad, [0.55, 0.36, 0.2], [0.35, 0.22, 0.12], (14, 2))
     _material(spec, "floor_carpet", chk, [0.4, 0.3, 0.3], [0.42, 0.32, 0.32], (40, 40))
@@ -171,12 +172,13 @@ def sample_layout(rng: np.random.RandomState, metadata: dict, path: np.ndarray, 
     task = metadata["task"]
     if task in ("navigate_sit", "stand_up"):
         yaw = float(metadata["chair_yaw"])
-        layout.bodies["chair0"] = (np.append(metadata["seat_position"], CHAIR_SEAT_HEIGHT - metadata["seat_height"]),
-                                   yaw)
+        sink = metadata["seat_height"] - CHAIR_SEAT_HEIGHT  # lowered into the floor to the task's seat height
+        layout.bodies["chair0"] = (np.append(metadata["seat_position"], sink), yaw)
         keep.append(np.asarray(metadata["seat_position"]))
         layout.colors["chair0_mat"] = COLOR_RGBA[metadata["color"]]
     if "item_position" in metadata:
-        layout.bodies[f"item_{metadata['item']}"] = (np.append(metadata["item_position"], 0.0), rng.uniform(-np.pi, np.pi))
+        item = f"item_{metadata['item']}"
+        layout.bodies[item] = (np.append(metadata["item_position"], 0.0), rng.uniform(-np.pi, np.pi))
         layout.colors[f"item_{metadata['item']}_mat"] = COLOR_RGBA[metadata["color"]]
         keep.append(np.asarray(metadata["item_position"]))
     extent = np.concatenate([path, np.array(keep).reshape(-1, 2), np.zeros((1, 2))])

@@ -9,7 +9,9 @@ become non-tensor entries. Partial resets follow TorchRL's ``"_reset"`` mask.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import dm_env
 import numpy as np
@@ -45,17 +47,21 @@ class G1Env(EnvBase):
         num_envs: batch size.
         seed: env ``i`` is built with seed ``seed + i``.
         device: device of the output tensors.
+        num_threads: worker threads stepping the envs; MuJoCo releases the GIL inside ``mj_step``, so
+            the physics of different envs runs in parallel (default: ``min(num_envs, os.cpu_count())``).
     """
 
     def __init__(self, factory: Callable[[int], dm_env.Environment], *, num_envs: int = 1, seed: int = 0,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", num_threads: int | None = None):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self._factory = factory
+        threads = min(num_envs, os.cpu_count() or 1) if num_threads is None else num_threads
+        self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
         self.envs = [factory(seed + i) for i in range(num_envs)]
         first = self.envs[0].reset()
         self._last = [first.observation] + [env.reset().observation for env in self.envs[1:]]
-        self._names = [k for k, v in first.observation.items() if not isinstance(v, str)]
-        self._text = [k for k, v in first.observation.items() if isinstance(v, str)]
+        self._text = [k for k, v in first.observation.items() if np.asarray(v).dtype.kind in "OUS"]
+        self._names = [k for k in first.observation if k not in self._text]
         self._make_specs(first.observation)
         floats = [n for n in self._names if np.asarray(first.observation[n]).dtype.kind == "f"]
         self._other = [n for n in self._names if n not in floats]
@@ -76,6 +82,8 @@ class G1Env(EnvBase):
                                                  device=self.device)
             elif value.dtype == np.bool_:
                 entries[_nested(name)] = Categorical(2, shape=(*n, *value.shape), dtype=torch.bool, device=self.device)
+            elif value.dtype.kind == "i":
+                entries[_nested(name)] = Unbounded(shape=(*n, *value.shape), dtype=torch.int64, device=self.device)
             else:
                 entries[_nested(name)] = Unbounded(shape=(*n, *value.shape), dtype=torch.float32, device=self.device)
         for name in self._text:
@@ -107,9 +115,12 @@ class G1Env(EnvBase):
         for (name, start, stop), shape in zip(self._flat_layout, self._flat_shapes, strict=True):
             _insert(tree, _nested(name), buffer[:, start:stop].view(len(observations), *shape))
         for name in self._other:
-            _insert(tree, _nested(name), torch.from_numpy(np.stack([o[name] for o in observations])).to(self.device))
+            stacked = np.stack([o[name] for o in observations])
+            _insert(tree, _nested(name), torch.from_numpy(stacked.astype(np.int64) if stacked.dtype.kind == "i"
+                                                          else stacked).to(self.device))
         for name in self._text:
-            texts = NonTensorStack(*(NonTensorData(o[name]) for o in observations), batch_size=self.batch_size)
+            texts = NonTensorStack(*(NonTensorData(str(np.asarray(o[name]).item())) for o in observations),
+                                   batch_size=self.batch_size)
             _insert(tree, _nested(name), texts)
         tree["diverged"] = torch.tensor(list(diverged), dtype=torch.bool, device=self.device).unsqueeze(-1)
         return _tensordict(tree, self.batch_size, self.device)
@@ -142,8 +153,11 @@ class G1Env(EnvBase):
         rewards = np.zeros(len(self.envs))
         terminated = np.zeros(len(self.envs), dtype=bool)
         truncated = np.zeros(len(self.envs), dtype=bool)
-        for i, env in enumerate(self.envs):
-            timestep = env.step(actions[i])
+        if self._pool is None:
+            timesteps = [env.step(a) for env, a in zip(self.envs, actions, strict=True)]
+        else:
+            timesteps = list(self._pool.map(lambda pair: pair[0].step(pair[1]), zip(self.envs, actions, strict=True)))
+        for i, timestep in enumerate(timesteps):
             self._last[i] = timestep.observation
             rewards[i] = timestep.reward or 0.0
             if timestep.last():

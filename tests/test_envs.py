@@ -1,0 +1,182 @@
+"""G1 environments: TorchRL specs, dm_env conformance, batching, determinism, randomisation, faults."""
+
+import unittest
+
+import numpy as np
+import pytest
+import torch
+from dm_env import test_utils
+from torchrl.envs.utils import check_env_specs
+
+from physiflow.envs import NO_RANDOMIZATION, DomainRandomization, make_dm_env, make_env
+from physiflow.envs.randomization import NominalModel
+from physiflow.motion import synthesize
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return [synthesize("raise_arm", seed=0).clip, synthesize("turn_left", seed=1).clip]
+
+
+def test_tracking_env_passes_check_env_specs(clips):
+    env = make_env("tracking", motions=clips, num_envs=2, seed=3)
+    check_env_specs(env)
+    td = env.rollout(5, break_when_any_done=False)
+    assert td["next", "observation", "student"].shape == (2, 5, 506)
+    assert td["next", "observation", "teacher"].shape == (2, 5, 755)
+    assert td["next", "metrics", "joint_error_rad"].shape == (2, 5, 1)
+    assert torch.isfinite(td["next", "reward"]).all()
+
+
+def test_scene_env_with_pixels_passes_check_env_specs():
+    env = make_env("scene", from_pixels=True, num_envs=2, seed=0, image_size=64, scene_task="turn_left")
+    check_env_specs(env)
+    td = env.reset()
+    assert td["pixels", "ego"].shape == (2, 64, 64, 3) and td["pixels", "ego"].dtype == torch.uint8
+    assert td["pixels", "exo"].shape == (2, 64, 64, 3)
+    assert isinstance(td["instruction"][0], str) and td["instruction"][0]
+    assert not torch.equal(td["pixels", "ego"][0], td["pixels", "exo"][0])
+
+
+def test_scene_kinematic_mode_takes_states():
+    env = make_env("scene", num_envs=1, seed=0, mode="kinematic", scene_task="raise_arm")
+    check_env_specs(env)
+    assert env.action_spec.shape == (1, 38)
+
+
+class TrackingConformance(test_utils.EnvironmentTestMixin, unittest.TestCase):
+    def make_object_under_test(self):
+        clip = synthesize("raise_arm", seed=0).clip.slice(0, 30)  # short: episodes end inside the sequence
+        return make_dm_env("tracking", motions=[clip], seed=0)
+
+
+class SceneConformance(test_utils.EnvironmentTestMixin, unittest.TestCase):
+    def make_object_under_test(self):
+        return make_dm_env("scene", seed=0, scene_task="turn_left", from_pixels=True, image_size=32, extra_time=0.0)
+
+
+def _rollout(env, steps=20):
+    torch.manual_seed(0)
+    return env.rollout(steps, policy=lambda td: td.set("action", 0.3 * torch.ones(td.batch_size + (29,))),
+                       break_when_any_done=False)
+
+
+def test_same_seed_same_rollout_different_seed_differs(clips):
+    randomized = DomainRandomization()
+    a = _rollout(make_env("tracking", motions=clips, num_envs=2, seed=5, randomization=randomized))
+    b = _rollout(make_env("tracking", motions=clips, num_envs=2, seed=5, randomization=randomized))
+    c = _rollout(make_env("tracking", motions=clips, num_envs=2, seed=6, randomization=randomized))
+    torch.testing.assert_close(a["next", "observation", "teacher"], b["next", "observation", "teacher"])
+    assert not torch.allclose(a["next", "observation", "teacher"], c["next", "observation", "teacher"])
+
+
+def test_partial_reset_only_resets_masked_envs(clips):
+    env = make_env("tracking", motions=clips, num_envs=3, seed=0)
+    td = env.reset()
+    td = env.rand_step(td)
+    before = td["next", "observation", "teacher"].clone()
+    reset = env.reset(td["next"].clone().set("_reset", torch.tensor([[False], [True], [False]])))
+    torch.testing.assert_close(reset["observation", "teacher"][[0, 2]], before[[0, 2]])
+    assert not torch.allclose(reset["observation", "teacher"][1], before[1])
+
+
+def test_bad_actions_are_named(clips):
+    env = make_env("tracking", motions=clips, num_envs=2)
+    td = env.reset()
+    with pytest.raises(ValueError, match=r"key 'action' must have shape \(2, 29\), got \(2, 28\)"):
+        env.step(td.set("action", torch.zeros(2, 28)))
+    action = torch.zeros(2, 29)
+    action[1, 4] = float("nan")
+    with pytest.raises(ValueError, match=r"key 'action' holds non-finite values for envs \[1\]"):
+        env.step(td.set("action", action))
+    dm = make_dm_env("tracking", motions=clips)
+    dm.reset()
+    with pytest.raises(ValueError, match=r"action must have shape \(29,\)"):
+        dm.step(np.zeros(30))
+
+
+def test_divergence_terminates_only_the_affected_env(clips):
+    env = make_env("tracking", motions=clips, num_envs=2, seed=0, randomization=NO_RANDOMIZATION)
+    td = env.reset()
+    env.envs[1].physics.data.qvel[6:] = 1e6  # blow up env 1
+    out = env.step(td.set("action", torch.zeros(2, 29)))["next"]
+    assert out["diverged"].tolist() == [[False], [True]]
+    assert out["terminated"].tolist() == [[False], [True]]
+    for key in out.keys(include_nested=True, leaves_only=True):
+        if out[key].is_floating_point():
+            assert torch.isfinite(out[key]).all(), key
+    follow = env.step(out.clone().set("action", torch.zeros(2, 29)))["next"]  # env 0 carries on
+    assert not follow["done"][0]
+
+
+def test_physics_rate_is_configurable(clips):
+    slow = make_dm_env("tracking", motions=clips, timestep=0.002)
+    assert slow.physics.timestep() == pytest.approx(0.002)
+    assert slow._n_sub_steps == 10
+    assert make_dm_env("tracking", motions=clips)._n_sub_steps == 20
+    with pytest.raises(ValueError, match="must be a multiple of timestep"):
+        make_dm_env("tracking", motions=clips, timestep=0.003)
+    with pytest.raises(ValueError, match="unknown configuration keys \\['gravity'\\]"):
+        make_dm_env("tracking", motions=clips, gravity=3)
+
+
+def test_domain_randomization_changes_the_model_per_episode(clips):
+    env = make_dm_env("tracking", motions=clips, seed=0, randomization=DomainRandomization(friction=(0.5, 0.6)))
+    env.reset()
+    model = env.physics.model.ptr
+    nominal = NominalModel.of(make_dm_env("tracking", motions=clips, randomization=NO_RANDOMIZATION).physics)
+    first_friction = model.geom_friction[:, 0].copy()
+    assert np.all(first_friction <= 0.6 * nominal.geom_friction[:, 0] + 1e-12)
+    masses = model.body_mass.copy()
+    env.reset()
+    assert not np.allclose(model.body_mass, masses)
+    plain = make_dm_env("tracking", motions=clips, randomization=NO_RANDOMIZATION)
+    plain.reset()
+    np.testing.assert_allclose(plain.physics.model.ptr.body_mass, nominal.body_mass)
+
+
+def test_reference_state_init_and_zero_residual_tracking(clips):
+    env = make_dm_env("tracking", motions=[clips[0]], seed=0, randomization=NO_RANDOMIZATION, random_start=False)
+    ts = env.reset()
+    assert ts.observation["metrics"][0] < 1e-6  # the robot starts on the reference
+    errors = []
+    for _ in range(25):
+        ts = env.step(np.zeros(29))
+        errors.append(ts.observation["metrics"][1])
+        assert not ts.last()
+    assert np.mean(errors) < 0.05  # PD on the reference keeps a slow arm raise within 5 cm
+    assert 0 < ts.reward < 3.25
+
+
+def test_scene_kinematic_replay_achieves_every_task():
+    from physiflow.motion import TASKS
+
+    for task in TASKS:
+        env = make_dm_env("scene", seed=1, scene_task=task, mode="kinematic", extra_time=0.2)
+        ts = env.reset()
+        assert ts.observation["instruction"] == env.task.motion.instruction
+        while not ts.last():
+            ts = env.step(ts.observation["reference/future"][0])
+        assert ts.observation["success"][0], (task, env.task.evaluate())
+
+
+def test_scene_success_fails_when_the_robot_does_nothing():
+    env = make_dm_env("scene", seed=2, scene_task="navigation_short", mode="kinematic", extra_time=0.0)
+    ts = env.reset()
+    start = ts.observation["observation/state"].copy()
+    while not ts.last():
+        ts = env.step(start)
+    assert not ts.observation["success"][0]
+
+
+def test_scene_layout_matches_the_metadata():
+    env = make_dm_env("scene", seed=4, scene_task="navigate_sit", mode="kinematic")
+    env.reset()
+    meta, model = env.task.motion.metadata, env.physics.model.ptr
+    seat = model.body("chair0").id
+    np.testing.assert_allclose(model.body_pos[seat, :2], meta["seat_position"], atol=1e-9)
+    env.physics.forward()
+    seat_geom = model.geom("chair0_seat").id
+    top = env.physics.data.geom_xpos[seat_geom, 2] + model.geom_size[seat_geom, 2]
+    assert top == pytest.approx(meta["seat_height"], abs=1e-6)
+    assert meta["color"] in env.task.motion.instruction
