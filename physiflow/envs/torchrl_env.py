@@ -131,7 +131,7 @@ class G1Env(EnvBase):
     # ----------------------------------------------------------------- EnvBase
     def _reset(self, tensordict: TensorDict | None = None, **kwargs) -> TensorDict:
         mask = None
-        if tensordict is not None and "_reset" in tensordict.keys():  # noqa: SIM118 (TensorDict keys)
+        if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(-1).cpu().numpy()
         for i, env in enumerate(self.envs):
             if mask is None or mask[i]:

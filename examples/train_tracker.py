@@ -1,0 +1,98 @@
+# %% [markdown]
+# # Stage 1: train the G1 motion tracker (teacher, student, task fine-tuning)
+#
+# As in the paper: pre-train on general motion — the real retargeted clips of `g1_moves` (when
+# `../shared` is present) plus synthesized task motions — first a privileged teacher with PPO, then the
+# deployable student with PPO + behaviour cloning toward the teacher (DAgger on the student's own
+# rollouts); finally fine-tune the student on task-specific synthesized motions of the nine tasks.
+# Each phase logs CSV under `OUT/logs`, checkpoints under `OUT/checkpoints` and resumes with `--resume`.
+#
+# CPU default (this script's defaults): 16 envs x 64 steps per iteration, 500 Hz physics in training,
+# wall-clock budgets per phase. GPU-scale configuration: `--envs 4096 --steps 24` with a larger
+# `--teacher-minutes`, i.e. ~1e5 frames per iteration and ~1e9 frames in total as in BeyondMimic/TWIST;
+# the environment batch then runs through `MultiSyncCollector` workers.
+#
+#     python examples/train_tracker.py --out outputs/tracker --teacher-minutes 40 --student-minutes 15 \
+#         --finetune-minutes 10 --ship
+
+# %%
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+from physiflow.eval.tracking import SHIPPED_STUDENT, evaluate_tracker
+from physiflow.modules.tracker import MotionTracker
+from physiflow.motion import TASKS, MotionLibrary, read_clips, synthesize
+from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
+
+DEFAULT_CLIPS = Path("..") / "shared" / "reference" / "motions" / "g1_moves"
+
+
+# %%
+def general_motions(clips_dir: Path | None, synth_seeds: int, val_real: int, seed: int):
+    """Train/validation libraries: real clips (some held out) + synthesized motions of every task."""
+    synthesized = [synthesize(task, seed=s).clip for task in TASKS for s in range(synth_seeds)]
+    real = [c.grounded() for c in read_clips(clips_dir)] if clips_dir is not None and clips_dir.is_dir() else []
+    if real:
+        library = MotionLibrary(real, with_bodies=False)
+        train_real, val_real_lib = library.split(val_real / len(real), seed=seed)
+        return (MotionLibrary(train_real.clips + synthesized, with_bodies=False), val_real_lib)
+    print(f"no real clips at {clips_dir}: training on synthesized motions only")
+    return MotionLibrary(synthesized, with_bodies=False), MotionLibrary(synthesized[:4], with_bodies=False)
+
+
+def task_motions(synth_seeds: int, offset: int = 100):
+    clips = [synthesize(task, seed=offset + s).clip for task in TASKS for s in range(synth_seeds)]
+    return MotionLibrary(clips, with_bodies=False)
+
+
+# %%
+def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker=None) -> MotionTracker:
+    config = TrackerTrainConfig(phase="student" if phase != "teacher" else "teacher", num_envs=args.envs,
+                                steps_per_env=args.steps, total_frames=args.max_frames, seed=args.seed)
+    trainer = TrackerTrainer(library, config, out / phase, tracker=tracker, eval_library=val)
+    if args.resume and (out / phase / "checkpoints" / f"{config.phase}_state.safetensors").is_file():
+        trainer.load_checkpoint(out / phase / "checkpoints")
+        print(f"{phase}: resumed at {trainer.frames} frames")
+    row = trainer.train(max_minutes=minutes)
+    print(f"{phase}: {json.dumps(row)}")
+    return trainer.tracker
+
+
+# %%
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("outputs/tracker"))
+    parser.add_argument("--clips", type=Path, default=DEFAULT_CLIPS, help="CSV clips (g1_moves layout, 60 fps)")
+    parser.add_argument("--envs", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=64)
+    parser.add_argument("--max-frames", type=int, default=50_000_000)
+    parser.add_argument("--teacher-minutes", type=float, default=20.0)
+    parser.add_argument("--student-minutes", type=float, default=10.0)
+    parser.add_argument("--finetune-minutes", type=float, default=5.0)
+    parser.add_argument("--synth-seeds", type=int, default=4)
+    parser.add_argument("--val-real", type=int, default=10, help="real clips held out for evaluation")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--ship", action="store_true", help="copy the final checkpoints into the package")
+    args = parser.parse_args()
+
+    library, val = general_motions(args.clips, args.synth_seeds, args.val_real, args.seed)
+    teacher = run_phase("teacher", library, val, args.out, args.teacher_minutes, args)
+    student = run_phase("student", library, val, args.out, args.student_minutes, args, tracker=teacher)
+    general_eval = evaluate_tracker(student, val.clips)
+    finetuned = run_phase("finetune", task_motions(args.synth_seeds), val, args.out, args.finetune_minutes, args,
+                          tracker=student)
+    task_eval = evaluate_tracker(finetuned, task_motions(2, offset=1000).clips)
+    report = {"student_general_on_held_out_real": general_eval, "student_finetuned_on_new_task_motions": task_eval,
+              "args": {k: str(v) for k, v in vars(args).items()}}
+    (args.out / "report.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps({k: v["summary"] for k, v in report.items() if isinstance(v, dict) and "summary" in v}))
+    if args.ship:
+        SHIPPED_STUDENT.parent.mkdir(parents=True, exist_ok=True)
+        finetuned.save(SHIPPED_STUDENT, extra={"phase": "student"})
+        teacher.save(SHIPPED_STUDENT.with_name("tracker_teacher.safetensors"), extra={"phase": "teacher"})
+        shutil.copy(args.out / "report.json", SHIPPED_STUDENT.with_name("tracker_report.json"))

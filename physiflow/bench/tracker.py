@@ -1,0 +1,66 @@
+"""``tracker`` benchmark: training frames/s (collection + PPO update) vs env-only rollout, student latency."""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from physiflow.bench import BenchResult, register
+from physiflow.envs import DomainRandomization
+from physiflow.modules.tracker import MotionTracker
+from physiflow.motion import MotionLibrary, synthesize
+from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer, frames_per_second
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--envs", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=64)
+    parser.add_argument("--iterations", type=int, default=4, help="training iterations timed")
+    parser.add_argument("--latency-steps", type=int, default=500)
+
+
+def _env_fps(env, steps: int) -> float:
+    """Env-only rollout rate with the same batch, transforms and (sampling) policy cost excluded."""
+    zero = lambda td: td.set("action", torch.zeros(td.batch_size + (29,)))  # noqa: E731
+    env.rollout(4, policy=zero, break_when_any_done=False)
+    start = time.perf_counter()
+    env.rollout(steps, policy=zero, break_when_any_done=False)
+    return steps * env.batch_size.numel() / (time.perf_counter() - start)
+
+
+def student_step_ms(tracker: MotionTracker, steps: int) -> float:
+    """Median latency (ms) of one deterministic student action from a single observation (1 thread)."""
+    obs = torch.randn(1, tracker.config.student_dim)
+    head = tracker.student_head
+    times = []
+    with torch.no_grad():
+        for _ in range(steps):
+            start = time.perf_counter()
+            head(obs)
+            times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+@register("tracker", _add_arguments)
+def run(args: argparse.Namespace) -> BenchResult:
+    """Tracker training frames/s vs env-only frames/s (same run) and student inference latency."""
+    torch.set_num_threads(1)
+    clips = [synthesize(task, seed=0).clip for task in ("locomotion", "turn_left", "raise_arm")]
+    library = MotionLibrary(clips, with_bodies=False)
+    config = TrackerTrainConfig(num_envs=args.envs, steps_per_env=args.steps, randomization=DomainRandomization())
+    with tempfile.TemporaryDirectory() as out:
+        trainer = TrackerTrainer(library, config, out)
+        env_fps = _env_fps(trainer.env, args.steps * 2)
+        train_fps = frames_per_second(trainer, args.iterations)
+    latency = student_step_ms(trainer.tracker, args.latency_steps)
+    figures = {"train_fps": train_fps, "env_fps": env_fps, "ratio": train_fps / env_fps,
+               "student_step_ms": latency, "num_envs": args.envs, "frames_per_batch": config.frames_per_batch}
+    rows = [{"what": "env-only rollout (TorchRL, zero actions)", "figure": env_fps, "unit": "frames/s"},
+            {"what": "training: Collector + PPO (5 epochs x 4 minibatches)", "figure": train_fps, "unit": "frames/s"},
+            {"what": "student inference, one 50 Hz step", "figure": latency, "unit": "ms"}]
+    notes = [f"{args.envs} envs x {args.steps} steps per iteration, 500 Hz training physics, domain randomisation on"]
+    return BenchResult(figures=figures, rows=rows, notes=notes)

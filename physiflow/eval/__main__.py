@@ -1,0 +1,69 @@
+"""``python -m physiflow.eval NAME ...``: evaluations (``tracking`` so far)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from physiflow.eval.tracking import SHIPPED_STUDENT, evaluate_tracker
+
+
+def _tracking(args: argparse.Namespace) -> dict:
+    from physiflow.modules.tracker import MotionTracker
+    from physiflow.motion import TASKS, read_clips, synthesize
+
+    tracker = MotionTracker.load(args.checkpoint)
+    result = {"checkpoint": str(args.checkpoint), "policy": args.policy}
+    if args.clips is not None:
+        clips = read_clips(args.clips, fps=args.fps)
+        clips = [c.grounded() for c in clips] if args.ground else clips
+        result.update(evaluate_tracker(tracker, clips, policy=args.policy, timestep=args.timestep))
+    if args.synthesized > 0:
+        per_task = {}
+        for task in TASKS:
+            motions = [synthesize(task, seed=10_000 + s).clip for s in range(args.synthesized)]
+            per_task[task] = evaluate_tracker(tracker, motions, policy=args.policy, timestep=args.timestep)["summary"]
+        result["synthesized_per_task"] = per_task
+    return result
+
+
+def _print_tracking(result: dict) -> None:
+    rows = [(r["clip"], r["success"], r["body_pos_error_mm"], r["joint_error_rad"]) for r in result.get("rows", [])]
+    rows += [(f"[{task}]", s["success_rate"], s["body_pos_error_mm"], s["joint_error_rad"])
+             for task, s in result.get("synthesized_per_task", {}).items()]
+    print(f"{'clip':32s} {'success':>8s} {'body mm':>9s} {'joint rad':>10s}")
+    for name, success, body, joint in rows:
+        print(f"{name:32s} {float(success):8.2f} {body:9.1f} {joint:10.3f}")
+    if "summary" in result:
+        s = result["summary"]
+        print(f"success_rate {s['success_rate']:.3f}  body_pos_error_mm {s['body_pos_error_mm']:.1f}  "
+              f"joint_error_rad {s['joint_error_rad']:.3f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m physiflow.eval", description=__doc__)
+    sub = parser.add_subparsers(dest="name", required=True)
+    tracking = sub.add_parser("tracking", help="closed-loop tracking of CSV clips and/or synthesized motions")
+    tracking.add_argument("--clips", type=Path, help="folder of CSV clips (g1_moves layout)")
+    tracking.add_argument("--fps", type=float, default=60.0, help="frame rate of the CSV clips")
+    tracking.add_argument("--ground", action="store_true", help="put each clip's lowest sole on the floor first")
+    tracking.add_argument("--checkpoint", type=Path, default=SHIPPED_STUDENT)
+    tracking.add_argument("--policy", choices=("student", "teacher"), default="student")
+    tracking.add_argument("--timestep", type=float, default=0.001, help="physics/PD period (default 1 kHz)")
+    tracking.add_argument("--synthesized", type=int, default=0, help="also evaluate N synthesized motions per task")
+    tracking.add_argument("--json", type=Path, required=True)
+    args = parser.parse_args(argv)
+    if args.clips is None and args.synthesized == 0:
+        parser.error("tracking needs --clips DIR and/or --synthesized N")
+    result = _tracking(args)
+    _print_tracking(result)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2))
+    print(f"written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

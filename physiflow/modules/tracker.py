@@ -1,0 +1,164 @@
+"""``MotionTracker``: the teacher-student G1 motion tracker (the paper's "Cerebellar brain").
+
+* Teacher (privileged): a Gaussian actor and a critic on ``("observation", "teacher")`` — future
+  reference frames, body-position errors, root velocity, randomised physical parameters.
+* Student (deployable): a Gaussian actor on ``("observation", "student")`` — proprioception history and
+  the current reference frame; its PPO critic sees the teacher observation (asymmetric actor-critic).
+
+Actions are residual joint targets: the environment applies ``reference + action_scale * action``.
+Observation normalisation (:class:`RunningNorm`) lives inside the modules and is saved with the weights.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_model, save_model
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
+
+from physiflow.modules.normalization import RunningNorm
+
+TEACHER_KEY = ("observation", "teacher")
+STUDENT_KEY = ("observation", "student")
+
+
+@dataclass
+class TrackerConfig:
+    """Sizes of the tracker networks (observation sizes come from the environment)."""
+
+    student_dim: int
+    teacher_dim: int
+    action_dim: int = 29
+    hidden: tuple[int, ...] = (256, 256, 128)
+    init_log_std: float = -1.0  # initial exploration std exp(-1) = 0.37 (x action_scale 0.25 = 0.09 rad)
+
+
+def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    """ELU multilayer perceptron ``in_dim -> hidden... -> out_dim``."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), nn.ELU()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class GaussianPolicyHead(nn.Module):
+    """``obs [..., D] -> (loc [..., A], scale [..., A])``: normalised MLP mean, state-independent std."""
+
+    def __init__(self, norm: RunningNorm, in_dim: int, hidden: tuple[int, ...], action_dim: int, init_log_std: float):
+        super().__init__()
+        self.norm = norm
+        self.net = mlp(in_dim, hidden, action_dim)
+        self.log_std = nn.Parameter(torch.full((action_dim,), init_log_std))
+        nn.init.zeros_(self.net[-1].bias)
+        self.net[-1].weight.data.mul_(0.01)  # start near the reference (zero residual)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc = self.net(self.norm(obs))
+        return loc, self.log_std.exp().expand_as(loc)
+
+
+class ValueHead(nn.Module):
+    """``obs [..., D] -> value [..., 1]`` with input normalisation."""
+
+    def __init__(self, norm: RunningNorm, in_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.norm = norm
+        self.net = mlp(in_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.norm(obs))
+
+
+def gaussian_actor(head: GaussianPolicyHead, obs_key) -> ProbabilisticActor:
+    """A TorchRL ``ProbabilisticActor`` sampling ``"action"`` from ``head``'s Normal, with its log-prob."""
+    module = TensorDictModule(head, in_keys=[obs_key], out_keys=["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["action"],
+                              distribution_class=IndependentNormal, return_log_prob=True)
+
+
+class MotionTracker(nn.Module):
+    """Teacher and student actors plus critics; see the module docstring.
+
+    Attributes:
+        teacher_actor, student_actor: ``ProbabilisticActor`` (``"loc"``, ``"scale"``, ``"action"``).
+        teacher_critic, student_critic: ``ValueOperator`` writing ``"state_value"``.
+        teacher_norm, student_norm: the :class:`RunningNorm` of each observation.
+    """
+
+    def __init__(self, config: TrackerConfig, *, teacher_key=TEACHER_KEY, student_key=STUDENT_KEY):
+        super().__init__()
+        self.config = config
+        c = config
+        self.teacher_norm = RunningNorm(c.teacher_dim)
+        self.student_norm = RunningNorm(c.student_dim)
+        self.teacher_head = GaussianPolicyHead(self.teacher_norm, c.teacher_dim, c.hidden, c.action_dim, c.init_log_std)
+        self.student_head = GaussianPolicyHead(self.student_norm, c.student_dim, c.hidden, c.action_dim, c.init_log_std)
+        self.teacher_value = ValueHead(self.teacher_norm, c.teacher_dim, c.hidden)
+        self.student_value = ValueHead(self.teacher_norm, c.teacher_dim, c.hidden)
+        self.teacher_actor = gaussian_actor(self.teacher_head, teacher_key)
+        self.student_actor = gaussian_actor(self.student_head, student_key)
+        self.teacher_critic = ValueOperator(self.teacher_value, in_keys=[teacher_key])
+        self.student_critic = ValueOperator(self.student_value, in_keys=[teacher_key])
+        self.teacher_key, self.student_key = teacher_key, student_key
+
+    @torch.no_grad()
+    def update_normalizers(self, batch) -> None:
+        """Fold a collected batch's observations into the running statistics (once per batch)."""
+        self.teacher_norm.update(batch.get(self.teacher_key))
+        if self.student_key in batch.keys(include_nested=True):
+            self.student_norm.update(batch.get(self.student_key))
+
+    def deterministic_student(self) -> TensorDictModule:
+        """The deployable policy: the student's mean action (``"action"``), no sampling."""
+        return TensorDictModule(_MeanOf(self.student_head), in_keys=[self.student_key], out_keys=["action"])
+
+    def deterministic_teacher(self) -> TensorDictModule:
+        return TensorDictModule(_MeanOf(self.teacher_head), in_keys=[self.teacher_key], out_keys=["action"])
+
+    # ----------------------------------------------------------------- checkpoints
+    def save(self, path: str | Path, *, extra: dict[str, str] | None = None) -> Path:
+        """Weights and normalisation statistics as safetensors; the config goes into the metadata."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        metadata = {"tracker_config": json.dumps(asdict(self.config)), **(extra or {})}
+        save_model(self, str(path), metadata=metadata)  # de-duplicates the shared modules' tensors
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> MotionTracker:
+        """A tracker from :meth:`save`'s file (config from the metadata)."""
+        from safetensors import safe_open
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"tracker checkpoint not found: {path}")
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        if "tracker_config" not in metadata:
+            raise ValueError(f"{path}: not a MotionTracker checkpoint (no 'tracker_config' metadata)")
+        raw = json.loads(metadata["tracker_config"])
+        raw["hidden"] = tuple(raw["hidden"])
+        tracker = cls(TrackerConfig(**raw))
+        missing, unexpected = load_model(tracker, str(path), strict=True)
+        if missing or unexpected:
+            raise ValueError(f"{path}: checkpoint does not match the tracker (missing {missing}, extra {unexpected})")
+        return tracker.to(device)
+
+
+class _MeanOf(nn.Module):
+    def __init__(self, head: GaussianPolicyHead):
+        super().__init__()
+        self.head = head
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.head(obs)[0]
+
+
+__all__ = ["MotionTracker", "TrackerConfig"]

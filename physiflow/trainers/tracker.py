@@ -1,0 +1,290 @@
+"""Stage 1: train the motion tracker — teacher with PPO, then student with PPO + BC (DAgger) — in TorchRL.
+
+``TrackerTrainer`` runs torchrl's ``Collector`` over the batched tracking environment, PPO epochs with a
+KL-adaptive learning rate, CSV logging (torchrl's ``CSVLogger``), a progress bar, periodic evaluation on
+held-out clips, and safetensors checkpoints from which training resumes (weights, normalisers,
+optimiser, schedules, sampling weights, counters and random states; episodes restart).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.envs import RewardSum, StepCounter, TransformedEnv
+from torchrl.record.loggers.csv import CSVLogger
+from tqdm import tqdm
+
+from physiflow.envs import DomainRandomization, make_env
+from physiflow.losses.tracking import LinearSchedule, TrackingPPOBCLoss, teacher_ppo_loss
+from physiflow.modules.tracker import MotionTracker, TrackerConfig
+from physiflow.motion.library import MotionLibrary
+
+
+@dataclass
+class TrackerTrainConfig:
+    """Stage-1 hyper-parameters (defaults: the CPU configuration; see the README for a GPU-scale one)."""
+
+    phase: str = "teacher"  # "teacher" (PPO) or "student" (PPO + BC toward a trained teacher)
+    num_envs: int = 16
+    steps_per_env: int = 64  # rollout length per iteration; frames per batch = num_envs * steps_per_env
+    total_frames: int = 1_000_000
+    epochs: int = 5
+    minibatches: int = 4
+    lr: float = 3e-4
+    kl_target: float = 0.02
+    clip_epsilon: float = 0.2
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    max_grad_norm: float = 1.0
+    reward_scale: float = 0.1
+    entropy_coeff: float = 0.0
+    bc_start: float = 1.0  # student: BC coefficient annealed linearly ...
+    bc_end: float = 0.1  # ... to this over bc_updates iterations
+    bc_updates: int = 200
+    bc_type: str = "mse"
+    timestep: float = 0.002  # 500 Hz physics/PD for training; evaluation runs at the 1 kHz default
+    randomization: DomainRandomization = field(default_factory=DomainRandomization)
+    seed: int = 0
+    eval_every: int = 25  # iterations
+    checkpoint_every: int = 25
+    eval_clips: int = 4  # held-out clips evaluated (first ones of the validation split)
+
+    @property
+    def frames_per_batch(self) -> int:
+        return self.num_envs * self.steps_per_env
+
+
+class TrackerTrainer:
+    """Train a :class:`MotionTracker` on a :class:`MotionLibrary`; see the module docstring.
+
+    Args:
+        library: training motions (adaptive sampling weights are updated by the environments).
+        config: hyper-parameters.
+        out_dir: where ``logs/`` (CSV) and ``checkpoints/`` go.
+        tracker: a tracker to continue from (the student phase needs its trained teacher).
+        eval_library: held-out motions for periodic evaluation (optional).
+    """
+
+    def __init__(self, library: MotionLibrary, config: TrackerTrainConfig, out_dir: str | Path, *,
+                 tracker: MotionTracker | None = None, eval_library: MotionLibrary | None = None):
+        if config.phase not in ("teacher", "student"):
+            raise ValueError(f"phase must be 'teacher' or 'student', got {config.phase!r}")
+        self.config, self.library, self.eval_library = config, library, eval_library
+        self.out_dir = Path(out_dir)
+        torch.manual_seed(config.seed)
+        self.env = self._make_env(config.seed)
+        spec = self.env.observation_spec
+        self.tracker = tracker or MotionTracker(TrackerConfig(student_dim=spec["observation", "student"].shape[-1],
+                                                              teacher_dim=spec["observation", "teacher"].shape[-1]))
+        self.loss = self._make_loss()
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
+        self.iteration, self.frames = 0, 0
+        self.logger = CSVLogger(exp_name=config.phase, log_dir=str(self.out_dir / "logs"))
+
+    # ----------------------------------------------------------------- construction
+    def _make_env(self, seed: int):
+        c = self.config
+        env = make_env("tracking", num_envs=c.num_envs, seed=seed, motions=self.library, timestep=c.timestep,
+                       randomization=c.randomization)
+        return TransformedEnv(env, RewardSum(in_keys=["reward"], out_keys=["episode_reward"])).append_transform(
+            StepCounter())
+
+    @property
+    def actor(self):
+        return self.tracker.teacher_actor if self.config.phase == "teacher" else self.tracker.student_actor
+
+    def _make_loss(self):
+        c = self.config
+        if c.phase == "teacher":
+            return teacher_ppo_loss(self.tracker, gamma=c.gamma, lmbda=c.lmbda, clip_epsilon=c.clip_epsilon,
+                                    entropy_coeff=c.entropy_coeff)
+        self.tracker.student_value.load_state_dict(self.tracker.teacher_value.state_dict())
+        loss = TrackingPPOBCLoss(
+            self.tracker.student_actor, self.tracker.student_critic, self.tracker.teacher_actor, bc_type=c.bc_type,
+            bc_coef=LinearSchedule(c.bc_start, c.bc_end, c.bc_updates), clip_epsilon=c.clip_epsilon,
+            entropy_bonus=c.entropy_coeff > 0, entropy_coeff=c.entropy_coeff or None, critic_coeff=1.0,
+            loss_critic_type="l2", normalize_advantage=True,
+        )  # fmt: skip
+        loss.make_value_estimator(gamma=c.gamma, lmbda=c.lmbda)
+        for p in self.tracker.teacher_head.parameters():
+            p.requires_grad_(False)
+        return loss
+
+    # ----------------------------------------------------------------- one iteration
+    @torch.no_grad()
+    def _prepare(self, batch: TensorDictBase) -> TensorDictBase:
+        batch["next", "reward"] = batch["next", "reward"] * self.config.reward_scale
+        self.loss.value_estimator(batch)
+        if self.config.phase == "student":
+            labels = self.tracker.teacher_actor.module[0](batch.select(*self.tracker.teacher_actor.in_keys).clone())
+            batch["teacher_loc"], batch["teacher_scale"] = labels["loc"], labels["scale"]
+        return batch.reshape(-1)
+
+    def _update(self, flat: TensorDictBase) -> dict[str, float]:
+        c = self.config
+        size = flat.shape[0] // c.minibatches
+        stats: dict[str, list[float]] = {}
+        for _ in range(c.epochs):
+            kls = []
+            for idx in torch.randperm(flat.shape[0]).split(size):
+                out = self.loss(flat[idx])
+                total = sum(v for k, v in out.items() if k.startswith("loss_"))
+                self.optimizer.zero_grad()
+                total.backward()
+                torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.max_grad_norm)
+                self.optimizer.step()
+                kls.append(float(out["kl_approx"]) if "kl_approx" in out.keys() else 0.0)
+                for k, v in out.items():
+                    if v.numel() == 1:
+                        stats.setdefault(k, []).append(float(v.detach()))
+            if np.mean(kls) > 2 * c.kl_target:  # early stop: the policy moved far enough
+                break
+        kl = float(np.mean(stats.get("kl_approx", [0.0])))
+        self._adapt_lr(kl)
+        return {k: float(np.mean(v)) for k, v in stats.items()}
+
+    def _adapt_lr(self, kl: float) -> None:
+        c = self.config
+        for group in self.optimizer.param_groups:
+            if kl > 2 * c.kl_target:
+                group["lr"] = max(group["lr"] / 1.5, 1e-5)
+            elif kl < c.kl_target / 2:
+                group["lr"] = min(group["lr"] * 1.5, 1e-2)
+
+    # ----------------------------------------------------------------- loop
+    def train(self, *, max_minutes: float | None = None) -> dict[str, float]:
+        """Train until ``total_frames`` (or ``max_minutes`` of wall time); returns the last log row."""
+        c = self.config
+        remaining = max(c.total_frames - self.frames, c.frames_per_batch)
+        collector = Collector(self.env, self.actor, frames_per_batch=c.frames_per_batch, total_frames=remaining,
+                              auto_register_policy_transforms=False)
+        start, row = time.perf_counter(), {}
+        last = start
+        progress = tqdm(total=remaining, desc=f"tracker {c.phase}", unit="frame")
+        for batch in collector:
+            episode = self._episode_stats(batch)
+            flat = self._prepare(batch)
+            row = self._update(flat)
+            self.tracker.update_normalizers(batch)  # after the update: the batch's log-probs stay consistent
+            if isinstance(self.loss, TrackingPPOBCLoss):
+                self.loss.step_schedule()
+            collector.update_policy_weights_()
+            self.iteration += 1
+            self.frames += batch.numel()
+            now = time.perf_counter()
+            row.update(episode, frames=self.frames, lr=self.optimizer.param_groups[0]["lr"],
+                       fps=batch.numel() / (now - last), wall_minutes=(now - start) / 60)
+            last = now
+            if self.eval_library is not None and self.iteration % c.eval_every == 0:
+                row.update({f"eval_{k}": v for k, v in self.evaluate().items() if isinstance(v, float)})
+            for key, value in row.items():
+                self.logger.log_scalar(key, value, step=self.frames)
+            if self.iteration % c.checkpoint_every == 0:
+                self.save_checkpoint()
+            progress.update(batch.numel())
+            progress.set_postfix(reward=f"{episode.get('episode_reward', float('nan')):.2f}",
+                                 body_mm=f"{1e3 * episode.get('body_pos_error_m', float('nan')):.0f}")
+            if max_minutes is not None and time.perf_counter() - start > 60 * max_minutes:
+                break
+        collector.shutdown()
+        progress.close()
+        self.save_checkpoint()
+        return row
+
+    @staticmethod
+    def _episode_stats(batch: TensorDictBase) -> dict[str, float]:
+        done = batch["next", "done"].squeeze(-1)
+        stats = {"body_pos_error_m": float(batch["next", "metrics", "body_pos_error_m"].mean()),
+                 "joint_error_rad": float(batch["next", "metrics", "joint_error_rad"].mean()),
+                 "step_reward": float(batch["next", "reward"].mean())}
+        if done.any():
+            stats["episode_reward"] = float(batch["next", "episode_reward"][done].mean())
+            stats["episode_length"] = float(batch["next", "step_count"][done].float().mean())
+            stats["failure_rate"] = float(batch["next", "terminated"].squeeze(-1)[done].float().mean())
+        return stats
+
+    def evaluate(self) -> dict[str, float]:
+        """Closed-loop evaluation of the current policy on the first held-out clips (1 kHz, no DR)."""
+        from physiflow.eval.tracking import evaluate_tracker
+
+        clips = self.eval_library.clips[: self.config.eval_clips]
+        return evaluate_tracker(self.tracker, clips, policy=self.config.phase)["summary"]
+
+    # ----------------------------------------------------------------- checkpoints
+    def save_checkpoint(self) -> Path:
+        """``checkpoints/{phase}.safetensors`` (weights) + ``{phase}_state.safetensors`` (training state)."""
+        folder = self.out_dir / "checkpoints"
+        path = self.tracker.save(folder / f"{self.config.phase}.safetensors",
+                                 extra={"phase": self.config.phase, "frames": str(self.frames)})
+        tensors, meta = _flatten_optimizer(self.optimizer.state_dict())
+        tensors["library_bin_failure"] = self.library.bin_failure.cpu()
+        tensors["torch_rng"] = torch.get_rng_state()
+        tensors["loss_schedule_step"] = self.loss.schedule_step.clone() if hasattr(self.loss, "schedule_step") \
+            else torch.zeros((), dtype=torch.long)
+        meta.update(iteration=str(self.iteration), frames=str(self.frames),
+                    config=json.dumps(dataclasses.asdict(self.config), default=str))
+        save_file(tensors, str(folder / f"{self.config.phase}_state.safetensors"), metadata=meta)
+        return path
+
+    def load_checkpoint(self, folder: str | Path) -> None:
+        """Resume from :meth:`save_checkpoint`'s files in ``folder``."""
+        from safetensors import safe_open
+
+        folder = Path(folder)
+        tracker = MotionTracker.load(folder / f"{self.config.phase}.safetensors")
+        self.tracker.load_state_dict(tracker.state_dict())
+        state_path = folder / f"{self.config.phase}_state.safetensors"
+        tensors = load_file(str(state_path))
+        with safe_open(str(state_path), framework="pt") as f:
+            meta = f.metadata()
+        self.optimizer.load_state_dict(_unflatten_optimizer(tensors, meta))
+        self.library.bin_failure.copy_(tensors["library_bin_failure"])
+        torch.set_rng_state(tensors["torch_rng"])
+        if hasattr(self.loss, "schedule_step"):
+            self.loss.schedule_step.copy_(tensors["loss_schedule_step"])
+        self.iteration, self.frames = int(meta["iteration"]), int(meta["frames"])
+        self.env.set_seed(self.config.seed + self.iteration)  # fresh episodes, a seed that depends on progress
+
+
+def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    tensors, scalars = {}, {}
+    for pid, entry in state["state"].items():
+        for name, value in entry.items():
+            if torch.is_tensor(value):
+                tensors[f"optim.{pid}.{name}"] = value.contiguous()
+            else:
+                scalars[f"{pid}.{name}"] = value
+    return tensors, {"param_groups": json.dumps(state["param_groups"]), "optim_scalars": json.dumps(scalars)}
+
+
+def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, str]) -> dict:
+    state: dict[int, dict] = {}
+    for key, value in tensors.items():
+        if key.startswith("optim."):
+            _, pid, name = key.split(".", 2)
+            state.setdefault(int(pid), {})[name] = value
+    for key, value in json.loads(meta["optim_scalars"]).items():
+        pid, name = key.split(".", 1)
+        state.setdefault(int(pid), {})[name] = value
+    return {"state": dict(sorted(state.items())), "param_groups": json.loads(meta["param_groups"])}
+
+
+def frames_per_second(trainer: TrackerTrainer, iterations: int) -> float:
+    """Training frames/s (collection + update) over ``iterations`` iterations."""
+    c = trainer.config
+    start = time.perf_counter()
+    trainer.config = dataclasses.replace(c, total_frames=trainer.frames + iterations * c.frames_per_batch,
+                                         checkpoint_every=math.inf, eval_every=math.inf)
+    trainer.train()
+    trainer.config = c
+    return iterations * c.frames_per_batch / (time.perf_counter() - start)

@@ -1,0 +1,160 @@
+"""Tracker modules, losses, trainer (tiny configs), checkpoints and evaluation."""
+
+import json
+
+import pytest
+import torch
+
+from physiflow.envs import make_env
+from physiflow.losses import LinearSchedule, TrackingPPOBCLoss, teacher_ppo_loss
+from physiflow.modules import MotionTracker, RunningNorm, TrackerConfig
+from physiflow.motion import MotionLibrary, synthesize
+from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return [synthesize("raise_arm", seed=0).clip, synthesize("turn_left", seed=0).clip]
+
+
+@pytest.fixture(scope="module")
+def env(clips):
+    return make_env("tracking", motions=clips, num_envs=2, seed=0)
+
+
+@pytest.fixture
+def tracker(env):
+    spec = env.observation_spec
+    return MotionTracker(TrackerConfig(student_dim=spec["observation", "student"].shape[-1],
+                                       teacher_dim=spec["observation", "teacher"].shape[-1], hidden=(32, 32)))
+
+
+def test_running_norm_matches_batch_statistics_and_is_explicit():
+    norm = RunningNorm(3, std_floor=0.1)
+    data = torch.randn(1000, 3) * torch.tensor([2.0, 0.01, 1.0]) + torch.tensor([1.0, -3.0, 0.0])
+    for chunk in data.split(100):
+        norm.update(chunk)
+    torch.testing.assert_close(norm.mean.float(), data.mean(0), atol=1e-5, rtol=0)
+    torch.testing.assert_close(norm.var.float(), data.var(0, unbiased=False), atol=1e-4, rtol=1e-4)
+    out = norm(data)
+    assert abs(float(out[:, 0].std()) - 1) < 0.05
+    assert float(out[:, 1].std()) < 0.2  # the std floor keeps a near-constant input from being amplified
+    before = norm.count.clone()
+    norm.train()
+    norm(data)
+    assert norm.count == before  # forward never updates statistics
+
+
+def test_actors_and_critics_write_their_keys(env, tracker):
+    with torch.no_grad():
+        td = env.rollout(3, tracker.student_actor, break_when_any_done=False)
+        tracker.teacher_critic(td)
+    assert td["action"].shape == (2, 3, 29) and td["action_log_prob"].shape == (2, 3)
+    assert td["state_value"].shape == (2, 3, 1)
+    mean = tracker.deterministic_student()(td.clone())
+    torch.testing.assert_close(mean["action"], td["loc"])
+
+
+def test_teacher_ppo_loss_trains_the_teacher(env, tracker):
+    with torch.no_grad():
+        td = env.rollout(6, tracker.teacher_actor, break_when_any_done=False)
+    loss = teacher_ppo_loss(tracker)
+    out = loss(td.reshape(-1))
+    assert {"loss_objective", "loss_critic"} <= set(out.keys())
+    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    assert tracker.teacher_head.net[0].weight.grad.abs().sum() > 0
+    assert tracker.student_head.net[0].weight.grad is None
+
+
+@pytest.mark.parametrize("bc_type", ["mse", "kl"])
+def test_ppo_bc_loss_has_each_term_and_anneals(env, tracker, bc_type):
+    with torch.no_grad():
+        td = env.rollout(6, tracker.student_actor, break_when_any_done=False).reshape(-1)
+    loss = TrackingPPOBCLoss(tracker.student_actor, tracker.student_critic, tracker.teacher_actor, bc_type=bc_type,
+                             bc_coef=LinearSchedule(1.0, 0.0, 2), entropy_bonus=False)
+    loss.make_value_estimator(gamma=0.99, lmbda=0.95)
+    out = loss(td)
+    assert {"loss_objective", "loss_critic", "loss_bc", "bc_coef", "bc_distance"} <= set(out.keys())
+    assert float(out["bc_coef"]) == 1.0 and float(out["loss_bc"].detach()) > 0
+    assert not out["bc_distance"].requires_grad
+    loss.step_schedule()
+    loss.step_schedule()
+    assert float(loss(td)["bc_coef"]) == 0.0
+    # labels given in the batch are used instead of the teacher network
+    labelled = td.clone()
+    labelled["teacher_loc"], labelled["teacher_scale"] = td["loc"], td["scale"]
+    assert float(TrackingPPOBCLoss(tracker.student_actor, tracker.student_critic, bc_type=bc_type,
+                                   ppo_coeff=0.0).bc_distance(labelled)) == pytest.approx(0.0, abs=1e-6)
+    loss.set_keys(teacher_loc="labels_loc")
+    assert loss.tensor_keys.teacher_loc == "labels_loc"
+
+
+def test_bc_needs_a_teacher_or_labels(env, tracker):
+    with torch.no_grad():
+        td = env.rollout(2, tracker.student_actor, break_when_any_done=False).reshape(-1)
+    loss = TrackingPPOBCLoss(tracker.student_actor, tracker.student_critic, ppo_coeff=0.0)
+    with pytest.raises(KeyError, match="teacher_loc"):
+        loss(td)
+    with pytest.raises(ValueError, match="bc_type"):
+        TrackingPPOBCLoss(tracker.student_actor, tracker.student_critic, bc_type="l1")
+
+
+def test_checkpoint_round_trip(tracker, tmp_path):
+    tracker.teacher_norm.update(torch.randn(50, tracker.config.teacher_dim))
+    path = tracker.save(tmp_path / "t.safetensors")
+    loaded = MotionTracker.load(path)
+    for (name, a), (_, b) in zip(tracker.state_dict().items(), loaded.state_dict().items(), strict=True):
+        torch.testing.assert_close(a, b, msg=name)
+    assert b"pickle" not in path.read_bytes()[:200]
+    with pytest.raises(FileNotFoundError):
+        MotionTracker.load(tmp_path / "missing.safetensors")
+
+
+def test_trainer_runs_teacher_then_student_and_resumes(clips, tmp_path):
+    library = MotionLibrary(clips, with_bodies=False)
+    config = TrackerTrainConfig(num_envs=2, steps_per_env=8, total_frames=48, epochs=2, minibatches=2,
+                                checkpoint_every=1, eval_every=2, eval_clips=1)
+    teacher = TrackerTrainer(library, config, tmp_path / "t", eval_library=library)
+    row = teacher.train()
+    assert teacher.frames == 48 and teacher.iteration == 3
+    assert (tmp_path / "t" / "checkpoints" / "teacher.safetensors").is_file()
+    logs = list((tmp_path / "t" / "logs").rglob("*.csv"))
+    assert logs, "CSV logs are written"
+    resumed = TrackerTrainer(library, config, tmp_path / "t")
+    resumed.load_checkpoint(tmp_path / "t" / "checkpoints")
+    assert resumed.frames == 48 and resumed.iteration == teacher.iteration
+    original, restored = teacher.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    assert original.keys() == restored.keys()
+    for pid, entry in original.items():
+        torch.testing.assert_close(entry["exp_avg"], restored[pid]["exp_avg"])
+    student_cfg = TrackerTrainConfig(phase="student", num_envs=2, steps_per_env=8, total_frames=16, epochs=1)
+    student = TrackerTrainer(library, student_cfg, tmp_path / "s", tracker=teacher.tracker)
+    frozen = teacher.tracker.teacher_head.net[0].weight.clone()
+    row = student.train()
+    assert "loss_bc" in row
+    torch.testing.assert_close(student.tracker.teacher_head.net[0].weight, frozen)  # the teacher stays fixed
+
+
+def test_eval_cli_on_synthesized_motions(tracker, tmp_path):
+    from physiflow.eval.__main__ import main
+
+    path = tracker.save(tmp_path / "s.safetensors")
+    out = tmp_path / "eval.json"
+    assert main(["tracking", "--checkpoint", str(path), "--synthesized", "1", "--json", str(out),
+                 "--timestep", "0.005"]) == 0
+    result = json.loads(out.read_text())
+    assert set(result["synthesized_per_task"]) == {"navigation_long", "navigation_short", "navigate_sit",
+                                                   "navigate_circle", "stand_up", "locomotion", "turn_around",
+                                                   "turn_left", "raise_arm"}
+    for summary in result["synthesized_per_task"].values():
+        assert 0.0 <= summary["success_rate"] <= 1.0 and summary["body_pos_error_mm"] >= 0
+
+
+def test_eval_on_real_clips(tracker, g1_moves_dir, tmp_path):
+    from physiflow.eval.tracking import evaluate_tracker
+    from physiflow.motion import MotionClip
+
+    clip = MotionClip.from_csv(g1_moves_dir / "bonus" / "B_HandsUp.csv", fps=60).slice(0, 60)
+    result = evaluate_tracker(tracker, [clip], timestep=0.005)
+    assert result["rows"][0]["clip"] == "B_HandsUp"
+    assert result["summary"]["clips"] == 1
