@@ -254,8 +254,9 @@ class MotionClip:
 
         Args:
             horizon: H, number of future frames.
-            frame: ``"world"`` (states as in :attr:`state`) or ``"heading"`` (root position and
-                orientation relative to frame t's root position and heading; joints unchanged).
+            frame: ``"world"`` (states as in :attr:`state`) or ``"heading"`` (root x, y relative to frame
+                t's root, rotated into its heading frame; root height absolute; orientation relative to
+                frame t's heading; joints unchanged).
             increments: return ``m_{t+k} - m_{t+k-1}`` (with ``m_t`` the current frame) instead of states.
 
         Frames past the end of the clip are zero and marked ``False`` in ``valid``: nothing is padded
@@ -276,11 +277,18 @@ class MotionClip:
             states, valid = states[:, 1:], valid[:, 1:]
         return np.where(valid[..., None], states, 0.0), valid
 
+    @functools.cached_property
+    def state_heading(self) -> np.ndarray:
+        """``[T, 38]`` each frame's state in its own heading frame: (0, 0, height), tilt-only 6D, joints."""
+        frames = np.arange(self.num_frames)
+        return self._states_in_heading_of(frames, frames[:, None])[:, 0]
+
     def _states_in_heading_of(self, anchors: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """States of frames ``idx [T, K]`` in the heading frames of frames ``anchors [T]``."""
         anchor_quat = _t(self.root_quat[anchors])[:, None, :]
         inv_heading = quat_conjugate(yaw_to_quat(quat_yaw(anchor_quat)))
-        pos = quat_apply(inv_heading, _t(self.root_pos[idx]) - _t(self.root_pos[anchors])[:, None, :])
+        offset = _t(self.root_pos[idx]) - _t(self.root_pos[anchors] * np.array([1.0, 1.0, 0.0]))[:, None, :]
+        pos = quat_apply(inv_heading, offset)  # x, y relative to the anchor; z stays the absolute height
         rot = quat_to_rot6d(quat_mul(inv_heading.expand(*idx.shape, 4), _t(self.root_quat[idx])))
         return np.concatenate([_n(pos), _n(rot), self.joint_pos[idx]], axis=-1)
 

@@ -1,0 +1,50 @@
+"""Motion-chunk datasets for the generators: ``(z_vl, s_t, m_{t+1:t+H}, mask)`` from task motions.
+
+Until the intent CVAE (issue 6) provides z_vl, :func:`task_latents` stands in: one fixed Gaussian 256-d
+code per task, so the generators can be trained and compared with a conditioning of the right shape.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from physiflow.motion.synth import SynthesizedMotion
+from physiflow.motion.tasks import TASKS
+
+
+def task_latents(dim: int = 256, *, seed: int = 0) -> torch.Tensor:
+    """``[9, dim]`` fixed unit-variance codes, one per task of :data:`TASKS` (a stand-in for z_vl)."""
+    return torch.randn(len(TASKS), dim, generator=torch.Generator().manual_seed(seed))
+
+
+def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int = 10, stride: int = 5,
+                         latents: torch.Tensor | None = None) -> TensorDict:
+    """Windows every ``stride`` frames of each motion: keys ``z_vl``, ``state`` (heading frame),
+    ``state_world``, ``motion`` ``[H, 38]`` (heading frame of s_t), ``motion_mask``, ``task_id``, ``episode``."""
+    latents = task_latents() if latents is None else latents
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("state", "state_world", "motion", "mask", "task", "episode")}
+    for episode, motion in enumerate(motions):
+        clip = motion.clip
+        windows, valid = clip.future_windows(horizon, frame="heading")
+        frames = np.arange(0, clip.num_frames - 1, stride)
+        parts["state"].append(clip.state_heading[frames])
+        parts["state_world"].append(clip.state[frames])
+        parts["motion"].append(windows[frames])
+        parts["mask"].append(valid[frames])
+        parts["task"].append(np.full(len(frames), TASKS.index(motion.metadata["task"])))
+        parts["episode"].append(np.full(len(frames), episode))
+    task = torch.as_tensor(np.concatenate(parts["task"]))
+    data = {
+        "state": torch.as_tensor(np.concatenate(parts["state"]), dtype=torch.float32),
+        "state_world": torch.as_tensor(np.concatenate(parts["state_world"]), dtype=torch.float32),
+        "motion": torch.as_tensor(np.concatenate(parts["motion"]), dtype=torch.float32),
+        "motion_mask": torch.as_tensor(np.concatenate(parts["mask"])),
+        "task_id": task,
+        "episode": torch.as_tensor(np.concatenate(parts["episode"])),
+        "z_vl": latents[task].float(),
+    }
+    return TensorDict(data, batch_size=[len(task)])

@@ -1,0 +1,284 @@
+"""Latent-conditioned motion generation on a small Gemma decoder (the paper's "Basal ganglionic brain").
+
+Tokens ``[z_vl, s_t, m_1 ... m_H]`` (z_vl ``[B, 256]``, state s_t ``[B, 38]`` and motion frames ``[B, H, 38]``,
+all in the robot's heading frame: x, y relative to the robot, height absolute, orientation relative to
+its heading) are projected to the decoder width and processed by ``transformers.GemmaModel`` over
+``inputs_embeds``. Three generators share this backbone at the same size:
+
+* :class:`MotionFlowMatcher` — conditional flow matching, bidirectional attention; a time embedding on
+  the noisy motion tokens; the head outputs the velocity field of the motion tokens only; sampling
+  integrates from t = 1 (noise) to t = 0 with Euler or Heun.
+* :class:`MotionDDPM` — epsilon prediction with the standard 100-step ancestral sampler (DDIM optional).
+* :class:`MotionAutoregressive` — causal, frame by frame with a KV cache.
+
+Motion and state features are standardised with statistics fitted on data (:meth:`fit_normalizer`) and
+stored as buffers; all public inputs and outputs are in physical units.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from transformers import DynamicCache, GemmaConfig, GemmaModel
+
+STATE_DIM = 38
+
+
+@dataclass
+class MotionGeneratorConfig:
+    """Sizes of the motion generator. :meth:`compact` (default) meets the CPU latency target;
+    :meth:`paper_scale` matches a pi0-style ~300M-parameter Gemma action expert."""
+
+    latent_dim: int = 256
+    state_dim: int = STATE_DIM
+    horizon: int = 10
+    hidden_size: int = 128
+    num_layers: int = 3
+    num_heads: int = 4
+    num_kv_heads: int = 1
+    head_dim: int = 32
+    intermediate_size: int = 384
+    time_embed_dim: int = 64
+    sample_steps: int = 5  # default ODE steps (flow matching)
+
+    @classmethod
+    def compact(cls) -> MotionGeneratorConfig:
+        return cls()
+
+    @classmethod
+    def paper_scale(cls) -> MotionGeneratorConfig:
+        return cls(hidden_size=1024, num_layers=18, num_heads=8, num_kv_heads=1, head_dim=256,
+                   intermediate_size=4096, time_embed_dim=256, sample_steps=10)
+
+    def gemma(self, *, bidirectional: bool) -> GemmaConfig:
+        return GemmaConfig(vocab_size=1, hidden_size=self.hidden_size, intermediate_size=self.intermediate_size,
+                           num_hidden_layers=self.num_layers, num_attention_heads=self.num_heads,
+                           num_key_value_heads=self.num_kv_heads, head_dim=self.head_dim,
+                           max_position_embeddings=self.horizon + 2, use_bidirectional_attention=bidirectional,
+                           attn_implementation="sdpa")
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int, *, max_period: float = 10_000.0) -> torch.Tensor:
+    """``[B] -> [B, dim]`` sinusoidal features of (scaled) times ``t``."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None] * 1000.0
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class FeatureNormalizer(nn.Module):
+    """Per-dimension standardisation of states and motion frames (buffers; fitted once on data)."""
+
+    def __init__(self, dim: int = STATE_DIM, *, std_floor: float = 1e-3):
+        super().__init__()
+        self.std_floor = std_floor
+        self.register_buffer("state_mean", torch.zeros(dim))
+        self.register_buffer("state_std", torch.ones(dim))
+        self.register_buffer("motion_mean", torch.zeros(dim))
+        self.register_buffer("motion_std", torch.ones(dim))
+
+    @torch.no_grad()
+    def fit(self, states: torch.Tensor, motions: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Fit from states ``[N, 38]`` and motion windows ``[N, H, 38]`` (``mask [N, H]`` marks valid frames)."""
+        frames = motions.reshape(-1, motions.shape[-1])
+        if mask is not None:
+            frames = frames[mask.reshape(-1)]
+        self.state_mean.copy_(states.mean(0))
+        self.state_std.copy_(states.std(0).clamp_min(self.std_floor))
+        self.motion_mean.copy_(frames.mean(0))
+        self.motion_std.copy_(frames.std(0).clamp_min(self.std_floor))
+
+    def state(self, s: torch.Tensor) -> torch.Tensor:
+        return (s - self.state_mean) / self.state_std
+
+    def motion(self, m: torch.Tensor) -> torch.Tensor:
+        return (m - self.motion_mean) / self.motion_std
+
+    def motion_inverse(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.motion_std + self.motion_mean
+
+
+class _GemmaMotionBackbone(nn.Module):
+    """Token projections around a GemmaModel; ``tokens -> hidden [B, L, D]``."""
+
+    def __init__(self, config: MotionGeneratorConfig, *, bidirectional: bool, timed: bool):
+        super().__init__()
+        self.config = config
+        d = config.hidden_size
+        self.normalizer = FeatureNormalizer(config.state_dim)
+        self.latent_proj = nn.Linear(config.latent_dim, d)
+        self.state_proj = nn.Linear(config.state_dim, d)
+        self.motion_proj = nn.Linear(config.state_dim, d)
+        self.time_mlp = nn.Sequential(nn.Linear(config.time_embed_dim, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
+        self.token_mix = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
+        self.decoder = GemmaModel(config.gemma(bidirectional=bidirectional))
+        self.head = nn.Linear(d, config.state_dim)
+
+    def prefix(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """``[B, 2, D]`` tokens of the latent and the (normalised) state."""
+        return torch.stack([self.latent_proj(z), self.state_proj(self.normalizer.state(state))], dim=1)
+
+    def motion_tokens(self, x: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
+        tokens = self.motion_proj(x)
+        if self.time_mlp is None:
+            return tokens
+        time = self.time_mlp(sinusoidal_embedding(t, self.config.time_embed_dim))[:, None].expand_as(tokens)
+        return self.token_mix(torch.cat([tokens, time], dim=-1))
+
+    def run(self, embeds: torch.Tensor, **kwargs):
+        return self.decoder(inputs_embeds=embeds, **kwargs)
+
+    def encode(self, embeds: torch.Tensor) -> torch.Tensor:
+        """Bidirectional pass over ``embeds [B, L, D]`` -> ``[B, L, D]``, calling Gemma's decoder layers
+        directly (no mask building: full attention), with rotary embeddings cached per length."""
+        length = embeds.shape[1]
+        cached = getattr(self, "_rotary", None)
+        if cached is None or cached[0] != (length, embeds.device, embeds.dtype):
+            positions = torch.arange(length, device=embeds.device)[None]
+            cached = ((length, embeds.device, embeds.dtype), positions,
+                      self.decoder.rotary_emb(embeds, position_ids=positions))
+            self._rotary = cached
+        _, positions, rotary = cached
+        hidden = embeds
+        for layer in self.decoder.layers:
+            hidden = layer(hidden, attention_mask=None, position_ids=positions, position_embeddings=rotary)
+        return self.decoder.norm(hidden)
+
+
+def _check_inputs(z: torch.Tensor, state: torch.Tensor, config: MotionGeneratorConfig) -> None:
+    if z.dim() != 2 or z.shape[-1] != config.latent_dim:
+        raise ValueError(f"z_vl must have shape [B, {config.latent_dim}], got {tuple(z.shape)}")
+    if state.shape != (z.shape[0], config.state_dim):
+        raise ValueError(f"state must have shape [{z.shape[0]}, {config.state_dim}], got {tuple(state.shape)}")
+
+
+class MotionFlowMatcher(_GemmaMotionBackbone):
+    """Conditional flow matching over motion chunks; ``forward(z_vl, state) -> chunk [B, H, 38]``.
+
+    Use as a TensorDict module with ``TensorDictModule(flow, in_keys=["z_vl", "state"],
+    out_keys=["motion_chunk"])``.
+    """
+
+    def __init__(self, config: MotionGeneratorConfig | None = None):
+        super().__init__(config or MotionGeneratorConfig(), bidirectional=True, timed=True)
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Velocity field ``[B, H, 38]`` at normalised noisy motion ``x_t [B, H, 38]`` and times ``t [B]``."""
+        embeds = torch.cat([self.prefix(z, state), self.motion_tokens(x_t, t)], dim=1)
+        return self.head(self.encode(embeds)[:, 2:])
+
+    def sample(self, z: torch.Tensor, state: torch.Tensor, *, steps: int | None = None, method: str = "euler",
+               noise: torch.Tensor | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Integrate dx/dt = v from t = 1 (Gaussian noise) to t = 0; returns the chunk in physical units."""
+        _check_inputs(z, state, self.config)
+        if method not in ("euler", "heun"):
+            raise ValueError(f"method must be 'euler' or 'heun', got {method!r}")
+        steps = steps or self.config.sample_steps
+        shape = (z.shape[0], self.config.horizon, self.config.state_dim)
+        x = noise if noise is not None else torch.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
+        dt = 1.0 / steps
+        for i in range(steps):
+            t = torch.full((z.shape[0],), 1.0 - i * dt, device=z.device, dtype=z.dtype)
+            v = self.velocity(x, t, z, state)
+            if method == "heun":
+                v_next = self.velocity(x - dt * v, t - dt, z, state)
+                v = 0.5 * (v + v_next)
+            x = x - dt * v
+        return self.normalizer.motion_inverse(x)
+
+    def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return self.sample(z_vl, state)
+
+
+def cosine_betas(steps: int, *, s: float = 0.008) -> torch.Tensor:
+    """The squared-cosine noise schedule (Nichol & Dhariwal), ``[steps]`` betas clipped at 0.999."""
+    grid = torch.linspace(0, steps, steps + 1, dtype=torch.float64) / steps
+    alpha_bar = torch.cos((grid + s) / (1 + s) * math.pi / 2) ** 2
+    return (1 - alpha_bar[1:] / alpha_bar[:-1]).clamp(max=0.999).float()
+
+
+class MotionDDPM(_GemmaMotionBackbone):
+    """DDPM baseline: epsilon prediction on the same backbone; ``forward(z_vl, state)`` samples a chunk."""
+
+    def __init__(self, config: MotionGeneratorConfig | None = None, *, diffusion_steps: int = 100):
+        super().__init__(config or MotionGeneratorConfig(), bidirectional=True, timed=True)
+        betas = cosine_betas(diffusion_steps)
+        self.diffusion_steps = diffusion_steps
+        self.register_buffer("betas", betas)
+        self.register_buffer("alpha_bar", torch.cumprod(1 - betas, 0))
+
+    def epsilon(self, x_k: torch.Tensor, k: torch.Tensor, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Predicted noise ``[B, H, 38]`` at step ``k [B]`` (integer, 0 = least noisy)."""
+        t = (k.float() + 1) / self.diffusion_steps
+        embeds = torch.cat([self.prefix(z, state), self.motion_tokens(x_k, t)], dim=1)
+        return self.head(self.encode(embeds)[:, 2:])
+
+    def sample(self, z: torch.Tensor, state: torch.Tensor, *, sampler: str = "ddpm", ddim_steps: int = 10,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Ancestral DDPM over all steps, or deterministic DDIM over ``ddim_steps``; physical units."""
+        _check_inputs(z, state, self.config)
+        shape = (z.shape[0], self.config.horizon, self.config.state_dim)
+        x = torch.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
+        if sampler == "ddpm":
+            for k in reversed(range(self.diffusion_steps)):
+                x = self._ancestral_step(x, k, z, state, generator)
+        elif sampler == "ddim":
+            ks = torch.linspace(self.diffusion_steps - 1, 0, ddim_steps).round().long().tolist()
+            for k, k_prev in zip(ks, [*ks[1:], -1], strict=True):
+                x = self._ddim_step(x, k, k_prev, z, state)
+        else:
+            raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
+        return self.normalizer.motion_inverse(x)
+
+    def _ancestral_step(self, x, k: int, z, state, generator):
+        beta, alpha_bar = self.betas[k], self.alpha_bar[k]
+        eps = self.epsilon(x, torch.full((z.shape[0],), k, device=z.device), z, state)
+        mean = (x - beta / torch.sqrt(1 - alpha_bar) * eps) / torch.sqrt(1 - beta)
+        if k == 0:
+            return mean
+        variance = beta * (1 - self.alpha_bar[k - 1]) / (1 - alpha_bar)
+        noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        return mean + torch.sqrt(variance) * noise
+
+    def _ddim_step(self, x, k: int, k_prev: int, z, state):
+        alpha_bar = self.alpha_bar[k]
+        prev = self.alpha_bar[k_prev] if k_prev >= 0 else torch.ones((), device=x.device)
+        eps = self.epsilon(x, torch.full((z.shape[0],), k, device=z.device), z, state)
+        x0 = (x - torch.sqrt(1 - alpha_bar) * eps) / torch.sqrt(alpha_bar)
+        return torch.sqrt(prev) * x0 + torch.sqrt(1 - prev) * eps
+
+    def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return self.sample(z_vl, state)
+
+
+class MotionAutoregressive(_GemmaMotionBackbone):
+    """Autoregressive baseline: causal Gemma; frame k is predicted from z, s_t and frames 1..k-1."""
+
+    def __init__(self, config: MotionGeneratorConfig | None = None):
+        super().__init__(config or MotionGeneratorConfig(), bidirectional=False, timed=False)
+
+    def predict_teacher_forced(self, z: torch.Tensor, state: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+        """Normalised predictions ``[B, H, 38]`` of every frame from the true previous frames (training)."""
+        target = self.normalizer.motion(motion)
+        embeds = torch.cat([self.prefix(z, state), self.motion_tokens(target[:, :-1])], dim=1)
+        return self.head(self.run(embeds).last_hidden_state[:, 1:])
+
+    @torch.no_grad()
+    def sample(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Generate the chunk frame by frame with a KV cache; physical units."""
+        _check_inputs(z, state, self.config)
+        cache = DynamicCache(config=self.decoder.config)
+        out = self.run(self.prefix(z, state), cache=cache, use_cache=True)
+        frame = self.head(out.last_hidden_state[:, -1:])
+        frames = [frame]
+        for _ in range(self.config.horizon - 1):
+            out = self.run(self.motion_tokens(frame), cache=out.cache, use_cache=True)
+            frame = self.head(out.last_hidden_state[:, -1:])
+            frames.append(frame)
+        return self.normalizer.motion_inverse(torch.cat(frames, dim=1))
+
+    def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return self.sample(z_vl, state)
