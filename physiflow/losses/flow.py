@@ -46,7 +46,8 @@ class _MotionLoss(LossModule):
 class FlowMatchingLoss(_MotionLoss):
     """Conditional flow matching: ``t ~ Beta(1.5, 1)``, ``x_t = t eps + (1 - t) m``, target ``eps - m``.
 
-    Masked MSE between the model's velocity and the target (padding frames of short windows excluded).
+    Masked MSE between the model's velocity and the target: padding frames of short windows are zeroed
+    before noising (their values cannot leak through attention) and excluded from the mean.
     Returns ``loss_flow`` and the detached ``t_mean`` and ``target_rms``.
     """
 
@@ -56,7 +57,7 @@ class FlowMatchingLoss(_MotionLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         z, state, motion, mask = self._inputs(tensordict)
-        m = self.model.normalizer.motion(motion)
+        m = self.model.normalizer.motion(motion) * mask[..., None]  # padding frames carry no data: zero
         t = self.time_distribution.sample((m.shape[0],)).to(m)
         eps = torch.randn_like(m)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * m

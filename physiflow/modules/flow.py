@@ -112,7 +112,8 @@ class _GemmaMotionBackbone(nn.Module):
         self.latent_proj = nn.Linear(config.latent_dim, d)
         self.state_proj = nn.Linear(config.state_dim, d)
         self.motion_proj = nn.Linear(config.state_dim, d)
-        self.time_mlp = nn.Sequential(nn.Linear(config.time_embed_dim, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
+        time_dim = config.time_embed_dim
+        self.time_mlp = nn.Sequential(nn.Linear(time_dim, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
         self.token_mix = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
         self.decoder = GemmaModel(config.gemma(bidirectional=bidirectional))
         self.head = nn.Linear(d, config.state_dim)

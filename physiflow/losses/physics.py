@@ -1,0 +1,92 @@
+"""Stage 4: physics-aware fine-tuning of the flow model through the frozen student tracker."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+from physiflow.losses.flow import FlowMatchingLoss, _MotionLoss
+from physiflow.robot.conventions import rot6d_to_matrix
+
+
+def reference_features(state: torch.Tensor, frames: torch.Tensor, *, dt: float = 0.02) -> torch.Tensor:
+    """The tracker's 41-d reference features of motion ``frames [B, K, 38]`` (heading frame of ``state``).
+
+    Same layout as the tracking environment's (joint positions 29, root linear velocity in the frame's
+    heading 3, root angular velocity in the root frame 3, root height 1, gravity in the root frame 3,
+    sin/cos of the frame's yaw relative to the robot 2), with backward differences for the velocities
+    (the environment uses central ones). Differentiable.
+    """
+    previous = torch.cat([state[:, None], frames[:, :-1]], dim=1)
+    rot = rot6d_to_matrix(frames[..., 3:9])  # [B, K, 3, 3], yaw relative to the robot's heading
+    rot_prev = rot6d_to_matrix(previous[..., 3:9])
+    yaw = torch.atan2(rot[..., 1, 0], rot[..., 0, 0])
+    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    velocity = (frames[..., :3] - previous[..., :3]) / dt
+    lin_heading = torch.stack([cos * velocity[..., 0] + sin * velocity[..., 1],
+                               -sin * velocity[..., 0] + cos * velocity[..., 1], velocity[..., 2]], dim=-1)
+    relative = rot_prev.transpose(-1, -2) @ rot
+    skew = 0.5 * (relative - relative.transpose(-1, -2))
+    ang_local = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1) / dt
+    gravity = -rot[..., 2, :]
+    return torch.cat([frames[..., 9:], lin_heading, ang_local, frames[..., 2:3], gravity, sin[..., None],
+                      cos[..., None]], dim=-1)
+
+
+class PhysicsAwareFinetuneLoss(LossModule):
+    """Flow matching + the frozen tracker's action error on generated motion (the paper's stage 4).
+
+    The flow model samples a chunk with gradients (``sample_steps`` Euler steps); the first ``frames``
+    frames become the tracker's reference features; the frozen student tracker maps them, with the
+    recorded proprioception (key ``proprio``, ``[B, history * 93]``), to actions. The error against the
+    tracker's actions on the ground-truth reference is back-propagated through the tracker into the flow
+    model. The tracker's parameters are frozen (``requires_grad=False``) and never updated.
+    Returns ``loss_flow``, ``loss_tracking`` and the detached ``action_rmse``.
+    """
+
+    @dataclass
+    class _AcceptedKeys(_MotionLoss._AcceptedKeys):
+        """Adds ``proprio``: the tracker's proprioception history recorded with the sample."""
+
+        proprio: str = "proprio"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(self, flow, tracker_head, *, flow_weight: float = 1.0, tracking_weight: float = 1.0,
+                 sample_steps: int = 4, frames: int = 5):
+        super().__init__()
+        self.flow, self.tracker_head = flow, tracker_head
+        for p in self.tracker_head.parameters():
+            p.requires_grad_(False)
+        self.tracker_head.eval()
+        self.flow_loss = FlowMatchingLoss(flow)
+        self.flow_weight, self.tracking_weight = flow_weight, tracking_weight
+        self.sample_steps, self.frames = sample_steps, frames
+
+    def set_keys(self, **kwargs):
+        super().set_keys(**kwargs)
+        self.flow_loss.set_keys(**{k: v for k, v in kwargs.items() if k != "proprio"})
+        return self
+
+    def _actions(self, proprio: torch.Tensor, state: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        features = reference_features(state, frames)
+        obs = torch.cat([proprio[:, None].expand(-1, frames.shape[1], -1), features], dim=-1)
+        return self.tracker_head(obs)[0]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k = self.tensor_keys
+        z, state, motion = tensordict.get(k.z_vl), tensordict.get(k.state), tensordict.get(k.motion)
+        proprio = tensordict.get(k.proprio)
+        mask = tensordict.get(k.motion_mask, torch.ones(motion.shape[:-1], dtype=torch.bool))[:, : self.frames]
+        generated = self.flow.sample(z, state, steps=self.sample_steps)[:, : self.frames]
+        with torch.no_grad():
+            target = self._actions(proprio, state, motion[:, : self.frames])
+        error = self._actions(proprio, state, generated) - target
+        tracking = _MotionLoss.masked_mse(error, mask)
+        flow = self.flow_loss(tensordict)["loss_flow"]
+        return TensorDict({"loss_flow": self.flow_weight * flow, "loss_tracking": self.tracking_weight * tracking,
+                           "action_rmse": tracking.detach().sqrt()})

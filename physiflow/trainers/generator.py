@@ -1,0 +1,47 @@
+"""Stages 3 and 4: train a motion generator (flow matching or a baseline) on motion-chunk data."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.record.loggers import Logger
+from tqdm import tqdm
+
+
+def train_generator(loss_module, data: TensorDictBase, *, steps: int, batch_size: int = 64, lr: float = 3e-4,
+                    seed: int = 0, logger: Logger | None = None, parameters=None, progress: bool = True,
+                    desc: str = "generator") -> list[float]:
+    """Adam on the sum of ``loss_*`` entries over random minibatches of ``data``; returns the loss curve.
+
+    ``parameters`` defaults to the loss module's trainable parameters (a frozen tracker inside a
+    stage-4 loss has ``requires_grad=False`` and is skipped).
+    """
+    generator = torch.Generator().manual_seed(seed)
+    params = [p for p in (parameters or loss_module.parameters()) if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(steps, 1))
+    curve = []
+    start = time.perf_counter()
+    for step in tqdm(range(steps), desc=desc, disable=not progress):
+        idx = torch.randint(0, data.shape[0], (batch_size,), generator=generator)
+        out = loss_module(data[idx])
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimizer.zero_grad()
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        scheduler.step()
+        curve.append(float(total.detach()))
+        if logger is not None and step % 20 == 0:
+            for key, value in out.items():
+                if value.numel() == 1:
+                    logger.log_scalar(f"{desc}/{key}", float(value.detach()), step=step)
+            logger.log_scalar(f"{desc}/steps_per_s", (step + 1) / (time.perf_counter() - start), step=step)
+    return curve
+
+
+def fit_normalizer(model, data: TensorDictBase) -> None:
+    """Standardisation statistics of the model's states and motion frames from ``data``."""
+    model.normalizer.fit(data["state"], data["motion"], data.get("motion_mask", None))

@@ -1,0 +1,182 @@
+"""Motion generators: Gemma backbone, flow-matching loss and samplers, baselines, chunking, stage 4."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from physiflow.collectors.motion_chunks import motion_chunk_dataset
+from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
+from physiflow.losses.physics import PhysicsAwareFinetuneLoss, reference_features
+from physiflow.modules.chunking import ChunkExecutor, heading_to_world, rollout_chunks, world_to_heading_state
+from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.tracker import MotionTracker, TrackerConfig
+from physiflow.motion import synthesize
+from physiflow.trainers.generator import fit_normalizer, train_generator
+
+TINY = MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, head_dim=16,
+                             intermediate_size=64, time_embed_dim=16)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return motion_chunk_dataset([synthesize("turn_left", seed=0), synthesize("raise_arm", seed=0)], stride=3)
+
+
+def _batch(data, n=8):
+    return data[:n]
+
+
+def test_flow_attention_is_bidirectional_and_ar_is_causal():
+    flow, ar = MotionFlowMatcher(TINY), MotionAutoregressive(TINY)
+    z, s = torch.randn(1, 256), torch.randn(1, 38)
+    x = torch.randn(1, 10, 38, requires_grad=True)
+    v = flow.velocity(x, torch.ones(1), z, s)
+    (grad,) = torch.autograd.grad(v[0, 0].sum(), x)
+    assert grad[0, -1].abs().sum() > 0  # the first motion token sees the last one
+    motion = torch.randn(1, 10, 38, requires_grad=True)
+    pred = ar.predict_teacher_forced(z, s, motion)
+    (grad,) = torch.autograd.grad(pred[0, 3].sum(), motion)
+    assert grad[0, 3:].abs().sum() == 0 and grad[0, :3].abs().sum() > 0  # frame 4 sees only frames 1-3
+
+
+def test_flow_matching_loss_masks_padding_and_samples_beta_times(data):
+    torch.manual_seed(0)
+    flow = MotionFlowMatcher(TINY)
+    fit_normalizer(flow, data)
+    loss = FlowMatchingLoss(flow)
+    batch = _batch(data).clone()
+    batch["motion_mask"][:, 5:] = False
+    torch.manual_seed(1)
+    a = loss(batch)["loss_flow"]
+    batch["motion"][:, 5:] += 1e3  # padded frames must not matter
+    torch.manual_seed(1)
+    b = loss(batch)["loss_flow"]
+    torch.testing.assert_close(a, b)
+    t = loss.time_distribution.sample((20000,))
+    assert abs(float(t.mean()) - 1.5 / 2.5) < 0.01  # Beta(1.5, 1) has mean 0.6
+
+
+def test_samplers_integrate_from_noise_to_data():
+    flow = MotionFlowMatcher(TINY)
+    flow.velocity = lambda x, t, z, s: x  # dx/dt = x integrated from t=1 to t=0
+    noise = torch.ones(1, 10, 38)
+    z, s = torch.zeros(1, 256), torch.zeros(1, 38)
+    euler = flow.sample(z, s, steps=4, noise=noise)
+    torch.testing.assert_close(euler, torch.full_like(noise, (1 - 0.25) ** 4))
+    heun = flow.sample(z, s, steps=4, method="heun", noise=noise)
+    factor = (1 - 0.25 + 0.25**2 / 2) ** 4  # Heun's update for dx/dt = x with step -dt
+    torch.testing.assert_close(heun, torch.full_like(noise, factor))
+    assert abs(factor - math.exp(-1)) < abs((1 - 0.25) ** 4 - math.exp(-1))  # Heun is the more accurate
+    with pytest.raises(ValueError, match="method"):
+        flow.sample(z, s, method="rk4")
+    with pytest.raises(ValueError, match=r"z_vl must have shape \[B, 256\]"):
+        flow.sample(torch.zeros(1, 128), s)
+
+
+def test_training_reduces_each_loss(data):
+    for model, loss_cls in ((MotionFlowMatcher(TINY), FlowMatchingLoss), (MotionDDPM(TINY), DDPMLoss),
+                            (MotionAutoregressive(TINY), AutoregressiveLoss)):
+        fit_normalizer(model, data)
+        curve = train_generator(loss_cls(model), data, steps=120, batch_size=32, lr=2e-3, progress=False)
+        assert np.mean(curve[-20:]) < 0.7 * np.mean(curve[:20]), type(model).__name__
+
+
+def test_ddpm_schedule_and_samplers():
+    ddpm = MotionDDPM(TINY)
+    assert ddpm.diffusion_steps == 100
+    assert torch.all(torch.diff(ddpm.alpha_bar) < 0) and 0 < float(ddpm.alpha_bar[-1]) < 1e-3
+    z, s = torch.randn(2, 256), torch.randn(2, 38)
+    with torch.no_grad():
+        assert ddpm.sample(z, s).shape == (2, 10, 38)
+        torch.manual_seed(3)
+        a = ddpm.sample(z, s, sampler="ddim", ddim_steps=5)
+        torch.manual_seed(3)
+        b = ddpm.sample(z, s, sampler="ddim", ddim_steps=5)
+    torch.testing.assert_close(a, b)  # DDIM is deterministic given the initial noise
+
+
+def test_ar_kv_cache_matches_uncached_generation():
+    ar = MotionAutoregressive(TINY).eval()
+    z, s = torch.randn(2, 256), torch.randn(2, 38)
+    cached = ar.normalizer.motion(ar.sample(z, s))
+    with torch.no_grad():
+        tokens = ar.prefix(z, s)
+        frames = []
+        for _ in range(10):
+            frame = ar.head(ar.run(tokens).last_hidden_state[:, -1:])
+            frames.append(frame)
+            tokens = torch.cat([tokens, ar.motion_tokens(frame)], dim=1)
+    torch.testing.assert_close(cached, torch.cat(frames, dim=1), atol=1e-5, rtol=1e-4)
+
+
+def test_chunk_executor_runs_first_frames_and_fuses_overlap():
+    first, second = torch.zeros(1, 10, 38), torch.ones(1, 10, 38)
+    executor = ChunkExecutor(execute=5)
+    executor.push(first)
+    frames = [executor.step() for _ in range(5)]
+    assert executor.needs_chunk and all(f.abs().sum() == 0 for f in frames)
+    executor.push(second)
+    torch.testing.assert_close(executor.step(), torch.ones(1, 38))
+    fused = ChunkExecutor(execute=5, fuse=0.5)
+    fused.push(first)
+    for _ in range(5):
+        fused.step()
+    fused.push(second)
+    assert float(fused.step()[0, 0]) == pytest.approx(0.5)  # half old, half new on the first overlap frame
+    values = [float(fused.step()[0, 0]) for _ in range(4)]
+    assert values == sorted(values) and values[-1] < 1.0
+    with pytest.raises(ValueError):
+        ChunkExecutor(fuse=1.0)
+
+
+def test_heading_frames_round_trip_and_rollout_shapes(data):
+    world = heading_to_world(data["motion"][:4], data["state_world"][:4])
+    clip = synthesize("turn_left", seed=0).clip
+    np.testing.assert_allclose(world[0].numpy(), clip.state[1:11], atol=1e-5)
+    torch.testing.assert_close(world_to_heading_state(data["state_world"][:4]), data["state"][:4], atol=1e-5,
+                               rtol=0)
+    flow = MotionFlowMatcher(TINY)
+    with torch.no_grad():
+        frames = rollout_chunks(flow.sample, data["state_world"][:2], data["z_vl"][:2], chunks=3)
+    assert frames.shape == (2, 15, 38)
+
+
+def test_reference_features_match_the_tracking_environment():
+    from physiflow.envs import NO_RANDOMIZATION, make_dm_env
+
+    clip = synthesize("turn_left", seed=0).clip
+    env = make_dm_env("tracking", motions=[clip], randomization=NO_RANDOMIZATION, random_start=False)
+    timestep = env.reset()
+    frame = 60
+    for _ in range(frame):
+        timestep = env.step(np.zeros(29))
+    env_features = timestep.observation["student"][-41:]
+    state = torch.tensor(clip.state_heading[frame - 1 : frame])
+    windows, _ = clip.future_windows(1, frame="heading")
+    ours = reference_features(state, torch.tensor(windows[frame - 1 : frame]))[0, 0].numpy()
+    np.testing.assert_allclose(ours[:29], env_features[:29], atol=1e-6)  # joints
+    np.testing.assert_allclose(ours[35:39], env_features[35:39], atol=1e-6)  # height, gravity
+    np.testing.assert_allclose(ours[29:35], env_features[29:35], atol=0.15)  # velocities: backward vs central
+    # the yaw features are relative to the robot in the env, to the conditioning state here
+    assert np.allclose(ours[39:], [np.sin(0.0), 1.0], atol=0.2)
+
+
+def test_stage4_updates_the_flow_model_and_never_the_tracker(data):
+    flow = MotionFlowMatcher(TINY)
+    fit_normalizer(flow, data)
+    tracker = MotionTracker(TrackerConfig(student_dim=465 + 41, teacher_dim=8, hidden=(16,)))
+    batch = _batch(data).clone()
+    batch["proprio"] = torch.randn(batch.shape[0], 465)
+    loss = PhysicsAwareFinetuneLoss(flow, tracker.student_head, sample_steps=2)
+    before = {k: v.clone() for k, v in tracker.student_head.state_dict().items()}
+    out = loss(batch)
+    assert {"loss_flow", "loss_tracking", "action_rmse"} <= set(out.keys())
+    (out["loss_flow"] + out["loss_tracking"]).backward()
+    assert all(p.grad is None for p in tracker.student_head.parameters())
+    assert flow.head.weight.grad.abs().sum() > 0 and flow.motion_proj.weight.grad.abs().sum() > 0
+    train_generator(loss, TensorDict.cat([batch] * 4), steps=3, batch_size=4, progress=False)
+    for key, value in tracker.student_head.state_dict().items():
+        torch.testing.assert_close(value, before[key], msg=key)
