@@ -158,3 +158,15 @@ def test_eval_on_real_clips(tracker, g1_moves_dir, tmp_path):
     result = evaluate_tracker(tracker, [clip], timestep=0.005)
     assert result["rows"][0]["clip"] == "B_HandsUp"
     assert result["summary"]["clips"] == 1
+
+
+def test_losses_see_the_updated_normalisation_statistics(env, tracker):
+    """Regression: a functional loss kept its own copy of the RunningNorm buffers, so after the trainer
+    updated the statistics the loss's log-probs no longer matched the collector's (KL ~0.1 at lr -> 0)."""
+    with torch.no_grad():
+        td = env.rollout(4, tracker.teacher_actor, break_when_any_done=False).reshape(-1)
+    loss = teacher_ppo_loss(tracker)
+    tracker.update_normalizers(td)
+    with torch.no_grad():
+        fresh = env.rollout(4, tracker.teacher_actor, break_when_any_done=False).reshape(-1)
+    assert abs(float(loss(fresh)["kl_approx"])) < 1e-5

@@ -25,10 +25,14 @@ class LinearSchedule:
 
 def teacher_ppo_loss(tracker, *, gamma: float = 0.99, lmbda: float = 0.95, clip_epsilon: float = 0.2,
                      critic_coeff: float = 1.0, entropy_coeff: float = 0.0) -> ClipPPOLoss:
-    """torchrl's ``ClipPPOLoss`` on the tracker's teacher, with a GAE value estimator."""
+    """torchrl's ``ClipPPOLoss`` on the tracker's teacher, with a GAE value estimator.
+
+    Non-functional (``functional=False``): the loss uses the modules' own parameters and buffers, so the
+    running observation statistics that the trainer updates are the ones the loss sees.
+    """
     loss = ClipPPOLoss(tracker.teacher_actor, tracker.teacher_critic, clip_epsilon=clip_epsilon,
                        entropy_bonus=entropy_coeff > 0, entropy_coeff=entropy_coeff or None,
-                       critic_coeff=critic_coeff, loss_critic_type="l2", normalize_advantage=True)
+                       critic_coeff=critic_coeff, loss_critic_type="l2", normalize_advantage=True, functional=False)
     loss.make_value_estimator(GAE, gamma=gamma, lmbda=lmbda, value_network=tracker.teacher_critic)
     return loss
 
@@ -60,6 +64,7 @@ class TrackingPPOBCLoss(ClipPPOLoss):
                  bc_coef: LinearSchedule | float = 1.0, ppo_coeff: float = 1.0, **ppo_kwargs):
         if bc_type not in ("mse", "kl"):
             raise ValueError(f"bc_type must be 'mse' or 'kl', got {bc_type!r}")
+        ppo_kwargs.setdefault("functional", False)  # share the modules' normalisation buffers (see above)
         super().__init__(actor_network, critic_network, **ppo_kwargs)
         self.teacher_network = teacher_network
         self.bc_type = bc_type
@@ -82,7 +87,10 @@ class TrackingPPOBCLoss(ClipPPOLoss):
         return out.get("loc"), out.get("scale")
 
     def _student(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+        if self.functional:
+            with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+                dist = self.actor_network.get_dist(tensordict)
+        else:
             dist = self.actor_network.get_dist(tensordict)
         base = dist.base_dist
         return base.loc, base.scale
