@@ -24,7 +24,6 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import torch
-from safetensors.torch import save_model
 from torchrl.record.loggers.csv import CSVLogger
 
 from physiflow.bench.flow import smoothness
@@ -89,7 +88,7 @@ if __name__ == "__main__":
     stage4_curve = stage4(flow, args, logger)
     if stage4_curve is not None:
         curves["stage 4 (flow + tracking)"] = stage4_curve
-    save_model(flow, str(args.out / "flow.safetensors"))
+    flow.save(args.out / "flow.safetensors")
     # sample chunks and play them through the executor from held-out starts
     held_out = [synthesize(task, seed=1000) for task in TASKS]
     start = torch.tensor(np.stack([m.clip.state[0] for m in held_out]), dtype=torch.float32)

@@ -180,3 +180,17 @@ def test_stage4_updates_the_flow_model_and_never_the_tracker(data):
     train_generator(loss, TensorDict.cat([batch] * 4), steps=3, batch_size=4, progress=False)
     for key, value in tracker.student_head.state_dict().items():
         torch.testing.assert_close(value, before[key], msg=key)
+
+
+def test_generators_save_load_and_run_as_tensordict_modules(tmp_path, data):
+    for cls in (MotionFlowMatcher, MotionDDPM, MotionAutoregressive):
+        model = cls(TINY)
+        fit_normalizer(model, data)
+        loaded = cls.load(model.save(tmp_path / f"{cls.__name__}.safetensors"))
+        for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items(), strict=True):
+            torch.testing.assert_close(a, b, msg=name)
+    with pytest.raises(ValueError, match="not a MotionDDPM"):
+        MotionDDPM.load(tmp_path / "MotionFlowMatcher.safetensors")
+    module = MotionFlowMatcher(TINY).as_module(out_keys=("chunk",))
+    out = module(TensorDict({"z_vl": torch.randn(3, 256), "state": torch.randn(3, 38)}, [3]))
+    assert out["chunk"].shape == (3, 10, 38)

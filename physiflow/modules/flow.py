@@ -17,10 +17,14 @@ stored as buffers; all public inputs and outputs are in physical units.
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
+from safetensors.torch import load_model, save_model
+from tensordict.nn import TensorDictModule
 from torch import nn
 from transformers import DynamicCache, GemmaConfig, GemmaModel
 
@@ -129,6 +133,34 @@ class _GemmaMotionBackbone(nn.Module):
         time = self.time_mlp(sinusoidal_embedding(t, self.config.time_embed_dim))[:, None].expand_as(tokens)
         return self.token_mix(torch.cat([tokens, time], dim=-1))
 
+    def save(self, path: str | Path) -> Path:
+        """Weights (incl. normalisation statistics) as safetensors, the config in the metadata."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_model(self, str(path), metadata={"generator": type(self).__name__,
+                                              "config": json.dumps(asdict(self.config))})
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path):
+        """A generator saved by :meth:`save` (the class must match the file's)."""
+        from safetensors import safe_open
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"generator checkpoint not found: {path}")
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        if metadata.get("generator") != cls.__name__:
+            raise ValueError(f"{path}: holds a {metadata.get('generator')!r}, not a {cls.__name__}")
+        model = cls(MotionGeneratorConfig(**json.loads(metadata["config"])))
+        load_model(model, str(path))
+        return model
+
+    def as_module(self, *, in_keys=("z_vl", "state"), out_keys=("motion_chunk",)) -> TensorDictModule:
+        """This generator as a ``TensorDictModule`` (``forward(z_vl, state) -> chunk``)."""
+        return TensorDictModule(self, in_keys=list(in_keys), out_keys=list(out_keys))
+
     def run(self, embeds: torch.Tensor, **kwargs):
         return self.decoder(inputs_embeds=embeds, **kwargs)
 
@@ -159,8 +191,7 @@ def _check_inputs(z: torch.Tensor, state: torch.Tensor, config: MotionGeneratorC
 class MotionFlowMatcher(_GemmaMotionBackbone):
     """Conditional flow matching over motion chunks; ``forward(z_vl, state) -> chunk [B, H, 38]``.
 
-    Use as a TensorDict module with ``TensorDictModule(flow, in_keys=["z_vl", "state"],
-    out_keys=["motion_chunk"])``.
+    As a TensorDict module: ``flow.as_module(in_keys=("z_vl", "state"), out_keys=("motion_chunk",))``.
     """
 
     def __init__(self, config: MotionGeneratorConfig | None = None):
