@@ -1,0 +1,129 @@
+"""``CVAECurriculumLoss``: the intent CVAE's losses with the paper's two-phase curriculum.
+
+``L = L_recon + beta KL(post || prior) + L_PC + L_VL + L_aux + lambda_disc L_disc`` where
+
+* ``L_recon`` — time-weighted MSE of the reconstructed motion increments (``w_t = decay^(t-1)``, normalised);
+* ``KL`` — ``KL(N(mu_post, sigma_post^2) || N(mu_rho, sigma_rho^2))`` summed over latent dimensions;
+* ``L_PC`` — prior/posterior consistency: decoder output from ``mu_rho`` vs from ``mu_post`` (posterior
+  side detached, so the prior learns to imitate the posterior);
+* ``L_VL`` — InfoNCE between ``mu_rho`` and the text embeddings of the batch (cosine / ``tau``);
+* ``L_aux`` — instruction (task) classification from ``mu_rho`` + a z-use margin (decoding with z must beat
+  decoding with z = 0 by ``zuse_margin``) + a ``sigma_rho`` regulariser (``mean(log(sigma_rho)^2)``);
+* ``L_disc`` — the modality discriminator (vision-language vs language-only) behind gradient reversal.
+
+Phase 1 (``step < phase1_steps``) optimises recon + KL only; phase 2 warms PC, VL, aux and disc in linearly over
+``warmup_steps``. Each Table I ablation is a switch: ``use_pc``, ``use_disc``, ``use_vl``, ``curriculum``
+(``False``: every weight on from step 0 and uniform time weights); LoRA and the text scale are model switches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+
+@dataclass
+class CurriculumWeights:
+    """Weights, schedule and ablation switches of :class:`CVAECurriculumLoss`."""
+
+    beta: float = 0.01
+    pc: float = 1.0
+    vl: float = 0.1
+    classification: float = 0.1
+    zuse: float = 0.1
+    sigma: float = 0.01
+    disc: float = 0.1
+    tau: float = 0.07
+    zuse_margin: float = 0.05
+    time_decay: float = 0.9
+    phase1_steps: int = 1000
+    warmup_steps: int = 1000
+    use_pc: bool = True
+    use_vl: bool = True
+    use_disc: bool = True
+    curriculum: bool = True
+
+
+class CVAECurriculumLoss(LossModule):
+    """See the module docstring; call :meth:`step_schedule` once per optimisation step."""
+
+    @dataclass
+    class _AcceptedKeys:
+        """Input keys (configurable with ``set_keys``)."""
+
+        ego: str | tuple = ("pixels", "ego")
+        exo: str | tuple = ("pixels", "exo")
+        input_ids: str = "input_ids"
+        attention_mask: str = "attention_mask"
+        motion: str = "motion_increments"
+        has_images: str = "has_images"
+        task_id: str = "task_id"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(self, model, weights: CurriculumWeights | None = None):
+        super().__init__()
+        self.model = model
+        self.weights = weights or CurriculumWeights()
+        self.register_buffer("step", torch.zeros((), dtype=torch.long))
+
+    def step_schedule(self) -> None:
+        self.step += 1
+
+    def phase_weights(self) -> dict[str, float]:
+        """The current weight of each term (after phase, warm-up and ablation switches)."""
+        w = self.weights
+        if w.curriculum:
+            step = int(self.step)
+            ramp = 0.0 if step < w.phase1_steps else min(1.0, (step - w.phase1_steps + 1) / max(w.warmup_steps, 1))
+        else:
+            ramp = 1.0
+        return {"recon": 1.0, "kl": w.beta, "pc": ramp * w.pc * w.use_pc, "vl": ramp * w.vl * w.use_vl,
+                "aux": ramp, "disc": ramp * w.disc * w.use_disc}
+
+    def time_weights(self, horizon: int, device) -> torch.Tensor:
+        decay = self.weights.time_decay if self.weights.curriculum else 1.0
+        weights = decay ** torch.arange(horizon, device=device, dtype=torch.float32)
+        return weights / weights.sum()
+
+    def _weighted_mse(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        per_step = (a - b).square().mean(dim=(0, 2))
+        return (per_step * self.time_weights(a.shape[1], a.device)).sum()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k, w = self.tensor_keys, self.weights
+        motion = tensordict.get(k.motion)
+        has_images = tensordict.get(k.has_images, None)
+        out = self.model(tensordict.get(k.ego, None), tensordict.get(k.exo, None), tensordict.get(k.input_ids),
+                         tensordict.get(k.attention_mask), motion, has_images)
+        weights = self.phase_weights()
+        recon = self._weighted_mse(out["recon"], motion)
+        var_post, var_prior = out["sigma_post"].square(), out["sigma_prior"].square()
+        kl = 0.5 * (torch.log(var_prior / var_post) + (var_post + (out["mu_post"] - out["mu_prior"]).square())
+                    / var_prior - 1).sum(-1).mean()
+        pc = self._weighted_mse(out["recon_prior"], out["recon_post_mean"].detach())
+        logits = F.normalize(out["mu_prior"], dim=-1) @ F.normalize(out["text_latent"], dim=-1).T / w.tau
+        vl = F.cross_entropy(logits, torch.arange(logits.shape[0], device=logits.device))
+        aux = self._aux(tensordict.get(k.task_id), out, motion)
+        modality = has_images if has_images is not None else torch.ones(motion.shape[0], dtype=torch.bool)
+        disc = F.binary_cross_entropy_with_logits(self.model.discriminate(out["z"]), modality.float())
+        terms = {"recon": recon, "kl": kl, "pc": pc, "vl": vl, "aux": aux, "disc": disc}
+        result = {f"loss_{name}": weights[name] * value for name, value in terms.items()}
+        result.update({f"raw_{name}": value.detach() for name, value in terms.items()})
+        result.update({f"weight_{name}": torch.tensor(value) for name, value in weights.items()})
+        result["phase"] = torch.tensor(1 if w.curriculum and int(self.step) < w.phase1_steps else 2)
+        return TensorDict(result)
+
+    def _aux(self, task_id: torch.Tensor, out: dict, motion: torch.Tensor) -> torch.Tensor:
+        w = self.weights
+        classification = F.cross_entropy(out["task_logits"], task_id)
+        with_z = (out["recon"] - motion).square().mean()
+        without_z = (self.model.decode(torch.zeros_like(out["z"]), out["text_feature"]) - motion).square().mean()
+        zuse = F.relu(w.zuse_margin - (without_z - with_z))
+        sigma = torch.log(out["sigma_prior"]).square().mean()
+        return w.classification * classification + w.zuse * zuse + w.sigma * sigma

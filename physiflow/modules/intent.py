@@ -1,0 +1,183 @@
+"""``IntentCVAE``: the residual CVAE of the paper's "Neocortical brain" (vision + language -> z_vl).
+
+* Towers: SigLIP vision (ego and exo views) and SigLIP text, loaded with ``from_pretrained`` (a model id
+  such as ``google/siglip-base-patch16-224`` or a local directory) or built from configs; frozen, with
+  LoRA adapters (peft) on their attention projections unless ``use_lora=False``.
+* A fusion transformer over ``[ego tokens, exo tokens, text tokens]`` (a learned "no image" token stands in
+  for language-only samples) gives a pooled vision-language feature.
+* Prior ``p(z | V, T) = N(mu_rho, sigma_rho^2)``; posterior encoder ``q(mu_E, sigma_E | V, T, m_{t+1:t+H})``;
+  residual posterior ``mu_post = mu_rho + mu_E``, ``sigma_post = sigma_E``. ``z_vl`` is sampled from the
+  posterior in training and from the prior at inference.
+* A motion decoder reconstructs the motion increments ``[H, 38]`` from ``z`` and the text feature scaled by
+  ``text_scale``; a modality discriminator behind gradient reversal; an instruction (task) classifier.
+
+Shapes: images ``[B, 3, S, S]`` float in [-1, 1] (:func:`preprocess_images` converts uint8 ``[B, H, W, 3]``),
+``input_ids``/``attention_mask`` ``[B, L]``, ``motion`` increments ``[B, H, 38]``, ``has_images [B]`` bool.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import SiglipTextConfig, SiglipTextModel, SiglipVisionConfig, SiglipVisionModel
+
+DEFAULT_SIGLIP = "google/siglip-base-patch16-224"
+
+
+@dataclass
+class IntentCVAEConfig:
+    """Sizes and switches of the intent CVAE (the Table I ablations are switches here and in the loss)."""
+
+    latent_dim: int = 256
+    fusion_dim: int = 256
+    fusion_layers: int = 2
+    fusion_heads: int = 4
+    horizon: int = 10
+    motion_dim: int = 38
+    num_tasks: int = 9
+    use_lora: bool = True
+    lora_rank: int = 8
+    lora_alpha: int = 16
+    lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
+    text_scale: float = 1.0  # text-conditioning scale of the motion decoder (0 = ablation "text scale 0")
+    image_size: int = 224
+    vision_config: dict = field(default_factory=dict)  # SiglipVisionConfig kwargs (tiny configs for tests)
+    text_config: dict = field(default_factory=dict)
+
+
+class GradientReversal(torch.autograd.Function):
+    """Identity forward, ``-scale * grad`` backward (Ganin & Lempitsky)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, scale: float) -> torch.Tensor:
+        ctx.scale = scale
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        return -ctx.scale * grad, None
+
+
+def preprocess_images(images: torch.Tensor, *, size: int, key: str = "pixels") -> torch.Tensor:
+    """uint8 ``[B, H, W, 3]`` -> float ``[B, 3, size, size]`` in [-1, 1] (SigLIP's mean 0.5, std 0.5)."""
+    if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[-1] != 3:
+        raise ValueError(f"{key}: expected uint8 images [B, H, W, 3], got {images.dtype} {tuple(images.shape)}")
+    x = images.permute(0, 3, 1, 2).float() / 255.0
+    if x.shape[-1] != size or x.shape[-2] != size:
+        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+    return x * 2.0 - 1.0
+
+
+def load_towers(config: IntentCVAEConfig, pretrained: str | Path | None) -> tuple[nn.Module, nn.Module]:
+    """SigLIP vision and text towers from ``pretrained`` (id or directory), or from the config's dicts."""
+    if pretrained is not None:
+        return SiglipVisionModel.from_pretrained(str(pretrained)), SiglipTextModel.from_pretrained(str(pretrained))
+    vision = SiglipVisionModel(SiglipVisionConfig(image_size=config.image_size, **config.vision_config))
+    return vision, SiglipTextModel(SiglipTextConfig(**config.text_config))
+
+
+def _freeze_with_lora(tower: nn.Module, config: IntentCVAEConfig) -> nn.Module:
+    for p in tower.parameters():
+        p.requires_grad_(False)
+    if not config.use_lora:
+        return tower
+    from peft import LoraConfig, get_peft_model
+
+    return get_peft_model(tower, LoraConfig(r=config.lora_rank, lora_alpha=config.lora_alpha,
+                                            target_modules=list(config.lora_targets), lora_dropout=0.0))
+
+
+def _mlp(in_dim: int, out_dim: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+                         nn.Linear(hidden, out_dim))
+
+
+class IntentCVAE(nn.Module):
+    """See the module docstring. ``pretrained``: SigLIP id or directory (None: towers from the config)."""
+
+    def __init__(self, config: IntentCVAEConfig | None = None, *, pretrained: str | Path | None = None):
+        super().__init__()
+        self.config = c = config or IntentCVAEConfig()
+        vision, text = load_towers(c, pretrained)
+        self.vision, self.text = _freeze_with_lora(vision, c), _freeze_with_lora(text, c)
+        vis_dim, txt_dim = vision.config.hidden_size, text.config.hidden_size
+        d = c.fusion_dim
+        self.vision_proj, self.text_proj = nn.Linear(vis_dim, d), nn.Linear(txt_dim, d)
+        self.view_embed = nn.Parameter(torch.zeros(3, d))  # ego, exo, text
+        self.no_image = nn.Parameter(torch.zeros(1, 1, d))
+        layer = nn.TransformerEncoderLayer(d, c.fusion_heads, 4 * d, batch_first=True, norm_first=True, dropout=0.0)
+        self.fusion = nn.TransformerEncoder(layer, c.fusion_layers, enable_nested_tensor=False)
+        self.prior_head = _mlp(d, 2 * c.latent_dim, d)
+        motion_in = c.horizon * c.motion_dim
+        self.posterior_head = _mlp(d + motion_in, 2 * c.latent_dim, d)
+        self.decoder = _mlp(c.latent_dim + d, motion_in, 2 * d)
+        self.text_latent = nn.Linear(d, c.latent_dim)  # text embedding in latent space for InfoNCE
+        self.discriminator = _mlp(c.latent_dim, 1, d)
+        self.classifier = nn.Linear(c.latent_dim, c.num_tasks)
+
+    # ----------------------------------------------------------------- encoders
+    def _view_tokens(self, images: torch.Tensor | None, has_images: torch.Tensor, view: int, batch: int):
+        if images is None:
+            return self.no_image.expand(batch, 1, -1)
+        tokens = self.vision_proj(self.vision(pixel_values=images).last_hidden_state) + self.view_embed[view]
+        return torch.where(has_images[:, None, None], tokens, self.no_image.expand_as(tokens))
+
+    def encode(self, ego, exo, input_ids, attention_mask, has_images=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fused vision-language feature ``[B, D]`` and the text feature ``[B, D]``."""
+        batch = input_ids.shape[0]
+        if has_images is None:
+            has_images = torch.ones(batch, dtype=torch.bool, device=input_ids.device)
+        text_tokens = self.text_proj(self.text(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state)
+        text_tokens = text_tokens + self.view_embed[2]
+        tokens = torch.cat([self._view_tokens(ego, has_images, 0, batch), self._view_tokens(exo, has_images, 1, batch),
+                            text_tokens], dim=1)
+        n_vis = tokens.shape[1] - text_tokens.shape[1]
+        pad = torch.cat([torch.zeros(batch, n_vis, dtype=torch.bool, device=tokens.device), attention_mask == 0], 1)
+        fused = self.fusion(tokens, src_key_padding_mask=pad)
+        keep = (~pad).unsqueeze(-1).to(fused.dtype)
+        text_keep = attention_mask.unsqueeze(-1).to(fused.dtype)
+        return (fused * keep).sum(1) / keep.sum(1), (text_tokens * text_keep).sum(1) / text_keep.sum(1).clamp_min(1)
+
+    @staticmethod
+    def _gaussian(params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_sigma = params.chunk(2, dim=-1)
+        return mu, log_sigma.clamp(-7.0, 3.0).exp()
+
+    def prior(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._gaussian(self.prior_head(feature))
+
+    def posterior(self, feature, motion, mu_prior) -> tuple[torch.Tensor, torch.Tensor]:
+        """Residual posterior: ``mu_post = mu_rho + mu_E``, ``sigma_post = sigma_E``."""
+        mu_e, sigma_e = self._gaussian(self.posterior_head(torch.cat([feature, motion.flatten(1)], -1)))
+        return mu_prior + mu_e, sigma_e
+
+    def decode(self, z: torch.Tensor, text_feature: torch.Tensor) -> torch.Tensor:
+        """Motion increments ``[B, H, 38]`` from ``z`` and the text feature scaled by ``text_scale``."""
+        out = self.decoder(torch.cat([z, self.config.text_scale * text_feature], dim=-1))
+        return out.view(-1, self.config.horizon, self.config.motion_dim)
+
+    def discriminate(self, z: torch.Tensor, *, reversal: float = 1.0) -> torch.Tensor:
+        """Modality logit (vision-language vs language-only) behind a gradient-reversal layer."""
+        return self.discriminator(GradientReversal.apply(z, reversal)).squeeze(-1)
+
+    # ----------------------------------------------------------------- paths
+    def infer(self, ego, exo, input_ids, attention_mask, *, sample: bool = False) -> torch.Tensor:
+        """The 10 Hz inference path (prior only): ``z_vl [B, latent]`` (the prior mean unless ``sample``)."""
+        feature, _ = self.encode(ego, exo, input_ids, attention_mask)
+        mu, sigma = self.prior(feature)
+        return mu + sigma * torch.randn_like(mu) if sample else mu
+
+    def forward(self, ego, exo, input_ids, attention_mask, motion, has_images=None) -> dict[str, torch.Tensor]:
+        """The training path: every quantity the curriculum loss needs."""
+        feature, text_feature = self.encode(ego, exo, input_ids, attention_mask, has_images)
+        mu_prior, sigma_prior = self.prior(feature)
+        mu_post, sigma_post = self.posterior(feature, motion, mu_prior)
+        z = mu_post + sigma_post * torch.randn_like(mu_post)
+        return {"mu_prior": mu_prior, "sigma_prior": sigma_prior, "mu_post": mu_post, "sigma_post": sigma_post,
+                "z": z, "recon": self.decode(z, text_feature), "recon_prior": self.decode(mu_prior, text_feature),
+                "recon_post_mean": self.decode(mu_post, text_feature), "text_latent": self.text_latent(text_feature),
+                "task_logits": self.classifier(mu_prior), "text_feature": text_feature}

@@ -1,0 +1,109 @@
+"""Intent CVAE on tiny SigLIP towers: paths, LoRA, loading, curriculum loss, bad input."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from physiflow.losses.intent import CurriculumWeights, CVAECurriculumLoss
+from physiflow.modules.intent import GradientReversal, IntentCVAE, IntentCVAEConfig, preprocess_images
+
+TINY_VISION = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+               "patch_size": 16}
+TINY_TEXT = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+             "vocab_size": 64, "max_position_embeddings": 16}
+
+
+def _config(**kw):
+    return IntentCVAEConfig(latent_dim=16, fusion_dim=32, fusion_layers=1, fusion_heads=2, image_size=32,
+                            vision_config=TINY_VISION, text_config=TINY_TEXT, **kw)
+
+
+def _batch(n=4, images=True):
+    gen = torch.Generator().manual_seed(0)
+    data = {"input_ids": torch.randint(1, 64, (n, 8), generator=gen), "attention_mask": torch.ones(n, 8, dtype=torch.long),
+            "motion_increments": torch.randn(n, 10, 38, generator=gen), "task_id": torch.arange(n) % 9,
+            "has_images": torch.tensor([True, True, False, True][:n])}
+    if images:
+        pixels = torch.randint(0, 256, (n, 48, 48, 3), dtype=torch.uint8, generator=gen)
+        data["pixels"] = {"ego": preprocess_images(pixels, size=32), "exo": preprocess_images(pixels.flip(1), size=32)}
+    return TensorDict(data, [n])
+
+
+def test_training_and_inference_paths_have_the_residual_posterior():
+    model = IntentCVAE(_config())
+    td = _batch()
+    out = model(td["pixels", "ego"], td["pixels", "exo"], td["input_ids"], td["attention_mask"],
+                td["motion_increments"], td["has_images"])
+    assert out["z"].shape == (4, 16) and out["recon"].shape == (4, 10, 38)
+    feature, _ = model.encode(td["pixels", "ego"], td["pixels", "exo"], td["input_ids"], td["attention_mask"],
+                              td["has_images"])
+    mu_prior, _ = model.prior(feature)
+    mu_e, _ = model._gaussian(model.posterior_head(torch.cat([feature, td["motion_increments"].flatten(1)], -1)))
+    torch.testing.assert_close(out["mu_post"], mu_prior + mu_e)
+    z = model.infer(td["pixels", "ego"], td["pixels", "exo"], td["input_ids"], td["attention_mask"])
+    torch.testing.assert_close(z, model.infer(td["pixels", "ego"], td["pixels", "exo"], td["input_ids"],
+                                              td["attention_mask"]))  # the prior mean: deterministic
+
+
+def test_lora_trains_adapters_only_and_can_be_switched_off():
+    with_lora = IntentCVAE(_config())
+    trainable = [n for n, p in with_lora.vision.named_parameters() if p.requires_grad]
+    assert trainable and all("lora" in n for n in trainable)
+    without = IntentCVAE(_config(use_lora=False))
+    assert not any(p.requires_grad for p in without.vision.parameters())
+    assert not any(p.requires_grad for p in without.text.parameters())
+
+
+def test_towers_load_from_a_local_pretrained_directory(tmp_path):
+    """The real loading path (``from_pretrained`` on a SigLIP checkpoint) on a tiny checkpoint saved here."""
+    from transformers import SiglipConfig, SiglipModel
+
+    full = SiglipModel(SiglipConfig(vision_config={**TINY_VISION, "image_size": 32}, text_config=TINY_TEXT))
+    full.save_pretrained(tmp_path / "siglip")
+    model = IntentCVAE(_config(), pretrained=tmp_path / "siglip")
+    ours = dict(model.vision.named_parameters())
+    key = next(k for k in ours if k.endswith("patch_embedding.weight"))
+    torch.testing.assert_close(ours[key], full.vision_model.embeddings.patch_embedding.weight)
+    text = dict(model.text.named_parameters())
+    key = next(k for k in text if k.endswith("token_embedding.weight"))
+    torch.testing.assert_close(text[key], full.text_model.embeddings.token_embedding.weight)
+    model.vision.save_pretrained(tmp_path / "adapters")  # LoRA adapters in peft's own format
+    assert (tmp_path / "adapters" / "adapter_config.json").is_file()
+
+
+def test_curriculum_phases_and_ablation_switches():
+    model = IntentCVAE(_config())
+    weights = CurriculumWeights(phase1_steps=2, warmup_steps=2)
+    loss = CVAECurriculumLoss(model, weights)
+    out = loss(_batch())
+    assert int(out["phase"]) == 1 and float(out["weight_pc"]) == 0 and float(out["weight_vl"]) == 0
+    assert {"loss_recon", "loss_kl", "loss_pc", "loss_vl", "loss_aux", "loss_disc"} <= set(out.keys())
+    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    for _ in range(3):
+        loss.step_schedule()
+    out = loss(_batch())
+    assert int(out["phase"]) == 2 and float(out["weight_pc"]) == pytest.approx(1.0)
+    ablated = CVAECurriculumLoss(model, CurriculumWeights(use_pc=False, use_disc=False, use_vl=False, curriculum=False))
+    out = ablated(_batch())
+    assert float(out["weight_pc"]) == float(out["weight_disc"]) == float(out["weight_vl"]) == 0
+    assert float(out["weight_aux"]) == 1.0  # curriculum off: every other term on from the first step
+    flat = ablated.time_weights(10, "cpu")
+    torch.testing.assert_close(flat, torch.full((10,), 0.1))
+
+
+def test_language_only_samples_and_gradient_reversal():
+    model = IntentCVAE(_config())
+    td = _batch(images=False)
+    out = model(None, None, td["input_ids"], td["attention_mask"], td["motion_increments"],
+                torch.zeros(4, dtype=torch.bool))
+    assert torch.isfinite(out["z"]).all()
+    x = torch.ones(3, requires_grad=True)
+    GradientReversal.apply(x, 0.5).sum().backward()
+    torch.testing.assert_close(x.grad, torch.full((3,), -0.5))
+
+
+def test_bad_images_are_named():
+    with pytest.raises(ValueError, match=r"\('pixels', 'ego'\): expected uint8 images"):
+        preprocess_images(torch.zeros(2, 32, 32, 3), size=32, key="('pixels', 'ego')")
+    with pytest.raises(ValueError, match="exo: expected uint8 images"):
+        preprocess_images(torch.zeros(2, 3, 32, 32, dtype=torch.uint8), size=32, key="exo")
