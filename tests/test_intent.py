@@ -20,7 +20,8 @@ def _config(**kw):
 
 def _batch(n=4, images=True):
     gen = torch.Generator().manual_seed(0)
-    data = {"input_ids": torch.randint(1, 64, (n, 8), generator=gen), "attention_mask": torch.ones(n, 8, dtype=torch.long),
+    data = {"input_ids": torch.randint(1, 64, (n, 8), generator=gen),
+            "attention_mask": torch.ones(n, 8, dtype=torch.long),
             "motion_increments": torch.randn(n, 10, 38, generator=gen), "task_id": torch.arange(n) % 9,
             "has_images": torch.tensor([True, True, False, True][:n])}
     if images:
