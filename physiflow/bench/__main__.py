@@ -11,6 +11,7 @@ from importlib import metadata
 from pathlib import Path
 
 from physiflow.bench import BENCHMARKS, format_table
+from physiflow.bench import cvae as _cvae  # noqa: F401  (registers "cvae")
 from physiflow.bench import env as _env  # noqa: F401  (registers "env")
 from physiflow.bench import flow as _flow  # noqa: F401  (registers "flow")
 from physiflow.bench import motion as _motion  # noqa: F401  (registers "motion")

@@ -1,0 +1,160 @@
+"""VLA dataset generation: task motions replayed in randomised scenes, recorded at 10 Hz.
+
+Each episode synthesizes a task motion with its instruction, lays out a scene consistent with it, replays
+the motion (kinematically, or through a tracker policy so that what is recorded is what the robot did),
+and records every ``record_every`` control steps (10 Hz): ego and exo images (uint8), the 38-d state (world
+and heading frame), the future motion ``m_{t+1:t+H}`` of the *executed* trajectory at 50 Hz in the heading
+frame with its validity mask, task id and episode id. A fraction of episodes is language-only (no images,
+``has_images=False``) for the modality discriminator.
+
+Storage: one ``TensorDict.memmap`` folder per episode, written under a temporary name and renamed into
+place when complete, then listed in ``index.json`` (rewritten atomically). An interrupted run leaves a
+valid dataset of complete episodes, and a new run resumes after them. ``meta.json`` records counts, seeds,
+the task mix and package versions.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm import tqdm
+
+from physiflow.envs import make_dm_env
+from physiflow.motion.clip import MotionClip
+from physiflow.motion.tasks import TASKS
+
+INDEX, META = "index.json", "meta.json"
+
+
+@dataclass
+class VLADatasetConfig:
+    """What to generate."""
+
+    episodes: int = 18
+    seed: int = 0
+    horizon: int = 10  # future frames per sample (50 Hz)
+    record_every: int = 5  # control steps between samples (5 = 10 Hz)
+    image_size: int = 224
+    language_only_fraction: float = 0.2
+    tasks: tuple[str, ...] = TASKS
+    scene: str | None = None
+    extra_time: float = 0.5
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(payload, indent=2))
+    os.replace(tmp, path)
+
+
+def _versions() -> dict[str, str | None]:
+    out = {}
+    for name in ("physiflow", "torch", "torchrl", "tensordict", "mujoco", "dm-control"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[TensorDict, dict]:
+    task = config.tasks[index % len(config.tasks)]
+    scene_seed = config.seed * 1_000_003 + index
+    rng = np.random.RandomState(scene_seed)
+    with_images = rng.rand() >= config.language_only_fraction
+    env = make_dm_env("scene", seed=scene_seed, scene_task=task, from_pixels=with_images, extra_time=config.extra_time,
+                      mode="physics" if tracker is not None else "kinematic", image_size=config.image_size)
+    timestep = env.reset()
+    images, samples = [], []
+    while not timestep.last():
+        if env.task.step_index % config.record_every == 0:
+            samples.append(env.task.step_index)
+            if with_images:
+                images.append((timestep.observation["pixels/ego"], timestep.observation["pixels/exo"]))
+        action = timestep.observation["reference/future"][0] if tracker is None else tracker(timestep.observation)
+        timestep = env.step(action)
+    qpos = np.array(env.task._trajectory)  # what the robot did, 50 Hz
+    executed = MotionClip(1 / env.task.config.control_dt, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:])
+    windows, valid = executed.future_windows(config.horizon, frame="heading")
+    frames = np.array(samples)
+    size = config.image_size
+    ego = np.stack([e for e, _ in images]) if with_images else np.zeros((len(frames), size, size, 3), np.uint8)
+    exo = np.stack([x for _, x in images]) if with_images else np.zeros((len(frames), size, size, 3), np.uint8)
+    n = len(frames)
+    data = TensorDict({
+        "pixels": {"ego": torch.from_numpy(ego), "exo": torch.from_numpy(exo)},
+        "state": torch.as_tensor(executed.state[frames], dtype=torch.float32),
+        "state_heading": torch.as_tensor(executed.state_heading[frames], dtype=torch.float32),
+        "motion": torch.as_tensor(windows[frames], dtype=torch.float32),
+        "motion_mask": torch.as_tensor(valid[frames]),
+        "task_id": torch.full((n,), TASKS.index(task)), "episode": torch.full((n,), index),
+        "has_images": torch.full((n,), with_images), "frame": torch.as_tensor(frames),
+    }, batch_size=[n])  # fmt: skip
+    meta = {"episode": index, "task": task, "instruction": env.task.motion.instruction, "scene_seed": scene_seed,
+            "scene": env.task.layout.scene, "has_images": bool(with_images), "samples": n,
+            "success": bool(env.task.evaluate()["success"]), "metadata": env.task.motion.metadata}
+    return data, meta
+
+
+def generate_vla_dataset(root: str | Path, config: VLADatasetConfig | None = None, *, tracker=None,
+                         progress: bool = True) -> VLADataset:
+    """Generate (or resume) the dataset at ``root``; returns it. ``tracker(observation) -> joint targets``
+    replays through physics; without one the replay is kinematic."""
+    config = config or VLADatasetConfig()
+    root = Path(root)
+    (root / "episodes").mkdir(parents=True, exist_ok=True)
+    index = json.loads((root / INDEX).read_text()) if (root / INDEX).is_file() else {"episodes": []}
+    done = {e["episode"] for e in index["episodes"]}
+    start, frames = time.perf_counter(), 0
+    for i in tqdm(range(config.episodes), desc="VLA episodes", disable=not progress):
+        if i in done:
+            continue
+        data, meta = _episode(config, i, tracker)
+        final = root / "episodes" / f"{i:06d}"
+        partial = root / "episodes" / f".{i:06d}.partial"
+        shutil.rmtree(partial, ignore_errors=True)
+        data.memmap(partial)
+        os.replace(partial, final)  # the episode appears only once complete
+        index["episodes"].append(meta)
+        index["episodes"].sort(key=lambda e: e["episode"])
+        _write_json(root / INDEX, index)
+        frames += meta["samples"]
+    elapsed = time.perf_counter() - start
+    tasks = [e["task"] for e in index["episodes"]]
+    _write_json(root / META, {"config": asdict(config), "episodes": len(index["episodes"]),
+                              "samples": sum(e["samples"] for e in index["episodes"]),
+                              "language_only": sum(not e["has_images"] for e in index["episodes"]),
+                              "task_mix": {t: tasks.count(t) for t in TASKS}, "versions": _versions(),
+                              "last_run": {"new_samples": frames, "seconds": elapsed,
+                                           "samples_per_s": frames / elapsed if elapsed > 0 else None}})
+    return VLADataset(root)
+
+
+class VLADataset:
+    """Reader of a generated dataset: complete episodes only, memory-mapped."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not (self.root / INDEX).is_file():
+            raise FileNotFoundError(f"no VLA dataset at {self.root} (missing {INDEX})")
+        self.episodes = json.loads((self.root / INDEX).read_text())["episodes"]
+        parts = [TensorDict.load_memmap(self.root / "episodes" / f"{e['episode']:06d}") for e in self.episodes]
+        self.data = torch.cat(parts) if parts else TensorDict({}, [0])
+        by_episode = {e["episode"]: e["instruction"] for e in self.episodes}
+        self.instructions = [by_episode[int(i)] for i in self.data["episode"]] if parts else []
+
+    def __len__(self) -> int:
+        return self.data.shape[0]
+
+    @property
+    def meta(self) -> dict:
+        return json.loads((self.root / META).read_text())

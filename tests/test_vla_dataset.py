@@ -1,0 +1,47 @@
+"""VLA dataset generation: records, language-only episodes, atomic episodes, resume, metadata."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from physiflow.collectors.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
+
+
+@pytest.fixture(scope="module")
+def config():
+    return VLADatasetConfig(episodes=3, image_size=32, language_only_fraction=0.5, seed=1,
+                            tasks=("turn_left", "raise_arm", "turn_around"), extra_time=0.0)
+
+
+def test_generates_records_at_10hz_with_future_motion(tmp_path, config):
+    dataset = generate_vla_dataset(tmp_path, config, progress=False)
+    data = dataset.data
+    assert len(dataset) == sum(e["samples"] for e in dataset.episodes) > 0
+    assert data["pixels", "ego"].dtype == torch.uint8 and data["pixels", "ego"].shape[1:] == (32, 32, 3)
+    assert data["motion"].shape[1:] == (10, 38) and data["motion_mask"].shape[1:] == (10,)
+    assert torch.all(torch.diff(data["frame"][data["episode"] == 0]) == 5)  # every 5 control steps: 10 Hz
+    assert len(dataset.instructions) == len(dataset) and all(dataset.instructions)
+    flags = {e["has_images"] for e in dataset.episodes}
+    for e in dataset.episodes:
+        pixels = data["pixels", "ego"][data["episode"] == e["episode"]]
+        assert bool(pixels.any()) == e["has_images"]  # language-only episodes carry no images
+    assert all(e["success"] for e in dataset.episodes)  # kinematic replay achieves every task
+    meta = dataset.meta
+    assert meta["episodes"] == 3 and meta["versions"]["torch"] and sum(meta["task_mix"].values()) == 3
+    assert flags <= {True, False}
+
+
+def test_interrupted_runs_leave_complete_episodes_and_resume(tmp_path, config):
+    generate_vla_dataset(tmp_path, VLADatasetConfig(**{**config.__dict__, "episodes": 1}), progress=False)
+    (tmp_path / "episodes" / ".000001.partial").mkdir()  # a crash mid-episode leaves only a hidden partial folder
+    dataset = VLADataset(tmp_path)
+    assert [e["episode"] for e in dataset.episodes] == [0]
+    before = dataset.data["state"].clone()
+    resumed = generate_vla_dataset(tmp_path, config, progress=False)
+    assert [e["episode"] for e in resumed.episodes] == [0, 1, 2]
+    np.testing.assert_array_equal(resumed.data["state"][: len(before)].numpy(), before.numpy())
+    assert json.loads((tmp_path / "meta.json").read_text())["last_run"]["new_samples"] > 0
+    with pytest.raises(FileNotFoundError, match="no VLA dataset"):
+        VLADataset(tmp_path / "missing")
