@@ -108,3 +108,33 @@ def test_bad_images_are_named():
         preprocess_images(torch.zeros(2, 32, 32, 3), size=32, key="('pixels', 'ego')")
     with pytest.raises(ValueError, match="exo: expected uint8 images"):
         preprocess_images(torch.zeros(2, 3, 32, 32, dtype=torch.uint8), size=32, key="exo")
+
+
+def test_table1_metrics_are_defined_and_bounded():
+    from physiflow.eval.intent_metrics import intent_metrics
+
+    model = IntentCVAE(_config())
+    td = _batch(n=4)
+    batch = {"ego": td["pixels", "ego"], "exo": td["pixels", "exo"], "input_ids": td["input_ids"],
+             "attention_mask": td["attention_mask"], "motion": td["motion_increments"],
+             "task_id": torch.tensor([0, 1, 0, 1]), "episode": torch.tensor([0, 1, 2, 3])}
+    metrics = intent_metrics(model, batch)
+    assert set(metrics) == {"recon_post", "recon_prior", "future_shuffle_gap", "kl", "retrieval_cross_episode",
+                            "retrieval_same_task", "retrieval_top1", "text_use_gap_zero", "z_use_gap"}
+    for name in ("retrieval_cross_episode", "retrieval_same_task", "retrieval_top1"):
+        assert 0.0 <= metrics[name] <= 1.0
+    assert metrics["recon_post"] > 0 and metrics["kl"] >= 0
+    zeroed = IntentCVAE(_config(text_scale=0.0))
+    assert intent_metrics(zeroed, batch)["text_use_gap_zero"] == 0.0  # text scale 0: the decoder ignores text
+
+
+def test_word_tokenizer_covers_the_instructions():
+    from physiflow.modules.tokenizer import UNK, WordTokenizer
+    from physiflow.motion import TASKS, synthesize
+
+    tokenizer = WordTokenizer()
+    texts = [synthesize(task, seed=0).instruction for task in TASKS]
+    out = tokenizer(texts)
+    assert not (out["input_ids"] == UNK).any() and out["attention_mask"].sum(1).min() > 0
+    with pytest.raises(ValueError, match="instruction: empty text at batch positions \\[1\\]"):
+        tokenizer(["stand up", "  "])

@@ -1,0 +1,149 @@
+# %% [markdown]
+# # Stage 2: the intent CVAE with its two-phase curriculum, Table I metrics and ablations
+#
+# Generates a small VLA dataset (kinematic replay in randomised scenes, ego + exo at `--image-size`), trains
+# the `IntentCVAE` (tiny SigLIP towers built from configs by default; `--siglip ID_OR_DIR` loads real
+# weights with `from_pretrained`) with `CVAECurriculumLoss`, and reports the nine Table I metrics on held-out
+# episodes. `--ablations` trains the full model and the six ablations with the same seed and budget and
+# writes the table (Markdown + CSV); `--latent-sweep` the appendix's latent-size sweep (table + plot).
+#
+# GPU-scale configuration: `--siglip google/siglip-base-patch16-224 --image-size 224 --episodes 5000
+# --steps 20000 --batch 128`.
+
+# %%
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import torch
+
+from physiflow.collectors.vla_dataset import VLADatasetConfig, generate_vla_dataset
+from physiflow.eval.intent_metrics import intent_metrics
+from physiflow.losses.intent import CurriculumWeights, CVAECurriculumLoss
+from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig, preprocess_images
+from physiflow.modules.tokenizer import load_tokenizer
+
+TINY_TOWERS = {"vision_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
+                                 "num_attention_heads": 2, "patch_size": 16},
+               "text_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
+                               "num_attention_heads": 2, "vocab_size": 128, "max_position_embeddings": 16}}
+ABLATIONS = {"full": {}, "no PC": {"use_pc": False}, "no discriminator": {"use_disc": False},
+             "no VL": {"use_vl": False}, "no LoRA": {"use_lora": False}, "text scale 0": {"text_scale": 0.0},
+             "no curriculum": {"curriculum": False}}
+
+
+# %%
+def prepare(dataset, tokenizer, image_size: int) -> dict[str, torch.Tensor]:
+    """Model inputs of every sample: images in [-1, 1], tokens, motion increments [N, H, 38]."""
+    data = dataset.data
+    tokens = tokenizer(dataset.instructions)
+    states = torch.cat([data["state_heading"][:, None], data["motion"]], dim=1)
+    return {"ego": preprocess_images(data["pixels", "ego"].clone(), size=image_size, key="('pixels', 'ego')"),
+            "exo": preprocess_images(data["pixels", "exo"].clone(), size=image_size, key="('pixels', 'exo')"),
+            **tokens, "motion": states.diff(dim=1) * data["motion_mask"][..., None], "task_id": data["task_id"],
+            "episode": data["episode"], "has_images": data["has_images"]}
+
+
+def split(samples: dict, val_episodes: set[int]):
+    val = torch.tensor([int(e) in val_episodes for e in samples["episode"]])
+    return ({k: v[~val] for k, v in samples.items()}, {k: v[val] for k, v in samples.items()})
+
+
+def train(train_set: dict, args, *, model_kw: dict, loss_kw: dict, seed: int) -> IntentCVAE:
+    torch.manual_seed(seed)
+    config = IntentCVAEConfig(image_size=args.image_size, **({} if args.siglip else TINY_TOWERS), **model_kw)
+    model = IntentCVAE(config, pretrained=args.siglip)
+    weights = CurriculumWeights(phase1_steps=args.steps // 3, warmup_steps=args.steps // 3, **loss_kw)
+    loss = CVAECurriculumLoss(model, weights)
+    loss.set_keys(ego="ego", exo="exo", motion="motion")
+    optimizer = torch.optim.AdamW([p for p in loss.parameters() if p.requires_grad], lr=3e-4)
+    n = len(train_set["task_id"])
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(args.steps):
+        idx = torch.randint(0, n, (args.batch,), generator=generator)
+        out = loss({k: v[idx] for k, v in train_set.items()})
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimizer.zero_grad()
+        total.backward()
+        optimizer.step()
+        loss.step_schedule()
+    return model
+
+
+def write_table(rows: list[dict], path: Path) -> None:
+    columns = list(rows[0])
+    with path.with_suffix(".csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c]) for c in columns) + " |"
+              for r in rows]
+    path.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
+def prior_latency_ms(model: IntentCVAE, sample: dict) -> float:
+    args = (sample["ego"][:1], sample["exo"][:1], sample["input_ids"][:1], sample["attention_mask"][:1])
+    with torch.no_grad():
+        model.infer(*args)
+        start = time.perf_counter()
+        for _ in range(5):
+            model.infer(*args)
+    return 1e3 * (time.perf_counter() - start) / 5
+
+
+# %%
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("outputs/cvae"))
+    parser.add_argument("--episodes", type=int, default=27)
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--siglip", default=None, help="SigLIP model id or directory (default: tiny towers)")
+    parser.add_argument("--ablations", action="store_true")
+    parser.add_argument("--latent-sweep", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    dataset = generate_vla_dataset(args.out / "dataset", VLADatasetConfig(episodes=args.episodes, seed=args.seed,
+                                                                          image_size=args.image_size))
+    samples = prepare(dataset, load_tokenizer(args.siglip), args.image_size)
+    train_set, val_set = split(samples, set(range(args.episodes - 9, args.episodes)))  # last 9 episodes held out
+    variants = ABLATIONS if args.ablations else {"full": {}}
+    rows = []
+    for name, switches in variants.items():
+        model_kw = {k: v for k, v in switches.items() if k in ("use_lora", "text_scale")}
+        loss_kw = {k: v for k, v in switches.items() if k not in model_kw}
+        model = train(train_set, args, model_kw=model_kw, loss_kw=loss_kw, seed=args.seed)
+        rows.append({"variant": name, **intent_metrics(model, val_set, gallery=train_set)})
+    write_table(rows, args.out / "table1")
+    if args.latent_sweep:
+        sweep = []
+        for dim in (256, 512, 1024):
+            model = train(train_set, args, model_kw={"latent_dim": dim}, loss_kw={}, seed=args.seed)
+            metrics = intent_metrics(model, val_set, gallery=train_set)
+            sweep.append({"latent_dim": dim, "recon_post": metrics["recon_post"], "recon_prior": metrics["recon_prior"],
+                          "retrieval_top1": metrics["retrieval_top1"],
+                          "parameters": sum(p.numel() for p in model.parameters()),
+                          "prior_ms": prior_latency_ms(model, val_set)})
+        write_table(sweep, args.out / "latent_sweep")
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+        dims = [r["latent_dim"] for r in sweep]
+        ax[0].plot(dims, [r["recon_post"] for r in sweep], "o-", label="posterior")
+        ax[0].plot(dims, [r["recon_prior"] for r in sweep], "o-", label="prior")
+        ax[0].set(xscale="log", xlabel="latent dim", ylabel="recon error")
+        ax[0].legend()
+        ax[1].plot(dims, [r["retrieval_top1"] for r in sweep], "o-")
+        ax[1].set(xscale="log", xlabel="latent dim", ylabel="retrieval top-1")
+        fig.tight_layout()
+        fig.savefig(args.out / "latent_sweep.png", dpi=120)
+    print(json.dumps(rows, indent=2))
