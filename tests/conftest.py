@@ -6,20 +6,20 @@ import pytest
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REFERENCE_G1 = SHARED / "reference" / "unitree_g1" / "g1_29dof.xml"
+G1_MOVES = SHARED / "reference" / "motions" / "g1_moves"
+
+
+def _require(path: Path, what: str) -> Path:
+    if not path.exists():
+        pytest.skip(f"{what} absent (expected at ../shared/{path.relative_to(SHARED)})")
+    return path
 
 
 @pytest.fixture(scope="session")
 def reference_g1_path() -> Path:
-    if not REFERENCE_G1.is_file():
-        pytest.skip(f"Unitree's reference G1 MJCF is absent (expected at ../shared/{REFERENCE_G1.relative_to(SHARED)})")
-    return REFERENCE_G1
-
-
-G1_MOVES = SHARED / "reference" / "motions" / "g1_moves"
+    return _require(REFERENCE_G1, "Unitree's reference G1 MJCF is")
 
 
 @pytest.fixture(scope="session")
 def g1_moves_dir() -> Path:
-    if not G1_MOVES.is_dir():
-        pytest.skip(f"real G1 motion clips are absent (expected at ../shared/{G1_MOVES.relative_to(SHARED)})")
-    return G1_MOVES
+    return _require(G1_MOVES, "real G1 motion clips are")

@@ -17,24 +17,22 @@ from types import MappingProxyType
 import mujoco
 import numpy as np
 
-G1_JOINT_NAMES: tuple[str, ...] = tuple(
-    f"{side}_{joint}_joint" for side in ("left", "right")
-    for joint in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
-) + ("waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint") + tuple(
-    f"{side}_{joint}_joint" for side in ("left", "right")
-    for joint in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch",
-                  "wrist_yaw")
-)  # fmt: skip
+_LEG = ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
+_ARM = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")
+
+
+def _sided(parts: tuple[str, ...], suffix: str) -> tuple[str, ...]:
+    return tuple(f"{side}_{part}_{suffix}" for side in ("left", "right") for part in parts)
+
+
+G1_JOINT_NAMES: tuple[str, ...] = (
+    _sided(_LEG, "joint") + ("waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint") + _sided(_ARM, "joint")
+)
 """The 29 actuated joints in MuJoCo order (legs, waist, arms), the order of every joint vector."""
 
-G1_BODY_NAMES: tuple[str, ...] = ("pelvis",) + tuple(
-    f"{side}_{link}_link" for side in ("left", "right")
-    for link in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
-) + ("waist_yaw_link", "waist_roll_link", "torso_link") + tuple(
-    f"{side}_{link}_link" for side in ("left", "right")
-    for link in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch",
-                 "wrist_yaw")
-)  # fmt: skip
+G1_BODY_NAMES: tuple[str, ...] = (
+    ("pelvis",) + _sided(_LEG, "link") + ("waist_yaw_link", "waist_roll_link", "torso_link") + _sided(_ARM, "link")
+)
 """The 30 bodies of the robot in MuJoCo order (the world body excluded)."""
 
 G1_SITE_NAMES: tuple[str, ...] = ("imu", "torso_imu", "head", "left_foot", "right_foot", "left_hand", "right_hand")
