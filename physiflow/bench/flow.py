@@ -3,8 +3,8 @@
 All three generators share the compact Gemma backbone, are trained in the same run on synthesized task
 motions (``--train-steps`` each), and are timed with one thread. Smoothness is measured on autonomous
 rollouts from held-out motions (each chunk conditioned on the last executed frame, 5 of 10 frames
-executed): ``tv`` = mean |q_{k+1} - q_k| per frame (rad), ``jerk`` = mean |third difference| x fps^3
-(rad/s^3), over the 29 joints.
+executed; ``fm_fused`` also fuses the overlapping frames, weight 0.8): ``tv`` = mean |q_{k+1} - q_k|
+per frame (rad), ``jerk`` = mean |third difference| x fps^3 (rad/s^3), over the 29 joints.
 """
 
 from __future__ import annotations
@@ -110,6 +110,9 @@ def run(args: argparse.Namespace) -> BenchResult:
             joints = rollout_chunks(fn, start, z, chunks=args.rollout_chunks)[..., 9:].numpy()
             for key, value in smoothness(joints).items():
                 figures[f"{name}_{key}"] = value
+        fused = rollout_chunks(settings["fm_euler_5"], start, z, chunks=args.rollout_chunks, fuse=0.8)[..., 9:]
+        for key, value in smoothness(fused.numpy()).items():
+            figures[f"fm_fused_{key}"] = value
     ground_truth = np.stack([m.clip.state[f + 1 : f + frames + 1, 9:] for m, f in zip(held_out, first, strict=True)])
     for key, value in smoothness(ground_truth).items():
         figures[f"ground_truth_{key}"] = value
@@ -122,11 +125,13 @@ def run(args: argparse.Namespace) -> BenchResult:
         "fm_vs_ddpm": figures["ddpm_100_b1_ms"] / figures["fm_euler_5_b1_ms"],
         "fm_vs_ar": figures["ar_kv_cache_b1_ms"] / figures["fm_euler_5_b1_ms"],
         "fm_jerk_vs_ar": figures["fm_jerk"] / figures["ar_jerk"], "fm_tv_vs_ar": figures["fm_tv"] / figures["ar_tv"],
+        "fm_fused_jerk_vs_ar": figures["fm_fused_jerk"] / figures["ar_jerk"],
+        "fm_fused_tv_vs_ar": figures["fm_fused_tv"] / figures["ar_tv"],
         "fm_forward_gflops_per_s": flops / (forward_ms / 1e3) / 1e9, "fm_forward_mflop": flops / 1e6,
         "matmul_peak_gflops_per_s": _matmul_peak_gflops(),
         "parameters": sum(p.numel() for p in fm.parameters()),
     })  # fmt: skip
-    for name in ("fm", "ddpm", "ar", "ground_truth"):
+    for name in ("fm", "fm_fused", "ddpm", "ar", "ground_truth"):
         rows.append({"generator": f"smoothness: {name}", "tv_rad": figures[f"{name}_tv"],
                      "jerk_rad_s3": figures[f"{name}_jerk"]})
     notes = [f"compact Gemma ({figures['parameters']} parameters), 1 thread; FM default = Euler 5 steps",
