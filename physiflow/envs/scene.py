@@ -26,7 +26,7 @@ from dm_env import specs
 
 from physiflow.envs.base import NUM_JOINTS, PROPRIO_DIM, ControlConfig, G1Task
 from physiflow.envs.physics import G1Physics
-from physiflow.envs.randomization import NO_RANDOMIZATION
+from physiflow.envs.randomization import NO_RANDOMIZATION, DomainRandomization
 from physiflow.envs.scene_layout import apply_layout, sample_layout
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.synth import SynthesizedMotion, synthesize
@@ -50,7 +50,7 @@ class SceneConfig(ControlConfig):
     num_exo: int = 1
     render_every: int = 5  # control steps between renders (5 = 10 Hz)
     extra_time: float = 2.0  # seconds after the motion's end before the episode is truncated
-    randomization: object = NO_RANDOMIZATION  # the scene's visuals are always randomised; physics optional
+    randomization: DomainRandomization = NO_RANDOMIZATION  # visuals are always randomised; physics optional
 
     def __post_init__(self):
         if self.scene_task is not None and self.scene_task not in TASKS:
