@@ -70,9 +70,6 @@ class G1Physics(dm_mujoco.Physics):
         """Pelvis rotation matrix ``[3, 3]`` (world from pelvis)."""
         return self.data.xmat[self._index()["pelvis"]].reshape(3, 3)
 
-    def torso_rotation(self) -> np.ndarray:
-        return self.data.xmat[self._index()["torso"]].reshape(3, 3)
-
     def set_joint_targets(self, targets: np.ndarray) -> None:
         """PD servo targets (rad) in G1_JOINT_NAMES order."""
         self.data.ctrl[self._index()["actuators"]] = targets
