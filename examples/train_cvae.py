@@ -27,55 +27,19 @@ import torch
 
 from physiflow.collectors.vla_dataset import VLADatasetConfig, generate_vla_dataset
 from physiflow.eval.intent_metrics import intent_metrics
-from physiflow.losses.intent import CurriculumWeights, CVAECurriculumLoss
-from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig, preprocess_images
+from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.tokenizer import load_tokenizer
+from physiflow.trainers.intent import prepare_samples, split_by_episode, train_intent
 
-TINY_TOWERS = {"vision_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
-                                 "num_attention_heads": 2, "patch_size": 16},
-               "text_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
-                               "num_attention_heads": 2, "vocab_size": 128, "max_position_embeddings": 16}}
 ABLATIONS = {"full": {}, "no PC": {"use_pc": False}, "no discriminator": {"use_disc": False},
              "no VL": {"use_vl": False}, "no LoRA": {"use_lora": False}, "text scale 0": {"text_scale": 0.0},
              "no curriculum": {"curriculum": False}}
 
 
 # %%
-def prepare(dataset, tokenizer, image_size: int) -> dict[str, torch.Tensor]:
-    """Model inputs of every sample: images in [-1, 1], tokens, motion increments [N, H, 38]."""
-    data = dataset.data
-    tokens = tokenizer(dataset.instructions)
-    states = torch.cat([data["state_heading"][:, None], data["motion"]], dim=1)
-    return {"ego": preprocess_images(data["pixels", "ego"].clone(), size=image_size, key="('pixels', 'ego')"),
-            "exo": preprocess_images(data["pixels", "exo"].clone(), size=image_size, key="('pixels', 'exo')"),
-            **tokens, "motion": states.diff(dim=1) * data["motion_mask"][..., None], "task_id": data["task_id"],
-            "episode": data["episode"], "has_images": data["has_images"]}
-
-
-def split(samples: dict, val_episodes: set[int]):
-    val = torch.tensor([int(e) in val_episodes for e in samples["episode"]])
-    return ({k: v[~val] for k, v in samples.items()}, {k: v[val] for k, v in samples.items()})
-
-
 def train(train_set: dict, args, *, model_kw: dict, loss_kw: dict, seed: int) -> IntentCVAE:
-    torch.manual_seed(seed)
-    config = IntentCVAEConfig(image_size=args.image_size, **({} if args.siglip else TINY_TOWERS), **model_kw)
-    model = IntentCVAE(config, pretrained=args.siglip)
-    weights = CurriculumWeights(phase1_steps=args.steps // 3, warmup_steps=args.steps // 3, **loss_kw)
-    loss = CVAECurriculumLoss(model, weights)
-    loss.set_keys(ego="ego", exo="exo", motion="motion")
-    optimizer = torch.optim.AdamW([p for p in loss.parameters() if p.requires_grad], lr=3e-4)
-    n = len(train_set["task_id"])
-    generator = torch.Generator().manual_seed(seed)
-    for _ in range(args.steps):
-        idx = torch.randint(0, n, (args.batch,), generator=generator)
-        out = loss({k: v[idx] for k, v in train_set.items()})
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        optimizer.zero_grad()
-        total.backward()
-        optimizer.step()
-        loss.step_schedule()
-    return model
+    return train_intent(train_set, steps=args.steps, batch_size=args.batch, image_size=args.image_size,
+                        siglip=args.siglip, model_kw=model_kw, loss_kw=loss_kw, seed=seed, progress=False)
 
 
 def write_table(rows: list[dict], path: Path) -> None:
@@ -116,8 +80,8 @@ if __name__ == "__main__":
     args.out.mkdir(parents=True, exist_ok=True)
     dataset = generate_vla_dataset(args.out / "dataset", VLADatasetConfig(episodes=args.episodes, seed=args.seed,
                                                                           image_size=args.image_size))
-    samples = prepare(dataset, load_tokenizer(args.siglip), args.image_size)
-    train_set, val_set = split(samples, set(range(args.episodes - 9, args.episodes)))  # last 9 episodes held out
+    samples = prepare_samples(dataset, load_tokenizer(args.siglip), args.image_size)
+    train_set, val_set = split_by_episode(samples, set(range(args.episodes - 9, args.episodes)))  # last 9 held out
     variants = ABLATIONS if args.ablations else {"full": {}}
     rows = []
     for name, switches in variants.items():
@@ -125,6 +89,8 @@ if __name__ == "__main__":
         loss_kw = {k: v for k, v in switches.items() if k not in model_kw}
         model = train(train_set, args, model_kw=model_kw, loss_kw=loss_kw, seed=args.seed)
         rows.append({"variant": name, **intent_metrics(model, val_set, gallery=train_set)})
+        if name == "full":
+            model.save(args.out / "intent_cvae.safetensors")
     write_table(rows, args.out / "table1")
     if args.latent_sweep:
         sweep = []

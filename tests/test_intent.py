@@ -138,3 +138,31 @@ def test_word_tokenizer_covers_the_instructions():
     assert not (out["input_ids"] == UNK).any() and out["attention_mask"].sum(1).min() > 0
     with pytest.raises(ValueError, match="instruction: empty text at batch positions \\[1\\]"):
         tokenizer(["stand up", "  "])
+
+
+def test_checkpoint_round_trip_and_inference_module(tmp_path):
+    from physiflow.modules.tokenizer import WordTokenizer
+
+    tokenizer = WordTokenizer()
+    text = {**TINY_TEXT, "vocab_size": tokenizer.vocab_size}
+    model = IntentCVAE(IntentCVAEConfig(latent_dim=16, fusion_dim=32, fusion_layers=1, fusion_heads=2, image_size=32,
+                                        vision_config=TINY_VISION, text_config=text)).eval()
+    with torch.no_grad():  # make the heads non-trivial so a lost weight would show
+        for p in model.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    loaded = IntentCVAE.load(model.save(tmp_path / "cvae.safetensors"))
+    pixels = torch.randint(0, 256, (2, 40, 40, 3), dtype=torch.uint8)
+    td = TensorDict({"pixels": {"ego": pixels, "exo": pixels.flip(1)}}, [2])
+    td["instruction"] = ["turn left", "raise your right arm"]
+    module = model.inference_module(tokenizer=tokenizer)
+    with torch.no_grad():
+        z = module(td.clone())["z_vl"]
+        z_loaded = loaded.inference_module(tokenizer=tokenizer)(td.clone())["z_vl"]
+    assert z.shape == (2, 16)
+    torch.testing.assert_close(z, z_loaded)
+    assert not torch.allclose(z[0], z[1])  # the instruction matters
+    with pytest.raises(ValueError, match="not a IntentCVAE checkpoint"):
+        from safetensors.torch import save_file
+
+        save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"))
+        IntentCVAE.load(tmp_path / "other.safetensors")

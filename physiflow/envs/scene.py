@@ -29,7 +29,7 @@ from physiflow.envs.physics import G1Physics
 from physiflow.envs.randomization import NO_RANDOMIZATION, DomainRandomization
 from physiflow.envs.scene_layout import apply_layout, sample_layout
 from physiflow.motion.clip import MotionClip
-from physiflow.motion.synth import SynthesizedMotion, synthesize
+from physiflow.motion.synth import SynthesisError, SynthesizedMotion, synthesize
 from physiflow.motion.tasks import TASKS, evaluate_task
 from physiflow.render import fast_renderer
 from physiflow.robot.conventions import STATE_DIM, pack_state, unpack_state
@@ -71,11 +71,22 @@ class SceneTask(G1Task):
         return synthesize(task, seed=seed)
 
     # ----------------------------------------------------------------- episodes
+    def _draw_motion(self, task: str, attempts: int = 10) -> SynthesizedMotion:
+        """The episode's motion; a seed the synthesizer rejects (:class:`SynthesisError`) is redrawn from the
+        episode's random stream, so episodes stay reproducible per env seed."""
+        for _ in range(attempts - 1):
+            self.episode_seed = int(self.random.randint(2**31 - 1))
+            try:
+                return self.motion_source(task, self.episode_seed)
+            except SynthesisError:
+                continue
+        self.episode_seed = int(self.random.randint(2**31 - 1))
+        return self.motion_source(task, self.episode_seed)
+
     def _set_initial_state(self, physics: G1Physics) -> None:
         cfg = self.config
         task = cfg.scene_task or TASKS[self.random.randint(len(TASKS))]
-        self.episode_seed = int(self.random.randint(2**31 - 1))
-        self.motion = self.motion_source(task, self.episode_seed)
+        self.motion = self._draw_motion(task)
         clip = self.motion.clip if abs(self.motion.clip.fps - 1 / cfg.control_dt) < 1e-9 else \
             self.motion.clip.resample(1 / cfg.control_dt)
         self.reference = clip

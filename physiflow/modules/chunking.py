@@ -33,11 +33,36 @@ def yaw_to_matrix(yaw: torch.Tensor) -> torch.Tensor:
     return quat_to_matrix(yaw_to_quat(yaw))
 
 
+def world_to_frame(frames: torch.Tensor, anchor_world: torch.Tensor) -> torch.Tensor:
+    """World states ``[B, K, 38]`` in the heading frame of ``anchor_world [B, 38]`` (inverse of
+    :func:`heading_to_world`: xy relative to the anchor and turned by its yaw, z absolute)."""
+    yaw = quat_yaw(rot6d_to_quat(anchor_world[:, 3:9]))
+    inverse = yaw_to_quat(-yaw)[:, None, :].expand(*frames.shape[:2], 4)
+    offset = frames[..., :3] - torch.cat([anchor_world[:, None, :2], torch.zeros_like(anchor_world[:, None, :1])], -1)
+    xy = quat_apply(inverse, offset * torch.tensor([1.0, 1.0, 0.0], dtype=frames.dtype, device=frames.device))
+    position = torch.cat([xy[..., :2], frames[..., 2:3]], dim=-1)
+    rotation = yaw_to_matrix(-yaw)[:, None] @ rot6d_to_matrix(frames[..., 3:9])
+    return torch.cat([position, matrix_to_rot6d(rotation), frames[..., 9:]], dim=-1)
+
+
+def fuse_chunks(leftover: torch.Tensor, chunk: torch.Tensor, fuse: float) -> torch.Tensor:
+    """Blend the previous chunk's not-yet-executed frames ``leftover [B, L, 38]`` into the first frames of
+    ``chunk [B, H, 38]``; the old frames' weight falls linearly from ``fuse`` to 0 over the overlap."""
+    overlap = min(leftover.shape[1], chunk.shape[1])
+    if fuse <= 0 or overlap == 0:
+        return chunk
+    weights = fuse * torch.linspace(1.0, 0.0, overlap + 1, dtype=chunk.dtype, device=chunk.device)[:-1]
+    weights = weights[None, :, None]
+    fused = chunk.clone()
+    fused[:, :overlap] = weights * leftover[:, :overlap] + (1 - weights) * chunk[:, :overlap]
+    return fused
+
+
 def heading_to_world(chunk: torch.Tensor, anchor_world: torch.Tensor) -> torch.Tensor:
     """Chunk ``[B, H, 38]`` in the heading frame of ``anchor_world [B, 38]`` -> world states ``[B, H, 38]``."""
     yaw = quat_yaw(rot6d_to_quat(anchor_world[:, 3:9]))
     heading = yaw_to_quat(yaw)[:, None, :].expand(*chunk.shape[:2], 4)
-    xy = quat_apply(heading, chunk[..., :3] * torch.tensor([1.0, 1.0, 0.0], dtype=chunk.dtype))
+    xy = quat_apply(heading, chunk[..., :3] * torch.tensor([1.0, 1.0, 0.0], dtype=chunk.dtype, device=chunk.device))
     position = torch.cat([xy[..., :2] + anchor_world[:, None, :2], chunk[..., 2:3]], dim=-1)
     rotation = yaw_to_matrix(yaw)[:, None] @ rot6d_to_matrix(chunk[..., 3:9])
     return torch.cat([position, matrix_to_rot6d(rotation), chunk[..., 9:]], dim=-1)
@@ -65,14 +90,8 @@ class ChunkExecutor:
         """Start executing ``chunk`` (world frame), fused with what is left of the previous one."""
         if chunk.shape[1] < self.execute:
             raise ValueError(f"chunk has {chunk.shape[1]} frames, fewer than execute={self.execute}")
-        if self.fuse > 0 and self.chunk is not None:
-            leftover = self.chunk[:, self.cursor :]
-            overlap = min(leftover.shape[1], chunk.shape[1])
-            if overlap > 0:
-                weights = self.fuse * torch.linspace(1.0, 0.0, overlap + 1, dtype=chunk.dtype)[:-1]
-                weights = weights[None, :, None]
-                chunk = chunk.clone()
-                chunk[:, :overlap] = weights * leftover[:, :overlap] + (1 - weights) * chunk[:, :overlap]
+        if self.chunk is not None:
+            chunk = fuse_chunks(self.chunk[:, self.cursor :], chunk, self.fuse)
         self.chunk, self.cursor = chunk, 0
 
     @property

@@ -17,16 +17,16 @@ stored as buffers; all public inputs and outputs are in physical units.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_model, save_model
 from tensordict.nn import TensorDictModule
 from torch import nn
 from transformers import DynamicCache, GemmaConfig, GemmaModel
+
+from physiflow.modules.checkpoint import load_weights, read_checkpoint_config, save_checkpoint
 
 STATE_DIM = 38
 
@@ -135,27 +135,13 @@ class _GemmaMotionBackbone(nn.Module):
 
     def save(self, path: str | Path) -> Path:
         """Weights (incl. normalisation statistics) as safetensors, the config in the metadata."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        save_model(self, str(path), metadata={"generator": type(self).__name__,
-                                              "config": json.dumps(asdict(self.config))})
-        return path
+        return save_checkpoint(self, path, kind=type(self).__name__, config=asdict(self.config))
 
     @classmethod
     def load(cls, path: str | Path):
         """A generator saved by :meth:`save` (the class must match the file's)."""
-        from safetensors import safe_open
-
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"generator checkpoint not found: {path}")
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-        if metadata.get("generator") != cls.__name__:
-            raise ValueError(f"{path}: holds a {metadata.get('generator')!r}, not a {cls.__name__}")
-        model = cls(MotionGeneratorConfig(**json.loads(metadata["config"])))
-        load_model(model, str(path))
-        return model
+        raw, _ = read_checkpoint_config(path, kind=cls.__name__)
+        return load_weights(cls(MotionGeneratorConfig(**raw)), path)
 
     def as_module(self, *, in_keys=("z_vl", "state"), out_keys=("motion_chunk",)) -> TensorDictModule:
         """This generator as a ``TensorDictModule`` (``forward(z_vl, state) -> chunk``)."""

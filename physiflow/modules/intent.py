@@ -17,13 +17,17 @@ Shapes: images ``[B, 3, S, S]`` float in [-1, 1] (:func:`preprocess_images` conv
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from tensordict.nn import TensorDictModule
 from torch import nn
 from transformers import SiglipTextConfig, SiglipTextModel, SiglipVisionConfig, SiglipVisionModel
+
+from physiflow.modules.checkpoint import load_weights, read_checkpoint_config, save_checkpoint
 
 DEFAULT_SIGLIP = "google/siglip-base-patch16-224"
 
@@ -171,6 +175,11 @@ class IntentCVAE(nn.Module):
         mu, sigma = self.prior(feature)
         return mu + sigma * torch.randn_like(mu) if sample else mu
 
+    def inference_module(self, *, tokenizer=None, in_keys=(("pixels", "ego"), ("pixels", "exo"), "instruction"),
+                         out_keys=("z_vl",)) -> TensorDictModule:
+        """The 10 Hz inference path as a ``TensorDictModule``: uint8 views and instruction text -> ``z_vl``."""
+        return TensorDictModule(IntentPrior(self, tokenizer=tokenizer), in_keys=list(in_keys), out_keys=list(out_keys))
+
     def forward(self, ego, exo, input_ids, attention_mask, motion, has_images=None) -> dict[str, torch.Tensor]:
         """The training path: every quantity the curriculum loss needs."""
         feature, text_feature = self.encode(ego, exo, input_ids, attention_mask, has_images)
@@ -181,3 +190,51 @@ class IntentCVAE(nn.Module):
                 "z": z, "recon": self.decode(z, text_feature), "recon_prior": self.decode(mu_prior, text_feature),
                 "recon_post_mean": self.decode(mu_post, text_feature), "text_latent": self.text_latent(text_feature),
                 "task_logits": self.classifier(mu_prior), "text_feature": text_feature}
+
+    # ----------------------------------------------------------------- checkpoints
+    def save(self, path: str | Path) -> Path:
+        """Every weight (towers, adapters, heads) in safetensors, with the configuration as metadata."""
+        config = dataclasses.asdict(self.config)
+        config["vision_config"] = _tower_config(self.vision, SiglipVisionConfig)
+        config["text_config"] = _tower_config(self.text, SiglipTextConfig)
+        return save_checkpoint(self, path, kind="IntentCVAE", config=config)
+
+    @classmethod
+    def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> IntentCVAE:
+        """A model saved by :meth:`save` (no download: the towers are rebuilt from the stored configs)."""
+        config, _ = read_checkpoint_config(path, kind="IntentCVAE")
+        config["lora_targets"] = tuple(config["lora_targets"])
+        return load_weights(cls(IntentCVAEConfig(**config)), path).to(device).eval()
+
+
+def _tower_config(tower: nn.Module, config_type) -> dict:
+    """The tower's configuration as constructor kwargs (what differs from the defaults, minus the image size)."""
+    config = tower.get_base_model().config if hasattr(tower, "get_base_model") else tower.config
+    known = config_type().to_dict()
+    skip = {"image_size", "model_type", "transformers_version", "architectures", "dtype", "torch_dtype"}
+    return {k: v for k, v in config.to_diff_dict().items() if k in known and k not in skip}
+
+
+class IntentPrior(nn.Module):
+    """The prior path of an :class:`IntentCVAE` on raw inputs: ``(ego, exo, texts) -> z_vl [B, latent]``.
+
+    ``ego``/``exo``: uint8 ``[B, H, W, 3]`` (resized to the model's image size); ``texts``: a list of ``B``
+    instructions (or a tensordict ``NonTensorStack``), tokenised by ``tokenizer`` (default: the built-in
+    word tokenizer; pass :func:`~physiflow.modules.tokenizer.load_tokenizer` of a SigLIP id for real weights).
+    """
+
+    def __init__(self, model: IntentCVAE, *, tokenizer=None):
+        super().__init__()
+        from physiflow.modules.tokenizer import load_tokenizer
+
+        self.model = model
+        self.tokenizer = tokenizer or load_tokenizer(None)
+
+    def forward(self, ego: torch.Tensor, exo: torch.Tensor, texts) -> torch.Tensor:
+        texts = texts.tolist() if hasattr(texts, "tolist") else list(texts)
+        size = self.model.config.image_size
+        device = next(self.model.parameters()).device
+        tokens = {k: v.to(device) for k, v in self.tokenizer(texts).items()}
+        views = ((ego, "pixels/ego"), (exo, "pixels/exo"))
+        images = [preprocess_images(x.to(device), size=size, key=k) for x, k in views]
+        return self.model.infer(*images, tokens["input_ids"], tokens["attention_mask"])

@@ -11,16 +11,15 @@ Observation normalisation (:class:`RunningNorm`) lives inside the modules and is
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_model, save_model
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
+from physiflow.modules.checkpoint import load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.normalization import RunningNorm
 
 TEACHER_KEY = ("observation", "teacher")
@@ -125,31 +124,14 @@ class MotionTracker(nn.Module):
     # ----------------------------------------------------------------- checkpoints
     def save(self, path: str | Path, *, extra: dict[str, str] | None = None) -> Path:
         """Weights and normalisation statistics as safetensors; the config goes into the metadata."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        metadata = {"tracker_config": json.dumps(asdict(self.config)), **(extra or {})}
-        save_model(self, str(path), metadata=metadata)  # de-duplicates the shared modules' tensors
-        return path
+        return save_checkpoint(self, path, kind="MotionTracker", config=asdict(self.config), extra=extra)
 
     @classmethod
     def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> MotionTracker:
         """A tracker from :meth:`save`'s file (config from the metadata)."""
-        from safetensors import safe_open
-
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"tracker checkpoint not found: {path}")
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-        if "tracker_config" not in metadata:
-            raise ValueError(f"{path}: not a MotionTracker checkpoint (no 'tracker_config' metadata)")
-        raw = json.loads(metadata["tracker_config"])
+        raw, _ = read_checkpoint_config(path, kind="MotionTracker")
         raw["hidden"] = tuple(raw["hidden"])
-        tracker = cls(TrackerConfig(**raw))
-        missing, unexpected = load_model(tracker, str(path), strict=True)
-        if missing or unexpected:
-            raise ValueError(f"{path}: checkpoint does not match the tracker (missing {missing}, extra {unexpected})")
-        return tracker.to(device)
+        return load_weights(cls(TrackerConfig(**raw)), path).to(device)
 
 
 class _MeanOf(nn.Module):

@@ -186,6 +186,10 @@ _GENERATORS: dict[str, Callable] = {
 }
 
 
+class SynthesisError(RuntimeError):
+    """A seed whose motion the synthesizer cannot build within tolerance (about 1 in 1000 seeds)."""
+
+
 def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     """Synthesize one motion of ``task`` (one of :data:`TASKS`) from ``seed``.
 
@@ -203,7 +207,7 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
         raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
     clip, residual = builder.build(name=f"{task}_{seed}")
     if residual > MAX_IK_RESIDUAL:
-        raise RuntimeError(f"{task} seed {seed}: leg IK residual {residual:.2e} exceeds {MAX_IK_RESIDUAL}")
+        raise SynthesisError(f"{task} seed {seed}: leg IK residual {residual:.2e} exceeds {MAX_IK_RESIDUAL}")
     words["side"] = meta.get("side", "")
     meta.update(task=task, seed=seed, duration=clip.duration, stand_height=builder.stand_height,
                 color=words["color"], item=words["item"] if task not in ("navigate_sit", "stand_up") else "chair",
@@ -211,4 +215,5 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     return SynthesizedMotion(clip, instruction_for(task, rng, **words), meta)
 
 
-__all__ = ["COLORS", "ITEMS", "TASKS", "GaitParams", "MotionBuilder", "SynthesizedMotion", "synthesize"]
+__all__ = ["COLORS", "ITEMS", "TASKS", "GaitParams", "MotionBuilder", "SynthesisError", "SynthesizedMotion",
+           "synthesize"]

@@ -1,0 +1,39 @@
+"""safetensors checkpoints whose configuration travels in the file's metadata (no pickled code)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from safetensors import safe_open
+from safetensors.torch import load_model, save_model
+from torch import nn
+
+
+def save_checkpoint(module: nn.Module, path: str | Path, *, kind: str, config: dict,
+                    extra: dict[str, str] | None = None) -> Path:
+    """Every tensor of ``module`` (shared tensors once) with ``kind`` and ``config`` (JSON) as metadata."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_model(module, str(path), metadata={"kind": kind, "config": json.dumps(config), **(extra or {})})
+    return path
+
+
+def read_checkpoint_config(path: str | Path, *, kind: str) -> tuple[dict, dict[str, str]]:
+    """``(config, metadata)`` of a checkpoint of ``kind``; a clear error for a missing or foreign file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{kind} checkpoint not found: {path}")
+    with safe_open(str(path), framework="pt") as f:
+        metadata = f.metadata() or {}
+    if metadata.get("kind") != kind:
+        raise ValueError(f"{path}: not a {kind} checkpoint (it holds {metadata.get('kind')!r})")
+    return json.loads(metadata["config"]), metadata
+
+
+def load_weights(module: nn.Module, path: str | Path, *, device: str = "cpu") -> nn.Module:
+    """Load ``path`` into ``module`` strictly; a mismatch names the missing and unexpected tensors."""
+    missing, unexpected = load_model(module, str(path), strict=False, device=str(device))
+    if missing or unexpected:
+        raise ValueError(f"{path}: checkpoint does not match the model (missing {missing}, extra {unexpected})")
+    return module
