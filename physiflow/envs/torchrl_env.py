@@ -49,6 +49,8 @@ class G1Env(EnvBase):
         device: device of the output tensors.
         num_threads: worker threads stepping the envs; MuJoCo releases the GIL inside ``mj_step``, so
             the physics of different envs runs in parallel (default: ``min(num_envs, os.cpu_count())``).
+            Env ``i`` always runs (steps, resets, renders) on worker ``i % num_threads``: an OpenGL
+            context may be current in one thread only.
     """
 
     def __init__(self, factory: Callable[[int], dm_env.Environment], *, num_envs: int = 1, seed: int = 0,
@@ -56,19 +58,19 @@ class G1Env(EnvBase):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self._factory = factory
         threads = min(num_envs, os.cpu_count() or 1) if num_threads is None else num_threads
-        self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
+        self._workers = [ThreadPoolExecutor(1) for _ in range(threads)] if threads > 1 else []
         self.envs = [factory(seed + i) for i in range(num_envs)]
-        first = self.envs[0].reset()
-        self._last = [first.observation] + [env.reset().observation for env in self.envs[1:]]
-        self._text = [k for k, v in first.observation.items() if np.asarray(v).dtype.kind in "OUS"]
-        self._names = [k for k in first.observation if k not in self._text]
-        self._make_specs(first.observation)
-        floats = [n for n in self._names if np.asarray(first.observation[n]).dtype.kind == "f"]
+        self._last = [t.observation for t in self._on_workers(lambda env, _: env.reset())]
+        first = self._last[0]
+        self._text = [k for k, v in first.items() if np.asarray(v).dtype.kind in "OUS"]
+        self._names = [k for k in first if k not in self._text]
+        self._make_specs(first)
+        floats = [n for n in self._names if np.asarray(first[n]).dtype.kind == "f"]
         self._other = [n for n in self._names if n not in floats]
-        sizes = [np.asarray(first.observation[n]).size for n in floats]
+        sizes = [np.asarray(first[n]).size for n in floats]
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
         self._flat_layout = [(n, int(a), int(b)) for n, a, b in zip(floats, offsets[:-1], offsets[1:], strict=True)]
-        self._flat_shapes = [np.asarray(first.observation[n]).shape for n in floats]
+        self._flat_shapes = [np.asarray(first[n]).shape for n in floats]
         self._flat_size = int(offsets[-1])
 
     # ----------------------------------------------------------------- specs
@@ -101,6 +103,15 @@ class G1Env(EnvBase):
                                    device=self.device)
 
     # ----------------------------------------------------------------- helpers
+    def _on_workers(self, fn, args=None, only=None) -> list:
+        """``fn(env_i, args[i])`` for every env (or the envs where ``only`` is true), each on its own worker."""
+        args = [None] * len(self.envs) if args is None else list(args)
+        chosen = [i for i in range(len(self.envs)) if only is None or only[i]]
+        if not self._workers:
+            return [fn(self.envs[i], args[i]) for i in chosen]
+        futures = [self._workers[i % len(self._workers)].submit(fn, self.envs[i], args[i]) for i in chosen]
+        return [f.result() for f in futures]
+
     def _gather(self, observations: Sequence[dict], diverged: Sequence[bool]) -> TensorDict:
         """One TensorDict [N] from N observation dicts (copied out of the envs' buffers).
 
@@ -133,9 +144,9 @@ class G1Env(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(-1).cpu().numpy()
-        for i, env in enumerate(self.envs):
-            if mask is None or mask[i]:
-                self._last[i] = env.reset().observation
+        chosen = [i for i in range(len(self.envs)) if mask is None or mask[i]]
+        for i, timestep in zip(chosen, self._on_workers(lambda env, _: env.reset(), only=mask), strict=True):
+            self._last[i] = timestep.observation
         out = self._gather(self._last, self._diverged())
         done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         out.update({"done": done, "terminated": done.clone(), "truncated": done.clone()})
@@ -153,10 +164,7 @@ class G1Env(EnvBase):
         rewards = np.zeros(len(self.envs))
         terminated = np.zeros(len(self.envs), dtype=bool)
         truncated = np.zeros(len(self.envs), dtype=bool)
-        if self._pool is None:
-            timesteps = [env.step(a) for env, a in zip(self.envs, actions, strict=True)]
-        else:
-            timesteps = list(self._pool.map(lambda pair: pair[0].step(pair[1]), zip(self.envs, actions, strict=True)))
+        timesteps = self._on_workers(lambda env, a: env.step(a), actions)
         for i, timestep in enumerate(timesteps):
             self._last[i] = timestep.observation
             rewards[i] = timestep.reward or 0.0
@@ -172,4 +180,4 @@ class G1Env(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         seed = 0 if seed is None else int(seed)
         self.envs = [self._factory(seed + i) for i in range(len(self.envs))]
-        self._last = [env.reset().observation for env in self.envs]
+        self._last = [t.observation for t in self._on_workers(lambda env, _: env.reset())]

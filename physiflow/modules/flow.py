@@ -62,7 +62,7 @@ class MotionGeneratorConfig:
                            num_hidden_layers=self.num_layers, num_attention_heads=self.num_heads,
                            num_key_value_heads=self.num_kv_heads, head_dim=self.head_dim,
                            max_position_embeddings=self.horizon + 2, use_bidirectional_attention=bidirectional,
-                           attn_implementation="sdpa")
+                           attn_implementation="sdpa", pad_token_id=None, bos_token_id=None, eos_token_id=None)
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, *, max_period: float = 10_000.0) -> torch.Tensor:

@@ -60,6 +60,7 @@ class HierarchyConfig:
     condition_on: str = "robot"  # plan from the robot's measured state, or "reference" (the last frame)
     history: int = 5  # proprioception frames in the observation
     state_key: tuple[str, ...] = ("observation", "state")
+    state_root: str = STATE  # where the recurrent state lives (two hierarchies in one TensorDict need two)
 
     def __post_init__(self):
         if self.condition_on not in ("robot", "reference"):
@@ -190,7 +191,7 @@ class LatentVerbController(nn.Module):
 def recurrent_state_spec(config: HierarchyConfig) -> Composite:
     """Per-env shapes of the hierarchy's recurrent state (no batch dimensions)."""
     c = config
-    return Composite({STATE: Composite(
+    return Composite({c.state_root: Composite(
         step=Unbounded((1,), dtype=torch.int64), cursor=Unbounded((1,), dtype=torch.int64),
         z_vl=Unbounded((c.latent_dim,)), chunk=Unbounded((c.horizon, STATE_DIM)),
         previous_reference=Unbounded((STATE_DIM,)), reference=Unbounded((STATE_DIM,)),
@@ -219,7 +220,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         self.timings: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
         names = ("step", "cursor", "z_vl", "chunk", "previous_reference", "reference", "action_history")
-        self.state_keys = [(STATE, n) for n in names]
+        self.state_keys = [(self.config.state_root, n) for n in names]
         self.in_keys = [self.config.state_key, "is_init", *self.state_keys]
         self.out_keys = [action_key, *[("next", *k) for k in self.state_keys]]
 
@@ -243,7 +244,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
     def _read_state(self, td: TensorDictBase, robot: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """The recurrent state (cloned) and the envs that start an episode (``is_init`` or no state yet)."""
         batch = robot.shape[0]
-        if (STATE, "step") not in td.keys(True):
+        if self.state_keys[0] not in td.keys(True):
             td.update(self.state_spec().zero().expand(*td.batch_size).to(robot.device).clone())
             init = torch.ones(batch, dtype=torch.bool, device=robot.device)
         else:
@@ -290,8 +291,9 @@ class HierarchicalPolicy(TensorDictModuleBase):
                "chunk": state["chunk"], "previous_reference": state["reference"], "reference": target,
                "action_history": torch.cat([raw[:, None], state["action_history"][:, :-1]], dim=1)}
         tensordict.set(self.action_key, action.reshape(*batch_shape, -1))
-        for name, value in nxt.items():
-            tensordict.set(("next", STATE, name), value.reshape(*batch_shape, *value.shape[1:]))
+        for key in self.state_keys:
+            value = nxt[key[1]]
+            tensordict.set(("next", *key), value.reshape(*batch_shape, *value.shape[1:]))
         return tensordict
 
     def latency_ms(self) -> dict[str, float]:
@@ -299,8 +301,9 @@ class HierarchicalPolicy(TensorDictModuleBase):
         return {k: 1e3 * self.timings[k] / max(self.calls[k], 1) for k in self.timings}
 
 
-def hierarchical_env(env, config: HierarchyConfig | HierarchicalPolicy | None = None) -> TransformedEnv:
-    """``env`` with ``InitTracker`` and the recurrent-state primer of a hierarchy (its config or the policy)."""
-    config = config.config if isinstance(config, HierarchicalPolicy) else (config or HierarchyConfig())
-    return TransformedEnv(env, Compose(InitTracker(), TensorDictPrimer(recurrent_state_spec(config),
-                                                                       expand_specs=True)))
+def hierarchical_env(env, *configs: HierarchyConfig | HierarchicalPolicy) -> TransformedEnv:
+    """``env`` with ``InitTracker`` and the recurrent-state primers of one or more hierarchies (their configs
+    or the policies; none = the default config)."""
+    configs = [c.config if isinstance(c, HierarchicalPolicy) else c for c in configs] or [HierarchyConfig()]
+    primers = [TensorDictPrimer(recurrent_state_spec(c), expand_specs=True) for c in configs]
+    return TransformedEnv(env, Compose(InitTracker(), *primers))

@@ -195,8 +195,8 @@ class IntentCVAE(nn.Module):
     def save(self, path: str | Path) -> Path:
         """Every weight (towers, adapters, heads) in safetensors, with the configuration as metadata."""
         config = dataclasses.asdict(self.config)
-        config["vision_config"] = _tower_config(self.vision, SiglipVisionConfig)
-        config["text_config"] = _tower_config(self.text, SiglipTextConfig)
+        config["vision_config"] = _tower_config(self.vision)
+        config["text_config"] = _tower_config(self.text)
         return save_checkpoint(self, path, kind="IntentCVAE", config=config)
 
     @classmethod
@@ -207,10 +207,10 @@ class IntentCVAE(nn.Module):
         return load_weights(cls(IntentCVAEConfig(**config)), path).to(device).eval()
 
 
-def _tower_config(tower: nn.Module, config_type) -> dict:
+def _tower_config(tower: nn.Module) -> dict:
     """The tower's configuration as constructor kwargs (what differs from the defaults, minus the image size)."""
     config = tower.get_base_model().config if hasattr(tower, "get_base_model") else tower.config
-    known = config_type().to_dict()
+    known = config.to_dict()
     skip = {"image_size", "model_type", "transformers_version", "architectures", "dtype", "torch_dtype"}
     return {k: v for k, v in config.to_diff_dict().items() if k in known and k not in skip}
 

@@ -1,0 +1,129 @@
+"""``PhysiFlowSystem``: the trained brains in one folder, and the hierarchical policies built from them.
+
+Variants (what the nine-task evaluation compares):
+
+* ``"physiflow"`` — CVAE prior -> flow model (after stage 4) -> chunk executor -> controller;
+* ``"no_stage4"`` — the same with the flow model before physics-aware fine-tuning;
+* ``"ground_truth_motion"`` — the scene's own motion instead of the flow model (an upper bound);
+* ``"leverb"`` — the LeVERB-style baseline: ``z_vl`` + proprioception straight to joint targets.
+
+Modes (how the motion reaches the robot): ``"kinematic"`` (played back, no dynamics: tests semantics),
+``"open_loop"`` (the frames' joints straight to the PD servos), ``"physics"`` (closed loop through the
+student tracker; the LeVERB baseline always acts itself, so it has only this mode).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+from physiflow.modules.flow import MotionFlowMatcher
+from physiflow.modules.hierarchy import (
+    CVAEIntent,
+    GeneratorPlanner,
+    HierarchicalPolicy,
+    HierarchyConfig,
+    KinematicController,
+    LatentVerbController,
+    OpenLoopController,
+    ReferencePlanner,
+    TrackerController,
+)
+from physiflow.modules.intent import IntentCVAE, IntentPrior
+from physiflow.modules.leverb import LatentVerbPolicy
+from physiflow.modules.tokenizer import load_tokenizer
+from physiflow.modules.tracker import MotionTracker
+
+VARIANTS = ("physiflow", "no_stage4", "ground_truth_motion", "leverb")
+MODES = ("kinematic", "open_loop", "physics")
+SYSTEM_FILE = "system.json"
+
+
+def scene_mode(mode: str) -> str:
+    """The scene environment's ``mode`` for an evaluation mode."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
+    return "kinematic" if mode == "kinematic" else "physics"
+
+
+class PhysiFlowSystem:
+    """The brains of one training run (any may be ``None`` except the intent and the tracker)."""
+
+    def __init__(self, *, intent: IntentCVAE, tracker: MotionTracker, flow: MotionFlowMatcher | None = None,
+                 flow_no_stage4: MotionFlowMatcher | None = None, leverb: LatentVerbPolicy | None = None,
+                 hierarchy: HierarchyConfig | None = None, siglip: str | None = None):
+        self.intent, self.tracker, self.flow = intent.eval(), tracker, flow
+        self.flow_no_stage4, self.leverb = flow_no_stage4, leverb
+        self.hierarchy = hierarchy or HierarchyConfig(latent_dim=intent.config.latent_dim)
+        self.siglip = siglip
+        self._prior = IntentPrior(intent, tokenizer=load_tokenizer(siglip))
+
+    @property
+    def image_size(self) -> int:
+        return self.intent.config.image_size
+
+    def available(self, variant: str, mode: str) -> bool:
+        """Whether the system can run ``variant`` in ``mode``."""
+        needs = {"physiflow": self.flow, "no_stage4": self.flow_no_stage4, "leverb": self.leverb}
+        if variant == "leverb" and mode != "physics":
+            return False
+        return variant == "ground_truth_motion" or needs.get(variant) is not None
+
+    def policy(self, variant: str = "physiflow", mode: str = "physics", *, profile: bool = False,
+               hierarchy: HierarchyConfig | None = None, action_key: str = "action") -> HierarchicalPolicy:
+        """The :class:`HierarchicalPolicy` of a variant in a mode (see the module docstring)."""
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; expected one of {list(VARIANTS)}")
+        scene_mode(mode)
+        if not self.available(variant, mode):
+            raise ValueError(f"variant {variant!r} cannot run in mode {mode!r} with this system")
+        hierarchy = hierarchy or self.hierarchy
+        intent = CVAEIntent(self._prior)
+        if variant == "leverb":
+            return HierarchicalPolicy(intent=intent, planner=None, controller=LatentVerbController(self.leverb),
+                                      config=hierarchy, profile=profile, action_key=action_key)
+        planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
+                   "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4)}[variant]()
+        controller = {"kinematic": KinematicController, "open_loop": OpenLoopController,
+                      "physics": lambda: TrackerController(self.tracker.student_head,
+                                                           control_dt=0.02)}[mode]()
+        return HierarchicalPolicy(intent=intent, planner=planner, controller=controller, config=hierarchy,
+                                  profile=profile, action_key=action_key)
+
+    # ----------------------------------------------------------------- folder
+    _FILES = {"intent": "intent_cvae.safetensors", "tracker": "tracker.safetensors", "flow": "flow.safetensors",
+              "flow_no_stage4": "flow_no_stage4.safetensors", "leverb": "leverb.safetensors"}
+
+    def save(self, root: str | Path) -> Path:
+        """Every brain as safetensors plus ``system.json`` (hierarchy config, tokenizer source)."""
+        root = Path(root)
+        root.mkdir(parents=True, exist_ok=True)
+        files = {}
+        for name, filename in self._FILES.items():
+            module = getattr(self, name)
+            if module is not None:
+                module.save(root / filename)
+                files[name] = filename
+        payload = {"files": files, "hierarchy": dataclasses.asdict(self.hierarchy), "siglip": self.siglip}
+        tmp = root / (SYSTEM_FILE + ".tmp")
+        tmp.write_text(json.dumps(payload, indent=2))
+        shutil.move(tmp, root / SYSTEM_FILE)
+        return root
+
+    @classmethod
+    def load(cls, root: str | Path) -> PhysiFlowSystem:
+        """A system saved by :meth:`save`."""
+        root = Path(root)
+        if not (root / SYSTEM_FILE).is_file():
+            raise FileNotFoundError(f"no trained system at {root} (missing {SYSTEM_FILE}); run "
+                                    "examples/quickstart.py or examples/train_system.py first")
+        payload = json.loads((root / SYSTEM_FILE).read_text())
+        files = payload["files"]
+        loaders = {"intent": IntentCVAE.load, "tracker": MotionTracker.load, "flow": MotionFlowMatcher.load,
+                   "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load}
+        brains = {name: loaders[name](root / filename) for name, filename in files.items()}
+        raw = payload["hierarchy"]
+        raw["state_key"] = tuple(raw["state_key"])
+        return cls(**brains, hierarchy=HierarchyConfig(**raw), siglip=payload.get("siglip"))

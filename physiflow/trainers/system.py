@@ -1,0 +1,139 @@
+"""The four training stages end to end, at a configurable scale (CPU-minutes by default).
+
+1. motion tracker — the shipped student (``physiflow/checkpoints``) or a given checkpoint (train one with
+   ``examples/train_tracker.py``);
+2. intent CVAE — a VLA dataset is generated (kinematic replay in randomised scenes) and the CVAE trained
+   with the two-phase curriculum;
+3. flow matching — on the dataset's motion windows, conditioned on the CVAE prior's ``z_vl``;
+4. physics-aware fine-tuning — the flow model through the frozen tracker;
+
+plus the LeVERB-style baseline by DAgger in the scenes. Returns a :class:`PhysiFlowSystem`.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.record.loggers.csv import CSVLogger
+
+from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
+from physiflow.collectors.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
+from physiflow.envs import make_env
+from physiflow.eval.tracking import SHIPPED_STUDENT
+from physiflow.losses.flow import FlowMatchingLoss
+from physiflow.losses.physics import PhysicsAwareFinetuneLoss
+from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.hierarchy import HierarchyConfig, hierarchical_env
+from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
+from physiflow.modules.system import PhysiFlowSystem
+from physiflow.modules.tokenizer import load_tokenizer
+from physiflow.modules.tracker import MotionTracker
+from physiflow.motion import TASKS, synthesize
+from physiflow.trainers.generator import fit_normalizer, train_generator
+from physiflow.trainers.intent import prepare_samples, prior_latents, train_intent
+from physiflow.trainers.leverb import train_latent_verb_dagger
+
+
+@dataclass
+class SystemTrainingConfig:
+    """Budgets of the four stages and the baseline (defaults: minutes on a 2-core CPU)."""
+
+    episodes: int = 27  # VLA episodes (3 per task)
+    image_size: int = 64
+    siglip: str | None = None  # SigLIP id or directory; None = tiny towers built from configs
+    intent_steps: int = 300
+    flow_steps: int = 600
+    finetune_steps: int = 40
+    leverb_iterations: int = 3
+    leverb_frames: int = 600  # frames collected per DAgger iteration
+    batch_size: int = 32
+    paper_scale_flow: bool = False
+    tracker: str | None = None  # tracker checkpoint; None = the shipped student
+    seed: int = 0
+
+
+def flow_dataset(dataset: VLADataset, z: torch.Tensor) -> TensorDict:
+    """Stage-3 samples ``(z_vl, state (heading), motion [H, 38], motion_mask, task_id)`` of a VLA dataset."""
+    data = dataset.data
+    return TensorDict({"z_vl": z.detach(), "state": data["state_heading"].clone(), "motion": data["motion"].clone(),
+                       "motion_mask": data["motion_mask"].clone(), "task_id": data["task_id"].clone()},
+                      batch_size=[len(z)])
+
+
+def task_mean_latents(z: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
+    """``[9, D]`` mean prior latent per task (zeros for a task without samples)."""
+    out = torch.zeros(len(TASKS), z.shape[-1])
+    for t in task_id.unique():
+        out[int(t)] = z[task_id == t].mean(0)
+    return out
+
+
+def train_stage4(flow: MotionFlowMatcher, tracker: MotionTracker, latents: torch.Tensor, config, logger):
+    """Physics-aware fine-tuning of ``flow`` (in place) through the frozen student tracker."""
+    motions = [synthesize(task, seed=10_000 + config.seed) for task in TASKS]
+    rollouts = collect_tracker_rollouts(tracker, motions, latents=latents)
+    loss = PhysicsAwareFinetuneLoss(flow, tracker.student_head)
+    return train_generator(loss, rollouts, steps=config.finetune_steps, batch_size=config.batch_size, lr=1e-4,
+                           logger=logger, parameters=list(flow.parameters()), desc="stage4")
+
+
+def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple[LatentVerbPolicy, list[dict]]:
+    """The LeVERB-style baseline by DAgger from the ground-truth-motion tracker in the scenes."""
+    expert_cfg = HierarchyConfig(latent_dim=system.hierarchy.latent_dim, state_root="expert")
+    expert = system.policy("ground_truth_motion", "physics", hierarchy=expert_cfg, action_key="expert_action")
+    net = LatentVerbPolicy(LatentVerbConfig(latent_dim=system.hierarchy.latent_dim))
+    system.leverb = net
+    learner = system.policy("leverb", "physics")
+    env = hierarchical_env(make_env("scene", num_envs=2, from_pixels=True, image_size=config.image_size,
+                                    mode="physics", seed=config.seed + 500), expert, learner)
+    history = train_latent_verb_dagger(env, expert, learner, net, iterations=config.leverb_iterations,
+                                       frames_per_iteration=config.leverb_frames, seed=config.seed)
+    return net.eval(), history
+
+
+def train_system(out: str | Path, config: SystemTrainingConfig | None = None) -> tuple[PhysiFlowSystem, dict]:
+    """Run the stages into ``out`` (dataset, logs, the saved system); returns the system and a report."""
+    config = config or SystemTrainingConfig()
+    out = Path(out)
+    logger = CSVLogger(exp_name="system", log_dir=str(out / "logs"))
+    report: dict = {"seconds": {}}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        report["seconds"][name] = round(time.perf_counter() - clock, 1)
+        clock = time.perf_counter()
+
+    tracker = MotionTracker.load(config.tracker or SHIPPED_STUDENT)
+    lap("stage1_tracker_load")
+    dataset = generate_vla_dataset(out / "dataset", VLADatasetConfig(episodes=config.episodes, seed=config.seed,
+                                                                      image_size=config.image_size))
+    samples = prepare_samples(dataset, load_tokenizer(config.siglip), config.image_size)
+    lap("stage2_dataset")
+    intent = train_intent(samples, steps=config.intent_steps, batch_size=config.batch_size,
+                          image_size=config.image_size, siglip=config.siglip, seed=config.seed)
+    lap("stage2_intent")
+    z = prior_latents(intent, samples)
+    data = flow_dataset(dataset, z)
+    flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
+                             else MotionGeneratorConfig.compact())
+    fit_normalizer(flow, data)
+    report["flow_curve"] = train_generator(FlowMatchingLoss(flow), data, steps=config.flow_steps,
+                                           batch_size=config.batch_size, seed=config.seed, logger=logger, desc="flow")
+    lap("stage3_flow")
+    flow_no_stage4 = copy.deepcopy(flow)
+    report["stage4_curve"] = train_stage4(flow, tracker, task_mean_latents(z, data["task_id"]), config, logger)
+    lap("stage4_finetune")
+    system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow.eval(), flow_no_stage4=flow_no_stage4.eval(),
+                             siglip=config.siglip)
+    if config.leverb_iterations > 0:
+        _, report["leverb_dagger"] = train_leverb(system, config)
+        lap("leverb_dagger")
+    system.save(out / "system")
+    report["samples"] = len(dataset)
+    return system, report
