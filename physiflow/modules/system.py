@@ -39,6 +39,8 @@ from physiflow.modules.tracker import MotionTracker
 VARIANTS = ("physiflow", "no_stage4", "ground_truth_motion", "leverb")
 MODES = ("kinematic", "open_loop", "physics")
 SYSTEM_FILE = "system.json"
+BRAIN_FILES = {"intent": "intent_cvae.safetensors", "tracker": "tracker.safetensors", "flow": "flow.safetensors",
+               "flow_no_stage4": "flow_no_stage4.safetensors", "leverb": "leverb.safetensors"}
 
 
 def scene_mode(mode: str) -> str:
@@ -93,15 +95,12 @@ class PhysiFlowSystem:
                                   profile=profile, action_key=action_key)
 
     # ----------------------------------------------------------------- folder
-    _FILES = {"intent": "intent_cvae.safetensors", "tracker": "tracker.safetensors", "flow": "flow.safetensors",
-              "flow_no_stage4": "flow_no_stage4.safetensors", "leverb": "leverb.safetensors"}
-
     def save(self, root: str | Path) -> Path:
         """Every brain as safetensors plus ``system.json`` (hierarchy config, tokenizer source)."""
         root = Path(root)
         root.mkdir(parents=True, exist_ok=True)
         files = {}
-        for name, filename in self._FILES.items():
+        for name, filename in BRAIN_FILES.items():
             module = getattr(self, name)
             if module is not None:
                 module.save(root / filename)
