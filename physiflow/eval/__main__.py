@@ -1,4 +1,4 @@
-"""``python -m physiflow.eval NAME ...``: evaluations (``tracking`` so far)."""
+"""``python -m physiflow.eval NAME ...``: evaluations (``tracking``, ``tasks``)."""
 
 from __future__ import annotations
 
@@ -42,6 +42,32 @@ def _print_tracking(result: dict) -> None:
               f"joint_error_rad {s['joint_error_rad']:.3f}")
 
 
+def _tasks(args: argparse.Namespace) -> dict:
+    from physiflow.eval.tasks import evaluate_tasks
+    from physiflow.modules.system import PhysiFlowSystem
+
+    system = PhysiFlowSystem.load(args.system)
+    rows = evaluate_tasks(system, args.out, variants=args.variants, modes=args.modes, tasks=args.tasks,
+                          episodes=args.episodes, seed=args.seed)
+    print((args.out / "table2.md").read_text())
+    return {"system": str(args.system), "episodes": args.episodes, "seed": args.seed, "rows": rows}
+
+
+def _add_tasks_parser(sub) -> None:
+    from physiflow.modules.system import MODES, VARIANTS
+    from physiflow.motion import TASKS
+
+    tasks = sub.add_parser("tasks", help="the nine-task evaluation (Table II) of a trained system")
+    tasks.add_argument("--system", type=Path, required=True, help="folder written by PhysiFlowSystem.save")
+    tasks.add_argument("--episodes", type=int, default=5, help="seeded episodes per task")
+    tasks.add_argument("--seed", type=int, default=0)
+    tasks.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    tasks.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    tasks.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
+    tasks.add_argument("--out", type=Path, default=Path("outputs/eval_tasks"))
+    tasks.add_argument("--json", type=Path, required=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m physiflow.eval", description=__doc__)
     sub = parser.add_subparsers(dest="name", required=True)
@@ -54,11 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     tracking.add_argument("--timestep", type=float, default=0.001, help="physics/PD period (default 1 kHz)")
     tracking.add_argument("--synthesized", type=int, default=0, help="also evaluate N synthesized motions per task")
     tracking.add_argument("--json", type=Path, required=True)
+    _add_tasks_parser(sub)
     args = parser.parse_args(argv)
-    if args.clips is None and args.synthesized == 0:
-        parser.error("tracking needs --clips DIR and/or --synthesized N")
-    result = _tracking(args)
-    _print_tracking(result)
+    if args.name == "tasks":
+        result = _tasks(args)
+    else:
+        if args.clips is None and args.synthesized == 0:
+            parser.error("tracking needs --clips DIR and/or --synthesized N")
+        result = _tracking(args)
+        _print_tracking(result)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2))
     print(f"written to {args.json}")

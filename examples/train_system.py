@@ -1,0 +1,63 @@
+# %% [markdown]
+# # The four stages end to end, and the LeVERB-style baseline
+#
+# Stage 1 loads the tracker (the shipped student by default; `examples/train_tracker.py` trains one), stage 2
+# generates a VLA dataset and trains the intent CVAE, stage 3 trains the flow model on the CVAE prior's z_vl,
+# stage 4 fine-tunes it through the frozen tracker, and the LeVERB-style baseline is trained by DAgger in
+# the scenes. The trained system is saved to `OUT/system` for `python -m physiflow.eval tasks --system`.
+#
+# GPU-scale configuration: `--siglip google/siglip-base-patch16-224 --image-size 224 --episodes 5000
+# --intent-steps 20000 --flow-steps 100000 --finetune-steps 5000 --paper-scale-flow --batch 128
+# --leverb-iterations 20 --leverb-frames 100000` (and a tracker trained at scale with `--tracker`).
+
+# %%
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+from physiflow.trainers.system import SystemTrainingConfig, train_system
+
+
+# %%
+def plot_curves(report: dict, path: Path) -> None:
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax[0].plot(report["flow_curve"], label="stage 3: flow matching")
+    ax[0].plot(range(len(report["flow_curve"]), len(report["flow_curve"]) + len(report["stage4_curve"])),
+               report["stage4_curve"], label="stage 4: flow + tracking")
+    ax[0].set(xlabel="step", ylabel="loss", yscale="log")
+    ax[0].legend()
+    dagger = report.get("leverb_dagger", [])
+    ax[1].plot([d["iteration"] for d in dagger], [d["mse"] for d in dagger], "o-")
+    ax[1].set(xlabel="DAgger iteration", ylabel="action MSE", title="LeVERB-style baseline")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+# %%
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("outputs/system"))
+    for field in dataclasses.fields(SystemTrainingConfig):
+        flag = "--" + field.name.replace("_", "-")
+        if field.type in ("bool", bool):
+            parser.add_argument(flag, action="store_true")
+        else:
+            kind = {"int": int, "float": float}.get(str(field.type), str)
+            parser.add_argument(flag, type=kind, default=field.default)
+    args = vars(parser.parse_args())
+    out = args.pop("out")
+    system, report = train_system(out, SystemTrainingConfig(**args))
+    plot_curves(report, out / "learning_curves.png")
+    (out / "training_report.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps({k: v for k, v in report.items() if not k.endswith("curve")}, indent=2))

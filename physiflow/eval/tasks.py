@@ -1,0 +1,166 @@
+"""The nine-task evaluation (the paper's Table II): seeded scene episodes per task, variant and mode.
+
+Each episode is a scene of :class:`~physiflow.envs.SceneTask` with the task's success predicate (evaluated
+on the executed trajectory at the episode's end; a fall fails it). All episodes of one (variant, mode, task)
+run as one batched TorchRL environment (``num_envs = episodes``, env seeds ``seed + i``) under the
+variant's :class:`~physiflow.modules.hierarchy.HierarchicalPolicy`. Success rates come with Wilson 95 %
+confidence intervals.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.envs.utils import step_mdp
+from tqdm import tqdm
+
+from physiflow.envs import make_env
+from physiflow.modules.hierarchy import hierarchical_env
+from physiflow.modules.system import MODES, VARIANTS, PhysiFlowSystem, scene_mode
+from physiflow.motion.tasks import TASKS
+from physiflow.render import fast_renderer, render_view, write_video
+from physiflow.robot.g1 import EGO_CAMERA, TRACK_CAMERA
+
+
+def wilson_interval(successes: int, n: int, *, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (``(0, 1)`` for ``n = 0``)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+class _VideoRecorder:
+    """Ego | exo | tracking view of env 0, every ``every`` control steps."""
+
+    def __init__(self, env, *, size: int = 160, every: int = 2):
+        self.dm_env = env.base_env.envs[0]
+        self.renderer = fast_renderer(self.dm_env.physics.model.ptr, height=size, width=size)
+        self.every, self.frames, self.steps = every, [], 0
+
+    def __call__(self) -> None:
+        self.steps += 1
+        if self.steps % self.every:
+            return
+        data = self.dm_env.physics.data.ptr
+        views = [render_view(self.renderer, data, cam).copy() for cam in (EGO_CAMERA, "exo0", TRACK_CAMERA)]
+        self.frames.append(np.concatenate(views, axis=1))
+
+
+def run_episodes(system: PhysiFlowSystem, variant: str, mode: str, task: str, *, episodes: int, seed: int = 0,
+                 video: Path | None = None) -> list[dict]:
+    """``episodes`` seeded episodes of ``task``; one record per episode (success, fell, steps)."""
+    policy = system.policy(variant, mode)
+    env = hierarchical_env(make_env("scene", num_envs=episodes, scene_task=task, mode=scene_mode(mode),
+                                    from_pixels=True, image_size=system.image_size, seed=seed), policy)
+    recorder = _VideoRecorder(env) if video is not None else None
+    finished = torch.zeros(episodes, dtype=torch.bool)
+    success, fell = torch.zeros(episodes, dtype=torch.bool), torch.zeros(episodes, dtype=torch.bool)
+    steps = torch.zeros(episodes, dtype=torch.long)
+    td = env.reset()
+    while not finished.all():
+        td = env.step(policy(td))
+        nxt = td["next"]
+        done = nxt["done"].reshape(-1).cpu() & ~finished
+        success[done] = nxt["success"].reshape(-1).cpu()[done]
+        fell[done] = nxt["fallen"].reshape(-1).cpu()[done] | nxt["diverged"].reshape(-1).cpu()[done]
+        steps[~finished] += 1
+        if recorder is not None and not finished[0]:
+            recorder()
+        finished |= done
+        td = step_mdp(td)
+    if recorder is not None:
+        write_video(video, recorder.frames, fps=25)
+    return [{"task": task, "variant": variant, "mode": mode, "seed": seed + i, "success": bool(success[i]),
+             "fell": bool(fell[i]), "steps": int(steps[i])} for i in range(episodes)]
+
+
+def summarize(records: Sequence[dict]) -> list[dict]:
+    """Table II rows: per (variant, mode), each task's success rate with its Wilson 95 % interval, and
+    the average over tasks."""
+    rows = []
+    for key in dict.fromkeys((r["variant"], r["mode"]) for r in records):
+        row = {"method": f"{key[0]} ({key[1]})", "variant": key[0], "mode": key[1], "tasks": {}}
+        for task in TASKS:
+            hits = [r["success"] for r in records if (r["variant"], r["mode"]) == key and r["task"] == task]
+            if hits:
+                lo, hi = wilson_interval(sum(hits), len(hits))
+                row["tasks"][task] = {"rate": sum(hits) / len(hits), "ci95": [lo, hi], "n": len(hits)}
+        row["average"] = float(np.mean([t["rate"] for t in row["tasks"].values()]))
+        rows.append(row)
+    return rows
+
+
+def write_table(rows: Sequence[dict], out: Path) -> None:
+    """``table2.md``, ``table2.csv`` and ``table2.json`` in the paper's layout (tasks as columns)."""
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = [t for t in TASKS if any(t in r["tasks"] for r in rows)]
+    header = ["method", *tasks, "average"]
+
+    def cell(row, task):
+        t = row["tasks"].get(task)
+        return "n/a" if t is None else f"{100 * t['rate']:.0f} [{100 * t['ci95'][0]:.0f}, {100 * t['ci95'][1]:.0f}]"
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join([r["method"], *[cell(r, t) for t in tasks], f"{100 * r['average']:.1f}"]) + " |"
+              for r in rows]
+    n = max((t["n"] for r in rows for t in r["tasks"].values()), default=0)
+    lines.append(f"\nSuccess rate (%) [Wilson 95 % interval], {n} seeded episodes per task.")
+    (out / "table2.md").write_text("\n".join(lines) + "\n")
+    with (out / "table2.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["method", *[x for t in tasks for x in (t, f"{t}_lo", f"{t}_hi")], "average"])
+        for r in rows:
+            cells = [x for t in tasks for x in ([r["tasks"][t]["rate"], *r["tasks"][t]["ci95"]] if t in r["tasks"]
+                                                 else ["", "", ""])]
+            writer.writerow([r["method"], *cells, r["average"]])
+    (out / "table2.json").write_text(json.dumps(list(rows), indent=2))
+
+
+def plot_table(rows: Sequence[dict], path: Path) -> None:
+    """Grouped bars: success per task and method, with the 95 % intervals as error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(12, 4))
+    width = 0.8 / max(len(rows), 1)
+    for i, row in enumerate(rows):
+        x = np.arange(len(TASKS)) + i * width
+        rate = np.array([row["tasks"].get(t, {"rate": np.nan})["rate"] for t in TASKS])
+        lo = np.array([row["tasks"].get(t, {"ci95": [np.nan] * 2})["ci95"][0] for t in TASKS])
+        hi = np.array([row["tasks"].get(t, {"ci95": [np.nan] * 2})["ci95"][1] for t in TASKS])
+        ax.bar(x, rate, width, yerr=np.stack([rate - lo, hi - rate]), capsize=2, label=row["method"])
+    ax.set_xticks(np.arange(len(TASKS)) + 0.4 - width / 2, TASKS, rotation=30, ha="right")
+    ax.set(ylabel="success rate", ylim=(0, 1.05), title="nine-task evaluation")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def evaluate_tasks(system: PhysiFlowSystem, out: str | Path, *, variants: Sequence[str] = VARIANTS,
+                   modes: Sequence[str] = MODES, tasks: Sequence[str] = TASKS, episodes: int = 5, seed: int = 0,
+                   videos: Sequence[str] = ("navigate_sit", "raise_arm"), progress: bool = True) -> list[dict]:
+    """Run every available (variant, mode) on ``tasks`` and write the table, CSV, JSON, plot and videos of
+    the first episode of ``videos`` tasks (PhysiFlow in physics mode) into ``out``; returns the rows."""
+    out = Path(out)
+    combos = [(v, m, t) for v in variants for m in modes for t in tasks if system.available(v, m)]
+    records = []
+    for variant, mode, task in tqdm(combos, desc="nine-task evaluation", disable=not progress):
+        video = out / "videos" / f"{variant}_{mode}_{task}.mp4" if (
+            variant == "physiflow" and mode == "physics" and task in videos) else None
+        records += run_episodes(system, variant, mode, task, episodes=episodes, seed=seed, video=video)
+    rows = summarize(records)
+    write_table(rows, out)
+    plot_table(rows, out / "table2.png")
+    (out / "episodes.json").write_text(json.dumps(records, indent=2))
+    return rows
