@@ -63,6 +63,8 @@ class G1Task(base.Task):
         self.params: dict[str, np.ndarray] = {}
         self.diverged = False
 
+    simulates_dynamics = True  # False: the task sets states itself and the environment only runs kinematics
+
     # ----------------------------------------------------------------- episode
     def initialize_episode(self, physics: G1Physics) -> None:
         if self._nominal is None or self._nominal.gainprm.shape != physics.model.ptr.actuator_gainprm.shape:
@@ -157,7 +159,10 @@ class G1Environment(control.Environment):
         task.before_step(action, physics)
         saved = self._last_observation
         try:
-            self._physics.step(self._n_sub_steps)
+            if task.simulates_dynamics:
+                self._physics.step(self._n_sub_steps)
+            else:
+                self._physics.forward()  # the task set the state itself (kinematic playback)
             diverged = physics.is_diverged(task.config.max_speed)
         except PhysicsError:
             diverged = True

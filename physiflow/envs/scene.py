@@ -67,6 +67,10 @@ class SceneTask(G1Task):
         self.motion_source = motion_source or self._synthesize
         self._renderer: mujoco.Renderer | None = None
 
+    @property
+    def simulates_dynamics(self) -> bool:
+        return self.config.mode == "physics"
+
     def _synthesize(self, task: str, seed: int) -> SynthesizedMotion:
         return synthesize(task, seed=seed)
 
