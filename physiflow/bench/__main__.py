@@ -15,6 +15,7 @@ from physiflow.bench import cvae as _cvae  # noqa: F401  (registers "cvae")
 from physiflow.bench import env as _env  # noqa: F401  (registers "env")
 from physiflow.bench import flow as _flow  # noqa: F401  (registers "flow")
 from physiflow.bench import motion as _motion  # noqa: F401  (registers "motion")
+from physiflow.bench import pipeline as _pipeline  # noqa: F401  (registers "pipeline")
 from physiflow.bench import robot as _robot  # noqa: F401  (registers "robot")
 from physiflow.bench import tracker as _tracker  # noqa: F401  (registers "tracker")
 

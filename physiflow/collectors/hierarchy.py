@@ -16,4 +16,5 @@ from physiflow.modules.hierarchy import HierarchyConfig, hierarchical_env
 def hierarchical_scene_env(*, config: HierarchyConfig | None = None, num_envs: int = 1, seed: int = 0,
                            **scene_kwargs) -> TransformedEnv:
     """A scene env (``make_env("scene", ...)``) with ``InitTracker`` and the hierarchy's state primer."""
-    return hierarchical_env(make_env("scene", num_envs=num_envs, seed=seed, **scene_kwargs), config or HierarchyConfig())
+    env = make_env("scene", num_envs=num_envs, seed=seed, **scene_kwargs)
+    return hierarchical_env(env, config or HierarchyConfig())

@@ -1,0 +1,72 @@
+"""``pipeline`` benchmark: closed-loop real-time factor of the whole hierarchy on one scene env.
+
+The policy is the PhysiFlow variant in physics mode: the intent CVAE prior at 10 Hz on ego + exo images
+rendered by the scene, the compact flow model (Euler, its configured steps) at 10 Hz, the student tracker
+at 50 Hz and the PD servos at 1 kHz. Two intent configs: ``compact`` (tiny SigLIP towers, 64 px) and
+``siglip_b16`` (SigLIP ViT-B/16 sizes, 224 px; random weights, the cost does not depend on them). The
+real-time factor is simulated seconds per wall-clock second (>= 1: faster than real time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch
+
+from physiflow.bench import BenchResult, register
+from physiflow.bench.cvae import TINY, VIT_B16
+from physiflow.eval.tracking import SHIPPED_STUDENT
+from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.hierarchy import hierarchical_env
+from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
+from physiflow.modules.system import PhysiFlowSystem
+from physiflow.modules.tracker import MotionTracker
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=250, help="control steps (50 Hz) per configuration")
+    parser.add_argument("--task", default="navigation_short")
+
+
+def _realtime_factor(intent_config: dict, args: argparse.Namespace) -> tuple[float, dict[str, float]]:
+    from physiflow.envs import make_env
+
+    system = PhysiFlowSystem(intent=IntentCVAE(IntentCVAEConfig(**intent_config)).eval(),
+                             tracker=MotionTracker.load(SHIPPED_STUDENT),
+                             flow=MotionFlowMatcher(MotionGeneratorConfig.compact()).eval())
+    policy = system.policy("physiflow", "physics", profile=True)
+    env = hierarchical_env(make_env("scene", scene_task=args.task, from_pixels=True, image_size=system.image_size,
+                                    mode="physics", extra_time=60.0), policy)
+    td = env.reset()
+    td = env.step_and_maybe_reset(policy(td))[1]  # warm-up (first renders, lazy init)
+    policy.timings.clear()
+    policy.calls.clear()
+    start = time.perf_counter()
+    for _ in range(args.steps):
+        td = env.step_and_maybe_reset(policy(td))[1]
+    wall = time.perf_counter() - start
+    latency = policy.latency_ms()
+    per_step_policy = sum(policy.timings.values()) / args.steps
+    latency["env_step_incl_render"] = 1e3 * (wall / args.steps - per_step_policy)
+    return args.steps * 0.02 / wall, latency
+
+
+@register("pipeline", _add_arguments)
+def run(args: argparse.Namespace) -> BenchResult:
+    """Real-time factor of the closed loop (compact and SigLIP-B/16 intents) with a per-brain breakdown."""
+    torch.set_num_threads(1)
+    figures, rows = {}, []
+    for name, config in (("compact", {**TINY, "latent_dim": 256}), ("siglip_b16", {**VIT_B16, "latent_dim": 256})):
+        rtf, latency = _realtime_factor(config, args)
+        figures[f"realtime_factor_{name}"] = rtf
+        rows.append({"config": name, "what": "real-time factor", "value": rtf, "unit": "x"})
+        for brain, ms in latency.items():
+            figures[f"{brain}_ms_{name}"] = ms
+            rows.append({"config": name, "what": f"{brain} per call", "value": ms, "unit": "ms"})
+    notes = [f"1 env, {args.steps} control steps of {args.task!r}, physics at 1 kHz, 1 torch thread; intent and "
+             "planner run every 5th step, the controller and the env every step"]
+    return BenchResult(figures=figures, rows=rows, notes=notes)

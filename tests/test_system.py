@@ -1,0 +1,105 @@
+"""The whole system on tiny brains: folder round trip, policy variants, DAgger, export, nine-task evaluation."""
+
+import pytest
+import torch
+
+from physiflow.collectors.hierarchy import hierarchical_scene_env
+from physiflow.collectors.motion_chunks import task_latents
+from physiflow.eval.tasks import run_episodes, summarize, wilson_interval, write_table
+from physiflow.export import example_inputs, export_inference_path
+from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.hierarchy import HierarchyConfig, LatentVerbController, ReferencePlanner, TaskIntent
+from physiflow.modules.hierarchy import HierarchicalPolicy, TrackerController, hierarchical_env
+from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
+from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
+from physiflow.modules.system import PhysiFlowSystem
+from physiflow.modules.tokenizer import WordTokenizer
+from physiflow.modules.tracker import MotionTracker, TrackerConfig
+from physiflow.trainers.leverb import train_latent_verb_dagger
+
+LATENT = 16
+
+
+@pytest.fixture(scope="module")
+def system() -> PhysiFlowSystem:
+    torch.manual_seed(0)
+    text = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+            "vocab_size": WordTokenizer().vocab_size, "max_position_embeddings": 16}
+    vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+              "patch_size": 16}
+    intent = IntentCVAE(IntentCVAEConfig(latent_dim=LATENT, fusion_dim=32, fusion_layers=1, fusion_heads=2,
+                                         image_size=32, vision_config=vision, text_config=text))
+    flow = MotionFlowMatcher(MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1,
+                                                   head_dim=16, intermediate_size=64, time_embed_dim=16,
+                                                   latent_dim=LATENT, sample_steps=2))
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+    leverb = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(32,)))
+    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, leverb=leverb)
+
+
+def _first_actions(system: PhysiFlowSystem, variant: str, mode: str) -> torch.Tensor:
+    policy = system.policy(variant, mode)
+    env = hierarchical_env(hierarchical_scene_env(mode="kinematic" if mode == "kinematic" else "physics",
+                                                  from_pixels=True, image_size=32, scene_task="turn_left",
+                                                  seed=1).base_env, policy)
+    return env.rollout(6, policy)["action"]
+
+
+def test_folder_round_trip_gives_the_same_actions(system, tmp_path):
+    loaded = PhysiFlowSystem.load(system.save(tmp_path / "system"))
+    for variant, mode in (("physiflow", "physics"), ("leverb", "physics"), ("physiflow", "kinematic")):
+        torch.manual_seed(0)
+        ours = _first_actions(system, variant, mode)
+        torch.manual_seed(0)
+        torch.testing.assert_close(_first_actions(loaded, variant, mode), ours)
+    assert not system.available("leverb", "kinematic")
+    with pytest.raises(ValueError, match="cannot run"):
+        system.policy("leverb", "open_loop")
+    with pytest.raises(FileNotFoundError, match="system.json"):
+        PhysiFlowSystem.load(tmp_path / "nowhere")
+
+
+def test_exported_graphs_match_the_eager_modules(system, tmp_path):
+    errors = export_inference_path(system, tmp_path)
+    assert set(errors) == {"intent_prior", "flow_sampler", "tracker"} and max(errors.values()) < 1e-5
+    inputs = example_inputs(system, batch=3, seed=7)
+    traced = torch.jit.load(str(tmp_path / "flow_sampler.pt"))
+    with torch.no_grad():
+        eager = system.flow.sample(*inputs["flow_sampler"][:2], noise=inputs["flow_sampler"][2])
+        torch.testing.assert_close(traced(*inputs["flow_sampler"]), eager)
+
+
+def test_dagger_aggregates_expert_labels():
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+    intent = TaskIntent(task_latents(LATENT))
+    expert = HierarchicalPolicy(intent=intent, planner=ReferencePlanner(), controller=TrackerController(
+        tracker.student_head), config=HierarchyConfig(latent_dim=LATENT, state_root="expert"),
+        action_key="expert_action")
+    net = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(32,)))
+    learner = HierarchicalPolicy(intent=intent, planner=None, controller=LatentVerbController(net),
+                                 config=HierarchyConfig(latent_dim=LATENT))
+    env = hierarchical_env(hierarchical_scene_env(mode="physics", scene_task="raise_arm").base_env, expert, learner)
+    history = train_latent_verb_dagger(env, expert, learner, net, iterations=2, frames_per_iteration=16,
+                                       fit_steps=20, progress=False)
+    assert [h["frames"] for h in history] == [16, 32] and [h["beta"] for h in history] == [1.0, 0.0]
+    assert history[0]["action_gap_rms"] == 0.0  # beta = 1: the expert acted
+    assert all(h["mse"] < 1.0 for h in history)
+
+
+def test_wilson_interval():
+    assert wilson_interval(0, 5)[0] == 0.0 and wilson_interval(0, 5)[1] == pytest.approx(0.4345, abs=1e-3)
+    assert wilson_interval(5, 5)[0] == pytest.approx(0.5655, abs=1e-3)
+    lo, hi = wilson_interval(3, 10)
+    assert lo < 0.3 < hi
+
+
+def test_task_evaluation_writes_table_ii(system, tmp_path):
+    records = run_episodes(system, "ground_truth_motion", "kinematic", "raise_arm", episodes=1, seed=2,
+                           video=tmp_path / "video.mp4")
+    assert records[0]["success"] and (tmp_path / "video.mp4").stat().st_size > 0
+    records += [{**records[0], "variant": "leverb", "mode": "physics", "success": False}]
+    rows = summarize(records)
+    write_table(rows, tmp_path)
+    table = (tmp_path / "table2.md").read_text()
+    assert "ground_truth_motion (kinematic) | 100 [21, 100]" in table and "leverb (physics) | 0 [0, 79]" in table
+    assert (tmp_path / "table2.csv").is_file() and (tmp_path / "table2.json").is_file()
