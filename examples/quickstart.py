@@ -1,16 +1,18 @@
 # %% [markdown]
 # # physiflow quickstart
 #
-# The main job of the README's first command, on built-in defaults (a few minutes on a laptop CPU):
+# The main job of the README's first command, on built-in defaults (about 15 minutes on a 2-core CPU):
 #
 # 1. physiflow's own Unitree G1 stands under the default PD servos (physics and PD at 1 kHz);
 # 2. a task motion is synthesized ("walk to the chair and sit down"), laid out in a randomised VLA scene and
 #    replayed kinematically with the ego and exo cameras;
-# 3. the shipped student tracker (when present) tracks a synthesized motion in closed loop with physics;
-# 4. a report folder gets videos, pictures and `summary.json`.
-#
-# The brains still missing from this demo (the intent CVAE, the hierarchical policy and the nine-task
-# evaluation) arrive with their issues.
+# 3. the four stages at a small scale (`physiflow.trainers.system.train_system`): the shipped tracker
+#    (stage 1), a generated VLA dataset and the intent CVAE with tiny SigLIP towers (stage 2), the compact
+#    flow model (stage 3), physics-aware fine-tuning through the tracker (stage 4), and the LeVERB-style
+#    baseline by DAgger;
+# 4. the nine-task evaluation of the hierarchical policy and the baselines (one seeded episode per task);
+# 5. a report folder: `table2.md`/`.csv`/`.json`, `table2.png`, `learning_curves.png`, rollout videos,
+#    pictures and `summary.json`.
 
 # %%
 from __future__ import annotations
@@ -24,13 +26,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
 import numpy as np
-import torch
 from tqdm import tqdm
 
-from physiflow.envs import NO_RANDOMIZATION, make_dm_env
-from physiflow.eval.tracking import SHIPPED_STUDENT
+from physiflow.envs import make_dm_env
+from physiflow.eval.tasks import evaluate_tasks
 from physiflow.render import fast_renderer, render_view, write_image, write_video
 from physiflow.robot import EGO_CAMERA, TRACK_CAMERA, add_ground_plane, attach_pd_servos, g1_spec
+from physiflow.trainers.system import SystemTrainingConfig, plot_training, train_system
 
 
 # %%
@@ -77,40 +79,23 @@ def scene_replay(out_dir: Path, *, task: str = "navigate_sit", seed: int = 3, im
 
 
 # %%
-def tracker_demo(out_dir: Path, *, task: str = "turn_left", seed: int = 7) -> dict:
-    """Track a synthesized motion in closed loop with the shipped student (1 kHz PD, no randomisation)."""
-    if not SHIPPED_STUDENT.is_file():
-        return {"skipped": f"no shipped tracker at {SHIPPED_STUDENT}"}
-    from physiflow.modules.tracker import MotionTracker
-    from physiflow.motion import synthesize
-
-    tracker = MotionTracker.load(SHIPPED_STUDENT)
-    clip = synthesize(task, seed=seed).clip
-    env = make_dm_env("tracking", motions=[clip], randomization=NO_RANDOMIZATION, random_start=False,
-                      adaptive_sampling=False)
-    renderer = fast_renderer(env.physics.model.ptr, height=240, width=320)
-    timestep, frames, errors = env.reset(), [], []
-    with torch.no_grad():
-        while not timestep.last():
-            obs = torch.as_tensor(timestep.observation["student"], dtype=torch.float32)
-            timestep = env.step(tracker.student_head(obs)[0].numpy().astype(np.float64))
-            errors.append(float(timestep.observation["metrics"][1]))
-            if env.task.frame % 2 == 0:
-                frames.append(render_view(renderer, env.physics.data.ptr, TRACK_CAMERA))
-    write_video(out_dir / f"tracking_{task}.mp4", frames, fps=25)
-    return {"task": task, "completed": bool(timestep.discount == 1.0), "steps": env.task.frame,
-            "clip_steps": len(env.task.reference) - 1, "body_pos_error_mm": 1e3 * float(np.mean(errors))}
-
-
-# %%
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("outputs/quickstart"), help="report folder")
     parser.add_argument("--seconds", type=float, default=4.0)
+    parser.add_argument("--episodes", type=int, default=1, help="evaluation episodes per task")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    summary = {"stand": stand_demo(args.out, seconds=args.seconds), "scene": scene_replay(args.out),
-               "tracker": tracker_demo(args.out)}
+    summary = {"stand": stand_demo(args.out, seconds=args.seconds), "scene": scene_replay(args.out)}
+    config = SystemTrainingConfig(episodes=18, intent_steps=240, flow_steps=500, finetune_steps=20,
+                                  leverb_iterations=2, leverb_frames=400)
+    system, report = train_system(args.out / "training", config)
+    plot_training(report, args.out / "learning_curves.png")
+    summary["training_seconds"] = report["seconds"]
+    rows = evaluate_tasks(system, args.out, variants=("physiflow", "ground_truth_motion", "leverb"),
+                          modes=("kinematic", "physics"), episodes=args.episodes, videos=("raise_arm",))
+    summary["table2_average"] = {r["method"]: r["average"] for r in rows}
+    print((args.out / "table2.md").read_text())
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
-    assert np.isfinite(summary["stand"]["pelvis_end_m"])
+    assert np.isfinite(summary["stand"]["pelvis_end_m"]) and len(rows) == 5

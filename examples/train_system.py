@@ -21,28 +21,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
-from physiflow.trainers.system import SystemTrainingConfig, train_system
-
-
-# %%
-def plot_curves(report: dict, path: Path) -> None:
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
-    ax[0].plot(report["flow_curve"], label="stage 3: flow matching")
-    ax[0].plot(range(len(report["flow_curve"]), len(report["flow_curve"]) + len(report["stage4_curve"])),
-               report["stage4_curve"], label="stage 4: flow + tracking")
-    ax[0].set(xlabel="step", ylabel="loss", yscale="log")
-    ax[0].legend()
-    dagger = report.get("leverb_dagger", [])
-    ax[1].plot([d["iteration"] for d in dagger], [d["mse"] for d in dagger], "o-")
-    ax[1].set(xlabel="DAgger iteration", ylabel="action MSE", title="LeVERB-style baseline")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-
+from physiflow.trainers.system import SystemTrainingConfig, plot_training, train_system
 
 # %%
 if __name__ == "__main__":
@@ -58,6 +37,6 @@ if __name__ == "__main__":
     args = vars(parser.parse_args())
     out = args.pop("out")
     system, report = train_system(out, SystemTrainingConfig(**args))
-    plot_curves(report, out / "learning_curves.png")
+    plot_training(report, out / "learning_curves.png")
     (out / "training_report.json").write_text(json.dumps(report, indent=2))
     print(json.dumps({k: v for k, v in report.items() if not k.endswith("curve")}, indent=2))

@@ -8,8 +8,15 @@ from physiflow.collectors.motion_chunks import task_latents
 from physiflow.eval.tasks import run_episodes, summarize, wilson_interval, write_table
 from physiflow.export import example_inputs, export_inference_path
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
-from physiflow.modules.hierarchy import HierarchyConfig, LatentVerbController, ReferencePlanner, TaskIntent
-from physiflow.modules.hierarchy import HierarchicalPolicy, TrackerController, hierarchical_env
+from physiflow.modules.hierarchy import (
+    HierarchicalPolicy,
+    HierarchyConfig,
+    LatentVerbController,
+    ReferencePlanner,
+    TaskIntent,
+    TrackerController,
+    hierarchical_env,
+)
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
 from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
 from physiflow.modules.system import PhysiFlowSystem

@@ -137,3 +137,24 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
     system.save(out / "system")
     report["samples"] = len(dataset)
     return system, report
+
+
+def plot_training(report: dict, path: str | Path) -> None:
+    """Learning curves of stages 3-4 and the DAgger iterations of the baseline, as one PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+    flow, stage4 = report["flow_curve"], report["stage4_curve"]
+    ax[0].plot(flow, label="stage 3: flow matching")
+    ax[0].plot(range(len(flow), len(flow) + len(stage4)), stage4, label="stage 4: flow + tracking")
+    ax[0].set(xlabel="step", ylabel="loss", yscale="log")
+    ax[0].legend()
+    dagger = report.get("leverb_dagger", [])
+    ax[1].plot([d["iteration"] for d in dagger], [d["mse"] for d in dagger], "o-")
+    ax[1].set(xlabel="DAgger iteration", ylabel="action MSE", title="LeVERB-style baseline")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
