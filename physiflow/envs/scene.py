@@ -179,6 +179,12 @@ class SceneTask(G1Task):
             self._renderer = fast_renderer(physics.model.ptr, height=size, width=size)
         return self._renderer
 
+    def close_renderer(self) -> None:
+        """Free the camera renderer (call it from the thread that rendered: its GL context lives there)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
     def get_reward(self, physics: G1Physics) -> float:
         return float(self.success)
 

@@ -177,6 +177,14 @@ class G1Env(EnvBase):
                     "terminated": flags[:, 0:1], "truncated": flags[:, 1:2], "done": flags[:, 2:3]})
         return out
 
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Free each env's renderer on its own worker thread, then stop the workers."""
+        self._on_workers(lambda env, _: getattr(env.task, "close_renderer", lambda: None)())
+        for worker in self._workers:
+            worker.shutdown()
+        self._workers = []
+        super().close(raise_if_closed=raise_if_closed)
+
     def _set_seed(self, seed: int | None) -> None:
         seed = 0 if seed is None else int(seed)
         self.envs = [self._factory(seed + i) for i in range(len(self.envs))]

@@ -77,6 +77,7 @@ def run_episodes(system: PhysiFlowSystem, variant: str, mode: str, task: str, *,
             recorder()
         finished |= done
         td = step_mdp(td)
+    env.close()
     if recorder is not None:
         write_video(video, recorder.frames, fps=25)
     return [{"task": task, "variant": variant, "mode": mode, "seed": seed + i, "success": bool(success[i]),
