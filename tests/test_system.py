@@ -62,7 +62,7 @@ def test_folder_round_trip_gives_the_same_actions(system, tmp_path):
     assert not system.available("leverb", "kinematic")
     with pytest.raises(ValueError, match="cannot run"):
         system.policy("leverb", "open_loop")
-    with pytest.raises(FileNotFoundError, match="system.json"):
+    with pytest.raises(FileNotFoundError, match=r"system\.json"):
         PhysiFlowSystem.load(tmp_path / "nowhere")
 
 

@@ -120,6 +120,7 @@ class _GemmaMotionBackbone(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(time_dim, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
         self.token_mix = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
         self.decoder = GemmaModel(config.gemma(bidirectional=bidirectional))
+        self.decoder.embed_tokens.requires_grad_(False)  # unused: the decoder gets inputs_embeds
         self.head = nn.Linear(d, config.state_dim)
 
     def prefix(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:

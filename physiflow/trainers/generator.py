@@ -5,9 +5,26 @@ from __future__ import annotations
 import time
 
 import torch
+import torch.distributed as dist
 from tensordict import TensorDictBase
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
+
+
+class TotalLoss(nn.Module):
+    """``loss_module(td)``'s ``loss_*`` entries summed (a tensor output, what ``DistributedDataParallel`` wraps);
+    the last output is kept in :attr:`last` for logging."""
+
+    def __init__(self, loss_module: nn.Module):
+        super().__init__()
+        self.loss_module = loss_module
+        self.last: TensorDictBase | None = None
+
+    def forward(self, td: TensorDictBase) -> torch.Tensor:
+        self.last = self.loss_module(td)
+        return sum(v for k, v in self.last.items() if k.startswith("loss_"))
 
 
 def train_generator(loss_module, data: TensorDictBase, *, steps: int, batch_size: int = 64, lr: float = 3e-4,
@@ -16,9 +33,17 @@ def train_generator(loss_module, data: TensorDictBase, *, steps: int, batch_size
     """Adam on the sum of ``loss_*`` entries over random minibatches of ``data``; returns the loss curve.
 
     ``parameters`` defaults to the loss module's trainable parameters (a frozen tracker inside a
-    stage-4 loss has ``requires_grad=False`` and is skipped).
+    stage-4 loss has ``requires_grad=False`` and is skipped). Inside an initialised ``torch.distributed``
+    process group (e.g. under ``torchrun``) the loss is wrapped in ``DistributedDataParallel``: each rank
+    draws its own minibatches (seed + rank), gradients are averaged by DDP, and only rank 0 logs.
     """
-    generator = torch.Generator().manual_seed(seed)
+    total_loss = TotalLoss(loss_module)
+    distributed = dist.is_available() and dist.is_initialized()
+    rank = dist.get_rank() if distributed else 0
+    model = DistributedDataParallel(total_loss) if distributed else total_loss
+    generator = torch.Generator().manual_seed(seed + rank)
+    logger = logger if rank == 0 else None
+    progress = progress and rank == 0
     params = [p for p in (parameters or loss_module.parameters()) if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(steps, 1))
@@ -26,8 +51,8 @@ def train_generator(loss_module, data: TensorDictBase, *, steps: int, batch_size
     start = time.perf_counter()
     for step in tqdm(range(steps), desc=desc, disable=not progress):
         idx = torch.randint(0, data.shape[0], (batch_size,), generator=generator)
-        out = loss_module(data[idx])
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        total = model(data[idx])
+        out = total_loss.last
         optimizer.zero_grad()
         total.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
