@@ -4,7 +4,8 @@ The policy is the PhysiFlow variant in physics mode: the intent CVAE prior at 10
 rendered by the scene, the compact flow model (Euler, its configured steps) at 10 Hz, the student tracker
 at 50 Hz and the PD servos at 1 kHz. Two intent configs: ``compact`` (tiny SigLIP towers, 64 px) and
 ``siglip_b16`` (SigLIP ViT-B/16 sizes, 224 px; random weights, the cost does not depend on them). The
-real-time factor is simulated seconds per wall-clock second (>= 1: faster than real time).
+real-time factor is simulated seconds per wall-clock second of the control loop (policy + env step; >= 1:
+faster than real time); episode resets after a fall (motion synthesis, scene layout) are not counted.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
+from torchrl.envs.utils import step_mdp
 
 from physiflow.bench import BenchResult, register
 from physiflow.bench.cvae import TINY, VIT_B16
@@ -41,17 +43,21 @@ def _realtime_factor(intent_config: dict, args: argparse.Namespace) -> tuple[flo
     policy = system.policy("physiflow", "physics", profile=True)
     env = hierarchical_env(make_env("scene", scene_task=args.task, from_pixels=True, image_size=system.image_size,
                                     mode="physics", extra_time=60.0), policy)
-    td = env.reset()
-    td = env.step_and_maybe_reset(policy(td))[1]  # warm-up (first renders, lazy init)
+    td = env.step_and_maybe_reset(policy(env.reset()))[1]  # warm-up (first renders, lazy init)
     policy.timings.clear()
     policy.calls.clear()
-    start = time.perf_counter()
+    wall, resets = 0.0, 0
     for _ in range(args.steps):
-        td = env.step_and_maybe_reset(policy(td))[1]
-    wall = time.perf_counter() - start
+        start = time.perf_counter()
+        td = env.step(policy(td))
+        wall += time.perf_counter() - start
+        td = step_mdp(td)
+        if td["done"].any():  # a fall ends the episode: the reset (synthesis, layout) is not control time
+            td, resets = env.reset(), resets + 1
     latency = policy.latency_ms()
     per_step_policy = sum(policy.timings.values()) / args.steps
     latency["env_step_incl_render"] = 1e3 * (wall / args.steps - per_step_policy)
+    latency["resets"] = resets
     return args.steps * 0.02 / wall, latency
 
 
@@ -64,6 +70,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         rtf, latency = _realtime_factor(config, args)
         figures[f"realtime_factor_{name}"] = rtf
         rows.append({"config": name, "what": "real-time factor", "value": rtf, "unit": "x"})
+        figures[f"episode_resets_{name}"] = latency.pop("resets")
         for brain, ms in latency.items():
             figures[f"{brain}_ms_{name}"] = ms
             rows.append({"config": name, "what": f"{brain} per call", "value": ms, "unit": "ms"})

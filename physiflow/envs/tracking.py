@@ -56,6 +56,7 @@ class TrackingRewards:
     body_pos: tuple[float, float] = (1.0, 0.1)  # root-relative key-body RMS error (m)
     root_height: tuple[float, float] = (0.5, 0.05)  # m
     root_orientation: tuple[float, float] = (0.5, 0.3)  # angle between gravity directions (rad)
+    root_yaw: tuple[float, float] = (0.5, 0.4)  # wrapped heading error (rad); the terms above are yaw-blind
     root_lin_vel: tuple[float, float] = (0.5, 0.5)  # heading-frame velocity error (m/s)
     root_ang_vel: tuple[float, float] = (0.25, 1.5)  # rad/s
     action_rate: float = 0.02  # penalty on |a_t - a_{t-1}|^2
@@ -237,6 +238,7 @@ class TrackingTask(G1Task):
             kernel(w.joint_pos, math.sqrt(feats["joint_sq"])) + kernel(w.body_pos, math.sqrt(feats["body_sq"]))
             + kernel(w.root_height, float(feats["root"][2] - ref.qpos[f, 2]))
             + kernel(w.root_orientation, feats["tilt"])
+            + kernel(w.root_yaw, math.remainder(float(ref.yaw[f]) - float(feats["yaw"]), math.tau))
             + kernel(w.root_lin_vel, math.sqrt(float(lin_vel @ lin_vel)))
             + kernel(w.root_ang_vel, math.sqrt(float(ang_vel @ ang_vel)))
         )  # fmt: skip
