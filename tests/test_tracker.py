@@ -170,3 +170,19 @@ def test_losses_see_the_updated_normalisation_statistics(env, tracker):
     with torch.no_grad():
         fresh = env.rollout(4, tracker.teacher_actor, break_when_any_done=False).reshape(-1)
     assert abs(float(loss(fresh)["kl_approx"])) < 1e-5
+
+
+def test_checkpoints_of_the_earlier_metadata_layout_still_load(tmp_path):
+    from dataclasses import asdict
+
+    from safetensors.torch import save_model
+
+    tracker = MotionTracker(TrackerConfig(student_dim=12, teacher_dim=20, hidden=(8,)))
+    legacy = {"tracker_config": json.dumps(asdict(tracker.config))}
+    save_model(tracker, str(tmp_path / "old.safetensors"), metadata=legacy)
+    loaded = MotionTracker.load(tmp_path / "old.safetensors")
+    obs = torch.randn(3, 12)
+    torch.testing.assert_close(loaded.student_head(obs)[0], tracker.student_head(obs)[0])
+    with pytest.raises(ValueError, match="not a MotionTracker checkpoint"):
+        save_model(tracker, str(tmp_path / "foreign.safetensors"), metadata={"kind": "Other", "config": "{}"})
+        MotionTracker.load(tmp_path / "foreign.safetensors")

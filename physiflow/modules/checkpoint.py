@@ -26,6 +26,11 @@ def read_checkpoint_config(path: str | Path, *, kind: str) -> tuple[dict, dict[s
         raise FileNotFoundError(f"{kind} checkpoint not found: {path}")
     with safe_open(str(path), framework="pt") as f:
         metadata = f.metadata() or {}
+    if "kind" not in metadata:  # files written before the shared format (physiflow 0.1 development builds)
+        legacy = metadata.get("tracker_config") if kind == "MotionTracker" else (
+            metadata.get("config") if metadata.get("generator") == kind else None)
+        if legacy is not None:
+            return json.loads(legacy), metadata
     if metadata.get("kind") != kind:
         raise ValueError(f"{path}: not a {kind} checkpoint (it holds {metadata.get('kind')!r})")
     return json.loads(metadata["config"]), metadata
