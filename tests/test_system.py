@@ -41,7 +41,8 @@ def system() -> PhysiFlowSystem:
                                                    latent_dim=LATENT, sample_steps=2))
     tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
     leverb = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(32,)))
-    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, leverb=leverb)
+    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, leverb=leverb,
+                           intent_no_curriculum=intent, flow_no_curriculum=flow)
 
 
 def _first_actions(system: PhysiFlowSystem, variant: str, mode: str) -> torch.Tensor:
@@ -54,7 +55,8 @@ def _first_actions(system: PhysiFlowSystem, variant: str, mode: str) -> torch.Te
 
 def test_folder_round_trip_gives_the_same_actions(system, tmp_path):
     loaded = PhysiFlowSystem.load(system.save(tmp_path / "system"))
-    for variant, mode in (("physiflow", "physics"), ("leverb", "physics"), ("physiflow", "kinematic")):
+    for variant, mode in (("physiflow", "physics"), ("leverb", "physics"), ("physiflow", "kinematic"),
+                          ("no_curriculum", "open_loop")):
         torch.manual_seed(0)
         ours = _first_actions(system, variant, mode)
         torch.manual_seed(0)

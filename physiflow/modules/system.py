@@ -4,6 +4,8 @@ Variants (what the nine-task evaluation compares):
 
 * ``"physiflow"`` — CVAE prior -> flow model (after stage 4) -> chunk executor -> controller;
 * ``"no_stage4"`` — the same with the flow model before physics-aware fine-tuning;
+* ``"no_curriculum"`` — CVAE and flow model of the same stages with the CVAE trained without its
+  two-phase curriculum (uniform weights from the start);
 * ``"ground_truth_motion"`` — the scene's own motion instead of the flow model (an upper bound);
 * ``"leverb"`` — the LeVERB-style baseline: ``z_vl`` + proprioception straight to joint targets.
 
@@ -36,11 +38,13 @@ from physiflow.modules.leverb import LatentVerbPolicy
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
 
-VARIANTS = ("physiflow", "no_stage4", "ground_truth_motion", "leverb")
+VARIANTS = ("physiflow", "no_stage4", "no_curriculum", "ground_truth_motion", "leverb")
 MODES = ("kinematic", "open_loop", "physics")
 SYSTEM_FILE = "system.json"
 BRAIN_FILES = {"intent": "intent_cvae.safetensors", "tracker": "tracker.safetensors", "flow": "flow.safetensors",
-               "flow_no_stage4": "flow_no_stage4.safetensors", "leverb": "leverb.safetensors"}
+               "flow_no_stage4": "flow_no_stage4.safetensors", "leverb": "leverb.safetensors",
+               "intent_no_curriculum": "intent_cvae_no_curriculum.safetensors",
+               "flow_no_curriculum": "flow_no_curriculum.safetensors"}
 
 
 def scene_mode(mode: str) -> str:
@@ -55,12 +59,17 @@ class PhysiFlowSystem:
 
     def __init__(self, *, intent: IntentCVAE, tracker: MotionTracker, flow: MotionFlowMatcher | None = None,
                  flow_no_stage4: MotionFlowMatcher | None = None, leverb: LatentVerbPolicy | None = None,
+                 intent_no_curriculum: IntentCVAE | None = None, flow_no_curriculum: MotionFlowMatcher | None = None,
                  hierarchy: HierarchyConfig | None = None, siglip: str | None = None):
         self.intent, self.tracker, self.flow = intent.eval(), tracker, flow
         self.flow_no_stage4, self.leverb = flow_no_stage4, leverb
+        self.intent_no_curriculum, self.flow_no_curriculum = intent_no_curriculum, flow_no_curriculum
         self.hierarchy = hierarchy or HierarchyConfig(latent_dim=intent.config.latent_dim)
         self.siglip = siglip
-        self._prior = IntentPrior(intent, tokenizer=load_tokenizer(siglip))
+        tokenizer = load_tokenizer(siglip)
+        self._prior = IntentPrior(intent, tokenizer=tokenizer)
+        self._prior_no_curriculum = IntentPrior(intent_no_curriculum, tokenizer=tokenizer) if (
+            intent_no_curriculum is not None) else None
 
     @property
     def image_size(self) -> int:
@@ -68,7 +77,8 @@ class PhysiFlowSystem:
 
     def available(self, variant: str, mode: str) -> bool:
         """Whether the system can run ``variant`` in ``mode``."""
-        needs = {"physiflow": self.flow, "no_stage4": self.flow_no_stage4, "leverb": self.leverb}
+        needs = {"physiflow": self.flow, "no_stage4": self.flow_no_stage4, "leverb": self.leverb,
+                 "no_curriculum": self.flow_no_curriculum if self.intent_no_curriculum is not None else None}
         if variant == "leverb" and mode != "physics":
             return False
         return variant == "ground_truth_motion" or needs.get(variant) is not None
@@ -82,12 +92,13 @@ class PhysiFlowSystem:
         if not self.available(variant, mode):
             raise ValueError(f"variant {variant!r} cannot run in mode {mode!r} with this system")
         hierarchy = hierarchy or self.hierarchy
-        intent = CVAEIntent(self._prior)
+        intent = CVAEIntent(self._prior_no_curriculum if variant == "no_curriculum" else self._prior)
         if variant == "leverb":
             return HierarchicalPolicy(intent=intent, planner=None, controller=LatentVerbController(self.leverb),
                                       config=hierarchy, profile=profile, action_key=action_key)
         planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
-                   "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4)}[variant]()
+                   "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
+                   "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
         controller = {"kinematic": KinematicController, "open_loop": OpenLoopController,
                       "physics": lambda: TrackerController(self.tracker.student_head,
                                                            control_dt=0.02)}[mode]()
@@ -121,7 +132,8 @@ class PhysiFlowSystem:
         payload = json.loads((root / SYSTEM_FILE).read_text())
         files = payload["files"]
         loaders = {"intent": IntentCVAE.load, "tracker": MotionTracker.load, "flow": MotionFlowMatcher.load,
-                   "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load}
+                   "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load,
+                   "intent_no_curriculum": IntentCVAE.load, "flow_no_curriculum": MotionFlowMatcher.load}
         brains = {name: loaders[name](root / filename) for name, filename in files.items()}
         raw = payload["hierarchy"]
         raw["state_key"] = tuple(raw["state_key"])

@@ -54,6 +54,7 @@ class SystemTrainingConfig:
     batch_size: int = 32
     paper_scale_flow: bool = False
     tracker: str | None = None  # tracker checkpoint; None = the shipped student
+    no_curriculum_ablation: bool = False  # also train stages 2-4 with the CVAE curriculum off (Table II ablation)
     seed: int = 0
 
 
@@ -96,6 +97,29 @@ def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple
     return net.eval(), history
 
 
+def train_stages_2_to_4(samples: dict, dataset: VLADataset, tracker: MotionTracker, config: SystemTrainingConfig,
+                        logger, report: dict, lap, *, suffix: str = "", curriculum: bool = True):
+    """Stages 2-4 on prepared samples: ``(intent, flow after stage 4, flow before stage 4)``."""
+    intent = train_intent(samples, steps=config.intent_steps, batch_size=config.batch_size,
+                          image_size=config.image_size, siglip=config.siglip, seed=config.seed,
+                          loss_kw=None if curriculum else {"curriculum": False})
+    lap(f"stage2_intent{suffix}")
+    z = prior_latents(intent, samples)
+    data = flow_dataset(dataset, z)
+    flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
+                             else MotionGeneratorConfig.compact())
+    fit_normalizer(flow, data)
+    report[f"flow_curve{suffix}"] = train_generator(FlowMatchingLoss(flow), data, steps=config.flow_steps,
+                                                    batch_size=config.batch_size, seed=config.seed, logger=logger,
+                                                    desc=f"flow{suffix}")
+    lap(f"stage3_flow{suffix}")
+    flow_no_stage4 = copy.deepcopy(flow)
+    report[f"stage4_curve{suffix}"] = train_stage4(flow, tracker, task_mean_latents(z, data["task_id"]), config,
+                                                   logger)
+    lap(f"stage4_finetune{suffix}")
+    return intent, flow.eval(), flow_no_stage4.eval()
+
+
 def train_system(out: str | Path, config: SystemTrainingConfig | None = None) -> tuple[PhysiFlowSystem, dict]:
     """Run the stages into ``out`` (dataset, logs, the saved system); returns the system and a report."""
     config = config or SystemTrainingConfig()
@@ -115,22 +139,14 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
                                                                       image_size=config.image_size))
     samples = prepare_samples(dataset, load_tokenizer(config.siglip), config.image_size)
     lap("stage2_dataset")
-    intent = train_intent(samples, steps=config.intent_steps, batch_size=config.batch_size,
-                          image_size=config.image_size, siglip=config.siglip, seed=config.seed)
-    lap("stage2_intent")
-    z = prior_latents(intent, samples)
-    data = flow_dataset(dataset, z)
-    flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
-                             else MotionGeneratorConfig.compact())
-    fit_normalizer(flow, data)
-    report["flow_curve"] = train_generator(FlowMatchingLoss(flow), data, steps=config.flow_steps,
-                                           batch_size=config.batch_size, seed=config.seed, logger=logger, desc="flow")
-    lap("stage3_flow")
-    flow_no_stage4 = copy.deepcopy(flow)
-    report["stage4_curve"] = train_stage4(flow, tracker, task_mean_latents(z, data["task_id"]), config, logger)
-    lap("stage4_finetune")
-    system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow.eval(), flow_no_stage4=flow_no_stage4.eval(),
-                             siglip=config.siglip)
+    intent, flow, flow_no_stage4 = train_stages_2_to_4(samples, dataset, tracker, config, logger, report, lap)
+    ablation = {}
+    if config.no_curriculum_ablation:
+        intent_nc, flow_nc, _ = train_stages_2_to_4(samples, dataset, tracker, config, logger, report, lap,
+                                                    suffix="_no_curriculum", curriculum=False)
+        ablation = {"intent_no_curriculum": intent_nc, "flow_no_curriculum": flow_nc}
+    system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow_no_stage4,
+                             siglip=config.siglip, **ablation)
     if config.leverb_iterations > 0:
         _, report["leverb_dagger"] = train_leverb(system, config)
         lap("leverb_dagger")
