@@ -145,7 +145,12 @@ def test_reference_state_init_and_zero_residual_tracking(clips):
         errors.append(ts.observation["metrics"][1])
         assert not ts.last()
     assert np.mean(errors) < 0.05  # PD on the reference keeps a slow arm raise within 5 cm
-    assert 0 < ts.reward < 3.25
+    from dataclasses import astuple
+
+    from physiflow.envs.tracking import TrackingRewards
+
+    best = sum(term[0] for term in astuple(TrackingRewards()) if isinstance(term, tuple))  # every kernel at 1
+    assert 0 < ts.reward < best
 
 
 def test_scene_kinematic_replay_achieves_every_task():
