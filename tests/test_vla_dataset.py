@@ -45,3 +45,12 @@ def test_interrupted_runs_leave_complete_episodes_and_resume(tmp_path, config):
     assert json.loads((tmp_path / "meta.json").read_text())["last_run"]["new_samples"] > 0
     with pytest.raises(FileNotFoundError, match="no VLA dataset"):
         VLADataset(tmp_path / "missing")
+
+
+def test_parallel_generation_matches_the_serial_dataset(tmp_path, config):
+    serial = generate_vla_dataset(tmp_path / "serial", config, progress=False)
+    parallel = generate_vla_dataset(tmp_path / "parallel", config, progress=False, workers=2)
+    assert parallel.meta["last_run"]["workers"] == 2
+    assert [e["episode"] for e in parallel.episodes] == [e["episode"] for e in serial.episodes]
+    torch.testing.assert_close(parallel.data["state"], serial.data["state"])  # same seeds, same episodes
+    assert parallel.instructions == serial.instructions

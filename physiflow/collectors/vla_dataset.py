@@ -10,15 +10,17 @@ frame with its validity mask, task id and episode id. A fraction of episodes is 
 Storage: one ``TensorDict.memmap`` folder per episode, written under a temporary name and renamed into
 place when complete, then listed in ``index.json`` (rewritten atomically). An interrupted run leaves a
 valid dataset of complete episodes, and a new run resumes after them. ``meta.json`` records counts, seeds,
-the task mix and package versions.
+the task mix, package versions and the throughput. ``workers > 1`` generates episodes in parallel processes.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from importlib import metadata
 from pathlib import Path
@@ -105,25 +107,46 @@ def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[Tensor
     return data, meta
 
 
+def _write_episode(root: Path, config: VLADatasetConfig, index: int, tracker=None) -> dict:
+    """Generate episode ``index`` into ``root/episodes`` (a hidden partial folder renamed when complete)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    data, meta = _episode(config, index, tracker)
+    final = root / "episodes" / f"{index:06d}"
+    partial = root / "episodes" / f".{index:06d}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    data.memmap(partial)
+    os.replace(partial, final)  # the episode appears only once complete
+    return meta
+
+
+def _episode_results(root: Path, config: VLADatasetConfig, todo: list[int], tracker, workers: int):
+    """Metadata of each new episode as it completes (in a spawn process pool when ``workers > 1``)."""
+    if workers <= 1:
+        for i in todo:
+            yield _write_episode(root, config, i, tracker)
+        return
+    if tracker is not None:
+        raise ValueError("workers > 1 replays kinematically only (a tracker callable is not shared across processes)")
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_write_episode, root, config, i) for i in todo]
+        for future in as_completed(futures):
+            yield future.result()
+
+
 def generate_vla_dataset(root: str | Path, config: VLADatasetConfig | None = None, *, tracker=None,
-                         progress: bool = True) -> VLADataset:
+                         progress: bool = True, workers: int = 1) -> VLADataset:
     """Generate (or resume) the dataset at ``root``; returns it. ``tracker(observation) -> joint targets``
-    replays through physics; without one the replay is kinematic."""
+    replays through physics; without one the replay is kinematic. ``workers > 1`` generates episodes in
+    that many processes (kinematic replay); the index lists each episode once it is complete."""
     config = config or VLADatasetConfig()
     root = Path(root)
     (root / "episodes").mkdir(parents=True, exist_ok=True)
     index = json.loads((root / INDEX).read_text()) if (root / INDEX).is_file() else {"episodes": []}
     done = {e["episode"] for e in index["episodes"]}
+    todo = [i for i in range(config.episodes) if i not in done]
     start, frames = time.perf_counter(), 0
-    for i in tqdm(range(config.episodes), desc="VLA episodes", disable=not progress):
-        if i in done:
-            continue
-        data, meta = _episode(config, i, tracker)
-        final = root / "episodes" / f"{i:06d}"
-        partial = root / "episodes" / f".{i:06d}.partial"
-        shutil.rmtree(partial, ignore_errors=True)
-        data.memmap(partial)
-        os.replace(partial, final)  # the episode appears only once complete
+    results = _episode_results(root, config, todo, tracker, workers)
+    for meta in tqdm(results, total=len(todo), desc="VLA episodes", disable=not progress):
         index["episodes"].append(meta)
         index["episodes"].sort(key=lambda e: e["episode"])
         _write_json(root / INDEX, index)
@@ -134,7 +157,7 @@ def generate_vla_dataset(root: str | Path, config: VLADatasetConfig | None = Non
                               "samples": sum(e["samples"] for e in index["episodes"]),
                               "language_only": sum(not e["has_images"] for e in index["episodes"]),
                               "task_mix": {t: tasks.count(t) for t in TASKS}, "versions": _versions(),
-                              "last_run": {"new_samples": frames, "seconds": elapsed,
+                              "last_run": {"new_samples": frames, "seconds": elapsed, "workers": workers,
                                            "samples_per_s": frames / elapsed if elapsed > 0 else None}})
     return VLADataset(root)
 

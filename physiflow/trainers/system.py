@@ -45,6 +45,7 @@ class SystemTrainingConfig:
 
     episodes: int = 27  # VLA episodes (3 per task)
     image_size: int = 64
+    dataset_workers: int = 2  # processes generating VLA episodes
     siglip: str | None = None  # SigLIP id or directory; None = tiny towers built from configs
     intent_steps: int = 300
     flow_steps: int = 600
@@ -136,7 +137,8 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
     tracker = MotionTracker.load(config.tracker or SHIPPED_STUDENT)
     lap("stage1_tracker_load")
     dataset = generate_vla_dataset(out / "dataset", VLADatasetConfig(episodes=config.episodes, seed=config.seed,
-                                                                      image_size=config.image_size))
+                                                                      image_size=config.image_size),
+                                   workers=config.dataset_workers)
     samples = prepare_samples(dataset, load_tokenizer(config.siglip), config.image_size)
     lap("stage2_dataset")
     intent, flow, flow_no_stage4 = train_stages_2_to_4(samples, dataset, tracker, config, logger, report, lap)
