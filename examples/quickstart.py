@@ -1,7 +1,7 @@
 # %% [markdown]
 # # physiflow quickstart
 #
-# The main job of the README's first command, on built-in defaults (about 15 minutes on a 2-core CPU):
+# The main job of the README's first command, on built-in defaults (about 7 minutes on a 2-core CPU):
 #
 # 1. physiflow's own Unitree G1 stands under the default PD servos (physics and PD at 1 kHz);
 # 2. a task motion is synthesized ("walk to the chair and sit down"), laid out in a randomised VLA scene and
