@@ -104,7 +104,8 @@ class G1Env(EnvBase):
 
     # ----------------------------------------------------------------- helpers
     def _on_workers(self, fn, args=None, only=None) -> list:
-        """``fn(env_i, args[i])`` for every env (or the envs where ``only`` is true), each on its own worker."""
+        """``fn(env_i, args[i])`` for every env (or the envs where ``only`` is true, in index order), each env
+        on its own worker; the results in the same order."""
         args = [None] * len(self.envs) if args is None else list(args)
         chosen = [i for i in range(len(self.envs)) if only is None or only[i]]
         if not self._workers:
@@ -144,7 +145,7 @@ class G1Env(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(-1).cpu().numpy()
-        chosen = [i for i in range(len(self.envs)) if mask is None or mask[i]]
+        chosen = range(len(self.envs)) if mask is None else np.flatnonzero(mask)
         for i, timestep in zip(chosen, self._on_workers(lambda env, _: env.reset(), only=mask), strict=True):
             self._last[i] = timestep.observation
         out = self._gather(self._last, self._diverged())

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from physiflow.modules.system import PhysiFlowSystem
+from physiflow.modules.tracker import MeanAction
 
 
 class FlowSampler(nn.Module):
@@ -43,17 +44,6 @@ class PriorPath(nn.Module):
 
     def forward(self, ego, exo, input_ids, attention_mask) -> torch.Tensor:
         return self.intent.infer(ego, exo, input_ids, attention_mask)
-
-
-class MeanAction(nn.Module):
-    """The tracker head's mean action (normalisation inside the head)."""
-
-    def __init__(self, head: nn.Module):
-        super().__init__()
-        self.head = head
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.head(obs)[0]
 
 
 def example_inputs(system: PhysiFlowSystem, *, batch: int = 1, seed: int = 0) -> dict[str, tuple[torch.Tensor, ...]]:

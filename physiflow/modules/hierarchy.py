@@ -188,6 +188,11 @@ class LatentVerbController(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------- the policy
+def state_primer(config: HierarchyConfig) -> TensorDictPrimer:
+    """The ``TensorDictPrimer`` that creates (zeros) and resets a hierarchy's recurrent state."""
+    return TensorDictPrimer(recurrent_state_spec(config), expand_specs=True)
+
+
 def recurrent_state_spec(config: HierarchyConfig) -> Composite:
     """Per-env shapes of the hierarchy's recurrent state (no batch dimensions)."""
     c = config
@@ -230,7 +235,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
 
     def make_primer(self) -> TensorDictPrimer:
         """Creates the recurrent state at reset (zeros; the policy initialises it where ``is_init``)."""
-        return TensorDictPrimer(self.state_spec(), expand_specs=True)
+        return state_primer(self.config)
 
     def _timed(self, name: str, fn, *args):
         if not self.profile:
@@ -259,11 +264,12 @@ class HierarchicalPolicy(TensorDictModuleBase):
             state["chunk"][init] = robot[init, None].expand(-1, self.config.horizon, -1)
         return state, init
 
-    def _plan(self, td: TensorDictBase, state: dict[str, torch.Tensor], robot: torch.Tensor) -> None:
+    def _plan(self, flat: TensorDictBase, state: dict[str, torch.Tensor], robot: torch.Tensor) -> None:
+        """Intent and planner on the envs whose chunk is used up (``flat``: the observation, flattened)."""
         rows = (state["cursor"].reshape(-1) >= self.config.execute).nonzero().reshape(-1)
         if len(rows) == 0:
             return
-        sub = td.reshape(-1)[rows]
+        sub = flat[rows]
         z = self._timed("intent", self.intent, sub)
         state["z_vl"][rows] = z.to(state["z_vl"].dtype)
         if self.planner is not None:
@@ -280,10 +286,11 @@ class HierarchicalPolicy(TensorDictModuleBase):
         robot = tensordict.get(self.config.state_key).reshape(-1, STATE_DIM)
         with torch.no_grad():
             state, _ = self._read_state(tensordict, robot)
-            self._plan(tensordict, state, robot)
+            flat = tensordict.reshape(-1)
+            self._plan(flat, state, robot)
             index = torch.arange(robot.shape[0], device=robot.device)
             target = state["chunk"][index, state["cursor"].reshape(-1)]
-            inp = ControlInput(td=tensordict.reshape(-1), robot=robot, previous=state["previous_reference"],
+            inp = ControlInput(td=flat, robot=robot, previous=state["previous_reference"],
                                current=state["reference"], target=target, z=state["z_vl"],
                                action_history=state["action_history"])
             action, raw = self._timed("controller", self.controller, inp)
@@ -305,5 +312,5 @@ def hierarchical_env(env, *configs: HierarchyConfig | HierarchicalPolicy) -> Tra
     """``env`` with ``InitTracker`` and the recurrent-state primers of one or more hierarchies (their configs
     or the policies; none = the default config)."""
     configs = [c.config if isinstance(c, HierarchicalPolicy) else c for c in configs] or [HierarchyConfig()]
-    primers = [TensorDictPrimer(recurrent_state_spec(c), expand_specs=True) for c in configs]
+    primers = [state_primer(c) for c in configs]
     return TransformedEnv(env, Compose(InitTracker(), *primers))

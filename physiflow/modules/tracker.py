@@ -116,10 +116,10 @@ class MotionTracker(nn.Module):
 
     def deterministic_student(self) -> TensorDictModule:
         """The deployable policy: the student's mean action (``"action"``), no sampling."""
-        return TensorDictModule(_MeanOf(self.student_head), in_keys=[self.student_key], out_keys=["action"])
+        return TensorDictModule(MeanAction(self.student_head), in_keys=[self.student_key], out_keys=["action"])
 
     def deterministic_teacher(self) -> TensorDictModule:
-        return TensorDictModule(_MeanOf(self.teacher_head), in_keys=[self.teacher_key], out_keys=["action"])
+        return TensorDictModule(MeanAction(self.teacher_head), in_keys=[self.teacher_key], out_keys=["action"])
 
     # ----------------------------------------------------------------- checkpoints
     def save(self, path: str | Path, *, extra: dict[str, str] | None = None) -> Path:
@@ -134,7 +134,7 @@ class MotionTracker(nn.Module):
         return load_weights(cls(TrackerConfig(**raw)), path).to(device)
 
 
-class _MeanOf(nn.Module):
+class MeanAction(nn.Module):
     def __init__(self, head: GaussianPolicyHead):
         super().__init__()
         self.head = head
