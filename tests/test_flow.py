@@ -98,6 +98,25 @@ def test_ddpm_schedule_and_samplers():
     torch.testing.assert_close(a, b)  # DDIM is deterministic given the initial noise
 
 
+def test_ddpm_posterior_step_matches_the_closed_form_and_clamps_x0():
+    ddpm = MotionDDPM(TINY, clip_x0=None)
+    x, z, s, k = torch.randn(2, 10, 38), torch.randn(2, 256), torch.randn(2, 38), 40
+    with torch.no_grad():
+        eps = ddpm.epsilon(x, torch.full((2,), k), z, s)
+        torch.manual_seed(0)
+        ours = ddpm._ancestral_step(x, k, z, s, None)
+    beta, abar, prev = ddpm.betas[k], ddpm.alpha_bar[k], ddpm.alpha_bar[k - 1]
+    mean = (x - beta / torch.sqrt(1 - abar) * eps) / torch.sqrt(1 - beta)  # Ho et al., eq. 11
+    torch.manual_seed(0)
+    expected = mean + torch.sqrt(beta * (1 - prev) / (1 - abar)) * torch.randn(x.shape)
+    torch.testing.assert_close(ours, expected, atol=1e-4, rtol=1e-4)
+    clipped = MotionDDPM(TINY, clip_x0=2.0)
+    with torch.no_grad():  # untrained: eps is arbitrary, yet the clean chunk stays in range
+        for sampler in ("ddpm", "ddim"):
+            sample = clipped.normalizer.motion(clipped.sample(z, s, sampler=sampler))
+            assert sample.abs().max() <= 2.0 + 1e-5, sampler
+
+
 def test_ar_kv_cache_matches_uncached_generation():
     ar = MotionAutoregressive(TINY).eval()
     z, s = torch.randn(2, 256), torch.randn(2, 38)

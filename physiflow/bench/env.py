@@ -9,6 +9,9 @@ import mujoco
 import numpy as np
 import torch
 
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+
 from physiflow.bench import BenchResult, register
 from physiflow.envs import NO_RANDOMIZATION, make_dm_env, make_env
 from physiflow.envs.scene import render_views
@@ -29,6 +32,27 @@ def _torchrl_rate(env, steps: int) -> float:
     start = time.perf_counter()
     env.rollout(steps, policy=_zero_policy, break_when_any_done=False)
     return steps * env.batch_size.numel() / (time.perf_counter() - start)
+
+
+class _ReplayEnv(EnvBase):
+    """An env with ``env``'s specs whose step returns a recorded output: what TorchRL's own per-step
+    machinery (step, done handling, ``step_mdp``, rollout stacking) costs with these keys."""
+
+    def __init__(self, env: EnvBase):
+        super().__init__(batch_size=env.batch_size, device=env.device)
+        self.observation_spec, self.action_spec = env.observation_spec.clone(), env.action_spec.clone()
+        self.reward_spec, self.done_spec = env.reward_spec.clone(), env.done_spec.clone()
+        self._first = env.reset()
+        self._next = env.step(self._first.set("action", env.action_spec.zero()))["next"]
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        return self._first.exclude("action").clone(False)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._next.clone(False)  # shallow: a real step builds new tensors, it copies none
+
+    def _set_seed(self, seed: int | None) -> None:
+        pass
 
 
 def _dm_rate(env, steps: int) -> float:
@@ -64,7 +88,9 @@ def run(args: argparse.Namespace) -> BenchResult:
     dm_env = make_dm_env("tracking", seed=0, **cfg)
     raw = _raw_rate(dm_env, args.steps)
     dm = _dm_rate(dm_env, args.steps)
-    single = _torchrl_rate(make_env("tracking", num_envs=1, **cfg), args.steps)
+    env = make_env("tracking", num_envs=1, **cfg)
+    single = _torchrl_rate(env, args.steps)
+    floor = _torchrl_rate(_ReplayEnv(env), args.steps)
     batched = _torchrl_rate(make_env("tracking", num_envs=args.batch, **cfg), max(50, args.steps // args.batch))
     scene = make_dm_env("scene", seed=0, from_pixels=True, scene_task="navigate_sit", mode="kinematic")
     scene.reset()
@@ -74,15 +100,19 @@ def run(args: argparse.Namespace) -> BenchResult:
         render_views(scene.task, scene.physics)
     render_ms = 1e3 * (time.perf_counter() - start) / args.renders
     figures = {"env_steps_per_s": single, "raw_mujoco_env_steps_per_s": raw, "ratio": single / raw,
-               "dm_env_steps_per_s": dm, "dm_ratio": dm / raw, "batched_env_steps_per_s": batched,
+               "dm_env_steps_per_s": dm, "dm_ratio": dm / raw, "torchrl_floor_steps_per_s": floor,
+               "ratio_ceiling": (1 / raw) / (1 / raw + 1 / floor), "batched_env_steps_per_s": batched,
                "batched_num_envs": args.batch, "render_ms_pair": render_ms}
     rows = [
         {"what": "bare mj_step loop (20 substeps, PD inside)", "envs": 1, "steps_per_s": raw},
         {"what": "dm_control tracking env (obs, reward, DR off)", "envs": 1, "steps_per_s": dm},
         {"what": "TorchRL tracking env, rollout", "envs": 1, "steps_per_s": single},
+        {"what": "TorchRL machinery alone (same keys, recorded step)", "envs": 1, "steps_per_s": floor},
         {"what": "TorchRL tracking env, rollout", "envs": args.batch, "steps_per_s": batched},
         {"what": "ego + exo render, 224x224 (ms per pair)", "envs": 1, "steps_per_s": render_ms},
     ]
     notes = ["1 torch thread; the batched env steps its physics on os.cpu_count() threads (MuJoCo releases the GIL); "
-             "physics at 1 kHz, policy at 50 Hz; ratio = TorchRL single env / bare loop"]
+             "physics at 1 kHz, policy at 50 Hz; ratio = TorchRL single env / bare loop",
+             "ratio_ceiling = the ratio an env with free observations, rewards and wrappers would reach: bare loop "
+             "+ TorchRL's own per-step cost"]
     return BenchResult(figures=figures, rows=rows, notes=notes)

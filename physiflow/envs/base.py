@@ -139,7 +139,7 @@ def check_action(action) -> np.ndarray:
     array = np.asarray(action, dtype=np.float64)
     if array.shape != (NUM_JOINTS,):
         raise ValueError(f"action must have shape ({NUM_JOINTS},) (joint-position targets), got {array.shape}")
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():
         raise ValueError(f"action holds non-finite values at joints {np.flatnonzero(~np.isfinite(array)).tolist()}")
     return array
 

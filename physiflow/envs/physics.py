@@ -29,7 +29,7 @@ class G1Physics(dm_mujoco.Physics):
                 "bodies": np.array([m.body(b).id for b in G1_BODY_NAMES]),
                 "qpos": _as_slice(np.array([m.jnt_qposadr[m.joint(j).id] for j in G1_JOINT_NAMES])),
                 "qvel": _as_slice(np.array([m.jnt_dofadr[m.joint(j).id] for j in G1_JOINT_NAMES])),
-                "actuators": np.array([m.actuator(j.removesuffix("_joint")).id for j in G1_JOINT_NAMES]),
+                "actuators": _as_slice(np.array([m.actuator(j.removesuffix("_joint")).id for j in G1_JOINT_NAMES])),
                 "pelvis": m.body("pelvis").id,
                 "torso": m.body("torso_link").id,
             })  # fmt: skip

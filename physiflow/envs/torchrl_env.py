@@ -118,10 +118,9 @@ class G1Env(EnvBase):
 
         Float entries are packed into one buffer and converted once; the TensorDict holds views of it.
         """
-        flat = np.empty((len(observations), self._flat_size), dtype=np.float32)
-        for i, obs in enumerate(observations):
-            for name, start, stop in self._flat_layout:
-                flat[i, start:stop] = obs[name].reshape(-1)
+        names = [name for name, _, _ in self._flat_layout]
+        flat = np.array([np.concatenate([obs[name].reshape(-1) for name in names]) for obs in observations],
+                        dtype=np.float32)
         buffer = torch.from_numpy(flat).to(self.device)
         tree: dict = {}
         for (name, start, stop), shape in zip(self._flat_layout, self._flat_shapes, strict=True):
@@ -159,8 +158,8 @@ class G1Env(EnvBase):
         if action.shape != expected:
             raise ValueError(f"key 'action' must have shape {expected}, got {tuple(action.shape)}")
         actions = action.detach().cpu().to(torch.float64).numpy()
-        if not np.all(np.isfinite(actions)):
-            bad = sorted({int(i) for i in np.argwhere(~np.isfinite(actions))[:, 0]})
+        if not np.isfinite(actions).all():
+            bad = np.flatnonzero(~np.isfinite(actions).all(axis=-1)).tolist()
             raise ValueError(f"key 'action' holds non-finite values for envs {bad}")
         rewards = np.zeros(len(self.envs))
         terminated = np.zeros(len(self.envs), dtype=bool)

@@ -96,17 +96,22 @@ class ReferenceTrack:
     body_pos: np.ndarray  # [T, 14, 3] world
     body_pos_local: np.ndarray  # [T, 14, 3] root-relative, heading frame
     root_rot: np.ndarray  # [T, 3, 3] world from reference root
+    features: np.ndarray  # [T, 39] the yaw-independent part of the student's reference frame (see module doc)
+    future: np.ndarray  # [T, 29 + 3 + 9] joints, root position and root rotation (flattened), for future frames
 
     @classmethod
     def of(cls, clip: MotionClip, fps: float) -> ReferenceTrack:
         clip = clip if abs(clip.fps - fps) < 1e-9 else clip.resample(fps)
         rot = quat_to_matrix(torch.tensor(clip.root_quat)).numpy()  # [T, 3, 3]
         ang_local = np.einsum("tji,tj->ti", rot, clip.root_ang_vel)
+        features = np.concatenate([clip.qpos[:, 7:], clip.root_lin_vel_heading, ang_local, clip.qpos[:, 2:3],
+                                   -rot[:, 2, :]], axis=1)
+        future = np.concatenate([clip.qpos[:, 7:], clip.qpos[:, :3], rot.reshape(-1, 9)], axis=1)
         return cls(
             qpos=clip.qpos, joint_vel=clip.joint_vel, root_lin_vel_heading=clip.root_lin_vel_heading,
             root_lin_vel_world=clip.root_lin_vel, root_ang_vel_local=ang_local, gravity_local=-rot[:, 2, :],
             yaw=clip.heading, body_pos=clip.body_pos[:, KEY_INDEX], body_pos_local=clip.body_pos_heading[:, KEY_INDEX],
-            root_rot=rot,
+            root_rot=rot, features=features, future=future,
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -149,6 +154,7 @@ class TrackingTask(G1Task):
                                ref.joint_vel[self.frame]])
         physics.set_state(ref.qpos[self.frame], qvel)
         self._privileged = privileged_vector(self.params)
+        self._key_bodies = physics._index()["bodies"][KEY_INDEX]
         lo, hi = physics.model.ptr.jnt_range[1:].T
         margin = 0.025 * (hi - lo)
         self._soft_limits = (lo + margin, hi - margin)
@@ -169,7 +175,7 @@ class TrackingTask(G1Task):
         self._cache = None
 
     # ----------------------------------------------------------------- per-step features
-    def _features(self, physics: G1Physics) -> dict[str, np.ndarray]:
+    def _features(self, physics: G1Physics) -> dict:
         """Quantities shared by observation, reward and termination, computed once per step."""
         if getattr(self, "_cache", None) is not None:
             return self._cache
@@ -177,85 +183,72 @@ class TrackingTask(G1Task):
         rotation = physics.pelvis_rotation()
         yaw, rz = heading_rotation(rotation)
         root = physics.root_pos()
-        body = physics.body_pos(KEY_INDEX)
+        body = physics.data.xpos[self._key_bodies]  # [14, 3]
         local = (body - root) @ rz
-        ref_local = ref.body_pos_local[f]
         joints = physics.joint_pos()
         joint_diff = joints - ref.qpos[f, 7:]
-        body_diff = local - ref_local
-        body_sq = np.einsum("ij,ij->i", body_diff, body_diff)
-        world_diff = body - ref.body_pos[f]
+        diffs = np.stack([local - ref.body_pos_local[f], body - ref.body_pos[f]])  # [2, 14, 3]
+        squares = np.einsum("kij,kij->ki", diffs, diffs)  # [2, 14]
+        errors = np.sqrt(squares).mean(axis=1)
         self._cache = {
             "yaw": yaw, "rz": rz, "rotation": rotation, "root": root, "body": body, "local": local, "joints": joints,
-            "joint_error": float(np.abs(joint_diff).sum()) / NUM_JOINTS,
-            "joint_sq": float(joint_diff @ joint_diff) / NUM_JOINTS,
-            "body_sq": float(body_sq.sum()) / len(body_sq),
-            "body_error": float(np.sqrt(body_sq).sum()) / len(body_sq),
-            "body_error_world": float(np.sqrt(np.einsum("ij,ij->i", world_diff, world_diff)).sum()) / len(body_sq),
+            "joint_error": float(np.abs(joint_diff).mean()), "joint_sq": float(joint_diff @ joint_diff) / NUM_JOINTS,
+            "body_sq": float(squares[0].mean()), "body_error": float(errors[0]), "body_error_world": float(errors[1]),
             "tilt": math.acos(max(-1.0, min(1.0, float(-rotation[2] @ ref.gravity_local[f])))),
         }  # fmt: skip
         return self._cache
 
-    def _reference_features(self, physics: G1Physics, frame: int, yaw: float) -> np.ndarray:
-        ref = self.reference
-        relative_yaw = ref.yaw[frame] - yaw
-        return np.concatenate([
-            ref.qpos[frame, 7:], ref.root_lin_vel_heading[frame], ref.root_ang_vel_local[frame],
-            ref.qpos[frame, 2:3], ref.gravity_local[frame], [math.sin(relative_yaw), math.cos(relative_yaw)],
-        ])  # fmt: skip
-
-    def _future_frames(self, feats: dict[str, np.ndarray]) -> np.ndarray:
+    def _future_frames(self, feats: dict) -> np.ndarray:
+        """``[K * 38]``: per future frame, joints, root position relative to the robot and root 6D rotation
+        (columns 0 and 1 of the rotation relative to the robot's heading), both in the robot's heading frame."""
         ref, rz = self.reference, feats["rz"]
-        idx = np.minimum(self.frame + self._future_offsets, len(ref) - 1)
-        rel = (ref.qpos[idx, :3] - feats["root"]) @ rz  # [K, 3] in the robot's heading frame
-        relative = np.matmul(rz.T, ref.root_rot[idx])  # [K, 3, 3]
-        rot6d = relative[:, :, :2].transpose(0, 2, 1).reshape(len(idx), 6)  # columns 0 and 1
-        return np.concatenate([ref.qpos[idx, 7:], rel, rot6d], axis=1).reshape(-1)
+        frames = ref.future[np.minimum(self.frame + self._future_offsets, len(ref) - 1)]  # [K, 41]
+        rel = (frames[:, NUM_JOINTS : NUM_JOINTS + 3] - feats["root"]) @ rz
+        rotation = frames[:, NUM_JOINTS + 3 :].reshape(-1, 3, 3)
+        rot6d = np.einsum("ji,kjc->kci", rz, rotation[:, :, :2]).reshape(len(frames), 6)
+        return np.concatenate([frames[:, :NUM_JOINTS], rel, rot6d], axis=1).reshape(-1)
 
     def get_observation(self, physics: G1Physics):
-        feats = self._features(physics)
-        reference = self._reference_features(physics, self.frame, feats["yaw"])
-        student = np.concatenate([self.proprio_history(), reference])
-        rotation = feats["rotation"]
+        feats, ref, f = self._features(physics), self.reference, self.frame
+        relative_yaw = ref.yaw[f] - feats["yaw"]
+        student = np.concatenate([self.proprio_history(), ref.features[f],
+                                  (math.sin(relative_yaw), math.cos(relative_yaw))])
         privileged = np.concatenate([
-            rotation.T @ physics.root_lin_vel_world(), feats["root"][2:3],
-            (self.reference.body_pos_local[self.frame] - feats["local"]).reshape(-1),
-            self._future_frames(feats), self._privileged,
+            physics.root_lin_vel_world() @ feats["rotation"], feats["root"][2:3],
+            (ref.body_pos_local[f] - feats["local"]).reshape(-1), self._future_frames(feats), self._privileged,
         ])  # fmt: skip
         metrics = np.array([feats["joint_error"], feats["body_error"], feats["body_error_world"]])
         return {"student": student, "teacher": np.concatenate([student, privileged]),
-                "reference_joint_pos": self.reference.qpos[self.frame, 7:].copy(), "metrics": metrics}
+                "reference_joint_pos": ref.qpos[f, 7:].copy(), "metrics": metrics}
 
     def get_reward(self, physics: G1Physics) -> float:
         w, feats, ref, f = self.config.rewards, self._features(physics), self.reference, self.frame
 
-        def kernel(term: tuple[float, float], error: float) -> float:
-            return term[0] * math.exp(-(error * error) / (term[1] * term[1]))
+        def kernel(term: tuple[float, float], error_sq: float) -> float:
+            return term[0] * math.exp(-error_sq / (term[1] * term[1]))
 
-        lin_vel = feats["rz"].T @ physics.root_lin_vel_world() - ref.root_lin_vel_heading[f]
+        lin_vel = physics.root_lin_vel_world() @ feats["rz"] - ref.root_lin_vel_heading[f]
         ang_vel = physics.root_ang_vel_local() - ref.root_ang_vel_local[f]
+        yaw_error = math.remainder(float(ref.yaw[f]) - feats["yaw"], math.tau)
         reward = (
-            kernel(w.joint_pos, math.sqrt(feats["joint_sq"])) + kernel(w.body_pos, math.sqrt(feats["body_sq"]))
-            + kernel(w.root_height, float(feats["root"][2] - ref.qpos[f, 2]))
-            + kernel(w.root_orientation, feats["tilt"])
-            + kernel(w.root_yaw, math.remainder(float(ref.yaw[f]) - float(feats["yaw"]), math.tau))
-            + kernel(w.root_lin_vel, math.sqrt(float(lin_vel @ lin_vel)))
-            + kernel(w.root_ang_vel, math.sqrt(float(ang_vel @ ang_vel)))
+            kernel(w.joint_pos, feats["joint_sq"]) + kernel(w.body_pos, feats["body_sq"])
+            + kernel(w.root_height, float(feats["root"][2] - ref.qpos[f, 2]) ** 2)
+            + kernel(w.root_orientation, feats["tilt"] ** 2) + kernel(w.root_yaw, yaw_error**2)
+            + kernel(w.root_lin_vel, float(lin_vel @ lin_vel)) + kernel(w.root_ang_vel, float(ang_vel @ ang_vel))
         )  # fmt: skip
         return reward - self._penalties(physics, feats)
 
-    def _penalties(self, physics: G1Physics, feats: dict[str, np.ndarray]) -> float:
+    def _penalties(self, physics: G1Physics, feats: dict) -> float:
         w = self.config.rewards
         previous = self._history[1][-NUM_JOINTS:] if len(self._history) > 1 else self.last_action
         delta = self.last_action - previous
         lo, hi = self._soft_limits
         q = feats["joints"]
         limit = float(np.maximum(q - hi, 0.0).sum() + np.maximum(lo - q, 0.0).sum())
-        feet_vel = physics.data.cvel[physics._index()["bodies"][KEY_INDEX[FEET]], 3:5]
+        feet_vel = physics.data.cvel[self._key_bodies[FEET], 3:5]
         on_ground = feats["body"][FEET, 2] < 0.06
         slip = float(np.einsum("ij,ij->i", feet_vel, feet_vel) @ on_ground)
-        rate = float(delta @ delta)
-        return w.action_rate * rate + w.joint_limit * limit + w.foot_slip * slip
+        return w.action_rate * float(delta @ delta) + w.joint_limit * limit + w.foot_slip * slip
 
     def get_termination(self, physics: G1Physics):
         feats, ref, f = self._features(physics), self.reference, self.frame

@@ -220,12 +220,18 @@ def cosine_betas(steps: int, *, s: float = 0.008) -> torch.Tensor:
 
 
 class MotionDDPM(_GemmaMotionBackbone):
-    """DDPM baseline: epsilon prediction on the same backbone; ``forward(z_vl, state)`` samples a chunk."""
+    """DDPM baseline: epsilon prediction on the same backbone; ``forward(z_vl, state)`` samples a chunk.
 
-    def __init__(self, config: MotionGeneratorConfig | None = None, *, diffusion_steps: int = 100):
+    Both samplers step through the predicted clean chunk ``x0 = (x_k - sqrt(1 - abar_k) eps) / sqrt(abar_k)``,
+    clamped to ``[-clip_x0, clip_x0]`` in normalised units (Ho et al.'s ``clip_denoised``): at the noisiest
+    steps ``1 / sqrt(abar_k)`` reaches ~30 under the cosine schedule and would amplify any error in eps.
+    """
+
+    def __init__(self, config: MotionGeneratorConfig | None = None, *, diffusion_steps: int = 100,
+                 clip_x0: float | None = 10.0):
         super().__init__(config or MotionGeneratorConfig(), bidirectional=True, timed=True)
         betas = cosine_betas(diffusion_steps)
-        self.diffusion_steps = diffusion_steps
+        self.diffusion_steps, self.clip_x0 = diffusion_steps, clip_x0
         self.register_buffer("betas", betas)
         self.register_buffer("alpha_bar", torch.cumprod(1 - betas, 0))
 
@@ -252,21 +258,31 @@ class MotionDDPM(_GemmaMotionBackbone):
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
         return self.normalizer.motion_inverse(x)
 
-    def _ancestral_step(self, x, k: int, z, state, generator):
-        beta, alpha_bar = self.betas[k], self.alpha_bar[k]
+    def _denoise(self, x, k: int, z, state) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(x0, eps)`` at step ``k``: the clean chunk implied by the predicted noise, clamped, and the noise
+        consistent with the clamped chunk (what DDIM steps with)."""
+        alpha_bar = self.alpha_bar[k]
         eps = self.epsilon(x, torch.full((z.shape[0],), k, device=z.device), z, state)
-        mean = (x - beta / torch.sqrt(1 - alpha_bar) * eps) / torch.sqrt(1 - beta)
+        x0 = (x - torch.sqrt(1 - alpha_bar) * eps) / torch.sqrt(alpha_bar)
+        if self.clip_x0 is None:
+            return x0, eps
+        x0 = x0.clamp(-self.clip_x0, self.clip_x0)
+        return x0, (x - torch.sqrt(alpha_bar) * x0) / torch.sqrt(1 - alpha_bar)
+
+    def _ancestral_step(self, x, k: int, z, state, generator):
+        """A sample of the posterior q(x_{k-1} | x_k, x0) (its mean at k = 0)."""
+        x0, _ = self._denoise(x, k, z, state)
         if k == 0:
-            return mean
-        variance = beta * (1 - self.alpha_bar[k - 1]) / (1 - alpha_bar)
+            return x0
+        beta, alpha_bar, prev = self.betas[k], self.alpha_bar[k], self.alpha_bar[k - 1]
+        mean = (torch.sqrt(prev) * beta * x0 + torch.sqrt(1 - beta) * (1 - prev) * x) / (1 - alpha_bar)
+        variance = beta * (1 - prev) / (1 - alpha_bar)
         noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
         return mean + torch.sqrt(variance) * noise
 
     def _ddim_step(self, x, k: int, k_prev: int, z, state):
-        alpha_bar = self.alpha_bar[k]
         prev = self.alpha_bar[k_prev] if k_prev >= 0 else torch.ones((), device=x.device)
-        eps = self.epsilon(x, torch.full((z.shape[0],), k, device=z.device), z, state)
-        x0 = (x - torch.sqrt(1 - alpha_bar) * eps) / torch.sqrt(alpha_bar)
+        x0, eps = self._denoise(x, k, z, state)
         return torch.sqrt(prev) * x0 + torch.sqrt(1 - prev) * eps
 
     def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
