@@ -8,7 +8,6 @@ import time
 import mujoco
 import numpy as np
 import torch
-
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
