@@ -88,6 +88,7 @@ if __name__ == "__main__":
                           tracker=student)
     task_eval = evaluate_tracker(finetuned, task_motions(2, offset=1000).clips)
     report = {"student_general_on_held_out_real": general_eval, "student_finetuned_on_new_task_motions": task_eval,
+              "student_finetuned_on_held_out_real": evaluate_tracker(finetuned, val.clips),  # the shipped one
               "args": {k: str(v) for k, v in vars(args).items()}}
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     print(json.dumps({k: v["summary"] for k, v in report.items() if isinstance(v, dict) and "summary" in v}))

@@ -70,6 +70,35 @@ def test_same_seed_same_rollout_different_seed_differs(clips):
     assert not torch.allclose(a["next", "observation", "teacher"], c["next", "observation", "teacher"])
 
 
+def test_batched_tracking_outputs_match_separate_dm_envs(clips):
+    """The vectorised pass over a batch gives each env what its own dm_control env gives, resets included."""
+    cfg = {"motions": clips, "adaptive_sampling": False}
+    env = make_env("tracking", num_envs=3, seed=5, **cfg)
+    singles = [make_dm_env("tracking", seed=5 + i, **cfg) for i in range(3)]
+    for dm in singles:
+        dm.reset()  # G1Env resets its envs once when it is built
+    first = env.reset()
+    for i, dm in enumerate(singles):
+        np.testing.assert_allclose(first["observation", "teacher"][i].numpy(), dm.reset().observation["teacher"],
+                                   rtol=1e-6, atol=1e-6)
+    generator, ends = torch.Generator().manual_seed(0), 0
+    td = first
+    for _ in range(60):
+        action = 3.0 * torch.randn(3, 29, generator=generator)
+        out, td = env.step_and_maybe_reset(td.set("action", action))
+        for i, dm in enumerate(singles):
+            step = dm.step(action[i].double().numpy())
+            np.testing.assert_allclose(out["next", "observation", "teacher"][i].numpy(), step.observation["teacher"],
+                                       rtol=1e-6, atol=1e-6)
+            assert float(out["next", "reward"][i]) == pytest.approx(step.reward, rel=1e-5, abs=1e-6)
+            assert bool(out["next", "done"][i]) == step.last()
+            if step.last():
+                ends += 1
+                assert bool(out["next", "terminated"][i]) == (step.discount == 0.0)
+                dm.reset()
+    assert ends > 0  # random actions topple the robot: the comparison covered episode ends and resets
+
+
 def test_partial_reset_only_resets_masked_envs(clips):
     env = make_env("tracking", motions=clips, num_envs=3, seed=0)
     td = env.reset()

@@ -44,13 +44,6 @@ class ControlConfig:
         return round(steps)
 
 
-def heading_rotation(rotation: np.ndarray) -> tuple[float, np.ndarray]:
-    """Yaw (rad) of a rotation matrix and the 3x3 yaw rotation ``Rz`` (world from heading frame)."""
-    yaw = math.atan2(rotation[1, 0], rotation[0, 0])
-    c, s = math.cos(yaw), math.sin(yaw)
-    return yaw, np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 class G1Task(base.Task):
     """Base of the G1 tasks: actions are 29 joint-position targets for the PD servos (see subclasses for
     how an action maps to targets), delayed by the episode's action delay; pushes and proprioception
@@ -130,6 +123,9 @@ class G1Task(base.Task):
         """Stacked proprioception ``[history * 93]``, newest frame first."""
         return np.concatenate(self._history)
 
+    def end_episode(self, discount: float) -> None:
+        """Called once when an episode ends without a divergence (discount 0: failure; 1: time-out)."""
+
     def fallen(self, physics: G1Physics) -> bool:
         return bool(physics.root_pos()[2] < self.config.fall_height)
 
@@ -150,14 +146,23 @@ class G1Environment(control.Environment):
     A divergence (MuJoCo's instability warning, NaN, or speeds above the task's ``max_speed``) ends the
     episode with discount 0 and the task's ``diverged`` flag set; the returned observation is the last
     valid one, so no NaN leaves the environment.
+
+    A step is :meth:`advance` (action, physics, proprioception: per environment) then :meth:`finish_batch`
+    (reward, observation, termination). A batch of environments can advance in parallel threads and finish
+    together: tasks with a ``batch_outputs(tasks, physics)`` class method compute the batch's outputs in
+    one vectorised pass.
     """
 
     def step(self, action):
+        return self.advance(action) or self.finish_batch([self])[0]
+
+    def advance(self, action) -> dm_env.TimeStep | None:
+        """Apply ``action`` and step the physics. Returns the step's ``TimeStep`` when it is already decided
+        (a reset, or a divergence), else ``None``: :meth:`finish_batch` completes it."""
         if self._reset_next_step:
             return self.reset()
         task, physics = self._task, self._physics
         task.before_step(action, physics)
-        saved = self._last_observation
         try:
             if task.simulates_dynamics:
                 self._physics.step(self._n_sub_steps)
@@ -169,18 +174,29 @@ class G1Environment(control.Environment):
         if diverged:
             task.diverged = True
             self._reset_next_step = True
-            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, saved)
+            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self._last_observation)
         task.after_step(physics)
-        timestep = self._finish_step()
-        self._last_observation = timestep.observation
-        return timestep
+        return None
 
-    def _finish_step(self):
-        reward = self._task.get_reward(self._physics)
-        observation = self._task.get_observation(self._physics)
+    @staticmethod
+    def finish_batch(envs: list[G1Environment]) -> list[dm_env.TimeStep]:
+        """The ``TimeStep`` of each advanced environment (all on the same task class)."""
+        if not envs:
+            return []
+        batch = getattr(type(envs[0].task), "batch_outputs", None)
+        if batch is None:
+            outputs = [(e.task.get_reward(e.physics), e.task.get_observation(e.physics),
+                        e.task.get_termination(e.physics)) for e in envs]
+        else:
+            outputs = batch([e.task for e in envs], [e.physics for e in envs])
+        return [env._conclude(*out) for env, out in zip(envs, outputs, strict=True)]
+
+    def _conclude(self, reward: float, observation, termination: float | None) -> dm_env.TimeStep:
         self._step_count += 1
-        discount = 1.0 if self._step_count >= self._step_limit else self._task.get_termination(self._physics)
+        self._last_observation = observation
+        discount = 1.0 if self._step_count >= self._step_limit else termination
         if discount is not None:
+            self._task.end_episode(discount)
             self._reset_next_step = True
             return dm_env.TimeStep(dm_env.StepType.LAST, reward, discount, observation)
         return dm_env.TimeStep(dm_env.StepType.MID, reward, 1.0, observation)

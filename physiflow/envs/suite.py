@@ -51,6 +51,16 @@ class _FlatObservation(dm_env.Environment):
     def step(self, action):
         return self._map(self._env.step(action))
 
+    def advance(self, action) -> dm_env.TimeStep | None:
+        """See :meth:`G1Environment.advance`."""
+        timestep = self._env.advance(action)
+        return None if timestep is None else self._map(timestep)
+
+    @staticmethod
+    def finish_batch(envs: list[_FlatObservation]) -> list[dm_env.TimeStep]:
+        """See :meth:`G1Environment.finish_batch`."""
+        return [e._map(t) for e, t in zip(envs, G1Environment.finish_batch([e._env for e in envs]), strict=True)]
+
     def observation_spec(self):
         return self._map(dm_env.TimeStep(None, None, None, self._env.observation_spec())).observation
 

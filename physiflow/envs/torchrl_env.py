@@ -1,8 +1,9 @@
 """``G1Env``: a batch of dm_control G1 environments as one TorchRL ``EnvBase``.
 
-The N environments step in-process, one after the other (each one's 20 physics steps run in C inside
-``mj_step``); their observations are gathered into preallocated buffers and handed to TorchRL as one
-TensorDict ``[N]``. Observation names of the dm_control task with ``/`` become nested keys
+The N environments step in-process on worker threads (each one's 20 physics steps run in C inside
+``mj_step``, which releases the GIL); tasks that can (tracking) then compute the whole batch's rewards and
+observations in one vectorised NumPy pass. The observations are packed into one buffer and handed to TorchRL
+as one TensorDict ``[N]``. Observation names of the dm_control task with ``/`` become nested keys
 (``"observation/student"`` -> ``("observation", "student")``); string observations (the instruction)
 become non-tensor entries. Partial resets follow TorchRL's ``"_reset"`` mask.
 """
@@ -61,6 +62,7 @@ class G1Env(EnvBase):
         self._workers = [ThreadPoolExecutor(1) for _ in range(threads)] if threads > 1 else []
         self.envs = [factory(seed + i) for i in range(num_envs)]
         self._last = [t.observation for t in self._on_workers(lambda env, _: env.reset())]
+        self._batched = hasattr(self.envs[0], "finish_batch") and hasattr(type(self.envs[0].task), "batch_outputs")
         first = self._last[0]
         self._text = [k for k, v in first.items() if np.asarray(v).dtype.kind in "OUS"]
         self._names = [k for k in first if k not in self._text]
@@ -105,13 +107,19 @@ class G1Env(EnvBase):
     # ----------------------------------------------------------------- helpers
     def _on_workers(self, fn, args=None, only=None) -> list:
         """``fn(env_i, args[i])`` for every env (or the envs where ``only`` is true, in index order), each env
-        on its own worker; the results in the same order."""
+        on its own worker; the results in the same order. Each worker gets its envs in one call (one thread
+        hand-off per worker and step, not per env)."""
         args = [None] * len(self.envs) if args is None else list(args)
         chosen = [i for i in range(len(self.envs)) if only is None or only[i]]
         if not self._workers:
             return [fn(self.envs[i], args[i]) for i in chosen]
-        futures = [self._workers[i % len(self._workers)].submit(fn, self.envs[i], args[i]) for i in chosen]
-        return [f.result() for f in futures]
+        count = len(self._workers)
+        groups = [[i for i in chosen if i % count == w] for w in range(count)]
+        futures = [worker.submit(lambda group: [fn(self.envs[i], args[i]) for i in group], group)
+                   for worker, group in zip(self._workers, groups, strict=True) if group]
+        results = dict(zip((i for group in groups for i in group), (r for f in futures for r in f.result()),
+                           strict=True))
+        return [results[i] for i in chosen]
 
     def _gather(self, observations: Sequence[dict], diverged: Sequence[bool]) -> TensorDict:
         """One TensorDict [N] from N observation dicts (copied out of the envs' buffers).
@@ -164,8 +172,7 @@ class G1Env(EnvBase):
         rewards = np.zeros(len(self.envs))
         terminated = np.zeros(len(self.envs), dtype=bool)
         truncated = np.zeros(len(self.envs), dtype=bool)
-        timesteps = self._on_workers(lambda env, a: env.step(a), actions)
-        for i, timestep in enumerate(timesteps):
+        for i, timestep in enumerate(self._step_envs(actions)):
             self._last[i] = timestep.observation
             rewards[i] = timestep.reward or 0.0
             if timestep.last():
@@ -176,6 +183,18 @@ class G1Env(EnvBase):
         out.update({"reward": torch.from_numpy(rewards[:, None]).to(self.device, torch.float32),
                     "terminated": flags[:, 0:1], "truncated": flags[:, 1:2], "done": flags[:, 2:3]})
         return out
+
+    def _step_envs(self, actions: np.ndarray) -> list[dm_env.TimeStep]:
+        """One ``TimeStep`` per env. Envs whose task computes a batch's outputs at once (``batch_outputs``)
+        advance their physics on the workers, then finish together in one vectorised pass."""
+        if not self._batched:
+            return self._on_workers(lambda env, a: env.step(a), actions)
+        timesteps = self._on_workers(lambda env, a: env.advance(a), actions)
+        pending = [i for i, timestep in enumerate(timesteps) if timestep is None]
+        finished = type(self.envs[0]).finish_batch([self.envs[i] for i in pending])
+        for i, timestep in zip(pending, finished, strict=True):
+            timesteps[i] = timestep
+        return timesteps
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         """Free each env's renderer on its own worker thread, then stop the workers."""

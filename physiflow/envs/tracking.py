@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from physiflow.envs.base import NUM_JOINTS, PROPRIO_DIM, ControlConfig, G1Task, heading_rotation
+from physiflow.envs.base import NUM_JOINTS, PROPRIO_DIM, ControlConfig, G1Task
 from physiflow.envs.physics import G1Physics
 from physiflow.envs.randomization import privileged_vector
 from physiflow.motion.clip import MotionClip
@@ -45,6 +45,7 @@ KEY_INDEX = np.array([G1_BODY_NAMES.index(b) for b in KEY_BODIES])
 FEET = np.array([KEY_BODIES.index("left_ankle_roll_link"), KEY_BODIES.index("right_ankle_roll_link")])
 REFERENCE_DIM = NUM_JOINTS + 3 + 3 + 1 + 3 + 2
 FUTURE_FRAME_DIM = NUM_JOINTS + 3 + 6
+FUTURE_RECORD_DIM = NUM_JOINTS + 3 + 9  # a future frame as stored: joints, root position, root rotation matrix
 PRIVILEGED_PARAMS_DIM = 13
 
 
@@ -98,6 +99,7 @@ class ReferenceTrack:
     root_rot: np.ndarray  # [T, 3, 3] world from reference root
     features: np.ndarray  # [T, 39] the yaw-independent part of the student's reference frame (see module doc)
     future: np.ndarray  # [T, 29 + 3 + 9] joints, root position and root rotation (flattened), for future frames
+    record: np.ndarray  # [T, 124] what one step reads: features (39), yaw (1), body_pos_local (42), body_pos (42)
 
     @classmethod
     def of(cls, clip: MotionClip, fps: float) -> ReferenceTrack:
@@ -112,6 +114,8 @@ class ReferenceTrack:
             root_lin_vel_world=clip.root_lin_vel, root_ang_vel_local=ang_local, gravity_local=-rot[:, 2, :],
             yaw=clip.heading, body_pos=clip.body_pos[:, KEY_INDEX], body_pos_local=clip.body_pos_heading[:, KEY_INDEX],
             root_rot=rot, features=features, future=future,
+            record=np.concatenate([features, clip.heading[:, None], clip.body_pos_heading[:, KEY_INDEX].reshape(-1, 42),
+                                   clip.body_pos[:, KEY_INDEX].reshape(-1, 42)], axis=1),
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -153,8 +157,10 @@ class TrackingTask(G1Task):
         qvel = np.concatenate([ref.root_lin_vel_world[self.frame], ref.root_ang_vel_local[self.frame],
                                ref.joint_vel[self.frame]])
         physics.set_state(ref.qpos[self.frame], qvel)
+        self._cache = None  # the outputs of the previous episode's last step
         self._privileged = privileged_vector(self.params)
         self._key_bodies = physics._index()["bodies"][KEY_INDEX]
+        self._feet, self._pelvis = self._key_bodies[FEET], physics._index()["pelvis"]
         lo, hi = physics.model.ptr.jnt_range[1:].T
         margin = 0.025 * (hi - lo)
         self._soft_limits = (lo + margin, hi - margin)
@@ -174,93 +180,142 @@ class TrackingTask(G1Task):
         self.frame += 1
         self._cache = None
 
-    # ----------------------------------------------------------------- per-step features
-    def _features(self, physics: G1Physics) -> dict:
-        """Quantities shared by observation, reward and termination, computed once per step."""
-        if getattr(self, "_cache", None) is not None:
-            return self._cache
-        ref, f = self.reference, self.frame
-        rotation = physics.pelvis_rotation()
-        yaw, rz = heading_rotation(rotation)
-        root = physics.root_pos()
-        body = physics.data.xpos[self._key_bodies]  # [14, 3]
-        local = (body - root) @ rz
-        joints = physics.joint_pos()
-        joint_diff = joints - ref.qpos[f, 7:]
-        diffs = np.stack([local - ref.body_pos_local[f], body - ref.body_pos[f]])  # [2, 14, 3]
-        squares = np.einsum("kij,kij->ki", diffs, diffs)  # [2, 14]
-        errors = np.sqrt(squares).mean(axis=1)
-        self._cache = {
-            "yaw": yaw, "rz": rz, "rotation": rotation, "root": root, "body": body, "local": local, "joints": joints,
-            "joint_error": float(np.abs(joint_diff).mean()), "joint_sq": float(joint_diff @ joint_diff) / NUM_JOINTS,
-            "body_sq": float(squares[0].mean()), "body_error": float(errors[0]), "body_error_world": float(errors[1]),
-            "tilt": math.acos(max(-1.0, min(1.0, float(-rotation[2] @ ref.gravity_local[f])))),
-        }  # fmt: skip
+    # ----------------------------------------------------------------- per-step outputs
+    def _row(self, physics: G1Physics) -> np.ndarray:
+        """Everything one step's outputs read, as one vector in :meth:`_layout` order."""
+        ref, f, d = self.reference, self.frame, physics.data
+        future = ref.future[np.minimum(f + self._future_offsets, len(ref) - 1)]
+        previous = self._history[1][-NUM_JOINTS:] if len(self._history) > 1 else self.last_action
+        return np.concatenate([
+            d.qpos[0:3], physics.joint_pos(), d.qvel[0:6], d.xpos[self._key_bodies].reshape(-1),
+            d.xmat[self._pelvis], d.cvel[self._feet, 3:5].reshape(-1), ref.record[f], future.reshape(-1),
+            self.proprio_history(), self.last_action, previous, self._privileged,
+        ])  # fmt: skip
+
+    def _layout(self) -> dict[str, slice]:
+        sizes = {"root": 3, "joints": NUM_JOINTS, "root_vel": 6, "body": 3 * len(KEY_BODIES), "pelvis_rotation": 9,
+                 "feet_vel": 4, "record": 124, "future": FUTURE_RECORD_DIM * len(self._future_offsets),
+                 "history": self.config.history * PROPRIO_DIM, "last_action": NUM_JOINTS, "previous_action": NUM_JOINTS,
+                 "privileged": PRIVILEGED_PARAMS_DIM}  # fmt: skip
+        bounds = np.cumsum([0, *sizes.values()])
+        return {name: slice(int(a), int(b)) for name, a, b in zip(sizes, bounds[:-1], bounds[1:], strict=True)}
+
+    @classmethod
+    def batch_outputs(cls, tasks: list[TrackingTask], physics: list[G1Physics]) -> list[tuple]:
+        """``(reward, observation, termination)`` of each task after its step, computed in one vectorised
+        pass (:func:`tracking_outputs`); the tasks must share one configuration."""
+        config = tasks[0].config
+        if any(t.config != config for t in tasks):
+            raise ValueError("batch_outputs needs tasks with one configuration")
+        rows = np.stack([t._row(p) for t, p in zip(tasks, physics, strict=True)])
+        inputs = {name: rows[:, part] for name, part in tasks[0]._layout().items()}
+        reward, observation, failed = tracking_outputs(inputs, config, tasks[0]._soft_limits)
+        over = np.array([t.frame >= len(t.reference) - 1 for t in tasks])
+        termination = [0.0 if f else (1.0 if o else None) for f, o in zip(failed, over, strict=True)]
+        return [(float(reward[i]), {k: v[i] for k, v in observation.items()}, termination[i])
+                for i in range(len(tasks))]
+
+    def _outputs(self, physics: G1Physics) -> tuple[float, dict, float | None]:
+        if getattr(self, "_cache", None) is None:
+            self._cache = self.batch_outputs([self], [physics])[0]
         return self._cache
 
-    def _future_frames(self, feats: dict) -> np.ndarray:
-        """``[K * 38]``: per future frame, joints, root position relative to the robot and root 6D rotation
-        (columns 0 and 1 of the rotation relative to the robot's heading), both in the robot's heading frame."""
-        ref, rz = self.reference, feats["rz"]
-        frames = ref.future[np.minimum(self.frame + self._future_offsets, len(ref) - 1)]  # [K, 41]
-        rel = (frames[:, NUM_JOINTS : NUM_JOINTS + 3] - feats["root"]) @ rz
-        rotation = frames[:, NUM_JOINTS + 3 :].reshape(-1, 3, 3)
-        rot6d = np.einsum("ji,kjc->kci", rz, rotation[:, :, :2]).reshape(len(frames), 6)
-        return np.concatenate([frames[:, :NUM_JOINTS], rel, rot6d], axis=1).reshape(-1)
-
     def get_observation(self, physics: G1Physics):
-        feats, ref, f = self._features(physics), self.reference, self.frame
-        relative_yaw = ref.yaw[f] - feats["yaw"]
-        student = np.concatenate([self.proprio_history(), ref.features[f],
-                                  (math.sin(relative_yaw), math.cos(relative_yaw))])
-        privileged = np.concatenate([
-            physics.root_lin_vel_world() @ feats["rotation"], feats["root"][2:3],
-            (ref.body_pos_local[f] - feats["local"]).reshape(-1), self._future_frames(feats), self._privileged,
-        ])  # fmt: skip
-        metrics = np.array([feats["joint_error"], feats["body_error"], feats["body_error_world"]])
-        return {"student": student, "teacher": np.concatenate([student, privileged]),
-                "reference_joint_pos": ref.qpos[f, 7:].copy(), "metrics": metrics}
+        return self._outputs(physics)[1]
 
     def get_reward(self, physics: G1Physics) -> float:
-        w, feats, ref, f = self.config.rewards, self._features(physics), self.reference, self.frame
-
-        def kernel(term: tuple[float, float], error_sq: float) -> float:
-            return term[0] * math.exp(-error_sq / (term[1] * term[1]))
-
-        lin_vel = physics.root_lin_vel_world() @ feats["rz"] - ref.root_lin_vel_heading[f]
-        ang_vel = physics.root_ang_vel_local() - ref.root_ang_vel_local[f]
-        yaw_error = math.remainder(float(ref.yaw[f]) - feats["yaw"], math.tau)
-        reward = (
-            kernel(w.joint_pos, feats["joint_sq"]) + kernel(w.body_pos, feats["body_sq"])
-            + kernel(w.root_height, float(feats["root"][2] - ref.qpos[f, 2]) ** 2)
-            + kernel(w.root_orientation, feats["tilt"] ** 2) + kernel(w.root_yaw, yaw_error**2)
-            + kernel(w.root_lin_vel, float(lin_vel @ lin_vel)) + kernel(w.root_ang_vel, float(ang_vel @ ang_vel))
-        )  # fmt: skip
-        return reward - self._penalties(physics, feats)
-
-    def _penalties(self, physics: G1Physics, feats: dict) -> float:
-        w = self.config.rewards
-        previous = self._history[1][-NUM_JOINTS:] if len(self._history) > 1 else self.last_action
-        delta = self.last_action - previous
-        lo, hi = self._soft_limits
-        q = feats["joints"]
-        limit = float(np.maximum(q - hi, 0.0).sum() + np.maximum(lo - q, 0.0).sum())
-        feet_vel = physics.data.cvel[self._key_bodies[FEET], 3:5]
-        on_ground = feats["body"][FEET, 2] < 0.06
-        slip = float(np.einsum("ij,ij->i", feet_vel, feet_vel) @ on_ground)
-        return w.action_rate * float(delta @ delta) + w.joint_limit * limit + w.foot_slip * slip
+        return self._outputs(physics)[0]
 
     def get_termination(self, physics: G1Physics):
-        feats, ref, f = self._features(physics), self.reference, self.frame
-        failed = (self.fallen(physics) or abs(feats["root"][2] - ref.qpos[f, 2]) > self.config.max_height_error
-                  or feats["tilt"] > self.config.max_tilt_error)
-        if failed:
-            self.record_episode_end(failed=True)
-            return 0.0
-        if self.frame >= len(ref) - 1:
-            self.record_episode_end(failed=False)
-            return 1.0  # the clip is over: a truncation, not a failure
-        return None
+        """0 (failure: fall, height or tilt error), 1 (the clip is over: a truncation) or None."""
+        return self._outputs(physics)[2]
+
+    def end_episode(self, discount: float) -> None:
+        """Tell the library whether the episode failed at its current phase (adaptive sampling)."""
+        self.record_episode_end(failed=discount == 0.0)
+
+
+def _heading_frames(rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw ``[N]`` of rotation matrices ``[N, 3, 3]`` and the yaw rotations ``Rz [N, 3, 3]`` (world from heading)."""
+    yaw = np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.zeros_like(rotation)
+    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
+    return yaw, rz
+
+
+def _future_observation(future: np.ndarray, root: np.ndarray, rz: np.ndarray) -> np.ndarray:
+    """``[N, K * 38]``: per future frame ``[N, K, 41]``, joints, root position relative to the robot and root 6D
+    rotation (columns 0 and 1 of the rotation relative to the robot's heading), in the robot's heading frame."""
+    n, k = future.shape[:2]
+    rel = np.einsum("nki,nij->nkj", future[..., NUM_JOINTS : NUM_JOINTS + 3] - root[:, None], rz)
+    rotation = future[..., NUM_JOINTS + 3 :].reshape(n, k, 3, 3)
+    rot6d = np.einsum("nji,nkjc->nkci", rz, rotation[..., :2]).reshape(n, k, 6)
+    return np.concatenate([future[..., :NUM_JOINTS], rel, rot6d], axis=-1).reshape(n, -1)
+
+
+def tracking_outputs(x: dict[str, np.ndarray], config: TrackingConfig, soft_limits: tuple[np.ndarray, np.ndarray]):
+    """Reward ``[N]``, observations (see the module docstring; ``[N, ...]`` each) and failures ``[N]`` of a batch.
+
+    ``x`` holds the rows of :meth:`TrackingTask._layout` (``[N, size]`` each): robot state, the reference
+    record of the current frame, future reference frames, proprioception history and actions.
+    """
+    n, w, k = len(x["root"]), config.rewards, len(KEY_BODIES)
+    rotation = x["pelvis_rotation"].reshape(n, 3, 3)
+    yaw, rz = _heading_frames(rotation)
+    root, body, joints, rec = x["root"], x["body"].reshape(n, k, 3), x["joints"], x["record"]
+    ref_features, ref_yaw = rec[:, :REFERENCE_DIM - 2], rec[:, REFERENCE_DIM - 2]
+    ref_joints, ref_lin_vel, ref_ang_vel = rec[:, :NUM_JOINTS], rec[:, 29:32], rec[:, 32:35]
+    ref_height, ref_gravity = rec[:, 35], rec[:, 36:39]
+    ref_local, ref_body = rec[:, 40 : 40 + 3 * k].reshape(n, k, 3), rec[:, 40 + 3 * k :].reshape(n, k, 3)
+    local = np.einsum("nki,nij->nkj", body - root[:, None], rz)
+    joint_diff = joints - ref_joints
+    diffs = np.stack([local - ref_local, body - ref_body])  # [2, N, K, 3]
+    squares = np.einsum("mnki,mnki->mnk", diffs, diffs)
+    tilt = np.arccos(np.clip(np.einsum("ni,ni->n", -rotation[:, 2], ref_gravity), -1.0, 1.0))
+    relative_yaw = ref_yaw - yaw
+    student = np.concatenate([x["history"], ref_features, np.sin(relative_yaw)[:, None],
+                              np.cos(relative_yaw)[:, None]], axis=1)
+    lin_vel_world, ang_vel = x["root_vel"][:, :3], x["root_vel"][:, 3:]
+    privileged = np.concatenate([
+        np.einsum("ni,nij->nj", lin_vel_world, rotation), root[:, 2:3], (ref_local - local).reshape(n, -1),
+        _future_observation(x["future"].reshape(n, -1, FUTURE_RECORD_DIM), root, rz), x["privileged"],
+    ], axis=1)  # fmt: skip
+    errors = np.sqrt(squares).mean(axis=-1)
+    observation = {"student": student, "teacher": np.concatenate([student, privileged], axis=1),
+                   "reference_joint_pos": ref_joints.copy(),
+                   "metrics": np.stack([np.abs(joint_diff).mean(axis=1), errors[0], errors[1]], axis=1)}
+
+    def kernel(term: tuple[float, float], error_sq: np.ndarray) -> np.ndarray:
+        return term[0] * np.exp(-error_sq / (term[1] * term[1]))
+
+    lin_vel = np.einsum("ni,nij->nj", lin_vel_world, rz) - ref_lin_vel
+    ang_error = ang_vel - ref_ang_vel
+    yaw_error = np.remainder(ref_yaw - yaw + math.pi, math.tau) - math.pi
+    height_error = root[:, 2] - ref_height
+    reward = (
+        kernel(w.joint_pos, np.einsum("ni,ni->n", joint_diff, joint_diff) / NUM_JOINTS)
+        + kernel(w.body_pos, squares[0].mean(axis=1)) + kernel(w.root_height, height_error**2)
+        + kernel(w.root_orientation, tilt**2) + kernel(w.root_yaw, yaw_error**2)
+        + kernel(w.root_lin_vel, np.einsum("ni,ni->n", lin_vel, lin_vel))
+        + kernel(w.root_ang_vel, np.einsum("ni,ni->n", ang_error, ang_error))
+    )  # fmt: skip
+    reward -= _penalties(x, body, soft_limits, w)
+    failed = ((root[:, 2] < config.fall_height) | (np.abs(height_error) > config.max_height_error)
+              | (tilt > config.max_tilt_error))
+    return reward, observation, failed
+
+
+def _penalties(x: dict[str, np.ndarray], body: np.ndarray, soft_limits, w: TrackingRewards) -> np.ndarray:
+    """Action-rate, joint-limit and foot-slip penalties ``[N]``."""
+    delta = x["last_action"] - x["previous_action"]
+    lo, hi = soft_limits
+    q = x["joints"]
+    limit = np.maximum(q - hi, 0.0).sum(axis=1) + np.maximum(lo - q, 0.0).sum(axis=1)
+    feet_vel = x["feet_vel"].reshape(len(q), 2, 2)
+    on_ground = body[:, FEET, 2] < 0.06
+    slip = (np.einsum("nfi,nfi->nf", feet_vel, feet_vel) * on_ground).sum(axis=1)
+    return w.action_rate * np.einsum("ni,ni->n", delta, delta) + w.joint_limit * limit + w.foot_slip * slip
 
 
 def observation_sizes(config: TrackingConfig) -> dict[str, int]:
