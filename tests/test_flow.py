@@ -76,6 +76,19 @@ def test_samplers_integrate_from_noise_to_data():
         flow.sample(torch.zeros(1, 128), s)
 
 
+def test_temperature_scales_the_initial_noise():
+    flow = MotionFlowMatcher(TINY).eval()
+    z, s = torch.randn(2, 256), torch.randn(2, 38)
+    with torch.no_grad():
+        cooled = flow.sample(z, s, generator=torch.Generator().manual_seed(4), temperature=0.5)
+        noise = 0.5 * torch.randn(2, 10, 38, generator=torch.Generator().manual_seed(4))
+        torch.testing.assert_close(cooled, flow.sample(z, s, noise=noise))
+        modes = [flow.sample(z, s, generator=torch.Generator().manual_seed(k), temperature=0.0) for k in (0, 1)]
+    torch.testing.assert_close(modes[0], modes[1])  # temperature 0: the ODE from the mean, no randomness left
+    with pytest.raises(ValueError, match="temperature must be >= 0"):
+        flow.sample(z, s, temperature=-1.0)
+
+
 def test_training_reduces_each_loss(data):
     for model, loss_cls in ((MotionFlowMatcher(TINY), FlowMatchingLoss), (MotionDDPM(TINY), DDPMLoss),
                             (MotionAutoregressive(TINY), AutoregressiveLoss)):

@@ -3,7 +3,8 @@
 All three generators share the compact Gemma backbone, are trained in the same run on synthesized task
 motions (``--train-steps`` each), and are timed with one thread. Smoothness is measured on autonomous
 rollouts from held-out motions (each chunk conditioned on the last executed frame, 5 of 10 frames
-executed; ``fm_fused`` also fuses the overlapping frames, weight 0.8): ``tv`` = mean |q_{k+1} - q_k|
+executed; ``*_fused`` also fuse the overlapping frames, weight 0.8; ``fm_cool`` samples at a lower noise
+temperature, ``--temperature``): ``tv`` = mean |q_{k+1} - q_k|
 per frame (rad), ``jerk`` = mean |third difference| x fps^3 (rad/s^3), over the 29 joints.
 """
 
@@ -32,6 +33,7 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=4, help="synthesized motions per task for training")
     parser.add_argument("--repeats", type=int, default=30, help="timed chunks per setting")
     parser.add_argument("--rollout-chunks", type=int, default=16)
+    parser.add_argument("--temperature", type=float, default=0.5, help="FM sampling temperature of fm_cool")
 
 
 def _latency_ms(fn, repeats: int) -> dict[str, float]:
@@ -104,15 +106,15 @@ def run(args: argparse.Namespace) -> BenchResult:
     first = [min(50, m.clip.num_frames - frames - 1) for m in held_out]  # start inside the motion, not the idle
     start = torch.tensor(np.stack([m.clip.state[f] for m, f in zip(held_out, first, strict=True)]), dtype=torch.float32)
     z = train["z_vl"][[int((train["task_id"] == TASKS.index(m.metadata["task"])).nonzero()[0]) for m in held_out]]
-    generators = {"fm": settings["fm_euler_5"], "ddpm": settings["ddpm_100"], "ar": settings["ar_kv_cache"]}
+    generators = {"fm": settings["fm_euler_5"], "ddpm": settings["ddpm_100"], "ar": settings["ar_kv_cache"],
+                  "fm_cool": lambda z, s: fm.sample(z, s, steps=5, temperature=args.temperature)}
     with torch.no_grad():
         for name, fn in generators.items():
-            joints = rollout_chunks(fn, start, z, chunks=args.rollout_chunks)[..., 9:].numpy()
-            for key, value in smoothness(joints).items():
-                figures[f"{name}_{key}"] = value
-        fused = rollout_chunks(settings["fm_euler_5"], start, z, chunks=args.rollout_chunks, fuse=0.8)[..., 9:]
-        for key, value in smoothness(fused.numpy()).items():
-            figures[f"fm_fused_{key}"] = value
+            for suffix, fuse in (("", 0.0), ("_fused", 0.8)):
+                torch.manual_seed(0)
+                joints = rollout_chunks(fn, start, z, chunks=args.rollout_chunks, fuse=fuse)[..., 9:].numpy()
+                for key, value in smoothness(joints).items():
+                    figures[f"{name}{suffix}_{key}"] = value
     ground_truth = np.stack([m.clip.state[f + 1 : f + frames + 1, 9:] for m, f in zip(held_out, first, strict=True)])
     for key, value in smoothness(ground_truth).items():
         figures[f"ground_truth_{key}"] = value
@@ -124,17 +126,18 @@ def run(args: argparse.Namespace) -> BenchResult:
         "ar_chunk_ms": figures["ar_kv_cache_b1_ms"], "fm_per_sample_ms_b8": figures["fm_euler_5_b8_ms"] / 8,
         "fm_vs_ddpm": figures["ddpm_100_b1_ms"] / figures["fm_euler_5_b1_ms"],
         "fm_vs_ar": figures["ar_kv_cache_b1_ms"] / figures["fm_euler_5_b1_ms"],
-        "fm_jerk_vs_ar": figures["fm_jerk"] / figures["ar_jerk"], "fm_tv_vs_ar": figures["fm_tv"] / figures["ar_tv"],
-        "fm_fused_jerk_vs_ar": figures["fm_fused_jerk"] / figures["ar_jerk"],
-        "fm_fused_tv_vs_ar": figures["fm_fused_tv"] / figures["ar_tv"],
         "fm_forward_gflops_per_s": flops / (forward_ms / 1e3) / 1e9, "fm_forward_mflop": flops / 1e6,
         "matmul_peak_gflops_per_s": _matmul_peak_gflops(),
         "parameters": sum(p.numel() for p in fm.parameters()),
     })  # fmt: skip
-    for name in ("fm", "fm_fused", "ddpm", "ar", "ground_truth"):
+    for name in ("fm", "fm_fused", "fm_cool", "fm_cool_fused", "ddpm"):  # against unfused AR, as in the paper
+        for key in ("tv", "jerk"):
+            figures[f"{name}_{key}_vs_ar"] = figures[f"{name}_{key}"] / figures[f"ar_{key}"]
+    for name in ("fm", "fm_fused", "fm_cool", "fm_cool_fused", "ddpm", "ddpm_fused", "ar", "ar_fused", "ground_truth"):
         rows.append({"generator": f"smoothness: {name}", "tv_rad": figures[f"{name}_tv"],
                      "jerk_rad_s3": figures[f"{name}_jerk"]})
     notes = [f"compact Gemma ({figures['parameters']} parameters), 1 thread; FM default = Euler 5 steps",
+             f"fm_cool: FM at sampling temperature {args.temperature}; *_fused: overlap fusion 0.8; rollouts seeded",
              f"FM forward {figures['fm_forward_mflop']:.1f} MFLOP at {figures['fm_forward_gflops_per_s']:.2f} GFLOP/s "
              f"vs matmul peak {figures['matmul_peak_gflops_per_s']:.1f} GFLOP/s"]
     return BenchResult(figures=figures, rows=rows, notes=notes)

@@ -47,6 +47,7 @@ class MotionGeneratorConfig:
     intermediate_size: int = 384
     time_embed_dim: int = 64
     sample_steps: int = 5  # default ODE steps (flow matching)
+    sample_temperature: float = 1.0  # scale of the initial noise: 1 = the learned distribution, < 1 = nearer its mode
 
     @classmethod
     def compact(cls) -> MotionGeneratorConfig:
@@ -190,14 +191,25 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
         return self.head(self.encode(embeds)[:, 2:])
 
     def sample(self, z: torch.Tensor, state: torch.Tensor, *, steps: int | None = None, method: str = "euler",
-               noise: torch.Tensor | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Integrate dx/dt = v from t = 1 (Gaussian noise) to t = 0; returns the chunk in physical units."""
+               noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
+               temperature: float | None = None) -> torch.Tensor:
+        """Integrate dx/dt = v from t = 1 (Gaussian noise) to t = 0; returns the chunk in physical units.
+
+        ``temperature`` (default ``config.sample_temperature``) scales the drawn noise (not a given ``noise``):
+        below 1 the samples move towards the distribution's mode, as in Matcha-TTS's sampling temperature;
+        with an under-trained model this trades diversity for smoother chunks.
+        """
         _check_inputs(z, state, self.config)
         if method not in ("euler", "heun"):
             raise ValueError(f"method must be 'euler' or 'heun', got {method!r}")
+        temperature = self.config.sample_temperature if temperature is None else temperature
+        if temperature < 0:
+            raise ValueError(f"temperature must be >= 0, got {temperature}")
         steps = steps or self.config.sample_steps
         shape = (z.shape[0], self.config.horizon, self.config.state_dim)
-        x = noise if noise is not None else torch.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
+        if noise is None:
+            noise = temperature * torch.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
+        x = noise
         dt = 1.0 / steps
         for i in range(steps):
             t = torch.full((z.shape[0],), 1.0 - i * dt, device=z.device, dtype=z.dtype)
