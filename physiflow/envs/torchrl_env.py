@@ -72,6 +72,7 @@ class G1Env(EnvBase):
         sizes = [np.asarray(first[n]).size for n in floats]
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
         self._flat_layout = [(n, int(a), int(b)) for n, a, b in zip(floats, offsets[:-1], offsets[1:], strict=True)]
+        self._flat_names = [name for name, _, _ in self._flat_layout]
         self._flat_shapes = [np.asarray(first[n]).shape for n in floats]
         self._flat_size = int(offsets[-1])
 
@@ -126,7 +127,7 @@ class G1Env(EnvBase):
 
         Float entries are packed into one buffer and converted once; the TensorDict holds views of it.
         """
-        names = [name for name, _, _ in self._flat_layout]
+        names = self._flat_names
         flat = np.array([np.concatenate([obs[name].reshape(-1) for name in names]) for obs in observations],
                         dtype=np.float32)
         buffer = torch.from_numpy(flat).to(self.device)
@@ -141,7 +142,7 @@ class G1Env(EnvBase):
             texts = NonTensorStack(*(NonTensorData(str(np.asarray(o[name]).item())) for o in observations),
                                    batch_size=self.batch_size)
             _insert(tree, _nested(name), texts)
-        tree["diverged"] = torch.tensor(list(diverged), dtype=torch.bool, device=self.device).unsqueeze(-1)
+        tree["diverged"] = torch.from_numpy(np.array(diverged, dtype=bool)[:, None]).to(self.device)
         return _tensordict(tree, self.batch_size, self.device)
 
     def _diverged(self) -> list[bool]:

@@ -182,7 +182,7 @@ class TrackingTask(G1Task):
 
     # ----------------------------------------------------------------- per-step outputs
     def _row(self, physics: G1Physics) -> np.ndarray:
-        """Everything one step's outputs read, as one vector in :meth:`_layout` order."""
+        """Everything one step's outputs read, as one vector in ``_layout`` order."""
         ref, f, d = self.reference, self.frame, physics.data
         future = ref.future[np.minimum(f + self._future_offsets, len(ref) - 1)]
         previous = self._history[1][-NUM_JOINTS:] if len(self._history) > 1 else self.last_action
@@ -192,7 +192,9 @@ class TrackingTask(G1Task):
             self.proprio_history(), self.last_action, previous, self._privileged,
         ])  # fmt: skip
 
+    @functools.cached_property
     def _layout(self) -> dict[str, slice]:
+        """Where each input of :func:`tracking_outputs` sits in :meth:`_row`."""
         sizes = {"root": 3, "joints": NUM_JOINTS, "root_vel": 6, "body": 3 * len(KEY_BODIES), "pelvis_rotation": 9,
                  "feet_vel": 4, "record": 124, "future": FUTURE_RECORD_DIM * len(self._future_offsets),
                  "history": self.config.history * PROPRIO_DIM, "last_action": NUM_JOINTS, "previous_action": NUM_JOINTS,
@@ -205,15 +207,15 @@ class TrackingTask(G1Task):
         """``(reward, observation, termination)`` of each task after its step, computed in one vectorised
         pass (:func:`tracking_outputs`); the tasks must share one configuration."""
         config = tasks[0].config
-        if any(t.config != config for t in tasks):
+        if any(t.config is not config and t.config != config for t in tasks):
             raise ValueError("batch_outputs needs tasks with one configuration")
         rows = np.stack([t._row(p) for t, p in zip(tasks, physics, strict=True)])
-        inputs = {name: rows[:, part] for name, part in tasks[0]._layout().items()}
+        inputs = {name: rows[:, part] for name, part in tasks[0]._layout.items()}
         reward, observation, failed = tracking_outputs(inputs, config, tasks[0]._soft_limits)
-        over = np.array([t.frame >= len(t.reference) - 1 for t in tasks])
-        termination = [0.0 if f else (1.0 if o else None) for f, o in zip(failed, over, strict=True)]
-        return [(float(reward[i]), {k: v[i] for k, v in observation.items()}, termination[i])
-                for i in range(len(tasks))]
+        names, values = list(observation), list(observation.values())
+        return [(float(r), dict(zip(names, (v[i] for v in values), strict=True)),
+                 0.0 if f else (1.0 if t.frame >= len(t.reference) - 1 else None))
+                for i, (r, f, t) in enumerate(zip(reward.tolist(), failed.tolist(), tasks, strict=True))]
 
     def _outputs(self, physics: G1Physics) -> tuple[float, dict, float | None]:
         if getattr(self, "_cache", None) is None:
@@ -248,59 +250,57 @@ def _future_observation(future: np.ndarray, root: np.ndarray, rz: np.ndarray) ->
     """``[N, K * 38]``: per future frame ``[N, K, 41]``, joints, root position relative to the robot and root 6D
     rotation (columns 0 and 1 of the rotation relative to the robot's heading), in the robot's heading frame."""
     n, k = future.shape[:2]
-    rel = np.einsum("nki,nij->nkj", future[..., NUM_JOINTS : NUM_JOINTS + 3] - root[:, None], rz)
+    rel = (future[..., NUM_JOINTS : NUM_JOINTS + 3] - root[:, None]) @ rz
     rotation = future[..., NUM_JOINTS + 3 :].reshape(n, k, 3, 3)
-    rot6d = np.einsum("nji,nkjc->nkci", rz, rotation[..., :2]).reshape(n, k, 6)
+    rot6d = (rz.transpose(0, 2, 1)[:, None] @ rotation[..., :2]).transpose(0, 1, 3, 2).reshape(n, k, 6)
     return np.concatenate([future[..., :NUM_JOINTS], rel, rot6d], axis=-1).reshape(n, -1)
+
+
+def _kernel_terms(rewards: TrackingRewards) -> tuple[np.ndarray, np.ndarray]:
+    """Weights and squared widths ``[7, 1]`` of the kernels, in :func:`tracking_outputs`'s order."""
+    terms = (rewards.joint_pos, rewards.body_pos, rewards.root_height, rewards.root_orientation, rewards.root_yaw,
+             rewards.root_lin_vel, rewards.root_ang_vel)
+    return np.array([[w] for w, _ in terms]), np.array([[width * width] for _, width in terms])
 
 
 def tracking_outputs(x: dict[str, np.ndarray], config: TrackingConfig, soft_limits: tuple[np.ndarray, np.ndarray]):
     """Reward ``[N]``, observations (see the module docstring; ``[N, ...]`` each) and failures ``[N]`` of a batch.
 
-    ``x`` holds the rows of :meth:`TrackingTask._layout` (``[N, size]`` each): robot state, the reference
+    ``x`` holds the rows of ``TrackingTask._layout`` (``[N, size]`` each): robot state, the reference
     record of the current frame, future reference frames, proprioception history and actions.
     """
-    n, w, k = len(x["root"]), config.rewards, len(KEY_BODIES)
+    n, k = len(x["root"]), len(KEY_BODIES)
     rotation = x["pelvis_rotation"].reshape(n, 3, 3)
     yaw, rz = _heading_frames(rotation)
     root, body, joints, rec = x["root"], x["body"].reshape(n, k, 3), x["joints"], x["record"]
-    ref_features, ref_yaw = rec[:, :REFERENCE_DIM - 2], rec[:, REFERENCE_DIM - 2]
-    ref_joints, ref_lin_vel, ref_ang_vel = rec[:, :NUM_JOINTS], rec[:, 29:32], rec[:, 32:35]
-    ref_height, ref_gravity = rec[:, 35], rec[:, 36:39]
+    ref_joints, ref_yaw, ref_gravity = rec[:, :NUM_JOINTS], rec[:, REFERENCE_DIM - 2], rec[:, 36:39]
     ref_local, ref_body = rec[:, 40 : 40 + 3 * k].reshape(n, k, 3), rec[:, 40 + 3 * k :].reshape(n, k, 3)
-    local = np.einsum("nki,nij->nkj", body - root[:, None], rz)
+    local = (body - root[:, None]) @ rz
     joint_diff = joints - ref_joints
-    diffs = np.stack([local - ref_local, body - ref_body])  # [2, N, K, 3]
-    squares = np.einsum("mnki,mnki->mnk", diffs, diffs)
-    tilt = np.arccos(np.clip(np.einsum("ni,ni->n", -rotation[:, 2], ref_gravity), -1.0, 1.0))
+    squares = np.square(np.stack([local - ref_local, body - ref_body])).sum(axis=-1)  # [2, N, K]
+    tilt = np.arccos(np.clip((-rotation[:, 2] * ref_gravity).sum(axis=1), -1.0, 1.0))
     relative_yaw = ref_yaw - yaw
-    student = np.concatenate([x["history"], ref_features, np.sin(relative_yaw)[:, None],
+    student = np.concatenate([x["history"], rec[:, : REFERENCE_DIM - 2], np.sin(relative_yaw)[:, None],
                               np.cos(relative_yaw)[:, None]], axis=1)
-    lin_vel_world, ang_vel = x["root_vel"][:, :3], x["root_vel"][:, 3:]
+    lin_vel_world = x["root_vel"][:, None, :3]
     privileged = np.concatenate([
-        np.einsum("ni,nij->nj", lin_vel_world, rotation), root[:, 2:3], (ref_local - local).reshape(n, -1),
+        (lin_vel_world @ rotation)[:, 0], root[:, 2:3], (ref_local - local).reshape(n, -1),
         _future_observation(x["future"].reshape(n, -1, FUTURE_RECORD_DIM), root, rz), x["privileged"],
     ], axis=1)  # fmt: skip
-    errors = np.sqrt(squares).mean(axis=-1)
+    errors = np.sqrt(squares).sum(axis=-1) / k
     observation = {"student": student, "teacher": np.concatenate([student, privileged], axis=1),
                    "reference_joint_pos": ref_joints.copy(),
-                   "metrics": np.stack([np.abs(joint_diff).mean(axis=1), errors[0], errors[1]], axis=1)}
-
-    def kernel(term: tuple[float, float], error_sq: np.ndarray) -> np.ndarray:
-        return term[0] * np.exp(-error_sq / (term[1] * term[1]))
-
-    lin_vel = np.einsum("ni,nij->nj", lin_vel_world, rz) - ref_lin_vel
-    ang_error = ang_vel - ref_ang_vel
-    yaw_error = np.remainder(ref_yaw - yaw + math.pi, math.tau) - math.pi
-    height_error = root[:, 2] - ref_height
-    reward = (
-        kernel(w.joint_pos, np.einsum("ni,ni->n", joint_diff, joint_diff) / NUM_JOINTS)
-        + kernel(w.body_pos, squares[0].mean(axis=1)) + kernel(w.root_height, height_error**2)
-        + kernel(w.root_orientation, tilt**2) + kernel(w.root_yaw, yaw_error**2)
-        + kernel(w.root_lin_vel, np.einsum("ni,ni->n", lin_vel, lin_vel))
-        + kernel(w.root_ang_vel, np.einsum("ni,ni->n", ang_error, ang_error))
-    )  # fmt: skip
-    reward -= _penalties(x, body, soft_limits, w)
+                   "metrics": np.stack([np.abs(joint_diff).sum(axis=1) / NUM_JOINTS, errors[0], errors[1]], axis=1)}
+    lin_vel = (lin_vel_world @ rz)[:, 0] - rec[:, 29:32]
+    ang_error = x["root_vel"][:, 3:] - rec[:, 32:35]
+    yaw_error = np.remainder(relative_yaw + math.pi, math.tau) - math.pi
+    height_error = root[:, 2] - rec[:, 35]
+    errors_sq = np.stack([
+        np.square(joint_diff).sum(axis=1) / NUM_JOINTS, squares[0].sum(axis=1) / k, np.square(height_error),
+        np.square(tilt), np.square(yaw_error), np.square(lin_vel).sum(axis=1), np.square(ang_error).sum(axis=1),
+    ])  # fmt: skip
+    weights, widths_sq = _kernel_terms(config.rewards)
+    reward = (weights * np.exp(-errors_sq / widths_sq)).sum(axis=0) - _penalties(x, body, soft_limits, config.rewards)
     failed = ((root[:, 2] < config.fall_height) | (np.abs(height_error) > config.max_height_error)
               | (tilt > config.max_tilt_error))
     return reward, observation, failed
@@ -314,8 +314,8 @@ def _penalties(x: dict[str, np.ndarray], body: np.ndarray, soft_limits, w: Track
     limit = np.maximum(q - hi, 0.0).sum(axis=1) + np.maximum(lo - q, 0.0).sum(axis=1)
     feet_vel = x["feet_vel"].reshape(len(q), 2, 2)
     on_ground = body[:, FEET, 2] < 0.06
-    slip = (np.einsum("nfi,nfi->nf", feet_vel, feet_vel) * on_ground).sum(axis=1)
-    return w.action_rate * np.einsum("ni,ni->n", delta, delta) + w.joint_limit * limit + w.foot_slip * slip
+    slip = (np.square(feet_vel).sum(axis=-1) * on_ground).sum(axis=1)
+    return w.action_rate * np.square(delta).sum(axis=1) + w.joint_limit * limit + w.foot_slip * slip
 
 
 def observation_sizes(config: TrackingConfig) -> dict[str, int]:
