@@ -99,6 +99,22 @@ def test_batched_tracking_outputs_match_separate_dm_envs(clips):
     assert ends > 0  # random actions topple the robot: the comparison covered episode ends and resets
 
 
+def test_episode_failures_reach_the_shared_motion_library(clips):
+    """Falls are reported once per episode to the library that all envs of the batch sample from."""
+    from physiflow.motion.library import MotionLibrary
+
+    library = MotionLibrary(list(clips), with_bodies=False)
+    before = library.bin_failure.clone()
+    env = make_env("tracking", num_envs=2, seed=0, motions=library, randomization=NO_RANDOMIZATION)
+    td, generator, falls = env.reset(), torch.Generator().manual_seed(1), 0
+    for _ in range(80):
+        out, td = env.step_and_maybe_reset(td.set("action", 4.0 * torch.randn(2, 29, generator=generator)))
+        falls += int(out["next", "terminated"].sum())
+    assert falls > 0
+    changed = library.bin_failure != before
+    assert changed.any() and (library.bin_failure[changed] > before[changed]).all()  # failures raise the rates
+
+
 def test_partial_reset_only_resets_masked_envs(clips):
     env = make_env("tracking", motions=clips, num_envs=3, seed=0)
     td = env.reset()
