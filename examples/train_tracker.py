@@ -57,8 +57,9 @@ def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker
     if args.resume and (out / phase / "checkpoints" / f"{config.phase}_state.safetensors").is_file():
         trainer.load_checkpoint(out / phase / "checkpoints")
         print(f"{phase}: resumed at {trainer.frames} frames")
-    row = trainer.train(max_minutes=minutes)
-    print(f"{phase}: {json.dumps(row)}")
+    if minutes > 0:  # 0 minutes: use the (resumed) checkpoint as it is
+        row = trainer.train(max_minutes=minutes)
+        print(f"{phase}: {json.dumps(row)}")
     return trainer.tracker
 
 
