@@ -17,6 +17,9 @@ Observations (``get_observation``):
 * ``reference_joint_pos`` — the current reference joints (what residual actions are added to).
 * ``metrics`` — ``joint_error_rad`` (mean |q - q_ref|), ``body_pos_error_m`` (mean key-body error,
   root-relative in the heading frame), ``body_pos_error_world_m``.
+
+A step's reward, observations and termination all come from :func:`tracking_outputs`, vectorised over a
+batch of environments (:meth:`TrackingTask.batch_outputs`; a single dm_control env is a batch of one).
 """
 
 from __future__ import annotations
@@ -46,6 +49,9 @@ FEET = np.array([KEY_BODIES.index("left_ankle_roll_link"), KEY_BODIES.index("rig
 REFERENCE_DIM = NUM_JOINTS + 3 + 3 + 1 + 3 + 2
 FUTURE_FRAME_DIM = NUM_JOINTS + 3 + 6
 FUTURE_RECORD_DIM = NUM_JOINTS + 3 + 9  # a future frame as stored: joints, root position, root rotation matrix
+_RECORD = {"joints": slice(0, 29), "lin_vel": slice(29, 32), "ang_vel": slice(32, 35), "height": 35,
+           "gravity": slice(36, 39), "features": slice(0, 39), "yaw": 39, "body_local": slice(40, 82),
+           "body": slice(82, 124)}  # fmt: skip  # columns of ReferenceTrack.record
 PRIVILEGED_PARAMS_DIM = 13
 
 
@@ -99,7 +105,7 @@ class ReferenceTrack:
     root_rot: np.ndarray  # [T, 3, 3] world from reference root
     features: np.ndarray  # [T, 39] the yaw-independent part of the student's reference frame (see module doc)
     future: np.ndarray  # [T, 29 + 3 + 9] joints, root position and root rotation (flattened), for future frames
-    record: np.ndarray  # [T, 124] what one step reads: features (39), yaw (1), body_pos_local (42), body_pos (42)
+    record: np.ndarray  # [T, 124] what one step reads (columns: _RECORD): features, yaw, body_pos_local, body_pos
 
     @classmethod
     def of(cls, clip: MotionClip, fps: float) -> ReferenceTrack:
@@ -273,14 +279,15 @@ def tracking_outputs(x: dict[str, np.ndarray], config: TrackingConfig, soft_limi
     rotation = x["pelvis_rotation"].reshape(n, 3, 3)
     yaw, rz = _heading_frames(rotation)
     root, body, joints, rec = x["root"], x["body"].reshape(n, k, 3), x["joints"], x["record"]
-    ref_joints, ref_yaw, ref_gravity = rec[:, :NUM_JOINTS], rec[:, REFERENCE_DIM - 2], rec[:, 36:39]
-    ref_local, ref_body = rec[:, 40 : 40 + 3 * k].reshape(n, k, 3), rec[:, 40 + 3 * k :].reshape(n, k, 3)
+    ref_joints, ref_yaw, ref_gravity = rec[:, _RECORD["joints"]], rec[:, _RECORD["yaw"]], rec[:, _RECORD["gravity"]]
+    ref_local = rec[:, _RECORD["body_local"]].reshape(n, k, 3)
+    ref_body = rec[:, _RECORD["body"]].reshape(n, k, 3)
     local = (body - root[:, None]) @ rz
     joint_diff = joints - ref_joints
     squares = np.square(np.stack([local - ref_local, body - ref_body])).sum(axis=-1)  # [2, N, K]
     tilt = np.arccos(np.clip((-rotation[:, 2] * ref_gravity).sum(axis=1), -1.0, 1.0))
     relative_yaw = ref_yaw - yaw
-    student = np.concatenate([x["history"], rec[:, : REFERENCE_DIM - 2], np.sin(relative_yaw)[:, None],
+    student = np.concatenate([x["history"], rec[:, _RECORD["features"]], np.sin(relative_yaw)[:, None],
                               np.cos(relative_yaw)[:, None]], axis=1)
     lin_vel_world = x["root_vel"][:, None, :3]
     privileged = np.concatenate([
@@ -291,10 +298,10 @@ def tracking_outputs(x: dict[str, np.ndarray], config: TrackingConfig, soft_limi
     observation = {"student": student, "teacher": np.concatenate([student, privileged], axis=1),
                    "reference_joint_pos": ref_joints.copy(),
                    "metrics": np.stack([np.abs(joint_diff).sum(axis=1) / NUM_JOINTS, errors[0], errors[1]], axis=1)}
-    lin_vel = (lin_vel_world @ rz)[:, 0] - rec[:, 29:32]
-    ang_error = x["root_vel"][:, 3:] - rec[:, 32:35]
+    lin_vel = (lin_vel_world @ rz)[:, 0] - rec[:, _RECORD["lin_vel"]]
+    ang_error = x["root_vel"][:, 3:] - rec[:, _RECORD["ang_vel"]]
     yaw_error = np.remainder(relative_yaw + math.pi, math.tau) - math.pi
-    height_error = root[:, 2] - rec[:, 35]
+    height_error = root[:, 2] - rec[:, _RECORD["height"]]
     errors_sq = np.stack([
         np.square(joint_diff).sum(axis=1) / NUM_JOINTS, squares[0].sum(axis=1) / k, np.square(height_error),
         np.square(tilt), np.square(yaw_error), np.square(lin_vel).sum(axis=1), np.square(ang_error).sum(axis=1),
