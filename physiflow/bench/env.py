@@ -51,7 +51,7 @@ class _ReplayEnv(EnvBase):
         return self._next.clone(False)  # shallow: a real step builds new tensors, it copies none
 
     def _set_seed(self, seed: int | None) -> None:
-        pass
+        """Nothing to seed: every step replays the same recorded output."""
 
 
 def _dm_rate(env, steps: int) -> float:

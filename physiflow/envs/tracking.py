@@ -95,15 +95,8 @@ class ReferenceTrack:
 
     qpos: np.ndarray  # [T, 36]
     joint_vel: np.ndarray  # [T, 29]
-    root_lin_vel_heading: np.ndarray  # [T, 3]
     root_lin_vel_world: np.ndarray  # [T, 3]
     root_ang_vel_local: np.ndarray  # [T, 3]
-    gravity_local: np.ndarray  # [T, 3]
-    yaw: np.ndarray  # [T]
-    body_pos: np.ndarray  # [T, 14, 3] world
-    body_pos_local: np.ndarray  # [T, 14, 3] root-relative, heading frame
-    root_rot: np.ndarray  # [T, 3, 3] world from reference root
-    features: np.ndarray  # [T, 39] the yaw-independent part of the student's reference frame (see module doc)
     future: np.ndarray  # [T, 29 + 3 + 9] joints, root position and root rotation (flattened), for future frames
     record: np.ndarray  # [T, 124] what one step reads (columns: _RECORD): features, yaw, body_pos_local, body_pos
 
@@ -113,16 +106,12 @@ class ReferenceTrack:
         rot = quat_to_matrix(torch.tensor(clip.root_quat)).numpy()  # [T, 3, 3]
         ang_local = np.einsum("tji,tj->ti", rot, clip.root_ang_vel)
         features = np.concatenate([clip.qpos[:, 7:], clip.root_lin_vel_heading, ang_local, clip.qpos[:, 2:3],
-                                   -rot[:, 2, :]], axis=1)
+                                   -rot[:, 2, :]], axis=1)  # the yaw-independent part of the student's reference
+        record = np.concatenate([features, clip.heading[:, None], clip.body_pos_heading[:, KEY_INDEX].reshape(-1, 42),
+                                 clip.body_pos[:, KEY_INDEX].reshape(-1, 42)], axis=1)
         future = np.concatenate([clip.qpos[:, 7:], clip.qpos[:, :3], rot.reshape(-1, 9)], axis=1)
-        return cls(
-            qpos=clip.qpos, joint_vel=clip.joint_vel, root_lin_vel_heading=clip.root_lin_vel_heading,
-            root_lin_vel_world=clip.root_lin_vel, root_ang_vel_local=ang_local, gravity_local=-rot[:, 2, :],
-            yaw=clip.heading, body_pos=clip.body_pos[:, KEY_INDEX], body_pos_local=clip.body_pos_heading[:, KEY_INDEX],
-            root_rot=rot, features=features, future=future,
-            record=np.concatenate([features, clip.heading[:, None], clip.body_pos_heading[:, KEY_INDEX].reshape(-1, 42),
-                                   clip.body_pos[:, KEY_INDEX].reshape(-1, 42)], axis=1),
-        )  # fmt: skip
+        return cls(qpos=clip.qpos, joint_vel=clip.joint_vel, root_lin_vel_world=clip.root_lin_vel,
+                   root_ang_vel_local=ang_local, future=future, record=record)
 
     def __len__(self) -> int:
         return len(self.qpos)

@@ -236,7 +236,7 @@ class MotionDDPM(_GemmaMotionBackbone):
 
     Both samplers step through the predicted clean chunk ``x0 = (x_k - sqrt(1 - abar_k) eps) / sqrt(abar_k)``,
     clamped to ``[-clip_x0, clip_x0]`` in normalised units (Ho et al.'s ``clip_denoised``): at the noisiest
-    steps ``1 / sqrt(abar_k)`` reaches ~30 under the cosine schedule and would amplify any error in eps.
+    step ``1 / sqrt(abar_k)`` reaches ~2000 under the cosine schedule and would amplify any error in eps.
     """
 
     def __init__(self, config: MotionGeneratorConfig | None = None, *, diffusion_steps: int = 100,
