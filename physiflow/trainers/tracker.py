@@ -87,7 +87,7 @@ class TrackerTrainer:
         self.tracker = tracker or MotionTracker(TrackerConfig(student_dim=spec["observation", "student"].shape[-1],
                                                               teacher_dim=spec["observation", "teacher"].shape[-1]))
         self.loss = self._make_loss()
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr, fused=True)
         self.iteration, self.frames = 0, 0
         self.logger = CSVLogger(exp_name=config.phase, log_dir=str(self.out_dir / "logs"))
 
@@ -128,7 +128,16 @@ class TrackerTrainer:
         if self.config.phase == "student":
             labels = self.tracker.teacher_actor.module[0](batch.select(*self.tracker.teacher_actor.in_keys).clone())
             batch["teacher_loc"], batch["teacher_scale"] = labels["loc"], labels["scale"]
-        return batch.reshape(-1)
+        return batch.select(*self._update_keys(), strict=False).reshape(-1)
+
+    def _update_keys(self) -> list:
+        """The entries the PPO epochs read: indexing minibatches out of only these is ~2x cheaper."""
+        keys = self.loss.tensor_keys
+        wanted = [*self.actor.in_keys, *self.loss.critic_network.in_keys, keys.action, keys.sample_log_prob,
+                  keys.advantage, keys.value_target, keys.value]
+        if isinstance(self.loss, TrackingPPOBCLoss):
+            wanted += [keys.teacher_loc, keys.teacher_scale]
+        return list(dict.fromkeys(wanted))
 
     def _update(self, flat: TensorDictBase) -> dict[str, float]:
         c = self.config
@@ -248,6 +257,8 @@ class TrackerTrainer:
         with safe_open(str(state_path), framework="pt") as f:
             meta = f.metadata()
         self.optimizer.load_state_dict(_unflatten_optimizer(tensors, meta))
+        for group in self.optimizer.param_groups:  # checkpoints from before the fused optimiser
+            group["fused"], group["foreach"] = True, None
         self.library.bin_failure.copy_(tensors["library_bin_failure"])
         torch.set_rng_state(tensors["torch_rng"])
         if hasattr(self.loss, "schedule_step"):
