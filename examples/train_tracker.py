@@ -52,7 +52,8 @@ def task_motions(synth_seeds: int, offset: int = 100):
 # %%
 def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker=None) -> MotionTracker:
     config = TrackerTrainConfig(phase="student" if phase != "teacher" else "teacher", num_envs=args.envs,
-                                steps_per_env=args.steps, total_frames=args.max_frames, seed=args.seed)
+                                steps_per_env=args.steps, total_frames=args.max_frames, seed=args.seed,
+                                collector=args.collector)
     trainer = TrackerTrainer(library, config, out / phase, tracker=tracker, eval_library=val)
     if args.resume and (out / phase / "checkpoints" / f"{config.phase}_state.safetensors").is_file():
         trainer.load_checkpoint(out / phase / "checkpoints")
@@ -77,6 +78,8 @@ if __name__ == "__main__":
     parser.add_argument("--synth-seeds", type=int, default=4)
     parser.add_argument("--val-real", type=int, default=10, help="real clips held out for evaluation")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--collector", choices=("async", "sync"), default="async",
+                        help="async: envs step in a second process during the update; sync: on-policy, in-process")
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--ship", action="store_true", help="copy the final checkpoints into the package")
     args = parser.parse_args()

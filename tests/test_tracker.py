@@ -113,7 +113,7 @@ def test_checkpoint_round_trip(tracker, tmp_path):
 def test_trainer_runs_teacher_then_student_and_resumes(clips, tmp_path):
     library = MotionLibrary(clips, with_bodies=False)
     config = TrackerTrainConfig(num_envs=2, steps_per_env=8, total_frames=48, epochs=2, minibatches=2,
-                                checkpoint_every=1, eval_every=2, eval_clips=1)
+                                checkpoint_every=1, eval_every=2, eval_clips=1, collector="sync")
     teacher = TrackerTrainer(library, config, tmp_path / "t", eval_library=library)
     row = teacher.train()
     assert teacher.frames == 48 and teacher.iteration == 3
@@ -127,7 +127,8 @@ def test_trainer_runs_teacher_then_student_and_resumes(clips, tmp_path):
     assert original.keys() == restored.keys()
     for pid, entry in original.items():
         torch.testing.assert_close(entry["exp_avg"], restored[pid]["exp_avg"])
-    student_cfg = TrackerTrainConfig(phase="student", num_envs=2, steps_per_env=8, total_frames=16, epochs=1)
+    student_cfg = TrackerTrainConfig(phase="student", num_envs=2, steps_per_env=8, total_frames=16, epochs=1,
+                                     collector="async")
     student = TrackerTrainer(library, student_cfg, tmp_path / "s", tracker=teacher.tracker)
     frozen = teacher.tracker.teacher_head.net[0].weight.clone()
     row = student.train()
@@ -186,3 +187,30 @@ def test_checkpoints_of_the_earlier_metadata_layout_still_load(tmp_path):
     with pytest.raises(ValueError, match="not a MotionTracker checkpoint"):
         save_model(tracker, str(tmp_path / "foreign.safetensors"), metadata={"kind": "Other", "config": "{}"})
         MotionTracker.load(tmp_path / "foreign.safetensors")
+
+
+def test_async_collection_shares_the_library_and_follows_the_trained_policy(clips, tmp_path):
+    library = MotionLibrary(clips, with_bodies=False)
+    config = TrackerTrainConfig(num_envs=2, steps_per_env=16, total_frames=64, epochs=1, collector="async")
+    trainer = TrackerTrainer(library, config, tmp_path)
+    trainer.tracker.teacher_head.log_std.data.fill_(1.0)  # wild actions: the robot falls within the run
+    before = library.bin_failure.clone()
+    trainer.train()
+    assert trainer.frames == 64
+    assert not torch.equal(library.bin_failure, before), "episode outcomes in the collector process reach us"
+    collector = trainer._make_collector(5 * config.frames_per_batch)
+    try:
+        trainer.tracker.teacher_norm.update(torch.randn(64, config_teacher_dim(trainer)) * 3 + 1)
+        trainer.tracker.teacher_head.log_std.data.fill_(-3.0)
+        collector.update_policy_weights_()
+        *_, last = collector  # the last batch starts after the weights were sent
+    finally:
+        trainer._shutdown(collector)
+    with torch.no_grad():
+        loc, scale = trainer.tracker.teacher_head(last["observation", "teacher"])
+    torch.testing.assert_close(last["loc"], loc)  # normalisation statistics (buffers) travel with the weights
+    torch.testing.assert_close(last["scale"], scale)
+
+
+def config_teacher_dim(trainer):
+    return trainer.env.observation_spec["observation", "teacher"].shape[-1]

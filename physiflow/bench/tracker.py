@@ -19,7 +19,7 @@ from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer, frame
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--envs", type=int, default=16)
     parser.add_argument("--steps", type=int, default=64)
-    parser.add_argument("--iterations", type=int, default=4, help="training iterations timed")
+    parser.add_argument("--iterations", type=int, default=6, help="training iterations timed (after one warm-up)")
     parser.add_argument("--latency-steps", type=int, default=500)
 
 
@@ -51,16 +51,24 @@ def run(args: argparse.Namespace) -> BenchResult:
     torch.set_num_threads(1)
     clips = [synthesize(task, seed=0).clip for task in ("locomotion", "turn_left", "raise_arm")]
     library = MotionLibrary(clips, with_bodies=False)
-    config = TrackerTrainConfig(num_envs=args.envs, steps_per_env=args.steps, randomization=DomainRandomization())
-    with tempfile.TemporaryDirectory() as out:
-        trainer = TrackerTrainer(library, config, out)
-        env_fps = _env_fps(trainer.env, args.steps * 2)
-        train_fps = frames_per_second(trainer, args.iterations)
+    fps = {}
+    for collector in ("async", "sync"):
+        config = TrackerTrainConfig(num_envs=args.envs, steps_per_env=args.steps, randomization=DomainRandomization(),
+                                    collector=collector)
+        with tempfile.TemporaryDirectory() as out:
+            trainer = TrackerTrainer(library, config, out)
+            if collector == "async":
+                env_fps = _env_fps(trainer.env, args.steps * 2)
+            fps[collector] = frames_per_second(trainer, args.iterations)
     latency = student_step_ms(trainer.tracker, args.latency_steps)
-    figures = {"train_fps": train_fps, "env_fps": env_fps, "ratio": train_fps / env_fps,
+    figures = {"train_fps": fps["async"], "env_fps": env_fps, "ratio": fps["async"] / env_fps,
+               "train_fps_sync": fps["sync"], "ratio_sync": fps["sync"] / env_fps,
                "student_step_ms": latency, "num_envs": args.envs, "frames_per_batch": config.frames_per_batch}
     rows = [{"what": "env-only rollout (TorchRL, zero actions)", "figure": env_fps, "unit": "frames/s"},
-            {"what": "training: Collector + PPO (5 epochs x 4 minibatches)", "figure": train_fps, "unit": "frames/s"},
+            {"what": "training (default): AsyncCollector + PPO", "figure": fps["async"], "unit": "frames/s"},
+            {"what": "training: Collector (in-process, on-policy) + PPO", "figure": fps["sync"], "unit": "frames/s"},
             {"what": "student inference, one 50 Hz step", "figure": latency, "unit": "ms"}]
-    notes = [f"{args.envs} envs x {args.steps} steps per iteration, 500 Hz training physics, domain randomisation on"]
+    notes = [f"{args.envs} envs x {args.steps} steps per iteration, 500 Hz training physics, domain randomisation on",
+             "PPO: 5 epochs x 4 minibatches (fewer when the KL early stop fires); AsyncCollector: the envs step in a "
+             "second process while the update runs"]
     return BenchResult(figures=figures, rows=rows, notes=notes)

@@ -37,8 +37,8 @@ class RunningNorm(nn.Module):
         total = self.count + n
         delta = batch_mean - self.mean
         self.mean += delta * n / total
-        self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total
-        self.count = total
+        self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)
+        self.count.copy_(total)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         std = self.var.sqrt().clamp_min(self.std_floor)

@@ -19,9 +19,10 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
+from torchrl.collectors import AsyncCollector, Collector
 from torchrl.envs import RewardSum, StepCounter, TransformedEnv
 from torchrl.record.loggers.csv import CSVLogger
+from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from physiflow.envs import DomainRandomization, make_env
@@ -35,6 +36,11 @@ class TrackerTrainConfig:
     """Stage-1 hyper-parameters (defaults: the CPU configuration; see the README for a GPU-scale one)."""
 
     phase: str = "teacher"  # "teacher" (PPO) or "student" (PPO + BC toward a trained teacher)
+    # "async": torchrl's AsyncCollector steps the envs in a second process while the PPO update runs here
+    # (the batch being updated on was collected by the policy one update older; PPO's ratio uses the
+    # recorded log-probs, so that is corrected for); "sync": torchrl's Collector in this process, on-policy
+    # and reproducible run to run.
+    collector: str = "async"
     num_envs: int = 16
     steps_per_env: int = 64  # rollout length per iteration; frames per batch = num_envs * steps_per_env
     total_frames: int = 1_000_000
@@ -79,6 +85,8 @@ class TrackerTrainer:
                  tracker: MotionTracker | None = None, eval_library: MotionLibrary | None = None):
         if config.phase not in ("teacher", "student"):
             raise ValueError(f"phase must be 'teacher' or 'student', got {config.phase!r}")
+        if config.collector not in ("async", "sync"):
+            raise ValueError(f"collector must be 'async' or 'sync', got {config.collector!r}")
         self.config, self.library, self.eval_library = config, library, eval_library
         self.out_dir = Path(out_dir)
         torch.manual_seed(config.seed)
@@ -89,15 +97,32 @@ class TrackerTrainer:
         self.loss = self._make_loss()
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr, fused=True)
         self.iteration, self.frames = 0, 0
+        self.iteration_ends: list[float] = []  # perf_counter() at the end of each iteration of the last train()
+        self._weight_sync: SharedMemWeightSyncScheme | None = None
         self.logger = CSVLogger(exp_name=config.phase, log_dir=str(self.out_dir / "logs"))
 
     # ----------------------------------------------------------------- construction
     def _make_env(self, seed: int):
+        return training_env(self.library, self.config, seed)
+
+    def _make_collector(self, total_frames: int):
         c = self.config
-        env = make_env("tracking", num_envs=c.num_envs, seed=seed, motions=self.library, timestep=c.timestep,
-                       randomization=c.randomization)
-        return TransformedEnv(env, RewardSum(in_keys=["reward"], out_keys=["episode_reward"])).append_transform(
-            StepCounter())
+        if c.collector == "sync":
+            return Collector(self.env, self.actor, frames_per_batch=c.frames_per_batch, total_frames=total_frames,
+                             auto_register_policy_transforms=False)
+        # The library travels as a process argument: torch shares its tensors, so the sampling weights that
+        # the envs there update are the ones this process checkpoints.
+        seed = c.seed + self.iteration
+        self._weight_sync = SharedMemWeightSyncScheme(atomic=True)
+        return AsyncCollector(training_env, self.actor, frames_per_batch=c.frames_per_batch, total_frames=total_frames,
+                              create_env_kwargs={"library": self.library, "config": c, "seed": seed},
+                              weight_sync_schemes={"policy": self._weight_sync})
+
+    def _shutdown(self, collector) -> None:
+        collector.shutdown()
+        if self._weight_sync is not None:  # now, not at interpreter exit, where its __del__ can hang (torchrl 0.15)
+            self._weight_sync.shutdown()
+            self._weight_sync = None
 
     @property
     def actor(self):
@@ -175,11 +200,19 @@ class TrackerTrainer:
         """Train until ``total_frames`` (or ``max_minutes`` of wall time); returns the last log row."""
         c = self.config
         remaining = max(c.total_frames - self.frames, c.frames_per_batch)
-        collector = Collector(self.env, self.actor, frames_per_batch=c.frames_per_batch, total_frames=remaining,
-                              auto_register_policy_transforms=False)
-        start, row = time.perf_counter(), {}
-        last = start
+        collector = self._make_collector(remaining)
+        start, self.iteration_ends = time.perf_counter(), []
         progress = tqdm(total=remaining, desc=f"tracker {c.phase}", unit="frame")
+        try:
+            row = self._train_loop(collector, progress, start, max_minutes)
+        finally:
+            self._shutdown(collector)
+            progress.close()
+        self.save_checkpoint()
+        return row
+
+    def _train_loop(self, collector, progress, start: float, max_minutes: float | None) -> dict[str, float]:
+        c, row, last = self.config, {}, start
         for batch in collector:
             episode = self._episode_stats(batch)
             flat = self._prepare(batch)
@@ -191,6 +224,7 @@ class TrackerTrainer:
             self.iteration += 1
             self.frames += batch.numel()
             now = time.perf_counter()
+            self.iteration_ends.append(now)
             row.update(episode, frames=self.frames, lr=self.optimizer.param_groups[0]["lr"],
                        fps=batch.numel() / (now - last), wall_minutes=(now - start) / 60)
             last = now
@@ -205,9 +239,6 @@ class TrackerTrainer:
                                  body_mm=f"{1e3 * episode.get('body_pos_error_m', float('nan')):.0f}")
             if max_minutes is not None and time.perf_counter() - start > 60 * max_minutes:
                 break
-        collector.shutdown()
-        progress.close()
-        self.save_checkpoint()
         return row
 
     @staticmethod
@@ -290,12 +321,23 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, str])
     return {"state": dict(sorted(state.items())), "param_groups": json.loads(meta["param_groups"])}
 
 
+def training_env(library: MotionLibrary, config: TrackerTrainConfig, seed: int) -> TransformedEnv:
+    """The batched tracking env of stage 1 (``config.num_envs`` envs, training physics, domain randomisation),
+    with the episode return (``"episode_reward"``) and ``"step_count"``. A module-level function, so that a
+    collector process can build it."""
+    env = make_env("tracking", num_envs=config.num_envs, seed=seed, motions=library, timestep=config.timestep,
+                   randomization=config.randomization)
+    return TransformedEnv(env, RewardSum(in_keys=["reward"], out_keys=["episode_reward"])).append_transform(
+        StepCounter())
+
+
 def frames_per_second(trainer: TrackerTrainer, iterations: int) -> float:
-    """Training frames/s (collection + update) over ``iterations`` iterations."""
+    """Steady-state training frames/s (collection + update): ``iterations`` timed iterations after one warm-up
+    iteration, which also absorbs starting the collector (and its process)."""
     c = trainer.config
-    start = time.perf_counter()
-    trainer.config = dataclasses.replace(c, total_frames=trainer.frames + iterations * c.frames_per_batch,
+    trainer.config = dataclasses.replace(c, total_frames=trainer.frames + (iterations + 1) * c.frames_per_batch,
                                          checkpoint_every=math.inf, eval_every=math.inf)
     trainer.train()
     trainer.config = c
-    return iterations * c.frames_per_batch / (time.perf_counter() - start)
+    ends = trainer.iteration_ends
+    return (len(ends) - 1) * c.frames_per_batch / (ends[-1] - ends[0])
