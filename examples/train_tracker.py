@@ -78,6 +78,8 @@ if __name__ == "__main__":
     parser.add_argument("--synth-seeds", type=int, default=4)
     parser.add_argument("--val-real", type=int, default=10, help="real clips held out for evaluation")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--replay-general", action="store_true",
+                        help="fine-tune on task motions and the general ones together (keeps the real clips tracked)")
     parser.add_argument("--collector", choices=("async", "sync"), default="async",
                         help="async: envs step in a second process during the update; sync: on-policy, in-process")
     parser.add_argument("--resume", action="store_true")
@@ -88,8 +90,10 @@ if __name__ == "__main__":
     teacher = run_phase("teacher", library, val, args.out, args.teacher_minutes, args)
     student = run_phase("student", library, val, args.out, args.student_minutes, args, tracker=teacher)
     general_eval = evaluate_tracker(student, val.clips)
-    finetuned = run_phase("finetune", task_motions(args.synth_seeds), val, args.out, args.finetune_minutes, args,
-                          tracker=student)
+    finetune_library = task_motions(args.synth_seeds)
+    if args.replay_general:
+        finetune_library = MotionLibrary(finetune_library.clips + library.clips, with_bodies=False)
+    finetuned = run_phase("finetune", finetune_library, val, args.out, args.finetune_minutes, args, tracker=student)
     task_eval = evaluate_tracker(finetuned, task_motions(2, offset=1000).clips)
     report = {"student_general_on_held_out_real": general_eval, "student_finetuned_on_new_task_motions": task_eval,
               "student_finetuned_on_held_out_real": evaluate_tracker(finetuned, val.clips),  # the shipped one

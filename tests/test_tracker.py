@@ -214,3 +214,17 @@ def test_async_collection_shares_the_library_and_follows_the_trained_policy(clip
 
 def config_teacher_dim(trainer):
     return trainer.env.observation_spec["observation", "teacher"].shape[-1]
+
+
+def test_resuming_on_another_library_restarts_its_sampling_weights(clips, tmp_path):
+    config = TrackerTrainConfig(num_envs=2, steps_per_env=8, total_frames=16, epochs=1, collector="sync")
+    trainer = TrackerTrainer(MotionLibrary(clips, with_bodies=False), config, tmp_path)
+    trainer.library.bin_failure.fill_(0.5)
+    trainer.save_checkpoint()
+    other = TrackerTrainer(MotionLibrary(clips[:1], with_bodies=False), config, tmp_path)
+    with pytest.warns(UserWarning, match="restart uniform"):
+        other.load_checkpoint(tmp_path / "checkpoints")
+    assert other.iteration == trainer.iteration and not other.library.bin_failure.any()
+    same = TrackerTrainer(MotionLibrary(clips, with_bodies=False), config, tmp_path)
+    same.load_checkpoint(tmp_path / "checkpoints")
+    assert torch.all(same.library.bin_failure == 0.5)

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -290,12 +291,20 @@ class TrackerTrainer:
         self.optimizer.load_state_dict(_unflatten_optimizer(tensors, meta))
         for group in self.optimizer.param_groups:  # checkpoints from before the fused optimiser
             group["fused"], group["foreach"] = True, None
-        self.library.bin_failure.copy_(tensors["library_bin_failure"])
+        self._restore_sampling_weights(tensors["library_bin_failure"], state_path)
         torch.set_rng_state(tensors["torch_rng"])
         if hasattr(self.loss, "schedule_step"):
             self.loss.schedule_step.copy_(tensors["loss_schedule_step"])
         self.iteration, self.frames = int(meta["iteration"]), int(meta["frames"])
         self.env.set_seed(self.config.seed + self.iteration)  # fresh episodes, a seed that depends on progress
+
+
+    def _restore_sampling_weights(self, saved: torch.Tensor, path: Path) -> None:
+        if saved.shape == self.library.bin_failure.shape:
+            self.library.bin_failure.copy_(saved)
+            return
+        warnings.warn(f"{path}: its adaptive sampling weights are for a motion library of {saved.numel()} bins, "
+                      f"this one has {self.library.bin_failure.numel()}: they restart uniform", stacklevel=3)
 
 
 def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
