@@ -1,5 +1,6 @@
 """Motion generators: Gemma backbone, flow-matching loss and samplers, baselines, chunking, stage 4."""
 
+import json
 import math
 
 import numpy as np
@@ -126,14 +127,14 @@ def test_ddpm_posterior_step_matches_the_closed_form_and_clamps_x0():
     clipped = MotionDDPM(TINY, clip_x0=2.0)
     with torch.no_grad():  # untrained: eps is arbitrary, yet the clean chunk stays in range
         for sampler in ("ddpm", "ddim"):
-            sample = clipped.normalizer.motion(clipped.sample(z, s, sampler=sampler))
+            sample = clipped.normalizer.motion(clipped.sample(z, s, sampler=sampler), s)
             assert sample.abs().max() <= 2.0 + 1e-5, sampler
 
 
 def test_ar_kv_cache_matches_uncached_generation():
     ar = MotionAutoregressive(TINY).eval()
     z, s = torch.randn(2, 256), torch.randn(2, 38)
-    cached = ar.normalizer.motion(ar.sample(z, s))
+    cached = ar.normalizer.motion(ar.sample(z, s), s)
     with torch.no_grad():
         tokens = ar.prefix(z, s)
         frames = []
@@ -226,3 +227,39 @@ def test_generators_save_load_and_run_as_tensordict_modules(tmp_path, data):
     module = MotionFlowMatcher(TINY).as_module(out_keys=("chunk",))
     out = module(TensorDict({"z_vl": torch.randn(3, 256), "state": torch.randn(3, 38)}, [3]))
     assert out["chunk"].shape == (3, 10, 38)
+
+
+@pytest.mark.parametrize("relative", [True, False])
+def test_motion_normalisation_round_trips_and_standardises_offsets_per_frame(data, relative):
+    from physiflow.modules.flow import FeatureNormalizer
+
+    norm = FeatureNormalizer(horizon=10, relative=relative)
+    motion, state, mask = data["motion"], data["state"], data["motion_mask"]
+    norm.fit(state, motion, mask)
+    x = norm.motion(motion, state)
+    torch.testing.assert_close(norm.motion_inverse(x, state), motion, atol=1e-4, rtol=1e-4)
+    if relative:  # each frame index: zero mean, unit std of the offsets from s_t (where the frame is valid)
+        for k in range(10):
+            valid = x[mask[:, k], k]
+            torch.testing.assert_close(valid.mean(0), torch.zeros(38), atol=1e-3, rtol=0)
+            spread = valid.std(0)[norm.motion_std[k] > norm.std_floor]
+            torch.testing.assert_close(spread, torch.ones_like(spread), atol=1e-3, rtol=0)
+        assert (norm.motion_std[0] <= norm.motion_std[-1] + 1e-6).all(), "near frames have the smaller spread"
+        assert norm.motion_std[0, 9:].mean() < 0.2 * norm.motion_std[-1, 9:].mean()
+    with pytest.raises(ValueError, match="frame 9"):
+        FeatureNormalizer(relative=True).fit(state[:5], motion[:5], torch.arange(10)[None].expand(5, 10) < 9)
+
+
+def test_generator_checkpoints_from_before_relative_motion_load_as_absolute(tmp_path, data):
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    model = MotionFlowMatcher(MotionGeneratorConfig(**{**TINY.__dict__, "motion_relative_to_state": False}))
+    path = model.save(tmp_path / "old.safetensors")
+    with safe_open(str(path), framework="pt") as f:
+        metadata = f.metadata()
+    config = json.loads(metadata["config"])
+    del config["motion_relative_to_state"]
+    save_file(load_file(str(path)), str(path), metadata={**metadata, "config": json.dumps(config)})
+    loaded = MotionFlowMatcher.load(path)
+    assert not loaded.config.motion_relative_to_state and loaded.normalizer.motion_mean.shape == (38,)

@@ -57,7 +57,7 @@ class FlowMatchingLoss(_MotionLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         z, state, motion, mask = self._inputs(tensordict)
-        m = self.model.normalizer.motion(motion) * mask[..., None]  # padding frames carry no data: zero
+        m = self.model.normalizer.motion(motion, state) * mask[..., None]  # padding frames carry no data: zero
         t = self.time_distribution.sample((m.shape[0],)).to(m)
         eps = torch.randn_like(m)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * m
@@ -72,7 +72,7 @@ class DDPMLoss(_MotionLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         z, state, motion, mask = self._inputs(tensordict)
-        m = self.model.normalizer.motion(motion)
+        m = self.model.normalizer.motion(motion, state)
         k = torch.randint(0, self.model.diffusion_steps, (m.shape[0],), device=m.device)
         alpha_bar = self.model.alpha_bar[k][:, None, None]
         eps = torch.randn_like(m)
@@ -86,5 +86,5 @@ class AutoregressiveLoss(_MotionLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         z, state, motion, mask = self._inputs(tensordict)
-        error = self.model.predict_teacher_forced(z, state, motion) - self.model.normalizer.motion(motion)
+        error = self.model.predict_teacher_forced(z, state, motion) - self.model.normalizer.motion(motion, state)
         return TensorDict({"loss_ar": self.masked_mse(error, mask)})

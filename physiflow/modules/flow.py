@@ -48,6 +48,7 @@ class MotionGeneratorConfig:
     time_embed_dim: int = 64
     sample_steps: int = 5  # default ODE steps (flow matching)
     sample_temperature: float = 1.0  # scale of the initial noise: 1 = the learned distribution, < 1 = nearer its mode
+    motion_relative_to_state: bool = True  # frames as offsets from s_t, per-frame standardised (FeatureNormalizer)
 
     @classmethod
     def compact(cls) -> MotionGeneratorConfig:
@@ -75,34 +76,56 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int, *, max_period: float = 10_00
 
 
 class FeatureNormalizer(nn.Module):
-    """Per-dimension standardisation of states and motion frames (buffers; fitted once on data)."""
+    """Per-dimension standardisation of states and motion frames (buffers; fitted once on data).
 
-    def __init__(self, dim: int = STATE_DIM, *, std_floor: float = 1e-3):
+    With ``relative=True`` a motion frame is represented as its offset from the conditioning state,
+    ``m_k - s_t``, standardised per frame index ``k``: the offsets of near frames are small, so unit noise
+    (and a model's error) in normalised units is a small motion near the current state instead of one
+    as large as the spread of whole poses across the dataset. ``relative=False``: the frames themselves,
+    standardised with one mean and std over all frames.
+    """
+
+    def __init__(self, dim: int = STATE_DIM, *, horizon: int = 10, relative: bool = False, std_floor: float = 1e-3):
         super().__init__()
-        self.std_floor = std_floor
+        self.std_floor, self.relative = std_floor, relative
+        motion_shape = (horizon, dim) if relative else (dim,)
         self.register_buffer("state_mean", torch.zeros(dim))
         self.register_buffer("state_std", torch.ones(dim))
-        self.register_buffer("motion_mean", torch.zeros(dim))
-        self.register_buffer("motion_std", torch.ones(dim))
+        self.register_buffer("motion_mean", torch.zeros(motion_shape))
+        self.register_buffer("motion_std", torch.ones(motion_shape))
 
     @torch.no_grad()
     def fit(self, states: torch.Tensor, motions: torch.Tensor, mask: torch.Tensor | None = None) -> None:
         """Fit from states ``[N, 38]`` and motion windows ``[N, H, 38]`` (``mask [N, H]`` marks valid frames)."""
-        frames = motions.reshape(-1, motions.shape[-1])
-        if mask is not None:
-            frames = frames[mask.reshape(-1)]
+        mask = torch.ones(motions.shape[:2], dtype=torch.bool) if mask is None else mask.bool()
         self.state_mean.copy_(states.mean(0))
         self.state_std.copy_(states.std(0).clamp_min(self.std_floor))
-        self.motion_mean.copy_(frames.mean(0))
-        self.motion_std.copy_(frames.std(0).clamp_min(self.std_floor))
+        if not self.relative:
+            frames = motions[mask]
+            self.motion_mean.copy_(frames.mean(0))
+            self.motion_std.copy_(frames.std(0).clamp_min(self.std_floor))
+            return
+        offsets = motions - states[:, None]
+        for k in range(offsets.shape[1]):
+            valid = offsets[mask[:, k], k]
+            if valid.shape[0] < 2:
+                raise ValueError(f"fit: frame {k} of the motion windows is valid in {valid.shape[0]} windows")
+            self.motion_mean[k] = valid.mean(0)
+            self.motion_std[k] = valid.std(0).clamp_min(self.std_floor)
 
     def state(self, s: torch.Tensor) -> torch.Tensor:
         return (s - self.state_mean) / self.state_std
 
-    def motion(self, m: torch.Tensor) -> torch.Tensor:
+    def motion(self, m: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Physical frames ``m [B, K, 38]`` (K <= H) given the conditioning state ``[B, 38]`` -> normalised."""
+        if self.relative:
+            return (m - state[:, None] - self.motion_mean[: m.shape[1]]) / self.motion_std[: m.shape[1]]
         return (m - self.motion_mean) / self.motion_std
 
-    def motion_inverse(self, x: torch.Tensor) -> torch.Tensor:
+    def motion_inverse(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`motion`: normalised ``x [B, K, 38]`` -> physical frames."""
+        if self.relative:
+            return x * self.motion_std[: x.shape[1]] + self.motion_mean[: x.shape[1]] + state[:, None]
         return x * self.motion_std + self.motion_mean
 
 
@@ -113,7 +136,8 @@ class _GemmaMotionBackbone(nn.Module):
         super().__init__()
         self.config = config
         d = config.hidden_size
-        self.normalizer = FeatureNormalizer(config.state_dim)
+        self.normalizer = FeatureNormalizer(config.state_dim, horizon=config.horizon,
+                                            relative=config.motion_relative_to_state)
         self.latent_proj = nn.Linear(config.latent_dim, d)
         self.state_proj = nn.Linear(config.state_dim, d)
         self.motion_proj = nn.Linear(config.state_dim, d)
@@ -143,6 +167,7 @@ class _GemmaMotionBackbone(nn.Module):
     def load(cls, path: str | Path):
         """A generator saved by :meth:`save` (the class must match the file's)."""
         raw, _ = read_checkpoint_config(path, kind=cls.__name__)
+        raw.setdefault("motion_relative_to_state", False)  # files from before the field held absolute frames
         return load_weights(cls(MotionGeneratorConfig(**raw)), path)
 
     def as_module(self, *, in_keys=("z_vl", "state"), out_keys=("motion_chunk",)) -> TensorDictModule:
@@ -218,7 +243,7 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
                 v_next = self.velocity(x - dt * v, t - dt, z, state)
                 v = 0.5 * (v + v_next)
             x = x - dt * v
-        return self.normalizer.motion_inverse(x)
+        return self.normalizer.motion_inverse(x, state)
 
     def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         return self.sample(z_vl, state)
@@ -268,7 +293,7 @@ class MotionDDPM(_GemmaMotionBackbone):
                 x = self._ddim_step(x, k, k_prev, z, state)
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
-        return self.normalizer.motion_inverse(x)
+        return self.normalizer.motion_inverse(x, state)
 
     def _denoise(self, x, k: int, z, state) -> tuple[torch.Tensor, torch.Tensor]:
         """``(x0, eps)`` at step ``k``: the clean chunk implied by the predicted noise, clamped, and the noise
@@ -309,7 +334,7 @@ class MotionAutoregressive(_GemmaMotionBackbone):
 
     def predict_teacher_forced(self, z: torch.Tensor, state: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
         """Normalised predictions ``[B, H, 38]`` of every frame from the true previous frames (training)."""
-        target = self.normalizer.motion(motion)
+        target = self.normalizer.motion(motion, state)
         embeds = torch.cat([self.prefix(z, state), self.motion_tokens(target[:, :-1])], dim=1)
         return self.head(self.run(embeds).last_hidden_state[:, 1:])
 
@@ -325,7 +350,7 @@ class MotionAutoregressive(_GemmaMotionBackbone):
             out = self.run(self.motion_tokens(frame), cache=out.cache, use_cache=True)
             frame = self.head(out.last_hidden_state[:, -1:])
             frames.append(frame)
-        return self.normalizer.motion_inverse(torch.cat(frames, dim=1))
+        return self.normalizer.motion_inverse(torch.cat(frames, dim=1), state)
 
     def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         return self.sample(z_vl, state)
