@@ -263,3 +263,28 @@ def test_generator_checkpoints_from_before_relative_motion_load_as_absolute(tmp_
     save_file(load_file(str(path)), str(path), metadata={**metadata, "config": json.dumps(config)})
     loaded = MotionFlowMatcher.load(path)
     assert not loaded.config.motion_relative_to_state and loaded.normalizer.motion_mean.shape == (38,)
+
+
+def test_data_noise_prior_is_correlated_across_frames_and_drives_the_sampler(data, tmp_path):
+    config = MotionGeneratorConfig(**{**TINY.__dict__, "noise_prior": "data"})
+    flow = MotionFlowMatcher(config).eval()
+    fit_normalizer(flow, data)
+    factor = flow.normalizer.frame_noise_factor
+    correlation = factor @ factor.T
+    torch.testing.assert_close(correlation.diagonal(), torch.ones(10), atol=1e-5, rtol=0)
+    assert correlation[0, 1] > 0.9, "neighbouring frames of smooth motion are strongly correlated"
+    white = torch.randn(4000, 10, 38)
+    colored = flow.prior_noise(white)
+    empirical = torch.einsum("nhd,nkd->hk", colored, colored) / (4000 * 38)
+    torch.testing.assert_close(empirical, correlation, atol=0.02, rtol=0)
+    z, s = data["z_vl"][:2], data["state"][:2]
+    w = torch.randn(2, 10, 38)
+    with torch.no_grad():
+        x1 = flow.normalizer.frame_noise(w)
+        expected = flow.normalizer.motion_inverse(x1 - flow.velocity(x1, torch.ones(2), z, s), s)
+        torch.testing.assert_close(flow.sample(z, s, steps=1, noise=w), expected)
+    loaded = MotionFlowMatcher.load(flow.save(tmp_path / "prior.safetensors"))
+    torch.testing.assert_close(loaded.normalizer.frame_noise_factor, factor)
+    assert not hasattr(MotionFlowMatcher(TINY).normalizer, "frame_noise_factor"), "white: no extra buffer"
+    with pytest.raises(ValueError, match="noise_prior"):
+        MotionGeneratorConfig(noise_prior="pink")

@@ -59,7 +59,7 @@ class FlowMatchingLoss(_MotionLoss):
         z, state, motion, mask = self._inputs(tensordict)
         m = self.model.normalizer.motion(motion, state) * mask[..., None]  # padding frames carry no data: zero
         t = self.time_distribution.sample((m.shape[0],)).to(m)
-        eps = torch.randn_like(m)
+        eps = self.model.prior_noise(torch.randn_like(m))
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * m
         target = eps - m
         error = self.model.velocity(x_t, t, z, state) - target

@@ -49,6 +49,13 @@ class MotionGeneratorConfig:
     sample_steps: int = 5  # default ODE steps (flow matching)
     sample_temperature: float = 1.0  # scale of the initial noise: 1 = the learned distribution, < 1 = nearer its mode
     motion_relative_to_state: bool = True  # frames as offsets from s_t, per-frame standardised (FeatureNormalizer)
+    # flow matching's noise: "white" N(0, I), or "data": correlated across frames like the normalised data
+    # (a data-dependent prior as in PriorGrad; FeatureNormalizer.fit estimates it)
+    noise_prior: str = "white"
+
+    def __post_init__(self):
+        if self.noise_prior not in ("white", "data"):
+            raise ValueError(f"noise_prior must be 'white' or 'data', got {self.noise_prior!r}")
 
     @classmethod
     def compact(cls) -> MotionGeneratorConfig:
@@ -85,10 +92,13 @@ class FeatureNormalizer(nn.Module):
     standardised with one mean and std over all frames.
     """
 
-    def __init__(self, dim: int = STATE_DIM, *, horizon: int = 10, relative: bool = False, std_floor: float = 1e-3):
+    def __init__(self, dim: int = STATE_DIM, *, horizon: int = 10, relative: bool = False, std_floor: float = 1e-3,
+                 frame_noise: bool = False, noise_shrinkage: float = 0.02):
         super().__init__()
-        self.std_floor, self.relative = std_floor, relative
+        self.std_floor, self.relative, self.noise_shrinkage = std_floor, relative, noise_shrinkage
         motion_shape = (horizon, dim) if relative else (dim,)
+        if frame_noise:  # only then: checkpoints of white-noise models keep their layout
+            self.register_buffer("frame_noise_factor", torch.eye(horizon))
         self.register_buffer("state_mean", torch.zeros(dim))
         self.register_buffer("state_std", torch.ones(dim))
         self.register_buffer("motion_mean", torch.zeros(motion_shape))
@@ -112,6 +122,29 @@ class FeatureNormalizer(nn.Module):
                 raise ValueError(f"fit: frame {k} of the motion windows is valid in {valid.shape[0]} windows")
             self.motion_mean[k] = valid.mean(0)
             self.motion_std[k] = valid.std(0).clamp_min(self.std_floor)
+
+    @torch.no_grad()
+    def fit_frame_noise(self, states: torch.Tensor, motions: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Fit the Cholesky factor ``L [H, H]`` of the correlation across frames of the normalised motion (full
+        windows, averaged over features), shrunk towards the identity by ``noise_shrinkage``; ``L @ w`` with
+        white ``w`` is then noise with the frames' correlation and unit variance per frame."""
+        if not hasattr(self, "frame_noise_factor"):
+            raise RuntimeError("fit_frame_noise: this normaliser was built with frame_noise=False")
+        full = motions if mask is None else motions[mask.bool().all(-1)]
+        if full.shape[0] < 2:
+            raise ValueError(f"fit_frame_noise: {full.shape[0]} full motion windows, need at least 2")
+        x = self.motion(full, states if mask is None else states[mask.bool().all(-1)])
+        x = x - x.mean(0)
+        covariance = torch.einsum("nhd,nkd->hk", x, x) / (x.shape[0] * x.shape[2])
+        scale = covariance.diagonal().sqrt()
+        correlation = covariance / (scale[:, None] * scale[None]).clamp_min(1e-12)
+        eye = torch.eye(correlation.shape[0], dtype=correlation.dtype)
+        self.frame_noise_factor.copy_(torch.linalg.cholesky((1 - self.noise_shrinkage) * correlation
+                                                            + self.noise_shrinkage * eye))
+
+    def frame_noise(self, white: torch.Tensor) -> torch.Tensor:
+        """White noise ``[B, H, D]`` -> noise correlated across frames (``L @ white``; identity until fitted)."""
+        return torch.einsum("hk,bkd->bhd", self.frame_noise_factor.to(white.dtype), white)
 
     def state(self, s: torch.Tensor) -> torch.Tensor:
         return (s - self.state_mean) / self.state_std
@@ -137,7 +170,8 @@ class _GemmaMotionBackbone(nn.Module):
         self.config = config
         d = config.hidden_size
         self.normalizer = FeatureNormalizer(config.state_dim, horizon=config.horizon,
-                                            relative=config.motion_relative_to_state)
+                                            relative=config.motion_relative_to_state,
+                                            frame_noise=timed and config.noise_prior == "data")
         self.latent_proj = nn.Linear(config.latent_dim, d)
         self.state_proj = nn.Linear(config.state_dim, d)
         self.motion_proj = nn.Linear(config.state_dim, d)
@@ -210,6 +244,11 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
     def __init__(self, config: MotionGeneratorConfig | None = None):
         super().__init__(config or MotionGeneratorConfig(), bidirectional=True, timed=True)
 
+    def prior_noise(self, white: torch.Tensor) -> torch.Tensor:
+        """The noise at t = 1 from a white draw ``[B, H, 38]``: itself (``noise_prior="white"``) or correlated
+        across frames (``"data"``)."""
+        return self.normalizer.frame_noise(white) if self.config.noise_prior == "data" else white
+
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Velocity field ``[B, H, 38]`` at normalised noisy motion ``x_t [B, H, 38]`` and times ``t [B]``."""
         embeds = torch.cat([self.prefix(z, state), self.motion_tokens(x_t, t)], dim=1)
@@ -220,7 +259,9 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
                temperature: float | None = None) -> torch.Tensor:
         """Integrate dx/dt = v from t = 1 (Gaussian noise) to t = 0; returns the chunk in physical units.
 
-        ``temperature`` (default ``config.sample_temperature``) scales the drawn noise (not a given ``noise``):
+        ``noise``: a white draw ``[B, H, 38]`` (drawn when not given), turned into the prior's noise by
+        :meth:`prior_noise`. ``temperature`` (default ``config.sample_temperature``) scales the drawn noise
+        (not a given ``noise``):
         below 1 the samples move towards the distribution's mode, as in Matcha-TTS's sampling temperature;
         with an under-trained model this trades diversity for smoother chunks.
         """
@@ -234,7 +275,7 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
         shape = (z.shape[0], self.config.horizon, self.config.state_dim)
         if noise is None:
             noise = temperature * torch.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
-        x = noise
+        x = self.prior_noise(noise)
         dt = 1.0 / steps
         for i in range(steps):
             t = torch.full((z.shape[0],), 1.0 - i * dt, device=z.device, dtype=z.dtype)
