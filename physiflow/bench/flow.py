@@ -4,7 +4,8 @@ All three generators share the compact Gemma backbone, are trained in the same r
 motions (``--train-steps`` each), and are timed with one thread. Smoothness is measured on autonomous
 rollouts from held-out motions (each chunk conditioned on the last executed frame, 5 of 10 frames
 executed; ``*_fused`` also fuse the overlapping frames, weight 0.8; ``fm_cool`` samples at a lower noise
-temperature, ``--temperature``): ``tv`` = mean |q_{k+1} - q_k|
+temperature, ``--temperature``; ``fm_prior`` is flow matching with the data-dependent noise prior,
+``noise_prior="data"``): ``tv`` = mean |q_{k+1} - q_k|
 per frame (rad), ``jerk`` = mean |third difference| x fps^3 (rad/s^3), over the 29 joints.
 """
 
@@ -21,7 +22,7 @@ from physiflow.bench import BenchResult, register
 from physiflow.collectors.motion_chunks import motion_chunk_dataset
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.modules.chunking import rollout_chunks
-from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher
+from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.motion import TASKS, synthesize
 from physiflow.trainers.generator import fit_normalizer, train_generator
 
@@ -73,12 +74,15 @@ def _velocity_flops(flow: MotionFlowMatcher, z, state) -> int:
 
 
 def _generators(train, steps: int):
+    torch.manual_seed(0)
     fm, ddpm, ar = MotionFlowMatcher(), MotionDDPM(), MotionAutoregressive()
-    for model, loss in ((fm, FlowMatchingLoss(fm)), (ddpm, DDPMLoss(ddpm)), (ar, AutoregressiveLoss(ar))):
+    fm_prior = MotionFlowMatcher(MotionGeneratorConfig(noise_prior="data"))
+    for model, loss, desc in ((fm, FlowMatchingLoss(fm), "fm"), (fm_prior, FlowMatchingLoss(fm_prior), "fm_prior"),
+                              (ddpm, DDPMLoss(ddpm), "ddpm"), (ar, AutoregressiveLoss(ar), "ar")):
         fit_normalizer(model, train)
-        train_generator(loss, train, steps=steps, desc=type(model).__name__)
+        train_generator(loss, train, steps=steps, desc=desc)
         model.eval()
-    return fm, ddpm, ar
+    return fm, fm_prior, ddpm, ar
 
 
 @register("flow", _add_arguments)
@@ -87,7 +91,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     torch.set_num_threads(1)
     train = motion_chunk_dataset([synthesize(t, seed=s) for t in TASKS for s in range(args.seeds)], stride=2)
     held_out = [synthesize(t, seed=1000) for t in TASKS]
-    fm, ddpm, ar = _generators(train, args.train_steps)
+    fm, fm_prior, ddpm, ar = _generators(train, args.train_steps)
     settings = {f"fm_euler_{n}": (lambda z, s, n=n: fm.sample(z, s, steps=n)) for n in (1, 2, 5, 10)}
     settings.update({f"fm_heun_{n}": (lambda z, s, n=n: fm.sample(z, s, steps=n, method="heun")) for n in (2, 5)})
     settings.update({"ddpm_100": lambda z, s: ddpm.sample(z, s),
@@ -107,7 +111,8 @@ def run(args: argparse.Namespace) -> BenchResult:
     start = torch.tensor(np.stack([m.clip.state[f] for m, f in zip(held_out, first, strict=True)]), dtype=torch.float32)
     z = train["z_vl"][[int((train["task_id"] == TASKS.index(m.metadata["task"])).nonzero()[0]) for m in held_out]]
     generators = {"fm": settings["fm_euler_5"], "ddpm": settings["ddpm_100"], "ar": settings["ar_kv_cache"],
-                  "fm_cool": lambda z, s: fm.sample(z, s, steps=5, temperature=args.temperature)}
+                  "fm_cool": lambda z, s: fm.sample(z, s, steps=5, temperature=args.temperature),
+                  "fm_prior": lambda z, s: fm_prior.sample(z, s, steps=5)}
     with torch.no_grad():
         for name, fn in generators.items():
             for suffix, fuse in (("", 0.0), ("_fused", 0.8)):
@@ -130,14 +135,16 @@ def run(args: argparse.Namespace) -> BenchResult:
         "matmul_peak_gflops_per_s": _matmul_peak_gflops(),
         "parameters": sum(p.numel() for p in fm.parameters()),
     })  # fmt: skip
-    for name in ("fm", "fm_fused", "fm_cool", "fm_cool_fused", "ddpm"):  # against unfused AR, as in the paper
+    compared = ("fm", "fm_fused", "fm_cool", "fm_cool_fused", "fm_prior", "fm_prior_fused", "ddpm", "ddpm_fused")
+    for name in compared:  # against unfused AR, as in the paper
         for key in ("tv", "jerk"):
             figures[f"{name}_{key}_vs_ar"] = figures[f"{name}_{key}"] / figures[f"ar_{key}"]
-    for name in ("fm", "fm_fused", "fm_cool", "fm_cool_fused", "ddpm", "ddpm_fused", "ar", "ar_fused", "ground_truth"):
+    for name in (*compared, "ar", "ar_fused", "ground_truth"):
         rows.append({"generator": f"smoothness: {name}", "tv_rad": figures[f"{name}_tv"],
                      "jerk_rad_s3": figures[f"{name}_jerk"]})
     notes = [f"compact Gemma ({figures['parameters']} parameters), 1 thread; FM default = Euler 5 steps",
-             f"fm_cool: FM at sampling temperature {args.temperature}; *_fused: overlap fusion 0.8; rollouts seeded",
+             f"fm_cool: FM at sampling temperature {args.temperature}; fm_prior: FM with noise_prior='data'; "
+             "*_fused: overlap fusion 0.8; rollouts seeded",
              f"FM forward {figures['fm_forward_mflop']:.1f} MFLOP at {figures['fm_forward_gflops_per_s']:.2f} GFLOP/s "
              f"vs matmul peak {figures['matmul_peak_gflops_per_s']:.1f} GFLOP/s"]
     return BenchResult(figures=figures, rows=rows, notes=notes)
