@@ -288,3 +288,21 @@ def test_data_noise_prior_is_correlated_across_frames_and_drives_the_sampler(dat
     assert not hasattr(MotionFlowMatcher(TINY).normalizer, "frame_noise_factor"), "white: no extra buffer"
     with pytest.raises(ValueError, match="noise_prior"):
         MotionGeneratorConfig(noise_prior="pink")
+
+
+def test_low_rank_noise_prior_keeps_flow_and_samples_in_the_top_frame_components(data):
+    config = MotionGeneratorConfig(**{**TINY.__dict__, "noise_prior": "data", "noise_prior_rank": 3})
+    flow = MotionFlowMatcher(config).eval()
+    fit_normalizer(flow, data)
+    projection = flow.normalizer.frame_projection
+    torch.testing.assert_close(projection @ projection, projection, atol=1e-5, rtol=0)
+    assert abs(float(projection.trace()) - 3) < 1e-4
+    z, s = data["z_vl"][:3], data["state"][:3]
+    with torch.no_grad():
+        x = flow.normalizer.motion(flow.sample(z, s), s)
+    outside = x - flow.normalizer.project_frames(x)
+    assert outside.abs().max() < 1e-4, "no motion outside the kept frame components"
+    loss = FlowMatchingLoss(flow)(data[:8])
+    assert torch.isfinite(loss["loss_flow"])
+    with pytest.raises(ValueError, match="noise_prior_rank"):
+        MotionGeneratorConfig(noise_prior_rank=3)

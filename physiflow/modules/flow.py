@@ -52,10 +52,13 @@ class MotionGeneratorConfig:
     # flow matching's noise: "white" N(0, I), or "data": correlated across frames like the normalised data
     # (a data-dependent prior as in PriorGrad; FeatureNormalizer.fit estimates it)
     noise_prior: str = "white"
+    noise_prior_rank: int | None = None  # "data" only: keep the top-k frame components exactly, flow inside them
 
     def __post_init__(self):
         if self.noise_prior not in ("white", "data"):
             raise ValueError(f"noise_prior must be 'white' or 'data', got {self.noise_prior!r}")
+        if self.noise_prior_rank is not None and self.noise_prior != "data":
+            raise ValueError("noise_prior_rank needs noise_prior='data'")
 
     @classmethod
     def compact(cls) -> MotionGeneratorConfig:
@@ -99,6 +102,7 @@ class FeatureNormalizer(nn.Module):
         motion_shape = (horizon, dim) if relative else (dim,)
         if frame_noise:  # only then: checkpoints of white-noise models keep their layout
             self.register_buffer("frame_noise_factor", torch.eye(horizon))
+            self.register_buffer("frame_projection", torch.eye(horizon))
         self.register_buffer("state_mean", torch.zeros(dim))
         self.register_buffer("state_std", torch.ones(dim))
         self.register_buffer("motion_mean", torch.zeros(motion_shape))
@@ -124,10 +128,15 @@ class FeatureNormalizer(nn.Module):
             self.motion_std[k] = valid.std(0).clamp_min(self.std_floor)
 
     @torch.no_grad()
-    def fit_frame_noise(self, states: torch.Tensor, motions: torch.Tensor, mask: torch.Tensor | None = None) -> None:
-        """Fit the Cholesky factor ``L [H, H]`` of the correlation across frames of the normalised motion (full
-        windows, averaged over features), shrunk towards the identity by ``noise_shrinkage``; ``L @ w`` with
-        white ``w`` is then noise with the frames' correlation and unit variance per frame."""
+    def fit_frame_noise(self, states: torch.Tensor, motions: torch.Tensor, mask: torch.Tensor | None = None, *,
+                        rank: int | None = None) -> None:
+        """Fit the noise factor ``L [H, H]`` from the correlation ``C`` across frames of the normalised motion
+        (full windows, averaged over features): ``L @ w`` with white ``w`` has covariance ``C``.
+
+        ``rank=None``: ``C`` shrunk towards the identity by ``noise_shrinkage`` (Cholesky factor). ``rank=k``:
+        exactly the top ``k`` eigen-directions of ``C`` (``L = U_k sqrt(lambda_k)``), and
+        ``frame_projection = U_k U_k^T`` projects a velocity onto them (:meth:`project_frames`).
+        """
         if not hasattr(self, "frame_noise_factor"):
             raise RuntimeError("fit_frame_noise: this normaliser was built with frame_noise=False")
         full = motions if mask is None else motions[mask.bool().all(-1)]
@@ -139,12 +148,27 @@ class FeatureNormalizer(nn.Module):
         scale = covariance.diagonal().sqrt()
         correlation = covariance / (scale[:, None] * scale[None]).clamp_min(1e-12)
         eye = torch.eye(correlation.shape[0], dtype=correlation.dtype)
-        self.frame_noise_factor.copy_(torch.linalg.cholesky((1 - self.noise_shrinkage) * correlation
-                                                            + self.noise_shrinkage * eye))
+        if rank is None:
+            self.frame_noise_factor.copy_(torch.linalg.cholesky((1 - self.noise_shrinkage) * correlation
+                                                                + self.noise_shrinkage * eye))
+            self.frame_projection.copy_(eye)
+            return
+        if not 1 <= rank <= correlation.shape[0]:
+            raise ValueError(f"fit_frame_noise: rank must be in [1, {correlation.shape[0]}], got {rank}")
+        values, vectors = torch.linalg.eigh(correlation)  # ascending
+        top, basis = values[-rank:].clamp_min(0), vectors[:, -rank:]
+        factor = torch.zeros_like(correlation)
+        factor[:, :rank] = basis * top.sqrt()
+        self.frame_noise_factor.copy_(factor)
+        self.frame_projection.copy_(basis @ basis.T)
 
     def frame_noise(self, white: torch.Tensor) -> torch.Tensor:
         """White noise ``[B, H, D]`` -> noise correlated across frames (``L @ white``; identity until fitted)."""
         return torch.einsum("hk,bkd->bhd", self.frame_noise_factor.to(white.dtype), white)
+
+    def project_frames(self, v: torch.Tensor) -> torch.Tensor:
+        """``[B, H, D]`` onto the frame subspace of the fitted noise (identity unless fitted with a rank)."""
+        return torch.einsum("hk,bkd->bhd", self.frame_projection.to(v.dtype), v)
 
     def state(self, s: torch.Tensor) -> torch.Tensor:
         return (s - self.state_mean) / self.state_std
@@ -252,7 +276,8 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Velocity field ``[B, H, 38]`` at normalised noisy motion ``x_t [B, H, 38]`` and times ``t [B]``."""
         embeds = torch.cat([self.prefix(z, state), self.motion_tokens(x_t, t)], dim=1)
-        return self.head(self.encode(embeds)[:, 2:])
+        v = self.head(self.encode(embeds)[:, 2:])
+        return self.normalizer.project_frames(v) if self.config.noise_prior_rank is not None else v
 
     def sample(self, z: torch.Tensor, state: torch.Tensor, *, steps: int | None = None, method: str = "euler",
                noise: torch.Tensor | None = None, generator: torch.Generator | None = None,

@@ -71,4 +71,5 @@ def fit_normalizer(model, data: TensorDictBase) -> None:
     """Standardisation statistics of the model's states and motion frames from ``data``."""
     model.normalizer.fit(data["state"], data["motion"], data.get("motion_mask", None))
     if getattr(model.config, "noise_prior", "white") == "data":
-        model.normalizer.fit_frame_noise(data["state"], data["motion"], data.get("motion_mask", None))
+        model.normalizer.fit_frame_noise(data["state"], data["motion"], data.get("motion_mask", None),
+                                         rank=model.config.noise_prior_rank)
