@@ -12,6 +12,6 @@ def test_flow_benchmark_writes_every_named_figure(tmp_path):
     figures = json.loads(out.read_text())["figures"]
     for key in ("fm_chunk_ms", "ddpm_chunk_ms", "ar_chunk_ms", "fm_vs_ddpm", "fm_vs_ar"):
         assert figures[key] > 0, key
-    for name in ("fm", "fm_fused", "fm_cool", "fm_prior", "fm_prior_fused", "ddpm", "ddpm_fused"):
+    for name in ("fm", "fm_fused", "fm_cool", "fm_rank4", "fm_rank4_fused", "ddpm", "ddpm_fused"):
         assert figures[f"{name}_tv_vs_ar"] == figures[f"{name}_tv"] / figures["ar_tv"]
         assert figures[f"{name}_jerk"] >= 0

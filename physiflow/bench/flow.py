@@ -4,8 +4,8 @@ All three generators share the compact Gemma backbone, are trained in the same r
 motions (``--train-steps`` each), and are timed with one thread. Smoothness is measured on autonomous
 rollouts from held-out motions (each chunk conditioned on the last executed frame, 5 of 10 frames
 executed; ``*_fused`` also fuse the overlapping frames, weight 0.8; ``fm_cool`` samples at a lower noise
-temperature, ``--temperature``; ``fm_prior`` is flow matching with the data-dependent noise prior,
-``noise_prior="data"``): ``tv`` = mean |q_{k+1} - q_k|
+temperature, ``--temperature``; ``fm_rank4`` is flow matching with the rank-4 data noise prior,
+``noise_prior="data", noise_prior_rank=4``): ``tv`` = mean |q_{k+1} - q_k|
 per frame (rad), ``jerk`` = mean |third difference| x fps^3 (rad/s^3), over the 29 joints.
 """
 
@@ -76,13 +76,13 @@ def _velocity_flops(flow: MotionFlowMatcher, z, state) -> int:
 def _generators(train, steps: int):
     torch.manual_seed(0)
     fm, ddpm, ar = MotionFlowMatcher(), MotionDDPM(), MotionAutoregressive()
-    fm_prior = MotionFlowMatcher(MotionGeneratorConfig(noise_prior="data"))
-    for model, loss, desc in ((fm, FlowMatchingLoss(fm), "fm"), (fm_prior, FlowMatchingLoss(fm_prior), "fm_prior"),
+    fm_rank4 = MotionFlowMatcher(MotionGeneratorConfig(noise_prior="data", noise_prior_rank=4))
+    for model, loss, desc in ((fm, FlowMatchingLoss(fm), "fm"), (fm_rank4, FlowMatchingLoss(fm_rank4), "fm_rank4"),
                               (ddpm, DDPMLoss(ddpm), "ddpm"), (ar, AutoregressiveLoss(ar), "ar")):
         fit_normalizer(model, train)
         train_generator(loss, train, steps=steps, desc=desc)
         model.eval()
-    return fm, fm_prior, ddpm, ar
+    return fm, fm_rank4, ddpm, ar
 
 
 @register("flow", _add_arguments)
@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     torch.set_num_threads(1)
     train = motion_chunk_dataset([synthesize(t, seed=s) for t in TASKS for s in range(args.seeds)], stride=2)
     held_out = [synthesize(t, seed=1000) for t in TASKS]
-    fm, fm_prior, ddpm, ar = _generators(train, args.train_steps)
+    fm, fm_rank4, ddpm, ar = _generators(train, args.train_steps)
     settings = {f"fm_euler_{n}": (lambda z, s, n=n: fm.sample(z, s, steps=n)) for n in (1, 2, 5, 10)}
     settings.update({f"fm_heun_{n}": (lambda z, s, n=n: fm.sample(z, s, steps=n, method="heun")) for n in (2, 5)})
     settings.update({"ddpm_100": lambda z, s: ddpm.sample(z, s),
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     z = train["z_vl"][[int((train["task_id"] == TASKS.index(m.metadata["task"])).nonzero()[0]) for m in held_out]]
     generators = {"fm": settings["fm_euler_5"], "ddpm": settings["ddpm_100"], "ar": settings["ar_kv_cache"],
                   "fm_cool": lambda z, s: fm.sample(z, s, steps=5, temperature=args.temperature),
-                  "fm_prior": lambda z, s: fm_prior.sample(z, s, steps=5)}
+                  "fm_rank4": lambda z, s: fm_rank4.sample(z, s, steps=5)}
     with torch.no_grad():
         for name, fn in generators.items():
             for suffix, fuse in (("", 0.0), ("_fused", 0.8)):
@@ -135,7 +135,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         "matmul_peak_gflops_per_s": _matmul_peak_gflops(),
         "parameters": sum(p.numel() for p in fm.parameters()),
     })  # fmt: skip
-    compared = ("fm", "fm_fused", "fm_cool", "fm_cool_fused", "fm_prior", "fm_prior_fused", "ddpm", "ddpm_fused")
+    compared = ("fm", "fm_fused", "fm_cool", "fm_cool_fused", "fm_rank4", "fm_rank4_fused", "ddpm", "ddpm_fused")
     for name in compared:  # against unfused AR, as in the paper
         for key in ("tv", "jerk"):
             figures[f"{name}_{key}_vs_ar"] = figures[f"{name}_{key}"] / figures[f"ar_{key}"]
@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         rows.append({"generator": f"smoothness: {name}", "tv_rad": figures[f"{name}_tv"],
                      "jerk_rad_s3": figures[f"{name}_jerk"]})
     notes = [f"compact Gemma ({figures['parameters']} parameters), 1 thread; FM default = Euler 5 steps",
-             f"fm_cool: FM at sampling temperature {args.temperature}; fm_prior: FM with noise_prior='data'; "
+             f"fm_cool: FM at sampling temperature {args.temperature}; fm_rank4: FM with noise_prior='data', rank 4; "
              "*_fused: overlap fusion 0.8; rollouts seeded",
              f"FM forward {figures['fm_forward_mflop']:.1f} MFLOP at {figures['fm_forward_gflops_per_s']:.2f} GFLOP/s "
              f"vs matmul peak {figures['matmul_peak_gflops_per_s']:.1f} GFLOP/s"]
