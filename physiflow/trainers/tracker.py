@@ -1,9 +1,12 @@
 """Stage 1: train the motion tracker — teacher with PPO, then student with PPO + BC (DAgger) — in TorchRL.
 
-``TrackerTrainer`` runs torchrl's ``Collector`` over the batched tracking environment, PPO epochs with a
+``TrackerTrainer`` runs a torchrl collector over the batched tracking environment (``AsyncCollector`` in a
+second process by default, ``Collector`` in-process with ``collector="sync"``), PPO epochs with a
 KL-adaptive learning rate, CSV logging (torchrl's ``CSVLogger``), a progress bar, periodic evaluation on
 held-out clips, and safetensors checkpoints from which training resumes (weights, normalisers,
-optimiser, schedules, sampling weights, counters and random states; episodes restart).
+optimiser, schedules, sampling weights, counters and random states; episodes restart). Only the in-process
+collector is reproducible run to run: with the asynchronous one, when the collector process picks up new
+weights depends on timing.
 """
 
 from __future__ import annotations
