@@ -288,6 +288,8 @@ def test_data_noise_prior_is_correlated_across_frames_and_drives_the_sampler(dat
     assert not hasattr(MotionFlowMatcher(TINY).normalizer, "frame_noise_factor"), "white: no extra buffer"
     with pytest.raises(ValueError, match="noise_prior"):
         MotionGeneratorConfig(noise_prior="pink")
+    with pytest.raises(ValueError, match="is for MotionFlowMatcher"):
+        MotionDDPM(config)
 
 
 def test_low_rank_noise_prior_keeps_flow_and_samples_in_the_top_frame_components(data):

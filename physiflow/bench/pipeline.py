@@ -11,10 +11,7 @@ faster than real time); episode resets after a fall (motion synthesis, scene lay
 from __future__ import annotations
 
 import argparse
-import os
 import time
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 from torchrl.envs.utils import step_mdp

@@ -1,11 +1,7 @@
 """dm_control-style G1 environments (motion tracking, VLA scenes) and their TorchRL wrapper.
 
-Importing this package sets ``MUJOCO_GL=egl`` unless it is already set (headless rendering).
+Rendering is headless by default: importing physiflow sets ``MUJOCO_GL=egl`` unless it is already set.
 """
-
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from physiflow.envs.base import ControlConfig, G1Environment, G1Task
 from physiflow.envs.physics import G1Physics, build_physics

@@ -111,7 +111,7 @@ class FeatureNormalizer(nn.Module):
     @torch.no_grad()
     def fit(self, states: torch.Tensor, motions: torch.Tensor, mask: torch.Tensor | None = None) -> None:
         """Fit from states ``[N, 38]`` and motion windows ``[N, H, 38]`` (``mask [N, H]`` marks valid frames)."""
-        mask = torch.ones(motions.shape[:2], dtype=torch.bool) if mask is None else mask.bool()
+        mask = torch.ones(motions.shape[:2], dtype=torch.bool, device=motions.device) if mask is None else mask.bool()
         self.state_mean.copy_(states.mean(0))
         self.state_std.copy_(states.std(0).clamp_min(self.std_floor))
         if not self.relative:
@@ -147,7 +147,7 @@ class FeatureNormalizer(nn.Module):
         covariance = torch.einsum("nhd,nkd->hk", x, x) / (x.shape[0] * x.shape[2])
         scale = covariance.diagonal().sqrt()
         correlation = covariance / (scale[:, None] * scale[None]).clamp_min(1e-12)
-        eye = torch.eye(correlation.shape[0], dtype=correlation.dtype)
+        eye = torch.eye(correlation.shape[0], dtype=correlation.dtype, device=correlation.device)
         if rank is None:
             self.frame_noise_factor.copy_(torch.linalg.cholesky((1 - self.noise_shrinkage) * correlation
                                                                 + self.noise_shrinkage * eye))
@@ -189,13 +189,18 @@ class FeatureNormalizer(nn.Module):
 class _GemmaMotionBackbone(nn.Module):
     """Token projections around a GemmaModel; ``tokens -> hidden [B, L, D]``."""
 
+    uses_noise_prior = False  # whether the generator samples from ``config.noise_prior``
+
     def __init__(self, config: MotionGeneratorConfig, *, bidirectional: bool, timed: bool):
         super().__init__()
+        if config.noise_prior != "white" and not self.uses_noise_prior:
+            raise ValueError(f"{type(self).__name__} samples with white noise: noise_prior={config.noise_prior!r} "
+                             "is for MotionFlowMatcher")
         self.config = config
         d = config.hidden_size
         self.normalizer = FeatureNormalizer(config.state_dim, horizon=config.horizon,
                                             relative=config.motion_relative_to_state,
-                                            frame_noise=timed and config.noise_prior == "data")
+                                            frame_noise=config.noise_prior == "data")
         self.latent_proj = nn.Linear(config.latent_dim, d)
         self.state_proj = nn.Linear(config.state_dim, d)
         self.motion_proj = nn.Linear(config.state_dim, d)
@@ -264,6 +269,8 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
 
     As a TensorDict module: ``flow.as_module(in_keys=("z_vl", "state"), out_keys=("motion_chunk",))``.
     """
+
+    uses_noise_prior = True
 
     def __init__(self, config: MotionGeneratorConfig | None = None):
         super().__init__(config or MotionGeneratorConfig(), bidirectional=True, timed=True)
