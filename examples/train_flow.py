@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -44,7 +45,8 @@ def stage3(args, logger):
     motions = [synthesize(task, seed=s) for task in TASKS for s in range(args.seeds)]
     data = motion_chunk_dataset(motions, stride=2)
     config = MotionGeneratorConfig.paper_scale() if args.paper_scale else MotionGeneratorConfig.compact()
-    flow = MotionFlowMatcher(config)
+    prior = {"noise_prior": "data", "noise_prior_rank": args.noise_prior_rank} if args.noise_prior_rank else {}
+    flow = MotionFlowMatcher(dataclasses.replace(config, **prior))
     fit_normalizer(flow, data)
     curves = {"flow matching": train_generator(FlowMatchingLoss(flow), data, steps=args.steps, batch_size=args.batch,
                                                logger=logger, desc="flow")}
@@ -80,6 +82,8 @@ if __name__ == "__main__":
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--baselines", action="store_true")
     parser.add_argument("--paper-scale", action="store_true")
+    parser.add_argument("--noise-prior-rank", type=int, default=None,
+                        help="flow matching with the data noise prior of this rank (e.g. 4; default: white noise)")
     parser.add_argument("--tracker", type=Path, default=SHIPPED_STUDENT)
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
