@@ -139,10 +139,12 @@ class FeatureNormalizer(nn.Module):
         """
         if not hasattr(self, "frame_noise_factor"):
             raise RuntimeError("fit_frame_noise: this normaliser was built with frame_noise=False")
-        full = motions if mask is None else motions[mask.bool().all(-1)]
-        if full.shape[0] < 2:
-            raise ValueError(f"fit_frame_noise: {full.shape[0]} full motion windows, need at least 2")
-        x = self.motion(full, states if mask is None else states[mask.bool().all(-1)])
+        if mask is not None:
+            complete = mask.bool().all(-1)
+            states, motions = states[complete], motions[complete]
+        if motions.shape[0] < 2:
+            raise ValueError(f"fit_frame_noise: {motions.shape[0]} full motion windows, need at least 2")
+        x = self.motion(motions, states)
         x = x - x.mean(0)
         covariance = torch.einsum("nhd,nkd->hk", x, x) / (x.shape[0] * x.shape[2])
         scale = covariance.diagonal().sqrt()

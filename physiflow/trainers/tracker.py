@@ -94,7 +94,7 @@ class TrackerTrainer:
         self.config, self.library, self.eval_library = config, library, eval_library
         self.out_dir = Path(out_dir)
         torch.manual_seed(config.seed)
-        self.env = self._make_env(config.seed)
+        self.env = training_env(library, config, config.seed)
         spec = self.env.observation_spec
         self.tracker = tracker or MotionTracker(TrackerConfig(student_dim=spec["observation", "student"].shape[-1],
                                                               teacher_dim=spec["observation", "teacher"].shape[-1]))
@@ -106,9 +106,6 @@ class TrackerTrainer:
         self.logger = CSVLogger(exp_name=config.phase, log_dir=str(self.out_dir / "logs"))
 
     # ----------------------------------------------------------------- construction
-    def _make_env(self, seed: int):
-        return training_env(self.library, self.config, seed)
-
     def _make_collector(self, total_frames: int):
         c = self.config
         if c.collector == "sync":
@@ -300,7 +297,6 @@ class TrackerTrainer:
             self.loss.schedule_step.copy_(tensors["loss_schedule_step"])
         self.iteration, self.frames = int(meta["iteration"]), int(meta["frames"])
         self.env.set_seed(self.config.seed + self.iteration)  # fresh episodes, a seed that depends on progress
-
 
     def _restore_sampling_weights(self, saved: torch.Tensor, path: Path) -> None:
         if saved.shape == self.library.bin_failure.shape:
