@@ -250,23 +250,25 @@ def test_motion_normalisation_round_trips_and_standardises_offsets_per_frame(dat
         FeatureNormalizer(relative=True).fit(state[:5], motion[:5], torch.arange(10)[None].expand(5, 10) < 9)
 
 
-def test_generator_checkpoints_from_before_relative_motion_load_as_absolute(tmp_path, data):
+def test_generator_checkpoints_from_before_relative_motion_and_noise_prior_load_as_they_were_trained(tmp_path, data):
     from safetensors import safe_open
     from safetensors.torch import load_file, save_file
 
-    model = MotionFlowMatcher(MotionGeneratorConfig(**{**TINY.__dict__, "motion_relative_to_state": False}))
-    path = model.save(tmp_path / "old.safetensors")
+    old = MotionGeneratorConfig(**{**TINY.with_white_noise().__dict__, "motion_relative_to_state": False})
+    path = MotionFlowMatcher(old).save(tmp_path / "old.safetensors")
     with safe_open(str(path), framework="pt") as f:
         metadata = f.metadata()
     config = json.loads(metadata["config"])
-    del config["motion_relative_to_state"]
+    for field in ("motion_relative_to_state", "noise_prior", "noise_prior_rank"):
+        del config[field]
     save_file(load_file(str(path)), str(path), metadata={**metadata, "config": json.dumps(config)})
     loaded = MotionFlowMatcher.load(path)
     assert not loaded.config.motion_relative_to_state and loaded.normalizer.motion_mean.shape == (38,)
+    assert loaded.config.noise_prior == "white" and not hasattr(loaded.normalizer, "frame_noise_factor")
 
 
 def test_data_noise_prior_is_correlated_across_frames_and_drives_the_sampler(data, tmp_path):
-    config = MotionGeneratorConfig(**{**TINY.__dict__, "noise_prior": "data"})
+    config = MotionGeneratorConfig(**{**TINY.__dict__, "noise_prior": "data", "noise_prior_rank": None})
     flow = MotionFlowMatcher(config).eval()
     fit_normalizer(flow, data)
     factor = flow.normalizer.frame_noise_factor
@@ -285,11 +287,14 @@ def test_data_noise_prior_is_correlated_across_frames_and_drives_the_sampler(dat
         torch.testing.assert_close(flow.sample(z, s, steps=1, noise=w), expected)
     loaded = MotionFlowMatcher.load(flow.save(tmp_path / "prior.safetensors"))
     torch.testing.assert_close(loaded.normalizer.frame_noise_factor, factor)
-    assert not hasattr(MotionFlowMatcher(TINY).normalizer, "frame_noise_factor"), "white: no extra buffer"
+    white = MotionFlowMatcher(TINY.with_white_noise())
+    assert not hasattr(white.normalizer, "frame_noise_factor"), "white: no extra buffer"
     with pytest.raises(ValueError, match="noise_prior"):
         MotionGeneratorConfig(noise_prior="pink")
-    with pytest.raises(ValueError, match="is for MotionFlowMatcher"):
-        MotionDDPM(config)
+    for baseline in (MotionDDPM(config), MotionAutoregressive(config)):  # they diffuse / decode without noise prior
+        assert baseline.config.noise_prior == "white" and baseline.config.noise_prior_rank is None
+        assert not hasattr(baseline.normalizer, "frame_noise_factor")
+        assert baseline.config.hidden_size == config.hidden_size
 
 
 def test_low_rank_noise_prior_keeps_flow_and_samples_in_the_top_frame_components(data):
@@ -306,5 +311,7 @@ def test_low_rank_noise_prior_keeps_flow_and_samples_in_the_top_frame_components
     assert outside.abs().max() < 1e-4, "no motion outside the kept frame components"
     loss = FlowMatchingLoss(flow)(data[:8])
     assert torch.isfinite(loss["loss_flow"])
-    with pytest.raises(ValueError, match="noise_prior_rank"):
-        MotionGeneratorConfig(noise_prior_rank=3)
+    with pytest.raises(ValueError, match="noise_prior_rank needs"):
+        MotionGeneratorConfig(noise_prior="white", noise_prior_rank=3)
+    with pytest.raises(ValueError, match="noise_prior_rank must be in"):
+        MotionGeneratorConfig(horizon=3, noise_prior_rank=4)

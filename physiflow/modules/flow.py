@@ -7,7 +7,9 @@ its heading) are projected to the decoder width and processed by ``transformers.
 
 * :class:`MotionFlowMatcher` — conditional flow matching, bidirectional attention; a time embedding on
   the noisy motion tokens; the head outputs the velocity field of the motion tokens only; sampling
-  integrates from t = 1 (noise) to t = 0 with Euler or Heun.
+  integrates from t = 1 (noise) to t = 0 with Euler or Heun. Its noise is, by default, correlated across
+  frames like the data and kept to its top 4 frame components (``noise_prior``); the paper's white noise
+  is ``MotionGeneratorConfig().with_white_noise()``.
 * :class:`MotionDDPM` — epsilon prediction with the standard 100-step ancestral sampler (DDIM optional).
 * :class:`MotionAutoregressive` — causal, frame by frame with a KV cache.
 
@@ -18,7 +20,7 @@ stored as buffers; all public inputs and outputs are in physical units.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -49,16 +51,23 @@ class MotionGeneratorConfig:
     sample_steps: int = 5  # default ODE steps (flow matching)
     sample_temperature: float = 1.0  # scale of the initial noise: 1 = the learned distribution, < 1 = nearer its mode
     motion_relative_to_state: bool = True  # frames as offsets from s_t, per-frame standardised (FeatureNormalizer)
-    # flow matching's noise: "white" N(0, I), or "data": correlated across frames like the normalised data
-    # (a data-dependent prior as in PriorGrad; FeatureNormalizer.fit estimates it)
-    noise_prior: str = "white"
-    noise_prior_rank: int | None = None  # "data" only: keep the top-k frame components exactly, flow inside them
+    # flow matching's noise (DDPM and AR sample white noise whatever this says): "white" N(0, I) as in the
+    # paper, or "data": correlated across frames like the normalised data (a data-dependent prior as in
+    # PriorGrad; fit_normalizer estimates it). The default, rank 4, measured the smoothest (bench "flow").
+    noise_prior: str = "data"
+    noise_prior_rank: int | None = 4  # "data" only: keep the top-k frame components exactly, flow inside them
 
     def __post_init__(self):
         if self.noise_prior not in ("white", "data"):
             raise ValueError(f"noise_prior must be 'white' or 'data', got {self.noise_prior!r}")
         if self.noise_prior_rank is not None and self.noise_prior != "data":
             raise ValueError("noise_prior_rank needs noise_prior='data'")
+        if self.noise_prior_rank is not None and not 1 <= self.noise_prior_rank <= self.horizon:
+            raise ValueError(f"noise_prior_rank must be in [1, horizon={self.horizon}], got {self.noise_prior_rank}")
+
+    def with_white_noise(self) -> MotionGeneratorConfig:
+        """This config with the paper's white noise ``N(0, I)`` (what DDPM and AR sample in any case)."""
+        return replace(self, noise_prior="white", noise_prior_rank=None)
 
     @classmethod
     def compact(cls) -> MotionGeneratorConfig:
@@ -191,14 +200,12 @@ class FeatureNormalizer(nn.Module):
 class _GemmaMotionBackbone(nn.Module):
     """Token projections around a GemmaModel; ``tokens -> hidden [B, L, D]``."""
 
-    uses_noise_prior = False  # whether the generator samples from ``config.noise_prior``
+    uses_noise_prior = False  # whether the generator samples from ``config.noise_prior`` (else: white noise)
 
     def __init__(self, config: MotionGeneratorConfig, *, bidirectional: bool, timed: bool):
         super().__init__()
-        if config.noise_prior != "white" and not self.uses_noise_prior:
-            raise ValueError(f"{type(self).__name__} samples with white noise: noise_prior={config.noise_prior!r} "
-                             "is for MotionFlowMatcher")
-        self.config = config
+        self.config = config if self.uses_noise_prior else config.with_white_noise()
+        config = self.config
         d = config.hidden_size
         self.normalizer = FeatureNormalizer(config.state_dim, horizon=config.horizon,
                                             relative=config.motion_relative_to_state,
@@ -233,6 +240,8 @@ class _GemmaMotionBackbone(nn.Module):
         """A generator saved by :meth:`save` (the class must match the file's)."""
         raw, _ = read_checkpoint_config(path, kind=cls.__name__)
         raw.setdefault("motion_relative_to_state", False)  # files from before the field held absolute frames
+        raw.setdefault("noise_prior", "white")  # and those from before the noise prior, white noise
+        raw.setdefault("noise_prior_rank", None)
         return load_weights(cls(MotionGeneratorConfig(**raw)), path)
 
     def as_module(self, *, in_keys=("z_vl", "state"), out_keys=("motion_chunk",)) -> TensorDictModule:
@@ -334,6 +343,9 @@ def cosine_betas(steps: int, *, s: float = 0.008) -> torch.Tensor:
 class MotionDDPM(_GemmaMotionBackbone):
     """DDPM baseline: epsilon prediction on the same backbone; ``forward(z_vl, state)`` samples a chunk.
 
+    It diffuses with white noise as in Ho et al.: its :attr:`config` is the given one with the paper's
+    noise (:meth:`MotionGeneratorConfig.with_white_noise`), whatever ``noise_prior`` that one names.
+
     Both samplers step through the predicted clean chunk ``x0 = (x_k - sqrt(1 - abar_k) eps) / sqrt(abar_k)``,
     clamped to ``[-clip_x0, clip_x0]`` in normalised units (Ho et al.'s ``clip_denoised``): at the noisiest
     step ``1 / sqrt(abar_k)`` reaches ~2000 under the cosine schedule and would amplify any error in eps.
@@ -402,7 +414,8 @@ class MotionDDPM(_GemmaMotionBackbone):
 
 
 class MotionAutoregressive(_GemmaMotionBackbone):
-    """Autoregressive baseline: causal Gemma; frame k is predicted from z, s_t and frames 1..k-1."""
+    """Autoregressive baseline: causal Gemma; frame k is predicted from z, s_t and frames 1..k-1 (no noise:
+    its :attr:`config` records white noise, whatever ``noise_prior`` the given one names)."""
 
     def __init__(self, config: MotionGeneratorConfig | None = None):
         super().__init__(config or MotionGeneratorConfig(), bidirectional=False, timed=False)
