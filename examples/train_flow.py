@@ -5,7 +5,8 @@
 # samples 10-frame chunks and plays them through the `ChunkExecutor`, then fine-tunes it through the frozen
 # student tracker (`PhysicsAwareFinetuneLoss`). Until the intent CVAE exists, z_vl is a fixed code per
 # task (`physiflow.collectors.motion_chunks.task_latents`). `--baselines` also trains the DDPM and
-# autoregressive generators on the same data with the same backbone.
+# autoregressive generators on the same data with the same backbone. The flow model's noise is the rank-4
+# data prior by default; `--white-noise` trains the paper's (white noise).
 #
 # GPU-scale configuration: `--paper-scale --steps 200000 --batch 256` (pi0-style ~300M action expert).
 #
@@ -45,8 +46,8 @@ def stage3(args, logger):
     motions = [synthesize(task, seed=s) for task in TASKS for s in range(args.seeds)]
     data = motion_chunk_dataset(motions, stride=2)
     config = MotionGeneratorConfig.paper_scale() if args.paper_scale else MotionGeneratorConfig.compact()
-    prior = {"noise_prior": "data", "noise_prior_rank": args.noise_prior_rank} if args.noise_prior_rank else {}
-    flow = MotionFlowMatcher(dataclasses.replace(config, **prior))
+    config = dataclasses.replace(config, noise_prior_rank=args.noise_prior_rank)
+    flow = MotionFlowMatcher(config.with_white_noise() if args.white_noise else config)
     fit_normalizer(flow, data)
     curves = {"flow matching": train_generator(FlowMatchingLoss(flow), data, steps=args.steps, batch_size=args.batch,
                                                logger=logger, desc="flow")}
@@ -82,8 +83,9 @@ if __name__ == "__main__":
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--baselines", action="store_true")
     parser.add_argument("--paper-scale", action="store_true")
-    parser.add_argument("--noise-prior-rank", type=int, default=None,
-                        help="flow matching with the data noise prior of this rank (e.g. 4; default: white noise)")
+    parser.add_argument("--noise-prior-rank", type=int, default=MotionGeneratorConfig.noise_prior_rank,
+                        help="rank of flow matching's data noise prior (default %(default)s)")
+    parser.add_argument("--white-noise", action="store_true", help="flow matching with the paper's white noise")
     parser.add_argument("--tracker", type=Path, default=SHIPPED_STUDENT)
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)

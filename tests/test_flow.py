@@ -110,6 +110,12 @@ def test_ddpm_schedule_and_samplers():
         torch.manual_seed(3)
         b = ddpm.sample(z, s, sampler="ddim", ddim_steps=5)
     torch.testing.assert_close(a, b)  # DDIM is deterministic given the initial noise
+    schedule = ddpm.ddim_schedule(10)
+    start = schedule[0][0]  # the noisiest step that still holds signal: past it x0 is ill-conditioned
+    assert ddpm.alpha_bar[start] >= ddpm.ddim_min_alpha_bar > ddpm.alpha_bar[start + 1]
+    assert len(schedule) == 10 and schedule[-1] == (0, -1)
+    assert all(k > k_prev for k, k_prev in schedule)
+    assert len(ddpm.ddim_schedule(500)) == start + 1, "no step twice"
 
 
 def test_ddpm_posterior_step_matches_the_closed_form_and_clamps_x0():

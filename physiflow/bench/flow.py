@@ -29,6 +29,7 @@ from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.modules.chunking import rollout_chunks
 from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.motion import TASKS, synthesize
+from physiflow.motion.synth import SynthesisError
 from physiflow.trainers.generator import fit_normalizer, train_generator
 
 FPS = 50.0
@@ -133,11 +134,24 @@ def _latency(settings: dict, train, repeats: int) -> tuple[list[dict], dict[str,
     return rows, figures
 
 
+def _held_out_motions(task: str, count: int) -> list:
+    """The first ``count`` motions of ``task`` the synthesizer accepts from seed 1000 on (it rejects a few)."""
+    motions = []
+    for seed in range(1000, 1000 + 4 * count):
+        try:
+            motions.append(synthesize(task, seed=seed))
+        except SynthesisError:
+            continue
+        if len(motions) == count:
+            break
+    return motions
+
+
 def _held_out_starts(train, args):
     """Start states ``[N, 38]``, task latents ``[N, 256]`` and ground-truth joints ``[N, T, 29]`` of the held-out
     motions long enough for the rollout (each starts at most 1 s in: inside the motion, not its idle)."""
     frames = args.rollout_chunks * EXECUTED
-    motions = [synthesize(task, seed=1000 + i) for task in TASKS for i in range(args.held_out_seeds)]
+    motions = [m for task in TASKS for m in _held_out_motions(task, args.held_out_seeds)]
     motions = [m for m in motions if m.clip.num_frames > frames + 51]
     first = [min(50, m.clip.num_frames - frames - 1) for m in motions]
     start = torch.tensor(np.stack([m.clip.state[f] for m, f in zip(motions, first, strict=True)]), dtype=torch.float32)

@@ -349,13 +349,16 @@ class MotionDDPM(_GemmaMotionBackbone):
     Both samplers step through the predicted clean chunk ``x0 = (x_k - sqrt(1 - abar_k) eps) / sqrt(abar_k)``,
     clamped to ``[-clip_x0, clip_x0]`` in normalised units (Ho et al.'s ``clip_denoised``): at the noisiest
     step ``1 / sqrt(abar_k)`` reaches ~2000 under the cosine schedule and would amplify any error in eps.
+    The ancestral sampler's noise washes that step's error out; deterministic DDIM would carry it to the end,
+    so DDIM starts from pure noise at the noisiest step with ``abar_k >= ddim_min_alpha_bar`` (k = 95 of 100:
+    there the signal's scale ``sqrt(abar_k)`` is 6 % of the noise's; the schedule's last steps hold less).
     """
 
     def __init__(self, config: MotionGeneratorConfig | None = None, *, diffusion_steps: int = 100,
-                 clip_x0: float | None = 10.0):
+                 clip_x0: float | None = 10.0, ddim_min_alpha_bar: float = 3e-3):
         super().__init__(config or MotionGeneratorConfig(), bidirectional=True, timed=True)
         betas = cosine_betas(diffusion_steps)
-        self.diffusion_steps, self.clip_x0 = diffusion_steps, clip_x0
+        self.diffusion_steps, self.clip_x0, self.ddim_min_alpha_bar = diffusion_steps, clip_x0, ddim_min_alpha_bar
         self.register_buffer("betas", betas)
         self.register_buffer("alpha_bar", torch.cumprod(1 - betas, 0))
 
@@ -375,12 +378,18 @@ class MotionDDPM(_GemmaMotionBackbone):
             for k in reversed(range(self.diffusion_steps)):
                 x = self._ancestral_step(x, k, z, state, generator)
         elif sampler == "ddim":
-            ks = torch.linspace(self.diffusion_steps - 1, 0, ddim_steps).round().long().tolist()
-            for k, k_prev in zip(ks, [*ks[1:], -1], strict=True):
+            for k, k_prev in self.ddim_schedule(ddim_steps):
                 x = self._ddim_step(x, k, k_prev, z, state)
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
         return self.normalizer.motion_inverse(x, state)
+
+    def ddim_schedule(self, ddim_steps: int) -> list[tuple[int, int]]:
+        """DDIM's ``(k, k_prev)`` pairs: ``ddim_steps`` evenly spaced steps from the noisiest with
+        ``alpha_bar >= ddim_min_alpha_bar`` down to 0 (``k_prev = -1``: the clean chunk)."""
+        start = int((self.alpha_bar >= self.ddim_min_alpha_bar).nonzero().max())
+        ks = torch.linspace(start, 0, ddim_steps).round().long().unique_consecutive().tolist()
+        return list(zip(ks, [*ks[1:], -1], strict=True))
 
     def _denoise(self, x, k: int, z, state) -> tuple[torch.Tensor, torch.Tensor]:
         """``(x0, eps)`` at step ``k``: the clean chunk implied by the predicted noise, clamped, and the noise
