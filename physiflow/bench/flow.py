@@ -160,13 +160,13 @@ def _held_out_starts(train, args):
     return start, train["z_vl"][task_rows], truth
 
 
-def _smoothness(models: dict, train, args) -> dict[str, float]:
-    """Seed-averaged ``tv`` and ``jerk`` (and their spread) of each generator's rollouts, unfused and fused."""
+def _smoothness(models: dict, settings: dict, train, args) -> dict[str, float]:
+    """Seed-averaged ``tv`` and ``jerk`` (and their spread) of each generator's rollouts, unfused and fused;
+    ``settings``: the timed samplers (:func:`_latency_settings`)."""
     start, z, truth = _held_out_starts(train, args)
-    fm, ddpm = models["fm"], models["ddpm"]
-    generators = {"fm": fm.sample, "fm_white": models["fm_white"].sample, "ddpm": ddpm.sample,
-                  "ddim": lambda z, s: ddpm.sample(z, s, sampler="ddim"), "ar": models["ar"].sample,
-                  "fm_cool": lambda z, s: fm.sample(z, s, temperature=args.temperature)}
+    generators = {"fm": settings["fm_euler_5"], "fm_white": settings["fm_white_euler_5"],
+                  "ddpm": settings["ddpm_100"], "ddim": settings["ddim_10"], "ar": settings["ar_kv_cache"],
+                  "fm_cool": lambda z, s: models["fm"].sample(z, s, temperature=args.temperature)}
     figures = {f"ground_truth_{key}": value for key, value in smoothness(truth).items()}
     figures["held_out_rollouts"] = len(start)
     with torch.no_grad():
@@ -212,7 +212,8 @@ def run(args: argparse.Namespace) -> BenchResult:
     torch.set_num_threads(1)
     train = motion_chunk_dataset([synthesize(t, seed=s) for t in TASKS for s in range(args.seeds)], stride=2)
     models = _generators(train, args)
-    rows, figures = _latency(_latency_settings(models), train, args.repeats)
+    settings = _latency_settings(models)
+    rows, figures = _latency(settings, train, args.repeats)
     figures.update(_compute_figures(models, train, args.repeats))
     figures.update({
         "fm_chunk_ms": figures["fm_euler_5_b1_ms"], "ddpm_chunk_ms": figures["ddpm_100_b1_ms"],
@@ -220,7 +221,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         "fm_vs_ddpm": figures["ddpm_100_b1_ms"] / figures["fm_euler_5_b1_ms"],
         "fm_vs_ar": figures["ar_kv_cache_b1_ms"] / figures["fm_euler_5_b1_ms"],
     })  # fmt: skip
-    figures.update(_smoothness(models, train, args))
+    figures.update(_smoothness(models, settings, train, args))
     rows += _smoothness_rows(figures)
     notes = [f"compact Gemma ({figures['parameters']} parameters), 1 thread; FM = Euler 5 steps, rank-4 data noise "
              "prior (the default); fm_white: the paper's white noise",
