@@ -11,6 +11,28 @@ import argparse
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer > 0 (a usage error, exit 2, otherwise)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (a usage error, exit 2, otherwise)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value}")
+    return value
+
+
 RunFn = Callable[[argparse.Namespace], "BenchResult"]
 ArgsFn = Callable[[argparse.ArgumentParser], None]
 BENCHMARKS: dict[str, tuple[RunFn, ArgsFn]] = {}

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from physiflow.bench import BenchResult, register
+from physiflow.bench import BenchResult, positive_int, register
 from physiflow.losses.intent import CVAECurriculumLoss
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
 
@@ -28,8 +28,8 @@ VIT_B16 = {"vision_config": {"hidden_size": 768, "intermediate_size": 3072, "num
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--train-steps", type=int, default=20)
+    parser.add_argument("--repeats", type=positive_int, default=10)
+    parser.add_argument("--train-steps", type=positive_int, default=20)
 
 
 def _prior_ms(model: IntentCVAE, repeats: int, text_len: int = 16) -> float:

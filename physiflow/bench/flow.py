@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from physiflow.bench import BenchResult, register
+from physiflow.bench import BenchResult, positive_int, positive_float, register
 from physiflow.collectors.motion_chunks import motion_chunk_dataset
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.modules.chunking import rollout_chunks
@@ -43,13 +43,13 @@ GENERATORS = {  # label: (model class, loss class, config)
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--train-steps", type=int, default=800, help="training steps per generator")
-    parser.add_argument("--seeds", type=int, default=4, help="synthesized motions per task for training")
-    parser.add_argument("--repeats", type=int, default=30, help="timed chunks per setting")
-    parser.add_argument("--rollout-chunks", type=int, default=16)
-    parser.add_argument("--held-out-seeds", type=int, default=4, help="held-out motions per task (smoothness)")
-    parser.add_argument("--rollout-seeds", type=int, default=3, help="noise seeds per smoothness rollout")
-    parser.add_argument("--temperature", type=float, default=0.5, help="FM sampling temperature of fm_cool")
+    parser.add_argument("--train-steps", type=positive_int, default=800, help="training steps per generator")
+    parser.add_argument("--seeds", type=positive_int, default=4, help="synthesized motions per task for training")
+    parser.add_argument("--repeats", type=positive_int, default=30, help="timed chunks per setting")
+    parser.add_argument("--rollout-chunks", type=positive_int, default=16)
+    parser.add_argument("--held-out-seeds", type=positive_int, default=4, help="held-out motions per task (smoothness)")
+    parser.add_argument("--rollout-seeds", type=positive_int, default=3, help="noise seeds per smoothness rollout")
+    parser.add_argument("--temperature", type=positive_float, default=0.5, help="FM sampling temperature of fm_cool")
     parser.add_argument("--checkpoint-dir", type=Path, default=None,
                         help="save the trained generators here; reuse those already there (same steps and seeds)")
 

@@ -8,16 +8,16 @@ import time
 import numpy as np
 import torch
 
-from physiflow.bench import BenchResult, register
+from physiflow.bench import BenchResult, positive_int, register
 from physiflow.motion import MotionLibrary, synthesize
 from physiflow.motion.kinematics import shared_model
 from physiflow.robot.kinematics import TorchForwardKinematics, mujoco_forward_kinematics
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--envs", type=int, default=4096, help="environments per library lookup")
-    parser.add_argument("--frames", type=int, default=20000, help="frames for the FK throughput")
-    parser.add_argument("--repeats", type=int, default=20, help="timed lookups (median reported)")
+    parser.add_argument("--envs", type=positive_int, default=4096, help="environments per library lookup")
+    parser.add_argument("--frames", type=positive_int, default=20000, help="frames for the FK throughput")
+    parser.add_argument("--repeats", type=positive_int, default=20, help="timed lookups (median reported)")
     parser.add_argument("--device", default="cpu")
 
 

@@ -16,7 +16,7 @@ import time
 import torch
 from torchrl.envs.utils import step_mdp
 
-from physiflow.bench import BenchResult, register
+from physiflow.bench import BenchResult, positive_int, register
 from physiflow.bench.cvae import TINY, VIT_B16
 from physiflow.eval.tracking import SHIPPED_STUDENT
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
@@ -27,7 +27,7 @@ from physiflow.modules.tracker import MotionTracker
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--steps", type=int, default=250, help="control steps (50 Hz) per configuration")
+    parser.add_argument("--steps", type=positive_int, default=250, help="control steps (50 Hz) per configuration")
     parser.add_argument("--task", default="navigation_short")
 
 

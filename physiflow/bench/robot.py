@@ -14,7 +14,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from physiflow.bench import BenchResult, register
+from physiflow.bench import BenchResult, positive_int, positive_float, register
 from physiflow.robot import add_ground_plane, attach_pd_servos, g1_spec, stand_qpos
 
 DEFAULT_REFERENCE = Path("..") / "shared" / "reference" / "unitree_g1" / "g1_29dof.xml"
@@ -23,8 +23,8 @@ DEFAULT_REFERENCE = Path("..") / "shared" / "reference" / "unitree_g1" / "g1_29d
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE,
                         help="Unitree's g1_29dof.xml (default: ../shared/reference/unitree_g1/g1_29dof.xml)")
-    parser.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per timing repeat")
-    parser.add_argument("--repeats", type=int, default=3, help="timing repeats (best is reported)")
+    parser.add_argument("--seconds", type=positive_float, default=5.0, help="simulated seconds per timing repeat")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="timing repeats (best is reported)")
 
 
 def pd_model(path: Path | None) -> mujoco.MjModel:

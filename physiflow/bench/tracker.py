@@ -9,7 +9,7 @@ import time
 import numpy as np
 import torch
 
-from physiflow.bench import BenchResult, register
+from physiflow.bench import BenchResult, positive_int, register
 from physiflow.envs import DomainRandomization
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import MotionLibrary, synthesize
@@ -17,10 +17,10 @@ from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer, frame
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--envs", type=int, default=16)
-    parser.add_argument("--steps", type=int, default=64)
-    parser.add_argument("--iterations", type=int, default=6, help="training iterations timed (after one warm-up)")
-    parser.add_argument("--latency-steps", type=int, default=500)
+    parser.add_argument("--envs", type=positive_int, default=16)
+    parser.add_argument("--steps", type=positive_int, default=64)
+    parser.add_argument("--iterations", type=positive_int, default=6, help="training iterations timed (after one warm-up)")
+    parser.add_argument("--latency-steps", type=positive_int, default=500)
 
 
 def _env_fps(env, steps: int) -> float:
@@ -52,23 +52,28 @@ def run(args: argparse.Namespace) -> BenchResult:
     clips = [synthesize(task, seed=0).clip for task in ("locomotion", "turn_left", "raise_arm")]
     library = MotionLibrary(clips, with_bodies=False)
     fps = {}
-    for collector in ("async", "sync"):
+    default_timestep = TrackerTrainConfig().timestep
+    for name, collector, timestep in (("async", "async", default_timestep), ("sync", "sync", default_timestep),
+                                      ("500hz", "async", 0.002)):
         config = TrackerTrainConfig(num_envs=args.envs, steps_per_env=args.steps, randomization=DomainRandomization(),
-                                    collector=collector)
+                                    collector=collector, timestep=timestep)
         with tempfile.TemporaryDirectory() as out:
             trainer = TrackerTrainer(library, config, out)
-            if collector == "async":
+            if name == "async":
                 env_fps = _env_fps(trainer.env, args.steps * 2)
-            fps[collector] = frames_per_second(trainer, args.iterations)
+            fps[name] = frames_per_second(trainer, args.iterations)
     latency = student_step_ms(trainer.tracker, args.latency_steps)
     figures = {"train_fps": fps["async"], "env_fps": env_fps, "ratio": fps["async"] / env_fps,
                "train_fps_sync": fps["sync"], "ratio_sync": fps["sync"] / env_fps,
+               "train_fps_200hz": fps["async"], "train_fps_500hz": fps["500hz"], "training_timestep": default_timestep,
                "student_step_ms": latency, "num_envs": args.envs, "frames_per_batch": config.frames_per_batch}
     rows = [{"what": "env-only rollout (TorchRL, zero actions)", "figure": env_fps, "unit": "frames/s"},
             {"what": "training (default): AsyncCollector + PPO", "figure": fps["async"], "unit": "frames/s"},
             {"what": "training: Collector (in-process, on-policy) + PPO", "figure": fps["sync"], "unit": "frames/s"},
+            {"what": "training (default collector) at 500 Hz physics", "figure": fps["500hz"], "unit": "frames/s"},
             {"what": "student inference, one 50 Hz step", "figure": latency, "unit": "ms"}]
-    notes = [f"{args.envs} envs x {args.steps} steps per iteration, 500 Hz training physics, domain randomisation on",
+    notes = [f"{args.envs} envs x {args.steps} steps per iteration, {1 / default_timestep:.0f} Hz training physics "
+             "(and 500 Hz for train_fps_500hz), domain randomisation on",
              "PPO: 5 epochs x 4 minibatches (fewer when the KL early stop fires); AsyncCollector: the envs step in a "
              "second process while the update runs"]
     return BenchResult(figures=figures, rows=rows, notes=notes)

@@ -8,11 +8,13 @@ from physiflow.envs.physics import G1Physics, build_physics
 from physiflow.envs.randomization import NO_RANDOMIZATION, DomainRandomization
 from physiflow.envs.suite import make_dm_env, make_env, tracking_env
 from physiflow.envs.torchrl_env import G1Env
-from physiflow.envs.tracking import KEY_BODIES, TrackingConfig, TrackingRewards, TrackingTask
+from physiflow.envs.tracking import KEY_BODIES, REWARD_TERMS, TrackingConfig, TrackingRewards, TrackingTask
+from physiflow.envs.tracking_env import TrackingEnv
 
 __all__ = [
     "KEY_BODIES",
     "NO_RANDOMIZATION",
+    "REWARD_TERMS",
     "ControlConfig",
     "DomainRandomization",
     "G1Env",
@@ -20,6 +22,7 @@ __all__ = [
     "G1Physics",
     "G1Task",
     "TrackingConfig",
+    "TrackingEnv",
     "TrackingRewards",
     "TrackingTask",
     "build_physics",

@@ -4,11 +4,14 @@ Control and physics rates: the policy acts every ``control_dt`` (default 0.02 s 
 joint-position targets of the PD servos (:func:`physiflow.robot.attach_pd_servos`); the servos run inside
 ``mj_step`` at the physics rate (default ``timestep`` 0.001 s = 1 kHz), so one control step is
 ``control_dt / timestep`` physics steps in C with no Python in between. 1 kHz matches the real G1's PD
-loop and keeps the stiff ankle servos (kp 200) stable with the implicitfast integrator; 500 Hz
-(``timestep=0.002``) roughly doubles throughput for training and stays stable with the default gains.
+loop and keeps the stiff ankle servos (kp 200) stable with the implicitfast integrator; training runs at
+200 Hz (``timestep=0.005``, 4 substeps, the BeyondMimic/mjlab setting), which stays stable with the default
+gains (``python -m physiflow.bench env`` measures the rates).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -18,22 +21,34 @@ from dm_control.mujoco.wrapper import core
 from physiflow.robot.g1 import G1_BODY_NAMES, G1_JOINT_NAMES
 
 
-class G1Physics(dm_mujoco.Physics):
-    """Physics with G1 accessors. Body/joint indices are resolved once per model (``_index``)."""
+@dataclass(frozen=True)
+class G1Indices:
+    """Where the G1's parts sit in a compiled model (props may add bodies and joints after the robot's)."""
 
-    def _index(self):
-        cache = getattr(self, "_g1_index", None)
+    bodies: np.ndarray  # [30] body ids in G1_BODY_NAMES order
+    qpos: slice | np.ndarray  # the 29 joints' qpos addresses
+    qvel: slice | np.ndarray  # the 29 joints' dof addresses
+    actuators: slice | np.ndarray  # the 29 servos in G1_JOINT_NAMES order
+    pelvis: int
+    torso: int
+
+    @classmethod
+    def of(cls, m: mujoco.MjModel) -> G1Indices:
+        return cls(bodies=np.array([m.body(b).id for b in G1_BODY_NAMES]),
+                   qpos=_as_slice(np.array([m.jnt_qposadr[m.joint(j).id] for j in G1_JOINT_NAMES])),
+                   qvel=_as_slice(np.array([m.jnt_dofadr[m.joint(j).id] for j in G1_JOINT_NAMES])),
+                   actuators=_as_slice(np.array([m.actuator(j.removesuffix("_joint")).id for j in G1_JOINT_NAMES])),
+                   pelvis=m.body("pelvis").id, torso=m.body("torso_link").id)
+
+
+class G1Physics(dm_mujoco.Physics):
+    """Physics with G1 accessors. Body/joint indices are resolved once per model (:meth:`indices`)."""
+
+    def indices(self) -> G1Indices:
+        cache = getattr(self, "_g1_indices", None)
         if cache is None or cache[0] is not self.model.ptr:
-            m = self.model.ptr
-            cache = (m, {
-                "bodies": np.array([m.body(b).id for b in G1_BODY_NAMES]),
-                "qpos": _as_slice(np.array([m.jnt_qposadr[m.joint(j).id] for j in G1_JOINT_NAMES])),
-                "qvel": _as_slice(np.array([m.jnt_dofadr[m.joint(j).id] for j in G1_JOINT_NAMES])),
-                "actuators": _as_slice(np.array([m.actuator(j.removesuffix("_joint")).id for j in G1_JOINT_NAMES])),
-                "pelvis": m.body("pelvis").id,
-                "torso": m.body("torso_link").id,
-            })  # fmt: skip
-            self._g1_index = cache
+            cache = (self.model.ptr, G1Indices.of(self.model.ptr))
+            self._g1_indices = cache
         return cache[1]
 
     # root (free joint: qpos[0:7], qvel[0:6] with angular velocity in the pelvis frame)
@@ -51,10 +66,10 @@ class G1Physics(dm_mujoco.Physics):
         return self.data.qvel[3:6]
 
     def joint_pos(self) -> np.ndarray:
-        return self.data.qpos[self._index()["qpos"]]
+        return self.data.qpos[self.indices().qpos]
 
     def joint_vel(self) -> np.ndarray:
-        return self.data.qvel[self._index()["qvel"]]
+        return self.data.qvel[self.indices().qvel]
 
     def is_diverged(self, max_speed: float = 100.0) -> bool:
         """True when the state holds NaN/inf or a joint or root speed above ``max_speed`` (rad/s or m/s)."""
@@ -63,16 +78,16 @@ class G1Physics(dm_mujoco.Physics):
 
     def body_pos(self, indices: np.ndarray | None = None) -> np.ndarray:
         """World positions ``[K, 3]`` of G1 bodies (``indices`` into G1_BODY_NAMES; all 30 by default)."""
-        bodies = self._index()["bodies"]
+        bodies = self.indices().bodies
         return self.data.xpos[bodies if indices is None else bodies[indices]]
 
     def pelvis_rotation(self) -> np.ndarray:
         """Pelvis rotation matrix ``[3, 3]`` (world from pelvis)."""
-        return self.data.xmat[self._index()["pelvis"]].reshape(3, 3)
+        return self.data.xmat[self.indices().pelvis].reshape(3, 3)
 
     def set_joint_targets(self, targets: np.ndarray) -> None:
         """PD servo targets (rad) in G1_JOINT_NAMES order."""
-        self.data.ctrl[self._index()["actuators"]] = targets
+        self.data.ctrl[self.indices().actuators] = targets
 
     def set_state(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         self.data.qpos[:] = qpos

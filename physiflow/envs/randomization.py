@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
-from physiflow.envs.physics import G1Physics
+from physiflow.envs.physics import G1Indices
 
 
 @dataclass(frozen=True)
@@ -63,17 +64,17 @@ class NominalModel:
     torso: int = 0
 
     @classmethod
-    def of(cls, physics: G1Physics) -> NominalModel:
-        m = physics.model.ptr
-        index = physics._index()
+    def of(cls, model: mujoco.MjModel) -> NominalModel:
+        index = G1Indices.of(model)
+        m = model
+        actuators = np.arange(m.nu)[index.actuators]
         return cls(m.geom_friction.copy(), m.body_mass.copy(), m.body_inertia.copy(), m.body_ipos.copy(),
                    m.actuator_gainprm.copy(), m.actuator_biasprm.copy(), m.actuator_forcerange.copy(),
-                   index["bodies"], index["actuators"], index["torso"])
+                   index.bodies, actuators, index.torso)
 
 
-def apply_randomization(physics: G1Physics, nominal: NominalModel, params: dict[str, np.ndarray]) -> None:
-    """Write one episode's parameters into ``physics.model`` (from the nominal values)."""
-    m = physics.model.ptr
+def apply_randomization(m: mujoco.MjModel, nominal: NominalModel, params: dict[str, np.ndarray]) -> None:
+    """Write one episode's parameters into the model ``m`` (from the nominal values)."""
     m.geom_friction[:] = nominal.geom_friction
     m.geom_friction[:, 0] *= params["friction"][0]
     bodies, acts = nominal.robot_bodies, nominal.actuators

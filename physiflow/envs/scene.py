@@ -53,6 +53,7 @@ class SceneConfig(ControlConfig):
     randomization: DomainRandomization = NO_RANDOMIZATION  # visuals are always randomised; physics optional
 
     def __post_init__(self):
+        super().__post_init__()
         if self.scene_task is not None and self.scene_task not in TASKS:
             raise ValueError(f"unknown scene_task {self.scene_task!r}; expected one of {list(TASKS)}")
         if self.mode not in ("physics", "kinematic"):

@@ -1,10 +1,15 @@
-"""Motion-tracking task (stage 1, the "Cerebellar brain"'s training ground).
+"""Motion-tracking task (stage 1, the "Cerebellar brain"'s training ground), computed for a batch at once.
 
 Each episode draws a clip and a start phase from a :class:`~physiflow.motion.MotionLibrary` (adaptive:
 phases where the policy failed are drawn more often), initialises the robot on the reference state
-(RSI), and rewards tracking with exponential kernels in the style of BeyondMimic/TWIST.
+(RSI), and rewards tracking with named terms (:data:`REWARD_TERMS`, weighted by :class:`TrackingRewards`).
 
-Observations (``get_observation``):
+:class:`TrackingBatch` is the task for N envs as ``[N, ...]`` torch tensors: reference lookup, RSI,
+observations, reward terms, terminations and truncations, from the state of a
+:class:`~physiflow.envs.batch.PhysicsBatch`. The batched TorchRL env (:class:`~physiflow.envs.TrackingEnv`)
+runs it for its N envs; the dm_control :class:`TrackingTask` runs it as a batch of one.
+
+Observations:
 
 * ``student`` — deployable: proprioception history (``history`` x 93: gyro, gravity in the pelvis frame,
   joint positions, joint velocities, last action) + the current reference frame (41: joint positions,
@@ -17,21 +22,25 @@ Observations (``get_observation``):
 * ``reference_joint_pos`` — the current reference joints (what residual actions are added to).
 * ``metrics`` — ``joint_error_rad`` (mean |q - q_ref|), ``body_pos_error_m`` (mean key-body error,
   root-relative in the heading frame), ``body_pos_error_world_m``.
-
-A step's reward, observations and termination all come from :func:`tracking_outputs`, vectorised over a
-batch of environments (:meth:`TrackingTask.batch_outputs`; a single dm_control env is a batch of one).
+* ``reward_terms`` — each term of the reward (they sum to it), by :class:`TrackingRewards` field name.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
+from dm_env import specs
 
-from physiflow.envs.base import NUM_JOINTS, PROPRIO_DIM, ControlConfig, G1Task
+from physiflow.envs.base import G1Task
+from physiflow.envs.batch import ControlBatch
+from physiflow.envs.config import NUM_JOINTS, PROPRIO_DIM, ControlConfig
 from physiflow.envs.physics import G1Physics
 from physiflow.envs.randomization import privileged_vector
 from physiflow.motion.clip import MotionClip
@@ -53,11 +62,13 @@ _RECORD = {"joints": slice(0, 29), "lin_vel": slice(29, 32), "ang_vel": slice(32
            "gravity": slice(36, 39), "features": slice(0, 39), "yaw": 39, "body_local": slice(40, 82),
            "body": slice(82, 124)}  # fmt: skip  # columns of ReferenceTrack.record
 PRIVILEGED_PARAMS_DIM = 13
+METRICS = ("joint_error_rad", "body_pos_error_m", "body_pos_error_world_m")
 
 
 @dataclass(frozen=True)
 class TrackingRewards:
-    """Weights and kernel widths of the tracking reward (kernel: ``w * exp(-error^2 / width^2)``)."""
+    """Weights of the reward terms (:data:`REWARD_TERMS`, one per field). A ``(weight, width)`` pair is a
+    kernel ``weight * exp(-error^2 / width^2)``; a single number weighs a penalty (subtracted)."""
 
     joint_pos: tuple[float, float] = (0.5, 0.3)  # (weight, RMS joint error width, rad)
     body_pos: tuple[float, float] = (1.0, 0.1)  # root-relative key-body RMS error (m)
@@ -85,18 +96,18 @@ class TrackingConfig(ControlConfig):
     rewards: TrackingRewards = field(default_factory=TrackingRewards)
 
     def __post_init__(self):
+        super().__post_init__()
         if self.action_mode not in ("residual", "absolute"):
             raise ValueError(f"action_mode must be 'residual' or 'absolute', got {self.action_mode!r}")
 
 
+# ----------------------------------------------------------------------------- reference motion
 @dataclass
 class ReferenceTrack:
     """One clip resampled to the control rate, with what the task reads every step (numpy)."""
 
     qpos: np.ndarray  # [T, 36]
-    joint_vel: np.ndarray  # [T, 29]
-    root_lin_vel_world: np.ndarray  # [T, 3]
-    root_ang_vel_local: np.ndarray  # [T, 3]
+    qvel: np.ndarray  # [T, 35] root linear velocity (world), root angular velocity (root frame), joints
     future: np.ndarray  # [T, 29 + 3 + 9] joints, root position and root rotation (flattened), for future frames
     record: np.ndarray  # [T, 124] what one step reads (columns: _RECORD): features, yaw, body_pos_local, body_pos
 
@@ -110,11 +121,35 @@ class ReferenceTrack:
         record = np.concatenate([features, clip.heading[:, None], clip.body_pos_heading[:, KEY_INDEX].reshape(-1, 42),
                                  clip.body_pos[:, KEY_INDEX].reshape(-1, 42)], axis=1)
         future = np.concatenate([clip.qpos[:, 7:], clip.qpos[:, :3], rot.reshape(-1, 9)], axis=1)
-        return cls(qpos=clip.qpos, joint_vel=clip.joint_vel, root_lin_vel_world=clip.root_lin_vel,
-                   root_ang_vel_local=ang_local, future=future, record=record)
+        qvel = np.concatenate([clip.root_lin_vel, ang_local, clip.joint_vel], axis=1)
+        return cls(qpos=clip.qpos, qvel=qvel, future=future, record=record)
 
     def __len__(self) -> int:
         return len(self.qpos)
+
+
+class ReferenceTable:
+    """Every clip of a library as a :class:`ReferenceTrack`, concatenated into ``[F, ...]`` tensors."""
+
+    def __init__(self, library: MotionLibrary, fps: float, device: torch.device):
+        self.tracks = [ReferenceTrack.of(clip, fps) for clip in library.clips]
+        lengths = np.array([len(t) for t in self.tracks])
+        if (lengths < 2).any():
+            raise ValueError(f"tracking needs clips of at least 2 frames at {fps} fps; clips "
+                             f"{[library.names[i] for i in np.flatnonzero(lengths < 2)]} are shorter")
+        self.length = torch.as_tensor(lengths, device=device)
+        self.offset = torch.cumsum(self.length, 0) - self.length
+
+        def cat(name):
+            return torch.as_tensor(np.concatenate([getattr(t, name) for t in self.tracks]), device=device)
+
+        self.qpos, self.qvel, self.future, self.record = cat("qpos"), cat("qvel"), cat("future"), cat("record")
+
+
+@functools.lru_cache(maxsize=8)
+def reference_table(library: MotionLibrary, fps: float, device: torch.device) -> ReferenceTable:
+    """The :class:`ReferenceTable` of ``library`` at ``fps`` (built once per process and library)."""
+    return ReferenceTable(library, fps, device)
 
 
 @functools.cache
@@ -125,193 +160,192 @@ def default_tracking_clips() -> tuple[MotionClip, ...]:
     return tuple(synthesize(task, seed=0).clip for task in TASKS)
 
 
-class TrackingTask(G1Task):
-    """Track reference motions from a :class:`MotionLibrary`; see the module docstring."""
+# ----------------------------------------------------------------------------- reward terms
+Quantities = dict[str, torch.Tensor]
+"""What the reward terms read, computed once per step (``[N, ...]`` each; see :meth:`TrackingBatch.outputs`)."""
 
-    def __init__(self, library: MotionLibrary, config: TrackingConfig | None = None, random=None):
-        super().__init__(config or TrackingConfig(), random=random)
-        self.library = library
-        self._tracks: dict[int, ReferenceTrack] = {}
-        self.fps = 1.0 / self.config.control_dt
-        self._future_offsets = np.asarray(self.config.future_steps, dtype=int)
-
-    # ----------------------------------------------------------------- episodes
-    def track(self, clip_id: int) -> ReferenceTrack:
-        if clip_id not in self._tracks:
-            self._tracks[clip_id] = ReferenceTrack.of(self.library.clips[clip_id], self.fps)
-        return self._tracks[clip_id]
-
-    def _set_initial_state(self, physics: G1Physics) -> None:
-        generator = torch.Generator().manual_seed(int(self.random.randint(2**31 - 1)))
-        clip_ids, times = self.library.sample(1, adaptive=self.config.adaptive_sampling, generator=generator)
-        self.clip_id = int(clip_ids[0])
-        self.reference = self.track(self.clip_id)
-        start = round(float(times[0]) * self.fps) if self.config.random_start else 0
-        self.frame = self.start_frame = min(start, len(self.reference) - 2)
-        ref = self.reference
-        qvel = np.concatenate([ref.root_lin_vel_world[self.frame], ref.root_ang_vel_local[self.frame],
-                               ref.joint_vel[self.frame]])
-        physics.set_state(ref.qpos[self.frame], qvel)
-        self._cache = None  # the outputs of the previous episode's last step
-        self._privileged = privileged_vector(self.params)
-        self._key_bodies = physics._index()["bodies"][KEY_INDEX]
-        self._feet, self._pelvis = self._key_bodies[FEET], physics._index()["pelvis"]
-        lo, hi = physics.model.ptr.jnt_range[1:].T
-        margin = 0.025 * (hi - lo)
-        self._soft_limits = (lo + margin, hi - margin)
-
-    def record_episode_end(self, failed: bool) -> None:
-        """Tell the library whether the episode failed at its current phase (adaptive sampling)."""
-        time = torch.tensor([self.frame / self.fps], dtype=torch.float64)
-        self.library.record_outcomes(torch.tensor([self.clip_id]), time, torch.tensor([failed]))
-
-    def action_to_targets(self, action: np.ndarray, physics: G1Physics) -> np.ndarray:
-        if self.config.action_mode == "absolute":
-            return action
-        return self.reference.qpos[self.frame + 1, 7:] + self.config.action_scale * action
-
-    def before_step(self, action, physics: G1Physics) -> None:
-        super().before_step(action, physics)
-        self.frame += 1
-        self._cache = None
-
-    # ----------------------------------------------------------------- per-step outputs
-    def _row(self, physics: G1Physics) -> np.ndarray:
-        """Everything one step's outputs read, as one vector in ``_layout`` order."""
-        ref, f, d = self.reference, self.frame, physics.data
-        future = ref.future[np.minimum(f + self._future_offsets, len(ref) - 1)]
-        previous = self._history[1][-NUM_JOINTS:] if len(self._history) > 1 else self.last_action
-        return np.concatenate([
-            d.qpos[0:3], physics.joint_pos(), d.qvel[0:6], d.xpos[self._key_bodies].reshape(-1),
-            d.xmat[self._pelvis], d.cvel[self._feet, 3:5].reshape(-1), ref.record[f], future.reshape(-1),
-            self.proprio_history(), self.last_action, previous, self._privileged,
-        ])  # fmt: skip
-
-    @functools.cached_property
-    def _layout(self) -> dict[str, slice]:
-        """Where each input of :func:`tracking_outputs` sits in :meth:`_row`."""
-        sizes = {"root": 3, "joints": NUM_JOINTS, "root_vel": 6, "body": 3 * len(KEY_BODIES), "pelvis_rotation": 9,
-                 "feet_vel": 4, "record": 124, "future": FUTURE_RECORD_DIM * len(self._future_offsets),
-                 "history": self.config.history * PROPRIO_DIM, "last_action": NUM_JOINTS, "previous_action": NUM_JOINTS,
-                 "privileged": PRIVILEGED_PARAMS_DIM}  # fmt: skip
-        bounds = np.cumsum([0, *sizes.values()])
-        return {name: slice(int(a), int(b)) for name, a, b in zip(sizes, bounds[:-1], bounds[1:], strict=True)}
-
-    @classmethod
-    def batch_outputs(cls, tasks: list[TrackingTask], physics: list[G1Physics]) -> list[tuple]:
-        """``(reward, observation, termination)`` of each task after its step, computed in one vectorised
-        pass (:func:`tracking_outputs`); the tasks must share one configuration."""
-        config = tasks[0].config
-        if any(t.config is not config and t.config != config for t in tasks):
-            raise ValueError("batch_outputs needs tasks with one configuration")
-        rows = np.stack([t._row(p) for t, p in zip(tasks, physics, strict=True)])
-        inputs = {name: rows[:, part] for name, part in tasks[0]._layout.items()}
-        reward, observation, failed = tracking_outputs(inputs, config, tasks[0]._soft_limits)
-        names, values = list(observation), list(observation.values())
-        return [(float(r), dict(zip(names, (v[i] for v in values), strict=True)),
-                 0.0 if f else (1.0 if t.frame >= len(t.reference) - 1 else None))
-                for i, (r, f, t) in enumerate(zip(reward.tolist(), failed.tolist(), tasks, strict=True))]
-
-    def _outputs(self, physics: G1Physics) -> tuple[float, dict, float | None]:
-        if getattr(self, "_cache", None) is None:
-            self._cache = self.batch_outputs([self], [physics])[0]
-        return self._cache
-
-    def get_observation(self, physics: G1Physics):
-        return self._outputs(physics)[1]
-
-    def get_reward(self, physics: G1Physics) -> float:
-        return self._outputs(physics)[0]
-
-    def get_termination(self, physics: G1Physics):
-        """0 (failure: fall, height or tilt error), 1 (the clip is over: a truncation) or None."""
-        return self._outputs(physics)[2]
-
-    def end_episode(self, discount: float) -> None:
-        """Tell the library whether the episode failed at its current phase (adaptive sampling)."""
-        self.record_episode_end(failed=discount == 0.0)
+REWARD_TERMS: dict[str, Callable[[Quantities], torch.Tensor]] = {
+    "joint_pos": lambda q: q["joint_diff"].square().mean(dim=1),
+    "body_pos": lambda q: (q["body_local"] - q["ref_body_local"]).square().sum(dim=-1).mean(dim=1),
+    "root_height": lambda q: q["height_error"].square(),
+    "root_orientation": lambda q: q["tilt"].square(),
+    "root_yaw": lambda q: q["yaw_error"].square(),
+    "root_lin_vel": lambda q: q["lin_vel_error"].square().sum(dim=1),
+    "root_ang_vel": lambda q: q["ang_vel_error"].square().sum(dim=1),
+    "action_rate": lambda q: (q["last_action"] - q["previous_action"]).square().sum(dim=1),
+    "joint_limit": lambda q: (q["joints"] - q["soft_high"]).clamp(min=0).sum(dim=1)
+    + (q["soft_low"] - q["joints"]).clamp(min=0).sum(dim=1),
+    "foot_slip": lambda q: (q["feet_vel"].square().sum(dim=-1) * (q["feet_height"] < 0.06)).sum(dim=1),
+}
+"""Each reward term's measure ``[N]``, by :class:`TrackingRewards` field: a squared error for a kernel
+term, a penalty for a weighted one. :func:`reward_terms` turns measures into the terms that sum to the reward."""
 
 
-def _heading_frames(rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def reward_terms(quantities: Quantities, rewards: TrackingRewards) -> dict[str, torch.Tensor]:
+    """The reward's terms ``[N]`` each (kernels positive, penalties negative), by field name."""
+    terms = {}
+    for f in dataclasses.fields(rewards):
+        measure = REWARD_TERMS[f.name](quantities)
+        weight = getattr(rewards, f.name)
+        if isinstance(weight, tuple):
+            terms[f.name] = weight[0] * torch.exp(-measure / (weight[1] * weight[1]))
+        else:
+            terms[f.name] = -weight * measure
+    return terms
+
+
+# ----------------------------------------------------------------------------- the batch
+class TrackingStep(NamedTuple):
+    """A step's outputs for a batch (``[N, ...]`` each)."""
+
+    reward: torch.Tensor  # [N]
+    terms: dict[str, torch.Tensor]  # [N] each, summing to the reward
+    observation: dict[str, torch.Tensor]  # student [N, S], teacher [N, T], reference_joint_pos [N, 29]
+    metrics: torch.Tensor  # [N, 3] in METRICS order
+    failed: torch.Tensor  # [N] bool: fell, or height or tilt error too large
+    clip_over: torch.Tensor  # [N] bool: the reference has no next frame (a truncation)
+
+
+def _heading_frames(rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Yaw ``[N]`` of rotation matrices ``[N, 3, 3]`` and the yaw rotations ``Rz [N, 3, 3]`` (world from heading)."""
-    yaw = np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
-    c, s = np.cos(yaw), np.sin(yaw)
-    rz = np.zeros_like(rotation)
-    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
+    yaw = torch.atan2(rotation[:, 1, 0], rotation[:, 0, 0])
+    c, s, zero, one = torch.cos(yaw), torch.sin(yaw), torch.zeros_like(yaw), torch.ones_like(yaw)
+    rz = torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=1).reshape(-1, 3, 3)
     return yaw, rz
 
 
-def _future_observation(future: np.ndarray, root: np.ndarray, rz: np.ndarray) -> np.ndarray:
+def _future_observation(future: torch.Tensor, root: torch.Tensor, rz: torch.Tensor) -> torch.Tensor:
     """``[N, K * 38]``: per future frame ``[N, K, 41]``, joints, root position relative to the robot and root 6D
     rotation (columns 0 and 1 of the rotation relative to the robot's heading), in the robot's heading frame."""
     n, k = future.shape[:2]
     rel = (future[..., NUM_JOINTS : NUM_JOINTS + 3] - root[:, None]) @ rz
     rotation = future[..., NUM_JOINTS + 3 :].reshape(n, k, 3, 3)
-    rot6d = (rz.transpose(0, 2, 1)[:, None] @ rotation[..., :2]).transpose(0, 1, 3, 2).reshape(n, k, 6)
-    return np.concatenate([future[..., :NUM_JOINTS], rel, rot6d], axis=-1).reshape(n, -1)
+    rot6d = (rz.transpose(1, 2)[:, None] @ rotation[..., :2]).transpose(-1, -2).reshape(n, k, 6)
+    return torch.cat([future[..., :NUM_JOINTS], rel, rot6d], dim=-1).reshape(n, -1)
 
 
-def _kernel_terms(rewards: TrackingRewards) -> tuple[np.ndarray, np.ndarray]:
-    """Weights and squared widths ``[7, 1]`` of the kernels, in :func:`tracking_outputs`'s order."""
-    terms = (rewards.joint_pos, rewards.body_pos, rewards.root_height, rewards.root_orientation, rewards.root_yaw,
-             rewards.root_lin_vel, rewards.root_ang_vel)
-    return np.array([[w] for w, _ in terms]), np.array([[width * width] for _, width in terms])
+class TrackingBatch:
+    """The tracking task of N envs (``[N, ...]`` tensors on ``device``); see the module docstring.
 
-
-def tracking_outputs(x: dict[str, np.ndarray], config: TrackingConfig, soft_limits: tuple[np.ndarray, np.ndarray]):
-    """Reward ``[N]``, observations (see the module docstring; ``[N, ...]`` each) and failures ``[N]`` of a batch.
-
-    ``x`` holds the rows of ``TrackingTask._layout`` (``[N, size]`` each): robot state, the reference
-    record of the current frame, future reference frames, proprioception history and actions.
+    Args:
+        library: the motions (one library shared by the batch: adaptive sampling weights).
+        config: the task configuration.
+        randoms: one ``RandomState`` per env (RSI draws; shared with the env's :class:`ControlBatch`).
+        soft_limits: joint ranges ``(low [29], high [29])`` past which the joint-limit penalty counts.
     """
-    n, k = len(x["root"]), len(KEY_BODIES)
-    rotation = x["pelvis_rotation"].reshape(n, 3, 3)
-    yaw, rz = _heading_frames(rotation)
-    root, body, joints, rec = x["root"], x["body"].reshape(n, k, 3), x["joints"], x["record"]
-    ref_joints, ref_yaw, ref_gravity = rec[:, _RECORD["joints"]], rec[:, _RECORD["yaw"]], rec[:, _RECORD["gravity"]]
-    ref_local = rec[:, _RECORD["body_local"]].reshape(n, k, 3)
-    ref_body = rec[:, _RECORD["body"]].reshape(n, k, 3)
-    local = (body - root[:, None]) @ rz
-    joint_diff = joints - ref_joints
-    squares = np.square(np.stack([local - ref_local, body - ref_body])).sum(axis=-1)  # [2, N, K]
-    tilt = np.arccos(np.clip((-rotation[:, 2] * ref_gravity).sum(axis=1), -1.0, 1.0))
-    relative_yaw = ref_yaw - yaw
-    student = np.concatenate([x["history"], rec[:, _RECORD["features"]], np.sin(relative_yaw)[:, None],
-                              np.cos(relative_yaw)[:, None]], axis=1)
-    lin_vel_world = x["root_vel"][:, None, :3]
-    privileged = np.concatenate([
-        (lin_vel_world @ rotation)[:, 0], root[:, 2:3], (ref_local - local).reshape(n, -1),
-        _future_observation(x["future"].reshape(n, -1, FUTURE_RECORD_DIM), root, rz), x["privileged"],
-    ], axis=1)  # fmt: skip
-    errors = np.sqrt(squares).sum(axis=-1) / k
-    observation = {"student": student, "teacher": np.concatenate([student, privileged], axis=1),
-                   "reference_joint_pos": ref_joints.copy(),
-                   "metrics": np.stack([np.abs(joint_diff).sum(axis=1) / NUM_JOINTS, errors[0], errors[1]], axis=1)}
-    lin_vel = (lin_vel_world @ rz)[:, 0] - rec[:, _RECORD["lin_vel"]]
-    ang_error = x["root_vel"][:, 3:] - rec[:, _RECORD["ang_vel"]]
-    yaw_error = np.remainder(relative_yaw + math.pi, math.tau) - math.pi
-    height_error = root[:, 2] - rec[:, _RECORD["height"]]
-    errors_sq = np.stack([
-        np.square(joint_diff).sum(axis=1) / NUM_JOINTS, squares[0].sum(axis=1) / k, np.square(height_error),
-        np.square(tilt), np.square(yaw_error), np.square(lin_vel).sum(axis=1), np.square(ang_error).sum(axis=1),
-    ])  # fmt: skip
-    weights, widths_sq = _kernel_terms(config.rewards)
-    reward = (weights * np.exp(-errors_sq / widths_sq)).sum(axis=0) - _penalties(x, body, soft_limits, config.rewards)
-    failed = ((root[:, 2] < config.fall_height) | (np.abs(height_error) > config.max_height_error)
-              | (tilt > config.max_tilt_error))
-    return reward, observation, failed
 
+    def __init__(self, library: MotionLibrary, config: TrackingConfig, randoms: Sequence[np.random.RandomState], *,
+                 soft_limits: tuple[np.ndarray, np.ndarray], device: str | torch.device = "cpu"):
+        n = len(randoms)
+        self.library, self.config, self.randoms, self.device = library, config, list(randoms), torch.device(device)
+        self.fps = 1.0 / config.control_dt
+        self.table = reference_table(library, self.fps, self.device)
+        self.clip_id = torch.zeros(n, dtype=torch.long, device=self.device)
+        self.frame = torch.zeros(n, dtype=torch.long, device=self.device)
+        self.privileged = torch.zeros(n, PRIVILEGED_PARAMS_DIM, dtype=torch.float64, device=self.device)
+        self.soft_low, self.soft_high = (torch.as_tensor(x, device=self.device) for x in soft_limits)
+        self._future_offsets = torch.as_tensor(config.future_steps, device=self.device)
 
-def _penalties(x: dict[str, np.ndarray], body: np.ndarray, soft_limits, w: TrackingRewards) -> np.ndarray:
-    """Action-rate, joint-limit and foot-slip penalties ``[N]``."""
-    delta = x["last_action"] - x["previous_action"]
-    lo, hi = soft_limits
-    q = x["joints"]
-    limit = np.maximum(q - hi, 0.0).sum(axis=1) + np.maximum(lo - q, 0.0).sum(axis=1)
-    feet_vel = x["feet_vel"].reshape(len(q), 2, 2)
-    on_ground = body[:, FEET, 2] < 0.06
-    slip = (np.square(feet_vel).sum(axis=-1) * on_ground).sum(axis=1)
-    return w.action_rate * np.square(delta).sum(axis=1) + w.joint_limit * limit + w.foot_slip * slip
+    def __len__(self) -> int:
+        return len(self.randoms)
+
+    # ----------------------------------------------------------------- episodes
+    def reset(self, rows: np.ndarray, params: Sequence[dict[str, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+        """Draw a clip and start phase for each env of ``rows``; returns their start states ``qpos [k, 36]``,
+        ``qvel [k, 35]`` (the reference's). ``params``: their episodes' randomisation (the teacher sees it)."""
+        clips, starts = [], []
+        for i in rows:
+            generator = torch.Generator().manual_seed(int(self.randoms[i].randint(2**31 - 1)))
+            clip_ids, times = self.library.sample(1, adaptive=self.config.adaptive_sampling, generator=generator)
+            clip = int(clip_ids[0])
+            start = round(float(times[0]) * self.fps) if self.config.random_start else 0
+            clips.append(clip)
+            starts.append(min(start, int(self.table.length[clip]) - 2))
+        rows_t = torch.as_tensor(rows, device=self.device)
+        self.clip_id[rows_t] = torch.as_tensor(clips, device=self.device)
+        self.frame[rows_t] = torch.as_tensor(starts, device=self.device)
+        self.privileged[rows_t] = torch.as_tensor(np.stack([privileged_vector(p) for p in params]),
+                                                  device=self.device)
+        index = self.table.offset[self.clip_id[rows_t]] + self.frame[rows_t]
+        return self.table.qpos[index].cpu().numpy(), self.table.qvel[index].cpu().numpy()
+
+    def record_episode_ends(self, rows: torch.Tensor, failed: torch.Tensor) -> None:
+        """Tell the library whether each episode of ``rows`` failed at its current phase (adaptive sampling)."""
+        if len(rows):
+            self.library.record_outcomes(self.clip_id[rows], self.frame[rows].double() / self.fps, failed)
+
+    def targets(self, action: torch.Tensor) -> torch.Tensor:
+        """PD targets ``[N, 29]`` of ``action [N, 29]`` for the step to the next reference frame."""
+        if self.config.action_mode == "absolute":
+            return action
+        next_frame = self.table.offset[self.clip_id] + self.frame + 1
+        return self.table.qpos[next_frame, 7:] + self.config.action_scale * action
+
+    def advance(self, rows: torch.Tensor | None = None) -> None:
+        """Move the envs ``rows`` (default: all) to their next reference frame."""
+        if rows is None:
+            self.frame += 1
+        else:
+            self.frame[rows] += 1
+
+    # ----------------------------------------------------------------- outputs
+    def outputs(self, state: dict[str, torch.Tensor], control: ControlBatch,
+                rows: torch.Tensor | None = None) -> TrackingStep:
+        """The step's outputs for the envs ``rows`` (default: all) in ``state`` (:meth:`PhysicsBatch.state`
+        as tensors, all N rows)."""
+        if rows is not None:
+            state = {k: v[rows] for k, v in state.items()}
+        pick = (lambda x: x) if rows is None else (lambda x: x[rows])
+        clip, frame = pick(self.clip_id), pick(self.frame)
+        offset, length = self.table.offset[clip], self.table.length[clip]
+        record = self.table.record[offset + frame]
+        future_frames = torch.minimum(frame[:, None] + self._future_offsets, length[:, None] - 1)
+        future = self.table.future[offset[:, None] + future_frames]
+        q = self._quantities(state, record)
+        q.update(last_action=pick(control.last_action), previous_action=pick(control.previous_action),
+                 soft_low=self.soft_low, soft_high=self.soft_high)
+        terms = reward_terms(q, self.config.rewards)
+        relative_yaw = q["relative_yaw"]
+        student = torch.cat([pick(control.proprio()), record[:, _RECORD["features"]], torch.sin(relative_yaw)[:, None],
+                             torch.cos(relative_yaw)[:, None]], dim=1)
+        root, n = state["qpos"][:, :3], len(record)
+        privileged = torch.cat([
+            (state["qvel"][:, None, :3] @ state["pelvis_rotation"])[:, 0], root[:, 2:3],
+            (q["ref_body_local"] - q["body_local"]).reshape(n, -1), _future_observation(future, root, q["rz"]),
+            pick(self.privileged),
+        ], dim=1)  # fmt: skip
+        observation = {"student": student, "teacher": torch.cat([student, privileged], dim=1),
+                       "reference_joint_pos": record[:, _RECORD["joints"]]}
+        metrics = torch.stack([q["joint_diff"].abs().mean(dim=1), q["body_error"], q["body_error_world"]], dim=1)
+        c = self.config
+        failed = ((root[:, 2] < c.fall_height) | (q["height_error"].abs() > c.max_height_error)
+                  | (q["tilt"] > c.max_tilt_error))
+        return TrackingStep(sum(terms.values()), terms, observation, metrics, failed, frame >= length - 1)
+
+    @staticmethod
+    def _quantities(state: dict[str, torch.Tensor], record: torch.Tensor) -> Quantities:
+        """Errors and frames the reward terms and observations read (``[N, ...]``)."""
+        rotation, qpos, qvel = state["pelvis_rotation"], state["qpos"], state["qvel"]
+        n, root = len(qpos), qpos[:, :3]
+        yaw, rz = _heading_frames(rotation)
+        body = state["body_pos"]
+        local = (body - root[:, None]) @ rz
+        relative_yaw = record[:, _RECORD["yaw"]] - yaw
+        ref_gravity = record[:, _RECORD["gravity"]]
+        ref_body = record[:, _RECORD["body"]].reshape(n, -1, 3)
+        ref_local = record[:, _RECORD["body_local"]].reshape(n, -1, 3)
+        return {
+            "rz": rz, "relative_yaw": relative_yaw, "joints": qpos[:, 7:],
+            "joint_diff": qpos[:, 7:] - record[:, _RECORD["joints"]], "body_local": local, "ref_body_local": ref_local,
+            "body_error": (local - ref_local).norm(dim=-1).mean(dim=1),
+            "body_error_world": (body - ref_body).norm(dim=-1).mean(dim=1),
+            "height_error": root[:, 2] - record[:, _RECORD["height"]],
+            "tilt": torch.arccos(torch.clamp((-rotation[:, 2] * ref_gravity).sum(dim=1), -1.0, 1.0)),
+            "yaw_error": torch.remainder(relative_yaw + math.pi, math.tau) - math.pi,
+            "lin_vel_error": (qvel[:, None, :3] @ rz)[:, 0] - record[:, _RECORD["lin_vel"]],
+            "ang_vel_error": qvel[:, 3:6] - record[:, _RECORD["ang_vel"]],
+            "feet_vel": state["feet_vel"], "feet_height": body[:, FEET, 2],
+        }  # fmt: skip
 
 
 def observation_sizes(config: TrackingConfig) -> dict[str, int]:
@@ -319,3 +353,84 @@ def observation_sizes(config: TrackingConfig) -> dict[str, int]:
     student = config.history * PROPRIO_DIM + REFERENCE_DIM
     teacher = student + 3 + 1 + 3 * len(KEY_BODIES) + FUTURE_FRAME_DIM * len(config.future_steps)
     return {"student": student, "teacher": teacher + PRIVILEGED_PARAMS_DIM}
+
+
+def tracking_bodies(physics_indices) -> dict[str, np.ndarray]:
+    """The model body ids the tracking task reads: the key bodies and, among them, the feet."""
+    bodies = physics_indices.bodies[KEY_INDEX]
+    return {"bodies": bodies, "feet": bodies[FEET]}
+
+
+# ----------------------------------------------------------------------------- dm_control task
+class TrackingTask(G1Task):
+    """Track reference motions from a :class:`MotionLibrary` in a dm_control environment: the
+    :class:`TrackingBatch` of one env; see the module docstring."""
+
+    def __init__(self, library: MotionLibrary, config: TrackingConfig | None = None, random=None):
+        super().__init__(config or TrackingConfig(), random=random)
+        self.library = library
+        self.tracking: TrackingBatch | None = None
+        self._step: TrackingStep | None = None
+
+    def batch_bodies(self, physics: G1Physics) -> dict[str, np.ndarray]:
+        return tracking_bodies(physics.indices())
+
+    def _batch(self, physics: G1Physics) -> TrackingBatch:
+        if self.tracking is None:
+            limits = self.physics_view(physics).soft_joint_limits()
+            self.tracking = TrackingBatch(self.library, self.config, [self.random], soft_limits=limits)
+        return self.tracking
+
+    @property
+    def frame(self) -> int:
+        """The current reference frame of the clip."""
+        return int(self.tracking.frame[0])
+
+    @property
+    def reference(self) -> ReferenceTrack:
+        """The episode's reference motion."""
+        return self.tracking.table.tracks[int(self.tracking.clip_id[0])]
+
+    # ----------------------------------------------------------------- episodes
+    def _set_initial_state(self, physics: G1Physics) -> None:
+        qpos, qvel = self._batch(physics).reset(self._ROW, [self.params])
+        physics.set_state(qpos[0], qvel[0])
+        self._step = None
+
+    def action_to_targets(self, action: np.ndarray, physics: G1Physics) -> np.ndarray:
+        return self.tracking.targets(torch.as_tensor(action)[None])[0].numpy()
+
+    def before_step(self, action, physics: G1Physics) -> None:
+        super().before_step(action, physics)
+        self.tracking.advance()
+        self._step = None
+
+    def end_episode(self, discount: float) -> None:
+        """Tell the library whether the episode failed at its current phase (adaptive sampling)."""
+        self.tracking.record_episode_ends(torch.zeros(1, dtype=torch.long), torch.tensor([discount == 0.0]))
+
+    # ----------------------------------------------------------------- outputs
+    def _outputs(self, physics: G1Physics) -> TrackingStep:
+        if self._step is None:
+            self._step = self.tracking.outputs(self.state(physics), self.control)
+        return self._step
+
+    def observation_spec(self, physics: G1Physics) -> dict[str, specs.Array]:
+        sizes = observation_sizes(self.config)
+        shapes = {"student": (sizes["student"],), "teacher": (sizes["teacher"],),
+                  "reference_joint_pos": (NUM_JOINTS,), "metrics": (len(METRICS),)}
+        return {k: specs.Array(shape, np.float64, name=k) for k, shape in shapes.items()}
+
+    def get_observation(self, physics: G1Physics) -> dict[str, np.ndarray]:
+        step = self._outputs(physics)
+        out = {k: v[0].numpy() for k, v in step.observation.items()}
+        out["metrics"] = step.metrics[0].numpy()
+        return out
+
+    def get_reward(self, physics: G1Physics) -> float:
+        return float(self._outputs(physics).reward[0])
+
+    def get_termination(self, physics: G1Physics):
+        """0 (failure: fall, height or tilt error), 1 (the clip is over: a truncation) or None."""
+        step = self._outputs(physics)
+        return 0.0 if bool(step.failed[0]) else (1.0 if bool(step.clip_over[0]) else None)

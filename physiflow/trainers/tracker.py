@@ -62,7 +62,7 @@ class TrackerTrainConfig:
     bc_end: float = 0.1  # ... to this over bc_updates iterations
     bc_updates: int = 200
     bc_type: str = "mse"
-    timestep: float = 0.002  # 500 Hz physics/PD for training; evaluation runs at the 1 kHz default
+    timestep: float = 0.005  # 200 Hz physics/PD for training (as BeyondMimic/mjlab); evaluation runs at 1 kHz
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
     seed: int = 0
     eval_every: int = 25  # iterations
@@ -248,6 +248,8 @@ class TrackerTrainer:
         stats = {"body_pos_error_m": float(batch["next", "metrics", "body_pos_error_m"].mean()),
                  "joint_error_rad": float(batch["next", "metrics", "joint_error_rad"].mean()),
                  "step_reward": float(batch["next", "reward"].mean())}
+        terms = batch["next", "reward_terms"]
+        stats.update({f"reward_{name}": float(terms[name].mean()) for name in terms.keys()})
         if done.any():
             stats["episode_reward"] = float(batch["next", "episode_reward"][done].mean())
             stats["episode_length"] = float(batch["next", "step_count"][done].float().mean())

@@ -1,0 +1,178 @@
+"""``TrackingEnv``: the motion-tracking task for N G1s as one batch-locked TorchRL env.
+
+Per control step: the actions of all N envs become PD targets in one torch pass
+(:class:`~physiflow.envs.tracking.TrackingBatch`, :class:`~physiflow.envs.batch.ControlBatch`), the N
+simulations step on worker threads with the GIL released (:class:`~physiflow.envs.batch.PhysicsBatch`),
+their state is copied in once, and observations, reward terms, terminations and truncations are computed
+for the batch at once. Each env does what the dm_control env of the same seed
+(``make_dm_env("tracking", seed=seed + i)``) does, step for step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from physiflow.envs.batch import ControlBatch, PhysicsBatch
+from physiflow.envs.config import NUM_JOINTS
+from physiflow.envs.physics import G1Indices
+from physiflow.envs.tracking import METRICS, TrackingBatch, TrackingConfig, observation_sizes, tracking_bodies
+from physiflow.motion.library import MotionLibrary
+
+OBSERVATIONS = ("student", "teacher", "reference_joint_pos")
+
+
+class TrackingEnv(EnvBase):
+    """Batch-locked TorchRL env of ``len(models)`` tracking envs; see the module docstring.
+
+    Keys: ``("observation", "student" | "teacher" | "reference_joint_pos")``, ``("metrics", name)`` and
+    ``("reward_terms", name)`` (``[N, 1]`` each), ``"diverged"``; actions ``[N, 29]`` (residual on the
+    reference by default, see :class:`TrackingConfig`). Partial resets follow TorchRL's ``"_reset"`` mask.
+    Use :func:`physiflow.envs.make_env` to build one.
+
+    Args:
+        models: one compiled G1 model per env (with PD servos, at ``config.timestep``).
+        library: the motions, shared by the batch (adaptive sampling).
+        config: the task configuration.
+        seed: env ``i`` draws from ``RandomState(seed + i)``.
+        device: where the task's tensors and the outputs live.
+        num_threads: threads stepping the physics (default: ``min(N, os.cpu_count())``).
+    """
+
+    def __init__(self, models: Sequence[mujoco.MjModel], library: MotionLibrary, config: TrackingConfig, *,
+                 seed: int = 0, device: str | torch.device = "cpu", num_threads: int | None = None):
+        super().__init__(device=device, batch_size=torch.Size([len(models)]))
+        self.config = config
+        self.randoms = [np.random.RandomState(seed + i) for i in range(len(models))]
+        datas = [mujoco.MjData(m) for m in models]
+        self.physics = PhysicsBatch(models, datas, substeps=config.substeps, num_threads=num_threads,
+                                    **tracking_bodies(G1Indices.of(models[0])))
+        self.control = ControlBatch(config, self.randoms, device=self.device)
+        self.tracking = TrackingBatch(library, config, self.randoms, soft_limits=self.physics.soft_joint_limits(),
+                                      device=self.device)
+        self._make_specs()
+        self._last: TensorDict | None = None
+        self.last_outputs = None  # the TrackingStep (float64) of the last step or reset, before divergence handling
+
+    @property
+    def library(self) -> MotionLibrary:
+        return self.tracking.library
+
+    def _make_specs(self) -> None:
+        n, sizes = self.batch_size, observation_sizes(self.config)
+        sizes["reference_joint_pos"] = NUM_JOINTS
+
+        def vector(size):
+            return Unbounded(shape=(*n, size), dtype=torch.float32, device=self.device)
+
+        flag = Categorical(2, shape=(*n, 1), dtype=torch.bool, device=self.device)
+        self.observation_spec = Composite(
+            observation=Composite({k: vector(sizes[k]) for k in OBSERVATIONS}, shape=n, device=self.device),
+            metrics=Composite({k: vector(1) for k in METRICS}, shape=n, device=self.device),
+            reward_terms=Composite({f: vector(1) for f in self._term_names()}, shape=n, device=self.device),
+            diverged=flag.clone(), shape=n, device=self.device,
+        )  # fmt: skip
+        self.action_spec = vector(NUM_JOINTS)
+        self.reward_spec = vector(1)
+        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=n,
+                                   device=self.device)
+
+    def _term_names(self) -> list[str]:
+        import dataclasses
+
+        return [f.name for f in dataclasses.fields(self.config.rewards)]
+
+    # ----------------------------------------------------------------- helpers
+    def _state(self) -> dict[str, torch.Tensor]:
+        return {k: torch.from_numpy(v).to(self.device) for k, v in self.physics.state.items()}
+
+    def _outputs(self, rows: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor, object]:
+        step = self.last_outputs = self.tracking.outputs(self._state(), self.control, rows)
+        k = len(step.reward)
+        metrics = step.metrics.float()
+        td = TensorDict({
+            "observation": {name: step.observation[name].float() for name in OBSERVATIONS},
+            "metrics": {name: metrics[:, i : i + 1] for i, name in enumerate(METRICS)},
+            "reward_terms": {name: value.float()[:, None] for name, value in step.terms.items()},
+            "diverged": torch.zeros(k, 1, dtype=torch.bool, device=self.device),
+        }, batch_size=[k], device=self.device)  # fmt: skip
+        return td, step.reward, step
+
+    # ----------------------------------------------------------------- EnvBase
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(-1).cpu().numpy()
+        rows = np.arange(self.batch_size[0]) if mask is None or self._last is None else np.flatnonzero(mask)
+        params = self.control.sample_randomization(rows)
+        self.physics.randomize(rows, params)
+        qpos, qvel = self.tracking.reset(rows, params)
+        self.physics.reset(rows, qpos, qvel)
+        targets = self.control.start(rows, self._state())
+        self.physics.set_targets(rows, targets.cpu().numpy())
+        rows_t = torch.as_tensor(rows, device=self.device)
+        fresh, _, _ = self._outputs(None if len(rows) == self.batch_size[0] else rows_t)
+        if self._last is None or len(rows) == self.batch_size[0]:
+            self._last = fresh
+        else:
+            self._last = self._last.clone()
+            self._last[rows_t] = fresh
+        out = self._last.clone(False)
+        done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update({"done": done, "terminated": done.clone(), "truncated": done.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = self._checked_action(tensordict["action"])
+        targets = self.tracking.targets(action)
+        applied, pushed, kicks = self.control.act(targets, action, self.physics.state["time"])
+        self.physics.kick(pushed, kicks)
+        self.tracking.advance()
+        diverged = self.physics.step(applied.cpu().numpy())
+        diverged |= self.physics.too_fast(self.config.max_speed)
+        self.control.record(self._state())
+        out, reward, step = self._outputs()
+        diverged_t = torch.as_tensor(diverged, device=self.device)
+        if diverged.any():  # the last valid observation, reward 0, a failure
+            bad = torch.nonzero(diverged_t).reshape(-1)
+            out[bad] = self._last[bad]
+            out["diverged"] = diverged_t[:, None]
+            reward = torch.where(diverged_t, 0.0, reward)
+        failed = step.failed & ~diverged_t
+        terminated = failed | diverged_t
+        truncated = step.clip_over & ~terminated
+        ended = torch.nonzero(failed | truncated).reshape(-1)
+        self.tracking.record_episode_ends(ended, failed[ended])
+        self._last = out
+        flags = torch.stack([terminated, truncated, terminated | truncated], dim=1)[..., None]
+        result = out.clone(False)
+        result.update({"reward": reward.float()[:, None], "terminated": flags[:, 0], "truncated": flags[:, 1],
+                       "done": flags[:, 2]})
+        return result
+
+    def _checked_action(self, action: torch.Tensor) -> torch.Tensor:
+        expected = (*self.batch_size, NUM_JOINTS)
+        if action.shape != expected:
+            raise ValueError(f"key 'action' must have shape {expected}, got {tuple(action.shape)}")
+        action = action.detach().to(self.device, torch.float64)
+        finite = torch.isfinite(action).all(dim=-1)
+        if not finite.all():
+            bad = torch.nonzero(~finite).reshape(-1).tolist()
+            raise ValueError(f"key 'action' holds non-finite values for envs {bad}")
+        return action
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Re-seed env ``i``'s random stream with ``seed + i`` (episodes drawn from then on follow it)."""
+        seed = 0 if seed is None else int(seed)
+        for i, random in enumerate(self.randoms):
+            random.seed(seed + i)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self.physics.close()
+        super().close(raise_if_closed=raise_if_closed)

@@ -1,0 +1,132 @@
+"""The batched tracking task: equal to per-env dm_control envs, named reward terms, 200 Hz training physics."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from physiflow.envs import REWARD_TERMS, DomainRandomization, TrackingRewards, make_dm_env, make_env
+from physiflow.envs.tracking import reward_terms
+from physiflow.motion import synthesize
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return [synthesize("raise_arm", seed=0).clip.slice(0, 60), synthesize("turn_left", seed=1).clip]
+
+
+def test_batched_outputs_equal_separate_dm_envs_with_resets(clips):
+    """100 steps with training randomisation (pushes, noise, delays): each env of the batch gives what its own
+    dm_control env gives, in float64, through episode ends and the partial resets that follow them."""
+    cfg = {"motions": clips, "adaptive_sampling": False, "timestep": 0.005,
+           "randomization": DomainRandomization(push_interval_s=(0.2, 0.4))}
+    env = make_env("tracking", num_envs=3, seed=5, **cfg)
+    singles = [make_dm_env("tracking", seed=5 + i, **cfg) for i in range(3)]
+    td = env.reset()
+    for i, dm in enumerate(singles):
+        np.testing.assert_allclose(env.last_outputs.observation["teacher"][i].numpy(), dm.reset().observation["teacher"],
+                                   rtol=0, atol=1e-6)
+    generator, ends, partial = torch.Generator().manual_seed(0), 0, 0
+    for _ in range(100):
+        action = 2.0 * torch.randn(3, 29, generator=generator)
+        out, td = env.step_and_maybe_reset(td.set("action", action))
+        stepped = env.last_outputs if not out["next", "done"].any() else None
+        done = out["next", "done"].reshape(-1)
+        for i, dm in enumerate(singles):
+            step = dm.step(action[i].double().numpy())
+            expected = step.observation["teacher"]
+            np.testing.assert_allclose(out["next", "observation", "teacher"][i].numpy(), expected, rtol=1e-5, atol=1e-4)
+            assert float(out["next", "reward"][i]) == pytest.approx(step.reward, rel=1e-6, abs=1e-6)
+            assert bool(done[i]) == step.last()
+            if stepped is not None:
+                np.testing.assert_allclose(stepped.observation["teacher"][i].numpy(), expected, rtol=0, atol=1e-6)
+            if step.last():
+                ends += 1
+                partial += int(not done.all())
+                assert bool(out["next", "terminated"][i]) == (step.discount == 0.0)
+                first = dm.reset().observation["teacher"]
+                np.testing.assert_allclose(td["observation", "teacher"][i].numpy(), first, rtol=1e-5, atol=1e-4)
+    assert ends > 0 and partial > 0  # random actions topple the robot: episode ends and partial resets were covered
+
+
+def test_reward_terms_are_named_and_sum_to_the_reward(clips):
+    env = make_env("tracking", num_envs=2, motions=clips, seed=1)
+    out = env.rand_step(env.reset())["next"]
+    names = [f.name for f in dataclasses.fields(TrackingRewards)]
+    assert sorted(REWARD_TERMS) == sorted(names)
+    assert sorted(out["reward_terms"].keys()) == sorted(names)
+    total = sum(out["reward_terms", name] for name in names)
+    torch.testing.assert_close(total, out["reward"], rtol=1e-5, atol=1e-5)
+
+
+def _quantities(**overrides):
+    """A batch of one at zero error (every kernel 1, every penalty 0), with ``overrides``."""
+    q = {"joint_diff": torch.zeros(1, 29), "body_local": torch.zeros(1, 14, 3), "ref_body_local": torch.zeros(1, 14, 3),
+         "height_error": torch.zeros(1), "tilt": torch.zeros(1), "yaw_error": torch.zeros(1),
+         "lin_vel_error": torch.zeros(1, 3), "ang_vel_error": torch.zeros(1, 3), "last_action": torch.zeros(1, 29),
+         "previous_action": torch.zeros(1, 29), "joints": torch.zeros(1, 29), "soft_low": -torch.ones(29),
+         "soft_high": torch.ones(29), "feet_vel": torch.zeros(1, 2, 2), "feet_height": torch.zeros(1, 2)}
+    q.update(overrides)
+    return q
+
+
+@pytest.mark.parametrize(("term", "overrides", "expected"), [
+    ("joint_pos", {"joint_diff": torch.full((1, 29), 0.3)}, 0.5 * math.exp(-1.0)),  # RMS 0.3 = width
+    ("body_pos", {"body_local": torch.tensor([[[0.1, 0.0, 0.0]] * 7 + [[0.0] * 3] * 7])}, math.exp(-0.5)),
+    ("root_height", {"height_error": torch.tensor([0.1])}, 0.5 * math.exp(-4.0)),
+    ("root_orientation", {"tilt": torch.tensor([0.3])}, 0.5 * math.exp(-1.0)),
+    ("root_yaw", {"yaw_error": torch.tensor([0.2])}, 0.5 * math.exp(-0.25)),
+    ("root_lin_vel", {"lin_vel_error": torch.tensor([[0.3, 0.4, 0.0]])}, 0.5 * math.exp(-1.0)),
+    ("root_ang_vel", {"ang_vel_error": torch.tensor([[0.0, 0.0, 3.0]])}, 0.25 * math.exp(-4.0)),
+    ("action_rate", {"last_action": torch.cat([torch.full((1, 1), 2.0), torch.zeros(1, 28)], dim=1)}, -0.02 * 4.0),
+    ("joint_limit", {"joints": torch.cat([torch.tensor([[1.5, -1.25]]), torch.zeros(1, 27)], dim=1)}, -1.0 * 0.75),
+    ("foot_slip", {"feet_vel": torch.tensor([[[0.3, 0.4], [1.0, 0.0]]]), "feet_height": torch.tensor([[0.05, 0.2]])},
+     -0.1 * 0.25),  # only the foot on the ground (below 6 cm) slips
+])  # fmt: skip
+def test_each_reward_term_against_a_hand_computed_case(term, overrides, expected):
+    rewards = TrackingRewards()
+    at_zero = reward_terms(_quantities(), rewards)
+    terms = reward_terms(_quantities(**overrides), rewards)
+    assert float(terms[term]) == pytest.approx(expected, rel=1e-6)
+    for name, value in terms.items():
+        if name != term:
+            assert float(value) == pytest.approx(float(at_zero[name]))
+
+
+def test_200hz_training_default_stands_and_tracks_a_walk():
+    """At the trainer's default physics rate (200 Hz), zero residuals stand 10 s on a standing clip and
+    follow a synthesized walk without falling."""
+    from physiflow.motion.clip import MotionClip
+    from physiflow.trainers.tracker import TrackerTrainConfig
+
+    timestep = TrackerTrainConfig().timestep
+    assert timestep == pytest.approx(0.005)
+    walk = synthesize("locomotion", seed=0).clip
+    first = walk.qpos[:1].repeat(501, axis=0)
+    stand = MotionClip(50.0, first[:, :3], first[:, 3:7], first[:, 7:], name="stand")
+    for clip, steps in ((stand, 500), (walk, 100)):
+        env = make_dm_env("tracking", motions=[clip], timestep=timestep, random_start=False,
+                          randomization=DomainRandomization(push_velocity=0.0, observation_noise=0.0))
+        ts = env.reset()
+        errors = []
+        for _ in range(steps):
+            ts = env.step(np.zeros(29))
+            errors.append(ts.observation["metrics"][1])
+            assert ts.discount != 0.0, f"{clip.name}: fell at 200 Hz"
+        assert np.mean(errors) < 0.08, clip.name
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"num_envs": 0}, "num_envs must be a positive integer"),
+    ({"num_envs": -2}, "num_envs must be a positive integer"),
+    ({"timestep": 0.0}, "timestep must be positive"),
+    ({"timestep": -0.001}, "timestep must be positive"),
+    ({"control_dt": 0.0}, "control_dt must be positive"),
+    ({"control_dt": 0.0205}, "must be a multiple of timestep"),
+    ({"history": 0}, "history must be positive"),
+])  # fmt: skip
+def test_impossible_configurations_are_refused_by_name(clips, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        make_env("tracking", motions=clips, **kwargs)
