@@ -26,8 +26,8 @@ def test_batched_outputs_equal_separate_dm_envs_with_resets(clips):
     singles = [make_dm_env("tracking", seed=5 + i, **cfg) for i in range(3)]
     td = env.reset()
     for i, dm in enumerate(singles):
-        np.testing.assert_allclose(env.last_outputs.observation["teacher"][i].numpy(), dm.reset().observation["teacher"],
-                                   rtol=0, atol=1e-6)
+        first = dm.reset().observation["teacher"]
+        np.testing.assert_allclose(env.last_outputs.observation["teacher"][i].numpy(), first, rtol=0, atol=1e-6)
     generator, ends, partial = torch.Generator().manual_seed(0), 0, 0
     for _ in range(100):
         action = 2.0 * torch.randn(3, 29, generator=generator)

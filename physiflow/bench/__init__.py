@@ -11,6 +11,7 @@ import argparse
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+
 def positive_int(text: str) -> int:
     """argparse type: an integer > 0 (a usage error, exit 2, otherwise)."""
     try:

@@ -202,7 +202,8 @@ def run(args: argparse.Namespace) -> BenchResult:
     for _ in range(args.renders):
         render_views(scene.task, scene.physics)
     render_ms = 1e3 * (time.perf_counter() - start) / args.renders
-    figures = {**_training_figures(None, args), "env_steps_per_s": single, "raw_mujoco_env_steps_per_s": raw, "ratio": single / raw,
+    figures = {**_training_figures(None, args), "env_steps_per_s": single, "raw_mujoco_env_steps_per_s": raw,
+               "ratio": single / raw,
                "dm_env_steps_per_s": dm, "dm_ratio": dm / raw, "torchrl_floor_steps_per_s": floor,
                "ratio_ceiling": (1 / raw) / (1 / raw + 1 / floor), "batched_env_steps_per_s": batched,
                "batched_num_envs": args.batch, "render_ms_pair": render_ms}

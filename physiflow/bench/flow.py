@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from physiflow.bench import BenchResult, positive_int, positive_float, register
+from physiflow.bench import BenchResult, positive_float, positive_int, register
 from physiflow.collectors.motion_chunks import motion_chunk_dataset
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.modules.chunking import rollout_chunks

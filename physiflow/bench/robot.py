@@ -14,7 +14,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from physiflow.bench import BenchResult, positive_int, positive_float, register
+from physiflow.bench import BenchResult, positive_float, positive_int, register
 from physiflow.robot import add_ground_plane, attach_pd_servos, g1_spec, stand_qpos
 
 DEFAULT_REFERENCE = Path("..") / "shared" / "reference" / "unitree_g1" / "g1_29dof.xml"

@@ -56,7 +56,8 @@ class PhysicsBatch:
         self.index = G1Indices.of(self.models[0])
         self.bodies, self.feet = np.asarray(bodies), np.asarray(feet)
         self._nominal = [NominalModel.of(m) for m in self.models]
-        n, threads = len(self.models), min(len(self.models), os.cpu_count() or 1) if num_threads is None else num_threads
+        n = len(self.models)
+        threads = min(n, os.cpu_count() or 1) if num_threads is None else num_threads
         if threads < 1:
             raise ValueError(f"num_threads must be >= 1, got {threads}")
         self._groups = [np.arange(w, n, threads) for w in range(threads)]
@@ -98,7 +99,8 @@ class PhysicsBatch:
         chosen = np.zeros(len(self), dtype=bool)
         chosen[rows] = True
         groups = [g[chosen[g]] for g in self._groups]
-        futures = [w.submit(lambda g: [fn(i) for i in g], g) for w, g in zip(self._workers, groups[1:]) if len(g)]
+        futures = [w.submit(lambda g: [fn(i) for i in g], g)
+                   for w, g in zip(self._workers, groups[1:], strict=True) if len(g)]
         for i in groups[0]:
             fn(i)
         for future in futures:
