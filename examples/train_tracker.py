@@ -7,7 +7,7 @@
 # rollouts); finally fine-tune the student on task-specific synthesized motions of the nine tasks.
 # Each phase logs CSV under `OUT/logs`, checkpoints under `OUT/checkpoints` and resumes with `--resume`.
 #
-# CPU default (this script's defaults): 16 envs x 64 steps per iteration, 500 Hz physics in training,
+# CPU default (this script's defaults): 64 envs x 16 steps per iteration, 200 Hz physics in training,
 # wall-clock budgets per phase. GPU-scale configuration: `--envs 4096 --steps 24` with a larger
 # `--teacher-minutes`, i.e. ~1e5 frames per iteration and ~1e9 frames in total as in BeyondMimic/TWIST;
 # the environment batch then runs through `MultiSyncCollector` workers.
@@ -24,7 +24,7 @@ import shutil
 from pathlib import Path
 
 from physiflow.eval.tracking import SHIPPED_STUDENT, evaluate_tracker
-from physiflow.modules.tracker import MotionTracker
+from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import TASKS, MotionLibrary, read_clips, synthesize
 from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
 
@@ -44,6 +44,17 @@ def general_motions(clips_dir: Path | None, synth_seeds: int, val_real: int, see
     return MotionLibrary(synthesized, with_bodies=False), MotionLibrary(synthesized[:4], with_bodies=False)
 
 
+def shipped_tracker(config: TrackerTrainConfig) -> MotionTracker:
+    """The shipped student (and its teacher), widened with zero weights for the anchor inputs it lacks."""
+    tracker = MotionTracker.load(SHIPPED_STUDENT)
+    wanted = TrackerConfig.for_task(config.task_config())
+    count = wanted.student_dim - tracker.config.student_dim
+    if tracker.config.anchor_observation == "none" and count > 0:
+        at = tracker.config.student_dim  # the anchor error follows the student's reference features
+        tracker = tracker.with_inputs_inserted(student_at=at, teacher_at=at, count=count, config=wanted)
+    return tracker
+
+
 def task_motions(synth_seeds: int, offset: int = 100):
     clips = [synthesize(task, seed=offset + s).clip for task in TASKS for s in range(synth_seeds)]
     return MotionLibrary(clips, with_bodies=False)
@@ -53,7 +64,8 @@ def task_motions(synth_seeds: int, offset: int = 100):
 def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker=None) -> MotionTracker:
     config = TrackerTrainConfig(phase="student" if phase != "teacher" else "teacher", num_envs=args.envs,
                                 steps_per_env=args.steps, total_frames=args.max_frames, seed=args.seed,
-                                collector=args.collector)
+                                collector=args.collector, anchor_observation=args.anchor_observation,
+                                bc_start=args.bc_start, bc_end=args.bc_end)
     trainer = TrackerTrainer(library, config, out / phase, tracker=tracker, eval_library=val)
     if args.resume and (out / phase / "checkpoints" / f"{config.phase}_state.safetensors").is_file():
         trainer.load_checkpoint(out / phase / "checkpoints")
@@ -69,8 +81,8 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("outputs/tracker"))
     parser.add_argument("--clips", type=Path, default=DEFAULT_CLIPS, help="CSV clips (g1_moves layout, 60 fps)")
-    parser.add_argument("--envs", type=int, default=16)
-    parser.add_argument("--steps", type=int, default=64)
+    parser.add_argument("--envs", type=int, default=TrackerTrainConfig.num_envs)
+    parser.add_argument("--steps", type=int, default=TrackerTrainConfig.steps_per_env)
     parser.add_argument("--max-frames", type=int, default=50_000_000)
     parser.add_argument("--teacher-minutes", type=float, default=20.0)
     parser.add_argument("--student-minutes", type=float, default=10.0)
@@ -83,12 +95,21 @@ if __name__ == "__main__":
     parser.add_argument("--collector", choices=("async", "sync"), default="async",
                         help="async: envs step in a second process during the update; sync: on-policy, in-process")
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--from-shipped", action="store_true",
+                        help="fine-tune the shipped student (widened for the anchor inputs) instead of training anew")
+    parser.add_argument("--anchor-observation", choices=("pose", "orientation", "none"), default="pose",
+                        help="anchor error in the student input ('orientation': without state estimation)")
+    parser.add_argument("--bc-start", type=float, default=TrackerTrainConfig.bc_start)
+    parser.add_argument("--bc-end", type=float, default=TrackerTrainConfig.bc_end)
     parser.add_argument("--ship", action="store_true", help="copy the final checkpoints into the package")
     args = parser.parse_args()
 
     library, val = general_motions(args.clips, args.synth_seeds, args.val_real, args.seed)
-    teacher = run_phase("teacher", library, val, args.out, args.teacher_minutes, args)
-    student = run_phase("student", library, val, args.out, args.student_minutes, args, tracker=teacher)
+    if args.from_shipped:
+        teacher = student = shipped_tracker(TrackerTrainConfig(anchor_observation=args.anchor_observation))
+    else:
+        teacher = run_phase("teacher", library, val, args.out, args.teacher_minutes, args)
+        student = run_phase("student", library, val, args.out, args.student_minutes, args, tracker=teacher)
     general_eval = evaluate_tracker(student, val.clips)
     finetune_library = task_motions(args.synth_seeds)
     if args.replay_general:

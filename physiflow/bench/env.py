@@ -172,7 +172,8 @@ def _raw_replay_rate(env, states: np.ndarray, targets: np.ndarray) -> float:
 
 def _training_figures(clips, args) -> dict[str, float | int]:
     env, config = _training_env(clips)
-    train = _collector_rate(env, config.steps_per_env, args.train_batches)
+    train = _collector_rate(env, config.steps_per_env, args.train_batches)  # the collector closes the env
+    env, _ = _training_env(clips)
     states, targets = _record_trajectory(env, config.steps_per_env * args.train_batches)
     raw = _raw_replay_rate(env, states, targets)
     return {"train_env_steps_per_s": train, "raw_physics_steps_per_s": raw, "train_env_ratio": train / raw,

@@ -17,8 +17,8 @@ from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer, frame
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--envs", type=positive_int, default=16)
-    parser.add_argument("--steps", type=positive_int, default=64)
+    parser.add_argument("--envs", type=positive_int, default=TrackerTrainConfig.num_envs)
+    parser.add_argument("--steps", type=positive_int, default=TrackerTrainConfig.steps_per_env)
     parser.add_argument("--iterations", type=positive_int, default=6,
                         help="training iterations timed (after one warm-up)")
     parser.add_argument("--latency-steps", type=positive_int, default=500)

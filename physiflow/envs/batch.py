@@ -35,6 +35,7 @@ class PhysicsBatch:
         substeps: physics steps per control step.
         bodies: model body ids whose world positions :meth:`read` returns (``body_pos [N, K, 3]``).
         feet: body ids whose horizontal velocities :meth:`read` returns (``feet_vel [N, F, 2]``).
+        anchor: a body id whose rotation is read too (``anchor_rotation [N, 3, 3]``; default: the pelvis).
         num_threads: worker threads stepping the batch (default ``min(N, os.cpu_count())``); env ``i``
             always steps on thread ``i % num_threads``, the calling thread being one of them.
 
@@ -47,7 +48,7 @@ class PhysicsBatch:
     """
 
     def __init__(self, models: Sequence[mujoco.MjModel], datas: Sequence[mujoco.MjData], *, substeps: int,
-                 bodies: np.ndarray, feet: np.ndarray, num_threads: int | None = None):
+                 bodies: np.ndarray, feet: np.ndarray, anchor: int | None = None, num_threads: int | None = None):
         if len(models) != len(datas) or not models:
             raise ValueError(f"PhysicsBatch needs one data per model, got {len(models)} models, {len(datas)} datas")
         if substeps < 1:
@@ -55,6 +56,7 @@ class PhysicsBatch:
         self.models, self.datas, self.substeps = list(models), list(datas), substeps
         self.index = G1Indices.of(self.models[0])
         self.bodies, self.feet = np.asarray(bodies), np.asarray(feet)
+        self.anchor = self.index.pelvis if anchor is None else int(anchor)
         self._nominal = [NominalModel.of(m) for m in self.models]
         n = len(self.models)
         threads = min(n, os.cpu_count() or 1) if num_threads is None else num_threads
@@ -62,8 +64,10 @@ class PhysicsBatch:
             raise ValueError(f"num_threads must be >= 1, got {threads}")
         self._groups = [np.arange(w, n, threads) for w in range(threads)]
         self._workers = [ThreadPoolExecutor(1) for _ in range(threads - 1)]
+        self._closed = False
         self.state = {"qpos": np.zeros((n, 7 + NUM_JOINTS)), "qvel": np.zeros((n, 6 + NUM_JOINTS)),
                       "body_pos": np.zeros((n, len(self.bodies), 3)), "pelvis_rotation": np.zeros((n, 3, 3)),
+                      "anchor_rotation": np.zeros((n, 3, 3)),
                       "feet_vel": np.zeros((n, len(self.feet), 2)), "time": np.zeros(n)}  # fmt: skip
         self._targets = np.zeros((n, NUM_JOINTS))
         self._timestep = np.array([m.opt.timestep for m in self.models])
@@ -82,6 +86,7 @@ class PhysicsBatch:
         s["qvel"][i] = d.qvel[self._joint_qvel]
         s["body_pos"][i] = d.xpos[self.bodies]
         s["pelvis_rotation"][i] = d.xmat[self.index.pelvis].reshape(3, 3)
+        s["anchor_rotation"][i] = d.xmat[self.anchor].reshape(3, 3)
         s["feet_vel"][i] = d.cvel[self.feet, 3:5]
         s["time"][i] = d.time
 
@@ -96,9 +101,14 @@ class PhysicsBatch:
 
     def _on_threads(self, fn, rows: np.ndarray) -> None:
         """``fn(i)`` for each row, row ``i`` on thread ``i % num_threads`` (the calling thread is thread 0)."""
-        chosen = np.zeros(len(self), dtype=bool)
-        chosen[rows] = True
-        groups = [g[chosen[g]] for g in self._groups]
+        if self._closed:
+            raise RuntimeError("this PhysicsBatch was closed (its env was closed): build a new env")
+        if len(rows) == len(self):
+            groups = self._groups
+        else:
+            chosen = np.zeros(len(self), dtype=bool)
+            chosen[rows] = True
+            groups = [g[chosen[g]] for g in self._groups]
         futures = [w.submit(lambda g: [fn(i) for i in g], g)
                    for w, g in zip(self._workers, groups[1:], strict=True) if len(g)]
         for i in groups[0]:
@@ -111,13 +121,13 @@ class PhysicsBatch:
         """Hold the PD targets ``[N, 29]`` for one control step of the envs ``rows`` (default: all); returns
         which envs diverged (``[N]`` bool: a MuJoCo instability warning, non-finite state or, see
         :meth:`too_fast`, speeds above a limit)."""
+        stepping = np.ones(len(self), dtype=bool) if rows is None else np.isin(np.arange(len(self)), rows)
         rows = np.arange(len(self)) if rows is None else np.asarray(rows)
         self._targets[rows] = targets[rows]
         s = self.state
         expected = s["time"] + self.substeps * self._timestep
         self._on_threads(self._step_one, rows)
-        reset_by_mujoco = np.abs(s["time"] - expected) > 0.5 * self._timestep
-        reset_by_mujoco[np.setdiff1d(np.arange(len(self)), rows)] = False
+        reset_by_mujoco = (np.abs(s["time"] - expected) > 0.5 * self._timestep) & stepping
         return reset_by_mujoco | ~np.isfinite(s["qpos"]).all(axis=1) | ~np.isfinite(s["qvel"]).all(axis=1)
 
     def too_fast(self, max_speed: float) -> np.ndarray:
@@ -169,9 +179,10 @@ class PhysicsBatch:
         return lo + margin * (hi - lo), hi - margin * (hi - lo)
 
     def close(self) -> None:
+        """Stop the worker threads; the batch cannot step afterwards."""
         for worker in self._workers:
             worker.shutdown()
-        self._workers = []
+        self._closed = True
 
 
 class ControlBatch:
@@ -231,15 +242,17 @@ class ControlBatch:
         Returns the targets to hold now ``[N, 29]``, and the envs pushed now with their root velocity
         changes ``[k, 2]`` (a push every 2-4 s of each env's ``time [N]``). ``rows``: the envs that step
         (default: all); the others keep their state."""
-        rows = np.arange(len(self.randoms)) if rows is None else np.asarray(rows)
         line = torch.cat([targets[:, None], self.pending], dim=1)  # [N, 1 + max_delay, 29], newest first
         applied = line[torch.arange(len(line), device=self.device), self.delay]
-        stepping = torch.zeros(len(self.randoms), dtype=torch.bool, device=self.device)
-        stepping[torch.as_tensor(rows, device=self.device)] = True
-        keep = ~stepping[:, None]
-        self.pending = torch.where(keep[:, None], self.pending, line[:, : self.pending.shape[1]])
-        self.previous_action = torch.where(keep, self.previous_action, self.last_action)
-        self.last_action = torch.where(keep, self.last_action, action)
+        if rows is None:
+            rows = np.arange(len(self.randoms))
+            self.pending = line[:, : self.pending.shape[1]]
+            self.previous_action, self.last_action = self.last_action, action
+        else:
+            rows_t = torch.as_tensor(rows, device=self.device)
+            self.pending[rows_t] = line[rows_t, : self.pending.shape[1]]
+            self.previous_action[rows_t] = self.last_action[rows_t]
+            self.last_action[rows_t] = action[rows_t]
         return applied, *self._pushes(rows, time)
 
     def _pushes(self, rows: np.ndarray, time: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

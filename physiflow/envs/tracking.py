@@ -14,14 +14,22 @@ Observations:
 * ``student`` — deployable: proprioception history (``history`` x 93: gyro, gravity in the pelvis frame,
   joint positions, joint velocities, last action) + the current reference frame (41: joint positions,
   root linear velocity in the reference heading frame, root angular velocity in the reference root frame,
-  root height, gravity in the reference root frame, sin/cos of the reference yaw relative to the robot's).
+  root height, gravity in the reference root frame, sin/cos of the reference yaw relative to the robot's),
+  then the anchor error (``anchor_observation``): where the reference's anchor body (the torso) is relative
+  to the robot's, in the robot's anchor frame — position (3, "pose" only) and the relative rotation's first
+  two columns (6). The anchor error is part of the reference input: it is what lets the student correct
+  drift. Observation noise adds ``25x`` / ``5x`` the noise level to it.
 * ``teacher`` — privileged: the student's vector + root linear velocity in the pelvis frame (3), pelvis
   height (1), key-body position errors in the robot's heading frame (14 x 3), ``future_steps`` reference
   frames (each: joint positions 29, root position relative to the robot 3, root 6D rotation relative to
   the robot's heading 6) and the randomised physical parameters (13).
 * ``reference_joint_pos`` — the current reference joints (what residual actions are added to).
 * ``metrics`` — ``joint_error_rad`` (mean |q - q_ref|), ``body_pos_error_m`` (mean key-body error,
-  root-relative in the heading frame), ``body_pos_error_world_m``.
+  root-relative in the heading frame), ``body_pos_error_world_m``, ``anchor_pos_error_m`` (the anchor's
+  global position error), ``anchor_ori_error_rad`` (its global orientation error).
+
+Episodes start on the reference state at a random phase, perturbed by ``start_noise``, and run
+``hold_seconds`` past the clip's end on its last frame held still (the scenes hold 2 s after a motion).
 * ``reward_terms`` — each term of the reward (they sum to it), by :class:`TrackingRewards` field name.
 """
 
@@ -45,7 +53,7 @@ from physiflow.envs.physics import G1Physics
 from physiflow.envs.randomization import privileged_vector
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.library import MotionLibrary
-from physiflow.robot.conventions import quat_to_matrix
+from physiflow.robot.conventions import axis_angle_to_quat, quat_mul, quat_to_matrix
 from physiflow.robot.g1 import G1_BODY_NAMES
 
 KEY_BODIES: tuple[str, ...] = (
@@ -55,14 +63,19 @@ KEY_BODIES: tuple[str, ...] = (
 )  # fmt: skip
 KEY_INDEX = np.array([G1_BODY_NAMES.index(b) for b in KEY_BODIES])
 FEET = np.array([KEY_BODIES.index("left_ankle_roll_link"), KEY_BODIES.index("right_ankle_roll_link")])
-REFERENCE_DIM = NUM_JOINTS + 3 + 3 + 1 + 3 + 2
+REFERENCE_DIM = NUM_JOINTS + 3 + 3 + 1 + 3 + 2  # without the anchor error
+ANCHOR = KEY_BODIES.index("torso_link")  # the anchor body, among the key bodies
+ANCHOR_DIMS = {"pose": 9, "orientation": 6, "none": 0}  # anchor error in the student input, per mode
+END_EFFECTORS = np.array([KEY_BODIES.index(b) for b in ("left_ankle_roll_link", "right_ankle_roll_link",
+                                                         "left_wrist_yaw_link", "right_wrist_yaw_link")])
 FUTURE_FRAME_DIM = NUM_JOINTS + 3 + 6
 FUTURE_RECORD_DIM = NUM_JOINTS + 3 + 9  # a future frame as stored: joints, root position, root rotation matrix
 _RECORD = {"joints": slice(0, 29), "lin_vel": slice(29, 32), "ang_vel": slice(32, 35), "height": 35,
            "gravity": slice(36, 39), "features": slice(0, 39), "yaw": 39, "body_local": slice(40, 82),
-           "body": slice(82, 124)}  # fmt: skip  # columns of ReferenceTrack.record
+           "body": slice(82, 124), "anchor_rotation": slice(124, 133)}  # fmt: skip  # columns of ReferenceTrack.record
 PRIVILEGED_PARAMS_DIM = 13
-METRICS = ("joint_error_rad", "body_pos_error_m", "body_pos_error_world_m")
+METRICS = ("joint_error_rad", "body_pos_error_m", "body_pos_error_world_m", "anchor_pos_error_m",
+           "anchor_ori_error_rad")
 
 
 @dataclass(frozen=True)
@@ -77,9 +90,28 @@ class TrackingRewards:
     root_yaw: tuple[float, float] = (0.5, 0.4)  # wrapped heading error (rad); the terms above are yaw-blind
     root_lin_vel: tuple[float, float] = (0.5, 0.5)  # heading-frame velocity error (m/s)
     root_ang_vel: tuple[float, float] = (0.25, 1.5)  # rad/s
+    anchor_pos: tuple[float, float] = (0.5, 0.3)  # global anchor (torso) position error (m), as BeyondMimic
+    anchor_ori: tuple[float, float] = (0.5, 0.4)  # global anchor orientation error (rad)
     action_rate: float = 0.02  # penalty on |a_t - a_{t-1}|^2
     joint_limit: float = 1.0  # penalty on the excursion beyond 95 % of a joint range (rad)
     foot_slip: float = 0.1  # penalty on |v_xy|^2 of a foot on the ground (m/s)
+
+
+@dataclass(frozen=True)
+class StartNoise:
+    """Half-widths of the uniform perturbation of an episode's start state around the reference (RSI)."""
+
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)  # root x, y, z (m)
+    orientation: tuple[float, float, float] = (0.0, 0.0, 0.0)  # root roll, pitch, yaw (rad)
+    linear_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m/s
+    angular_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rad/s
+    joints: float = 0.0  # joint positions (rad), kept inside the joint ranges
+
+
+BEYONDMIMIC_START_NOISE = StartNoise(position=(0.05, 0.05, 0.01), orientation=(0.1, 0.1, 0.2),
+                                     linear_velocity=(0.5, 0.5, 0.2), angular_velocity=(0.52, 0.52, 0.78),
+                                     joints=0.1)  # fmt: skip
+"""BeyondMimic's and mjlab's start-state randomisation."""
 
 
 @dataclass(frozen=True)
@@ -93,12 +125,21 @@ class TrackingConfig(ControlConfig):
     adaptive_sampling: bool = True
     max_height_error: float = 0.25  # terminate when |root height - reference| exceeds this (m)
     max_tilt_error: float = 1.0  # ... or the pelvis tilts this far (rad) from the reference's
+    max_end_effector_height_error: float = 0.25  # ... or an ankle or wrist is this far (m) above/below its target
+    anchor_observation: str = "pose"  # anchor error in the student input: "pose", "orientation" (no state
+    # estimation: no anchor position) or "none" (the layout before anchors)
+    hold_seconds: float = 0.0  # the episode runs this long past the clip's end, on its last frame held still
+    start_noise: StartNoise = field(default_factory=StartNoise)
     rewards: TrackingRewards = field(default_factory=TrackingRewards)
 
     def __post_init__(self):
         super().__post_init__()
         if self.action_mode not in ("residual", "absolute"):
             raise ValueError(f"action_mode must be 'residual' or 'absolute', got {self.action_mode!r}")
+        if self.anchor_observation not in ANCHOR_DIMS:
+            raise ValueError(f"anchor_observation must be one of {list(ANCHOR_DIMS)}, got {self.anchor_observation!r}")
+        if not self.hold_seconds >= 0:
+            raise ValueError(f"hold_seconds must be >= 0, got {self.hold_seconds!r}")
 
 
 # ----------------------------------------------------------------------------- reference motion
@@ -109,20 +150,36 @@ class ReferenceTrack:
     qpos: np.ndarray  # [T, 36]
     qvel: np.ndarray  # [T, 35] root linear velocity (world), root angular velocity (root frame), joints
     future: np.ndarray  # [T, 29 + 3 + 9] joints, root position and root rotation (flattened), for future frames
-    record: np.ndarray  # [T, 124] what one step reads (columns: _RECORD): features, yaw, body_pos_local, body_pos
+    record: np.ndarray  # [T, 133] what one step reads (columns: _RECORD): features, yaw, body_pos_local, body_pos,
+    # anchor rotation
 
     @classmethod
-    def of(cls, clip: MotionClip, fps: float) -> ReferenceTrack:
+    def of(cls, clip: MotionClip, fps: float, *, hold_frames: int = 0) -> ReferenceTrack:
+        """``clip`` at ``fps``, followed by ``hold_frames`` copies of its last frame at rest."""
         clip = clip if abs(clip.fps - fps) < 1e-9 else clip.resample(fps)
         rot = quat_to_matrix(torch.tensor(clip.root_quat)).numpy()  # [T, 3, 3]
+        anchor = quat_to_matrix(torch.tensor(clip.body_quat[:, KEY_INDEX[ANCHOR]])).numpy()
         ang_local = np.einsum("tji,tj->ti", rot, clip.root_ang_vel)
         features = np.concatenate([clip.qpos[:, 7:], clip.root_lin_vel_heading, ang_local, clip.qpos[:, 2:3],
                                    -rot[:, 2, :]], axis=1)  # the yaw-independent part of the student's reference
         record = np.concatenate([features, clip.heading[:, None], clip.body_pos_heading[:, KEY_INDEX].reshape(-1, 42),
-                                 clip.body_pos[:, KEY_INDEX].reshape(-1, 42)], axis=1)
+                                 clip.body_pos[:, KEY_INDEX].reshape(-1, 42), anchor.reshape(-1, 9)], axis=1)
         future = np.concatenate([clip.qpos[:, 7:], clip.qpos[:, :3], rot.reshape(-1, 9)], axis=1)
         qvel = np.concatenate([clip.root_lin_vel, ang_local, clip.joint_vel], axis=1)
-        return cls(qpos=clip.qpos, qvel=qvel, future=future, record=record)
+        track = cls(qpos=clip.qpos, qvel=qvel, future=future, record=record)
+        return track.held(hold_frames) if hold_frames else track
+
+    def held(self, frames: int) -> ReferenceTrack:
+        """This track followed by ``frames`` copies of its last frame with every velocity zero."""
+        record = np.repeat(self.record[-1:], frames, axis=0)
+        record[:, _RECORD["lin_vel"]] = record[:, _RECORD["ang_vel"]] = 0.0
+
+        def extend(x, last):
+            return np.concatenate([x, np.repeat(last, frames, axis=0)])
+
+        return ReferenceTrack(qpos=extend(self.qpos, self.qpos[-1:]), qvel=extend(self.qvel, 0 * self.qvel[-1:]),
+                              future=extend(self.future, self.future[-1:]),
+                              record=np.concatenate([self.record, record]))
 
     def __len__(self) -> int:
         return len(self.qpos)
@@ -131,8 +188,8 @@ class ReferenceTrack:
 class ReferenceTable:
     """Every clip of a library as a :class:`ReferenceTrack`, concatenated into ``[F, ...]`` tensors."""
 
-    def __init__(self, library: MotionLibrary, fps: float, device: torch.device):
-        self.tracks = [ReferenceTrack.of(clip, fps) for clip in library.clips]
+    def __init__(self, library: MotionLibrary, fps: float, device: torch.device, hold_frames: int = 0):
+        self.tracks = [ReferenceTrack.of(clip, fps, hold_frames=hold_frames) for clip in library.clips]
         lengths = np.array([len(t) for t in self.tracks])
         if (lengths < 2).any():
             raise ValueError(f"tracking needs clips of at least 2 frames at {fps} fps; clips "
@@ -147,9 +204,9 @@ class ReferenceTable:
 
 
 @functools.lru_cache(maxsize=8)
-def reference_table(library: MotionLibrary, fps: float, device: torch.device) -> ReferenceTable:
+def reference_table(library: MotionLibrary, fps: float, device: torch.device, hold_frames: int = 0) -> ReferenceTable:
     """The :class:`ReferenceTable` of ``library`` at ``fps`` (built once per process and library)."""
-    return ReferenceTable(library, fps, device)
+    return ReferenceTable(library, fps, device, hold_frames)
 
 
 @functools.cache
@@ -172,6 +229,8 @@ REWARD_TERMS: dict[str, Callable[[Quantities], torch.Tensor]] = {
     "root_yaw": lambda q: q["yaw_error"].square(),
     "root_lin_vel": lambda q: q["lin_vel_error"].square().sum(dim=1),
     "root_ang_vel": lambda q: q["ang_vel_error"].square().sum(dim=1),
+    "anchor_pos": lambda q: q["anchor_pos_error"].square(),
+    "anchor_ori": lambda q: q["anchor_ori_error"].square(),
     "action_rate": lambda q: (q["last_action"] - q["previous_action"]).square().sum(dim=1),
     "joint_limit": lambda q: (q["joints"] - q["soft_high"]).clamp(min=0).sum(dim=1)
     + (q["soft_low"] - q["joints"]).clamp(min=0).sum(dim=1),
@@ -224,6 +283,27 @@ def _future_observation(future: torch.Tensor, root: torch.Tensor, rz: torch.Tens
     return torch.cat([future[..., :NUM_JOINTS], rel, rot6d], dim=-1).reshape(n, -1)
 
 
+def anchor_error(robot_pos: torch.Tensor, robot_rot: torch.Tensor, ref_pos: torch.Tensor, ref_rot: torch.Tensor,
+                 mode: str = "pose") -> torch.Tensor:
+    """The student's anchor input ``[N, ANCHOR_DIMS[mode]]``: the reference anchor ``(ref_pos [N, 3], ref_rot
+    [N, 3, 3])`` in the frame of the robot's ``(robot_pos, robot_rot)`` — position (``"pose"`` only), then
+    the first two columns of the relative rotation. Differentiable; the env and the controller both use it."""
+    relative = robot_rot.transpose(1, 2) @ ref_rot
+    rot6d = relative[..., :2].transpose(-1, -2).reshape(len(relative), 6)
+    if mode == "orientation":
+        return rot6d
+    if mode == "none":
+        return rot6d[:, :0]
+    position = ((ref_pos - robot_pos)[:, None] @ robot_rot)[:, 0]
+    return torch.cat([position, rot6d], dim=1)
+
+
+def rotation_angle(relative: torch.Tensor) -> torch.Tensor:
+    """Angle ``[N]`` of rotation matrices ``[N, 3, 3]`` (rad)."""
+    cos = (relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
+    return torch.arccos(cos.clamp(-1.0, 1.0))
+
+
 class TrackingBatch:
     """The tracking task of N envs (``[N, ...]`` tensors on ``device``); see the module docstring.
 
@@ -239,11 +319,14 @@ class TrackingBatch:
         n = len(randoms)
         self.library, self.config, self.randoms, self.device = library, config, list(randoms), torch.device(device)
         self.fps = 1.0 / config.control_dt
-        self.table = reference_table(library, self.fps, self.device)
+        self.table = reference_table(library, self.fps, self.device, round(config.hold_seconds * self.fps))
         self.clip_id = torch.zeros(n, dtype=torch.long, device=self.device)
         self.frame = torch.zeros(n, dtype=torch.long, device=self.device)
         self.privileged = torch.zeros(n, PRIVILEGED_PARAMS_DIM, dtype=torch.float64, device=self.device)
         self.soft_low, self.soft_high = (torch.as_tensor(x, device=self.device) for x in soft_limits)
+        noise = config.randomization.observation_noise * np.array([25.0] * 3 + [5.0] * 6)
+        self._anchor_noise = torch.as_tensor(noise[-ANCHOR_DIMS[config.anchor_observation]:] if
+                                             ANCHOR_DIMS[config.anchor_observation] else noise[:0], device=self.device)
         self._future_offsets = torch.as_tensor(config.future_steps, device=self.device)
 
     def __len__(self) -> int:
@@ -260,14 +343,33 @@ class TrackingBatch:
             clip = int(clip_ids[0])
             start = round(float(times[0]) * self.fps) if self.config.random_start else 0
             clips.append(clip)
-            starts.append(min(start, int(self.table.length[clip]) - 2))
+            clip_frames = len(self.table.tracks[clip]) - round(self.config.hold_seconds * self.fps)
+            starts.append(min(start, clip_frames - 2))
         rows_t = torch.as_tensor(rows, device=self.device)
         self.clip_id[rows_t] = torch.as_tensor(clips, device=self.device)
         self.frame[rows_t] = torch.as_tensor(starts, device=self.device)
         self.privileged[rows_t] = torch.as_tensor(np.stack([privileged_vector(p) for p in params]),
                                                   device=self.device)
         index = self.table.offset[self.clip_id[rows_t]] + self.frame[rows_t]
-        return self.table.qpos[index].cpu().numpy(), self.table.qvel[index].cpu().numpy()
+        qpos, qvel = self.table.qpos[index].cpu().numpy(), self.table.qvel[index].cpu().numpy()
+        return self._perturbed(rows, qpos, qvel)
+
+    def _perturbed(self, rows: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Start states moved by ``config.start_noise`` (uniform draws from each env's stream)."""
+        noise = self.config.start_noise
+        if noise == StartNoise():
+            return qpos, qvel
+        qpos, qvel = qpos.copy(), qvel.copy()
+        lo, hi = self.soft_low.cpu().numpy(), self.soft_high.cpu().numpy()
+        for k, i in enumerate(rows):
+            r = self.randoms[i]
+            qpos[k, :3] += r.uniform(-1, 1, 3) * noise.position
+            turn = axis_angle_to_quat(torch.as_tensor(r.uniform(-1, 1, 3) * noise.orientation))
+            qpos[k, 3:7] = quat_mul(torch.as_tensor(qpos[k, 3:7]), turn).numpy()
+            qvel[k, :3] += r.uniform(-1, 1, 3) * noise.linear_velocity
+            qvel[k, 3:6] += r.uniform(-1, 1, 3) * noise.angular_velocity
+            qpos[k, 7:] = np.clip(qpos[k, 7:] + r.uniform(-1, 1, NUM_JOINTS) * noise.joints, lo, hi)
+        return qpos, qvel
 
     def record_episode_ends(self, rows: torch.Tensor, failed: torch.Tensor) -> None:
         """Tell the library whether each episode of ``rows`` failed at its current phase (adaptive sampling)."""
@@ -306,8 +408,14 @@ class TrackingBatch:
                  soft_low=self.soft_low, soft_high=self.soft_high)
         terms = reward_terms(q, self.config.rewards)
         relative_yaw = q["relative_yaw"]
+        anchor = anchor_error(q["anchor_pos"], q["anchor_rot"], q["ref_anchor_pos"], q["ref_anchor_rot"],
+                              self.config.anchor_observation)
+        if len(self._anchor_noise):
+            rows_np = np.arange(len(self)) if rows is None else rows.cpu().numpy()
+            draws = np.stack([self.randoms[i].standard_normal(len(self._anchor_noise)) for i in rows_np])
+            anchor = anchor + self._anchor_noise * torch.as_tensor(draws, device=self.device)
         student = torch.cat([pick(control.proprio()), record[:, _RECORD["features"]], torch.sin(relative_yaw)[:, None],
-                             torch.cos(relative_yaw)[:, None]], dim=1)
+                             torch.cos(relative_yaw)[:, None], anchor], dim=1)
         root, n = state["qpos"][:, :3], len(record)
         privileged = torch.cat([
             (state["qvel"][:, None, :3] @ state["pelvis_rotation"])[:, 0], root[:, 2:3],
@@ -316,10 +424,12 @@ class TrackingBatch:
         ], dim=1)  # fmt: skip
         observation = {"student": student, "teacher": torch.cat([student, privileged], dim=1),
                        "reference_joint_pos": record[:, _RECORD["joints"]]}
-        metrics = torch.stack([q["joint_diff"].abs().mean(dim=1), q["body_error"], q["body_error_world"]], dim=1)
+        metrics = torch.stack([q["joint_diff"].abs().mean(dim=1), q["body_error"], q["body_error_world"],
+                               q["anchor_pos_error"], q["anchor_ori_error"]], dim=1)
         c = self.config
         failed = ((root[:, 2] < c.fall_height) | (q["height_error"].abs() > c.max_height_error)
-                  | (q["tilt"] > c.max_tilt_error))
+                  | (q["tilt"] > c.max_tilt_error)
+                  | (q["end_effector_height_error"].abs() > c.max_end_effector_height_error).any(dim=1))
         return TrackingStep(sum(terms.values()), terms, observation, metrics, failed, frame >= length - 1)
 
     @staticmethod
@@ -334,6 +444,7 @@ class TrackingBatch:
         ref_gravity = record[:, _RECORD["gravity"]]
         ref_body = record[:, _RECORD["body"]].reshape(n, -1, 3)
         ref_local = record[:, _RECORD["body_local"]].reshape(n, -1, 3)
+        ref_anchor_rot = record[:, _RECORD["anchor_rotation"]].reshape(n, 3, 3)
         return {
             "rz": rz, "relative_yaw": relative_yaw, "joints": qpos[:, 7:],
             "joint_diff": qpos[:, 7:] - record[:, _RECORD["joints"]], "body_local": local, "ref_body_local": ref_local,
@@ -345,12 +456,17 @@ class TrackingBatch:
             "lin_vel_error": (qvel[:, None, :3] @ rz)[:, 0] - record[:, _RECORD["lin_vel"]],
             "ang_vel_error": qvel[:, 3:6] - record[:, _RECORD["ang_vel"]],
             "feet_vel": state["feet_vel"], "feet_height": body[:, FEET, 2],
+            "end_effector_height_error": body[:, END_EFFECTORS, 2] - ref_body[:, END_EFFECTORS, 2],
+            "anchor_pos": body[:, ANCHOR], "anchor_rot": state["anchor_rotation"],
+            "ref_anchor_pos": ref_body[:, ANCHOR], "ref_anchor_rot": ref_anchor_rot,
+            "anchor_pos_error": (ref_body[:, ANCHOR] - body[:, ANCHOR]).norm(dim=-1),
+            "anchor_ori_error": rotation_angle(state["anchor_rotation"].transpose(1, 2) @ ref_anchor_rot),
         }  # fmt: skip
 
 
 def observation_sizes(config: TrackingConfig) -> dict[str, int]:
     """Lengths of the ``student`` and ``teacher`` vectors for a configuration."""
-    student = config.history * PROPRIO_DIM + REFERENCE_DIM
+    student = config.history * PROPRIO_DIM + REFERENCE_DIM + ANCHOR_DIMS[config.anchor_observation]
     teacher = student + 3 + 1 + 3 * len(KEY_BODIES) + FUTURE_FRAME_DIM * len(config.future_steps)
     return {"student": student, "teacher": teacher + PRIVILEGED_PARAMS_DIM}
 
@@ -358,7 +474,7 @@ def observation_sizes(config: TrackingConfig) -> dict[str, int]:
 def tracking_bodies(physics_indices) -> dict[str, np.ndarray]:
     """The model body ids the tracking task reads: the key bodies and, among them, the feet."""
     bodies = physics_indices.bodies[KEY_INDEX]
-    return {"bodies": bodies, "feet": bodies[FEET]}
+    return {"bodies": bodies, "feet": bodies[FEET], "anchor": int(bodies[ANCHOR])}
 
 
 # ----------------------------------------------------------------------------- dm_control task

@@ -95,11 +95,12 @@ class TrackingEnv(EnvBase):
     def _outputs(self, rows: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor, object]:
         step = self.last_outputs = self.tracking.outputs(self._state(), self.control, rows)
         k = len(step.reward)
-        metrics = step.metrics.float()
+        scalars = torch.cat([step.metrics, torch.stack(list(step.terms.values()), dim=1)], dim=1).float()
+        terms = {name: scalars[:, len(METRICS) + i, None] for i, name in enumerate(step.terms)}
         td = TensorDict({
             "observation": {name: step.observation[name].float() for name in OBSERVATIONS},
-            "metrics": {name: metrics[:, i : i + 1] for i, name in enumerate(METRICS)},
-            "reward_terms": {name: value.float()[:, None] for name, value in step.terms.items()},
+            "metrics": {name: scalars[:, i, None] for i, name in enumerate(METRICS)},
+            "reward_terms": terms,
             "diverged": torch.zeros(k, 1, dtype=torch.bool, device=self.device),
         }, batch_size=[k], device=self.device)  # fmt: skip
         return td, step.reward, step

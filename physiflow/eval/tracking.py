@@ -17,7 +17,7 @@ SHIPPED_STUDENT = Path(__file__).resolve().parents[1] / "checkpoints" / "tracker
 def run_clip(tracker, clip: MotionClip, *, policy: str = "student", timestep: float = 0.001) -> dict:
     """Track ``clip`` from its first frame in closed loop (no randomisation, no pushes) with the mean action."""
     env = make_dm_env("tracking", motions=[clip], seed=0, randomization=NO_RANDOMIZATION, random_start=False,
-                      adaptive_sampling=False, timestep=timestep)
+                      adaptive_sampling=False, timestep=timestep, **tracker.config.tracking_contract())
     head = tracker.student_head if policy == "student" else tracker.teacher_head
     key = "student" if policy == "student" else "teacher"
     timestep_ = env.reset()

@@ -28,13 +28,37 @@ STUDENT_KEY = ("observation", "student")
 
 @dataclass
 class TrackerConfig:
-    """Sizes of the tracker networks (observation sizes come from the environment)."""
+    """Sizes of the tracker networks (observation sizes come from the environment) and the task contract the
+    tracker was trained under: what its observation holds and how its actions are applied. Checkpoints written
+    before the contract was stored load with the values they were trained under (no anchor error, 0.25
+    residual scale, 50 Hz, 5 history frames)."""
 
     student_dim: int
     teacher_dim: int
     action_dim: int = 29
     hidden: tuple[int, ...] = (256, 256, 128)
     init_log_std: float = -1.0  # initial exploration std exp(-1) = 0.37 (x action_scale 0.25 = 0.09 rad)
+    anchor_observation: str = "none"  # TrackingConfig.anchor_observation of the observations
+    action_scale: float = 0.25  # residual action scale: target = reference + action_scale * action
+    control_dt: float = 0.02
+    history: int = 5
+    future_steps: tuple[int, ...] = (1, 2, 5, 10, 25)
+
+    def tracking_contract(self) -> dict:
+        """The :class:`~physiflow.envs.TrackingConfig` fields this tracker's observations and actions follow."""
+        return {"anchor_observation": self.anchor_observation, "action_scale": self.action_scale,
+                "control_dt": self.control_dt, "history": self.history, "future_steps": self.future_steps}
+
+    @classmethod
+    def for_task(cls, task_config, **sizes) -> TrackerConfig:
+        """A config with the contract of a :class:`~physiflow.envs.TrackingConfig` and the observation sizes
+        it gives."""
+        from physiflow.envs.tracking import observation_sizes
+
+        dims = observation_sizes(task_config)
+        contract = {k: getattr(task_config, k) for k in ("anchor_observation", "action_scale", "control_dt",
+                                                         "history", "future_steps")}
+        return cls(student_dim=dims["student"], teacher_dim=dims["teacher"], **contract, **sizes)
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -131,7 +155,42 @@ class MotionTracker(nn.Module):
         """A tracker from :meth:`save`'s file (config from the metadata)."""
         raw, _ = read_checkpoint_config(path, kind="MotionTracker")
         raw["hidden"] = tuple(raw["hidden"])
+        raw["future_steps"] = tuple(raw.get("future_steps", TrackerConfig.future_steps))
         return load_weights(cls(TrackerConfig(**raw)), path).to(device)
+
+    def with_inputs_inserted(self, *, student_at: int, teacher_at: int, count: int,
+                             config: TrackerConfig) -> MotionTracker:
+        """A copy whose student and teacher observations have ``count`` new inputs at ``student_at`` and
+        ``teacher_at``: zero weights (and neutral normalisation) for them, so it acts as this one does until
+        training gives them weight. ``config``: the new tracker's config (its dims grown by ``count``)."""
+        c = self.config
+        if (config.student_dim, config.teacher_dim) != (c.student_dim + count, c.teacher_dim + count):
+            raise ValueError(f"config dims {(config.student_dim, config.teacher_dim)} must be the old ones "
+                             f"{(c.student_dim, c.teacher_dim)} + {count}")
+        grown = MotionTracker(config, teacher_key=self.teacher_key, student_key=self.student_key)
+        state = grown.state_dict()
+        for name, value in self.state_dict().items():
+            target = state[name]
+            if value.shape == target.shape:
+                target.copy_(value)
+                continue
+            axis = value.dim() - 1  # first-layer weights grow along inputs; normaliser buffers along features
+            at = student_at if value.shape[axis] == c.student_dim else teacher_at
+            kept = [slice(None)] * value.dim()
+            before, after = list(kept), list(kept)
+            before[axis], after[axis] = slice(0, at), slice(at + count, None)
+            source_after = list(kept)
+            source_after[axis] = slice(at, None)
+            target.copy_(_neutral(name, target))
+            target[tuple(before)] = value[tuple(before)]
+            target[tuple(after)] = value[tuple(source_after)]
+        grown.load_state_dict(state)
+        return grown
+
+
+def _neutral(name: str, tensor: torch.Tensor) -> torch.Tensor:
+    """What a new input's entries start at: mean 0 and variance 1 in a normaliser, zero weights elsewhere."""
+    return torch.ones_like(tensor) if name.endswith(".var") else torch.zeros_like(tensor)
 
 
 class MeanAction(nn.Module):

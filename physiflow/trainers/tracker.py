@@ -29,7 +29,8 @@ from torchrl.record.loggers.csv import CSVLogger
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
-from physiflow.envs import DomainRandomization, make_env
+from physiflow.envs import DomainRandomization, TrackingConfig, make_env
+from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE, StartNoise
 from physiflow.losses.tracking import LinearSchedule, TrackingPPOBCLoss, teacher_ppo_loss
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion.library import MotionLibrary
@@ -45,8 +46,8 @@ class TrackerTrainConfig:
     # recorded log-probs, so that is corrected for); "sync": torchrl's Collector in this process, on-policy
     # and reproducible run to run.
     collector: str = "async"
-    num_envs: int = 16
-    steps_per_env: int = 64  # rollout length per iteration; frames per batch = num_envs * steps_per_env
+    num_envs: int = 64  # a wider batch amortises the per-step task and TorchRL cost (python -m physiflow.bench env)
+    steps_per_env: int = 16  # rollout length per iteration; frames per batch = num_envs * steps_per_env
     total_frames: int = 1_000_000
     epochs: int = 5
     minibatches: int = 4
@@ -64,14 +65,22 @@ class TrackerTrainConfig:
     bc_type: str = "mse"
     timestep: float = 0.005  # 200 Hz physics/PD for training (as BeyondMimic/mjlab); evaluation runs at 1 kHz
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
+    anchor_observation: str = "pose"  # the anchor error in the student's input (see TrackingConfig)
+    hold_seconds: float = 2.0  # episodes run on past a clip's end, holding its last frame (as the scenes do)
+    start_noise: StartNoise = field(default_factory=lambda: BEYONDMIMIC_START_NOISE)
     seed: int = 0
-    eval_every: int = 25  # iterations
+    eval_every: int = 100  # iterations
     checkpoint_every: int = 25
     eval_clips: int = 4  # held-out clips evaluated (first ones of the validation split)
 
     @property
     def frames_per_batch(self) -> int:
         return self.num_envs * self.steps_per_env
+
+    def task_config(self) -> TrackingConfig:
+        """The tracking task trained on."""
+        return TrackingConfig(timestep=self.timestep, randomization=self.randomization, hold_seconds=self.hold_seconds,
+                              anchor_observation=self.anchor_observation, start_noise=self.start_noise)
 
 
 class TrackerTrainer:
@@ -95,9 +104,10 @@ class TrackerTrainer:
         self.out_dir = Path(out_dir)
         torch.manual_seed(config.seed)
         self.env = training_env(library, config, config.seed)
-        spec = self.env.observation_spec
-        self.tracker = tracker or MotionTracker(TrackerConfig(student_dim=spec["observation", "student"].shape[-1],
-                                                              teacher_dim=spec["observation", "teacher"].shape[-1]))
+        self.tracker = tracker or MotionTracker(TrackerConfig.for_task(config.task_config()))
+        if self.tracker.config.tracking_contract() != TrackerConfig.for_task(config.task_config()).tracking_contract():
+            raise ValueError(f"the tracker's contract {self.tracker.config.tracking_contract()} differs from the "
+                             f"training task's {TrackerConfig.for_task(config.task_config()).tracking_contract()}")
         self.loss = self._make_loss()
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr, fused=True)
         self.iteration, self.frames = 0, 0
@@ -335,8 +345,9 @@ def training_env(library: MotionLibrary, config: TrackerTrainConfig, seed: int) 
     """The batched tracking env of stage 1 (``config.num_envs`` envs, training physics, domain randomisation),
     with the episode return (``"episode_reward"``) and ``"step_count"``. A module-level function, so that a
     collector process can build it."""
-    env = make_env("tracking", num_envs=config.num_envs, seed=seed, motions=library, timestep=config.timestep,
-                   randomization=config.randomization)
+    task = config.task_config()
+    fields = {f.name: getattr(task, f.name) for f in dataclasses.fields(task)}
+    env = make_env("tracking", num_envs=config.num_envs, seed=seed, motions=library, **fields)
     return TransformedEnv(env, RewardSum(in_keys=["reward"], out_keys=["episode_reward"])).append_transform(
         StepCounter())
 
