@@ -68,7 +68,7 @@ def stage4(flow, args, logger):
     tracker = MotionTracker.load(args.tracker)
     motions = [synthesize(task, seed=100 + s) for task in TASKS for s in range(2)]
     data = collect_tracker_rollouts(tracker, motions)
-    loss = PhysicsAwareFinetuneLoss(flow, tracker.student_head)
+    loss = PhysicsAwareFinetuneLoss(flow, tracker)
     return train_generator(loss, data, steps=args.finetune_steps, batch_size=args.batch, lr=1e-4, logger=logger,
                            parameters=list(flow.parameters()), desc="stage4")
 

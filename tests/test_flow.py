@@ -185,6 +185,7 @@ def test_heading_frames_round_trip_and_rollout_shapes(data):
 
 def test_reference_features_match_the_tracking_environment():
     from physiflow.envs import NO_RANDOMIZATION, make_dm_env
+    from physiflow.envs.tracking import student_layout
 
     clip = synthesize("turn_left", seed=0).clip
     env = make_dm_env("tracking", motions=[clip], randomization=NO_RANDOMIZATION, random_start=False)
@@ -192,7 +193,7 @@ def test_reference_features_match_the_tracking_environment():
     frame = 60
     for _ in range(frame):
         timestep = env.step(np.zeros(29))
-    env_features = timestep.observation["student"][-41:]
+    env_features = timestep.observation["student"][student_layout(env.task.config)["reference"]]
     state = torch.tensor(clip.state_heading[frame - 1 : frame])
     windows, _ = clip.future_windows(1, frame="heading")
     ours = reference_features(state, torch.tensor(windows[frame - 1 : frame]))[0, 0].numpy()
@@ -203,13 +204,17 @@ def test_reference_features_match_the_tracking_environment():
     assert np.allclose(ours[39:], [np.sin(0.0), 1.0], atol=0.2)
 
 
-def test_stage4_updates_the_flow_model_and_never_the_tracker(data):
+@pytest.mark.parametrize("anchor", ["none", "pose"])
+def test_stage4_updates_the_flow_model_and_never_the_tracker(data, anchor):
+    """Stage 4 through a tracker with or without the anchor error in its input."""
     flow = MotionFlowMatcher(TINY)
     fit_normalizer(flow, data)
-    tracker = MotionTracker(TrackerConfig(student_dim=465 + 41, teacher_dim=8, hidden=(16,)))
+    extra = {"none": 0, "pose": 9}[anchor]
+    tracker = MotionTracker(TrackerConfig(student_dim=465 + 41 + extra, teacher_dim=8, hidden=(16,),
+                                          anchor_observation=anchor))
     batch = _batch(data).clone()
     batch["proprio"] = torch.randn(batch.shape[0], 465)
-    loss = PhysicsAwareFinetuneLoss(flow, tracker.student_head, sample_steps=2)
+    loss = PhysicsAwareFinetuneLoss(flow, tracker, sample_steps=2)
     before = {k: v.clone() for k, v in tracker.student_head.state_dict().items()}
     out = loss(batch)
     assert {"loss_flow", "loss_tracking", "action_rmse"} <= set(out.keys())

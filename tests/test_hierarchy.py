@@ -64,7 +64,7 @@ def test_runs_in_collectors_single_and_multi_process():
 def test_tracker_controller_closes_the_loop_in_physics():
     tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))  # the tracking task's sizes
     policy = HierarchicalPolicy(intent=TaskIntent(task_latents()), planner=ReferencePlanner(),
-                                controller=TrackerController(tracker.student_head))
+                                controller=TrackerController(tracker))
     env = hierarchical_scene_env(mode="physics", scene_task="raise_arm")
     td = env.rollout(8, policy)
     assert td["action"].shape == (1, 8, 29) and torch.isfinite(td["action"]).all()

@@ -82,7 +82,7 @@ def test_dagger_aggregates_expert_labels():
     tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
     intent = TaskIntent(task_latents(LATENT))
     expert = HierarchicalPolicy(intent=intent, planner=ReferencePlanner(), controller=TrackerController(
-        tracker.student_head), config=HierarchyConfig(latent_dim=LATENT, state_root="expert"),
+        tracker), config=HierarchyConfig(latent_dim=LATENT, state_root="expert"),
         action_key="expert_action")
     net = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(32,)))
     learner = HierarchicalPolicy(intent=intent, planner=None, controller=LatentVerbController(net),

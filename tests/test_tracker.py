@@ -24,9 +24,11 @@ def env(clips):
 
 @pytest.fixture
 def tracker(env):
+    tracker = MotionTracker(TrackerConfig.for_task(env.config, hidden=(32, 32)))
     spec = env.observation_spec
-    return MotionTracker(TrackerConfig(student_dim=spec["observation", "student"].shape[-1],
-                                       teacher_dim=spec["observation", "teacher"].shape[-1], hidden=(32, 32)))
+    assert tracker.config.student_dim == spec["observation", "student"].shape[-1]
+    assert tracker.config.teacher_dim == spec["observation", "teacher"].shape[-1]
+    return tracker
 
 
 def test_running_norm_matches_batch_statistics_and_is_explicit():
@@ -228,3 +230,24 @@ def test_resuming_on_another_library_restarts_its_sampling_weights(clips, tmp_pa
     same = TrackerTrainer(MotionLibrary(clips, with_bodies=False), config, tmp_path)
     same.load_checkpoint(tmp_path / "checkpoints")
     assert torch.all(same.library.bin_failure == 0.5)
+
+
+def test_a_tracker_widened_for_new_inputs_acts_as_before():
+    """with_inputs_inserted: the old tracker's outputs, whatever the new inputs hold."""
+    old = MotionTracker(TrackerConfig(student_dim=12, teacher_dim=20, hidden=(8,)))
+    with torch.no_grad():
+        for p in old.parameters():
+            p.normal_()
+    old.student_norm.update(torch.randn(50, 12) * 3)
+    old.teacher_norm.update(torch.randn(50, 20) * 2)
+    new = old.with_inputs_inserted(student_at=12, teacher_at=12, count=3,
+                                   config=TrackerConfig(student_dim=15, teacher_dim=23, hidden=(8,),
+                                                        anchor_observation="orientation"))
+    student, teacher = torch.randn(4, 12), torch.randn(4, 20)
+    grown_student = torch.cat([student, torch.randn(4, 3)], dim=1)
+    grown_teacher = torch.cat([teacher[:, :12], torch.randn(4, 3), teacher[:, 12:]], dim=1)
+    torch.testing.assert_close(new.student_head(grown_student)[0], old.student_head(student)[0])
+    torch.testing.assert_close(new.teacher_value(grown_teacher), old.teacher_value(teacher))
+    assert new.config.tracking_contract()["anchor_observation"] == "orientation"
+    with pytest.raises(ValueError, match="must be the old ones"):
+        old.with_inputs_inserted(student_at=12, teacher_at=12, count=2, config=new.config)

@@ -130,3 +130,42 @@ def test_200hz_training_default_stands_and_tracks_a_walk():
 def test_impossible_configurations_are_refused_by_name(clips, kwargs, match):
     with pytest.raises(ValueError, match=match):
         make_env("tracking", motions=clips, **kwargs)
+
+
+def test_anchor_error_from_states_equals_the_envs(clips):
+    """The controller's and stage 4's anchor error (forward kinematics of 38-d states) is the env's (MuJoCo's
+    body poses), so a tracker sees the same input in training and deployment."""
+    from physiflow.envs import NO_RANDOMIZATION
+    from physiflow.envs.tracking import state_anchor_error, student_layout
+    from physiflow.robot.conventions import pack_state
+    from physiflow.robot.kinematics import TorchForwardKinematics
+
+    env = make_dm_env("tracking", motions=[clips[1]], randomization=NO_RANDOMIZATION, random_start=False)
+    ts = env.reset()
+    part = student_layout(env.task.config)["anchor"]
+    np.testing.assert_allclose(ts.observation["student"][part], [0, 0, 0, 1, 0, 0, 0, 1, 0], atol=1e-9)
+    for _ in range(30):
+        ts = env.step(0.5 * np.ones(29))  # drift away from the reference
+    qpos = torch.as_tensor(env.physics.data.qpos[:36].copy())[None]
+    reference = torch.as_tensor(env.task.reference.qpos[env.task.frame])[None]
+
+    def state(q):
+        return pack_state(q[:, :3], q[:, 3:7], q[:, 7:])
+
+    ours = state_anchor_error(state(qpos), state(reference), "pose", TorchForwardKinematics())
+    assert np.abs(ts.observation["student"][part]).max() > 1e-3
+    np.testing.assert_allclose(ours[0].numpy(), ts.observation["student"][part], atol=1e-6)
+
+
+def test_episodes_hold_the_last_frame_and_start_perturbed(clips):
+    from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE
+
+    clip = clips[0]
+    plain = make_dm_env("tracking", motions=[clip], random_start=False)
+    held = make_dm_env("tracking", motions=[clip], random_start=False, hold_seconds=1.0,
+                       start_noise=BEYONDMIMIC_START_NOISE)
+    first_plain, first_held = plain.reset(), held.reset()
+    assert len(held.task.reference) == len(plain.task.reference) + 50  # 1 s at 50 Hz
+    assert not np.allclose(held.physics.data.qpos[:36], plain.physics.data.qpos[:36])  # perturbed start
+    np.testing.assert_allclose(held.task.reference.qpos[-50:], np.repeat(clip.qpos[-1:], 50, axis=0))
+    assert first_plain.observation["student"].shape == first_held.observation["student"].shape

@@ -25,7 +25,7 @@ def collect_tracker_rollouts(tracker, motions: Sequence[SynthesizedMotion], *, h
     for motion in motions:
         clip = motion.clip
         env = make_dm_env("tracking", motions=[clip], seed=0, randomization=NO_RANDOMIZATION, random_start=False,
-                          adaptive_sampling=False, timestep=timestep)
+                          adaptive_sampling=False, timestep=timestep, **tracker.config.tracking_contract())
         windows, valid = clip.future_windows(horizon, frame="heading")
         history = env.task.config.history * PROPRIO_DIM
         timestep_ = env.reset()

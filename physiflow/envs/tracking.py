@@ -298,6 +298,19 @@ def anchor_error(robot_pos: torch.Tensor, robot_rot: torch.Tensor, ref_pos: torc
     return torch.cat([position, rot6d], dim=1)
 
 
+def state_anchor_error(robot: torch.Tensor, reference: torch.Tensor, mode: str, kinematics) -> torch.Tensor:
+    """:func:`anchor_error` of 38-d states ``robot [N, 38]`` and ``reference [N, 38]`` (same frame), with the
+    anchor poses from ``kinematics`` (a :class:`~physiflow.robot.kinematics.TorchForwardKinematics`)."""
+    from physiflow.robot.conventions import unpack_state
+
+    poses = []
+    for state in (robot, reference):
+        s = unpack_state(state.double())
+        positions, quats = kinematics(s.root_pos, s.root_quat, s.joint_pos)
+        poses += [positions[:, KEY_INDEX[ANCHOR]], quat_to_matrix(quats[:, KEY_INDEX[ANCHOR]])]
+    return anchor_error(*poses, mode).to(robot.dtype)
+
+
 def rotation_angle(relative: torch.Tensor) -> torch.Tensor:
     """Angle ``[N]`` of rotation matrices ``[N, 3, 3]`` (rad)."""
     cos = (relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
@@ -462,6 +475,15 @@ class TrackingBatch:
             "anchor_pos_error": (ref_body[:, ANCHOR] - body[:, ANCHOR]).norm(dim=-1),
             "anchor_ori_error": rotation_angle(state["anchor_rotation"].transpose(1, 2) @ ref_anchor_rot),
         }  # fmt: skip
+
+
+def student_layout(config: TrackingConfig) -> dict[str, slice]:
+    """Where each part of the ``student`` vector sits: ``proprio`` (history x 93, newest first),
+    ``reference`` (the 41 reference features) and ``anchor`` (the anchor error, see ``anchor_observation``)."""
+    proprio = config.history * PROPRIO_DIM
+    reference = proprio + REFERENCE_DIM
+    return {"proprio": slice(0, proprio), "reference": slice(proprio, reference),
+            "anchor": slice(reference, reference + ANCHOR_DIMS[config.anchor_observation])}
 
 
 def observation_sizes(config: TrackingConfig) -> dict[str, int]:

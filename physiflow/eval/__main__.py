@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from physiflow.bench import positive_int
 from physiflow.eval.tracking import SHIPPED_STUDENT, evaluate_tracker
 
 
@@ -44,13 +45,19 @@ def _print_tracking(result: dict) -> None:
 
 def _tasks(args: argparse.Namespace) -> dict:
     from physiflow.eval.tasks import evaluate_tasks
-    from physiflow.modules.system import PhysiFlowSystem
+    from physiflow.modules.system import GroundTruthSystem, PhysiFlowSystem
+    from physiflow.modules.tracker import MotionTracker
 
-    system = PhysiFlowSystem.load(args.system)
+    if args.system is None:
+        system = GroundTruthSystem(MotionTracker.load(args.tracker))
+    else:
+        system = PhysiFlowSystem.load(args.system)
     rows = evaluate_tasks(system, args.out, variants=args.variants, modes=args.modes, tasks=args.tasks,
                           episodes=args.episodes, seed=args.seed)
     print((args.out / "table2.md").read_text())
-    return {"system": str(args.system), "episodes": args.episodes, "seed": args.seed, "rows": rows}
+    episodes = json.loads((args.out / "episodes.json").read_text())
+    return {"system": str(args.system) if args.system else None, "tracker": str(args.tracker),
+            "episodes": args.episodes, "seed": args.seed, "rows": rows, "episode_records": episodes}
 
 
 def _add_tasks_parser(sub) -> None:
@@ -58,8 +65,12 @@ def _add_tasks_parser(sub) -> None:
     from physiflow.motion import TASKS
 
     tasks = sub.add_parser("tasks", help="the nine-task evaluation (Table II) of a trained system")
-    tasks.add_argument("--system", type=Path, required=True, help="folder written by PhysiFlowSystem.save")
-    tasks.add_argument("--episodes", type=int, default=5, help="seeded episodes per task")
+    tasks.add_argument("--system", type=Path, default=None,
+                       help="folder written by PhysiFlowSystem.save (without it: the ground_truth_motion variant "
+                            "with --tracker)")
+    tasks.add_argument("--tracker", type=Path, default=SHIPPED_STUDENT,
+                       help="tracker checkpoint of the ground_truth_motion variant when --system is not given")
+    tasks.add_argument("--episodes", type=positive_int, default=5, help="seeded episodes per task")
     tasks.add_argument("--seed", type=int, default=0)
     tasks.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     tasks.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
@@ -82,9 +93,18 @@ def main(argv: list[str] | None = None) -> int:
     tracking.add_argument("--json", type=Path, required=True)
     _add_tasks_parser(sub)
     args = parser.parse_args(argv)
+    if args.json.is_dir():
+        parser.error(f"--json {args.json} is a folder; give a file path")
+    if args.name == "tasks" and args.system is None:
+        others = [v for v in args.variants if v != "ground_truth_motion"]
+        if others and "--variants" in (argv if argv is not None else sys.argv):
+            parser.error(f"variants {others} need --system DIR (without it only ground_truth_motion runs)")
+        args.variants = ["ground_truth_motion"]
     if args.name == "tasks":
         result = _tasks(args)
     else:
+        if args.synthesized < 0:
+            parser.error(f"--synthesized must be >= 0, got {args.synthesized}")
         if args.clips is None and args.synthesized == 0:
             parser.error("tracking needs --clips DIR and/or --synthesized N")
         result = _tracking(args)

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from physiflow.envs import make_env
 from physiflow.modules.hierarchy import hierarchical_env
-from physiflow.modules.system import MODES, VARIANTS, PhysiFlowSystem, scene_mode
+from physiflow.modules.system import MODES, VARIANTS, GroundTruthSystem, PhysiFlowSystem, scene_mode
 from physiflow.motion.tasks import TASKS
 from physiflow.render import fast_renderer, render_view, write_video
 from physiflow.robot.g1 import EGO_CAMERA, TRACK_CAMERA
@@ -55,16 +55,20 @@ class _VideoRecorder:
         self.frames.append(np.concatenate(views, axis=1))
 
 
-def run_episodes(system: PhysiFlowSystem, variant: str, mode: str, task: str, *, episodes: int, seed: int = 0,
+def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode: str, task: str, *, episodes: int,
+                 seed: int = 0,
                  video: Path | None = None) -> list[dict]:
     """``episodes`` seeded episodes of ``task``; one record per episode (success, fell, steps)."""
     policy = system.policy(variant, mode)
     env = hierarchical_env(make_env("scene", num_envs=episodes, scene_task=task, mode=scene_mode(mode),
-                                    from_pixels=True, image_size=system.image_size, seed=seed), policy)
+                                    from_pixels=system.reads_pixels, image_size=system.image_size, seed=seed),
+                           policy)
+    dm_envs = env.base_env.envs
     recorder = _VideoRecorder(env) if video is not None else None
     finished = torch.zeros(episodes, dtype=torch.bool)
     success, fell = torch.zeros(episodes, dtype=torch.bool), torch.zeros(episodes, dtype=torch.bool)
     steps = torch.zeros(episodes, dtype=torch.long)
+    outcomes: list[dict] = [{} for _ in range(episodes)]
     td = env.reset()
     while not finished.all():
         td = env.step(policy(td))
@@ -72,6 +76,8 @@ def run_episodes(system: PhysiFlowSystem, variant: str, mode: str, task: str, *,
         done = nxt["done"].reshape(-1).cpu() & ~finished
         success[done] = nxt["success"].reshape(-1).cpu()[done]
         fell[done] = nxt["fallen"].reshape(-1).cpu()[done] | nxt["diverged"].reshape(-1).cpu()[done]
+        for i in torch.nonzero(done).reshape(-1).tolist():  # before the next step starts a new episode there
+            outcomes[i] = _outcome(dm_envs[i].task.evaluate())
         steps[~finished] += 1
         if recorder is not None and not finished[0]:
             recorder()
@@ -81,7 +87,13 @@ def run_episodes(system: PhysiFlowSystem, variant: str, mode: str, task: str, *,
     if recorder is not None:
         write_video(video, recorder.frames, fps=25)
     return [{"task": task, "variant": variant, "mode": mode, "seed": seed + i, "success": bool(success[i]),
-             "fell": bool(fell[i]), "steps": int(steps[i])} for i in range(episodes)]
+             "fell": bool(fell[i]), "steps": int(steps[i]), "outcome": outcomes[i]} for i in range(episodes)]
+
+
+def _outcome(result: dict) -> dict:
+    """The task predicate's figures (errors, distances, angles and which test failed) as JSON numbers."""
+    return {k: (bool(v) if isinstance(v, (bool, np.bool_)) else float(v)) for k, v in result.items()
+            if isinstance(v, (bool, int, float, np.bool_, np.floating, np.integer))}
 
 
 def summarize(records: Sequence[dict]) -> list[dict]:
@@ -148,7 +160,7 @@ def plot_table(rows: Sequence[dict], path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
-def evaluate_tasks(system: PhysiFlowSystem, out: str | Path, *, variants: Sequence[str] = VARIANTS,
+def evaluate_tasks(system: PhysiFlowSystem | GroundTruthSystem, out: str | Path, *, variants: Sequence[str] = VARIANTS,
                    modes: Sequence[str] = MODES, tasks: Sequence[str] = TASKS, episodes: int = 5, seed: int = 0,
                    videos: Sequence[str] = ("navigate_sit", "raise_arm"), progress: bool = True) -> list[dict]:
     """Run every available (variant, mode) on ``tasks`` and write the table, CSV, JSON, plot and videos of
@@ -158,7 +170,7 @@ def evaluate_tasks(system: PhysiFlowSystem, out: str | Path, *, variants: Sequen
     records = []
     for variant, mode, task in tqdm(combos, desc="nine-task evaluation", disable=not progress):
         video = out / "videos" / f"{variant}_{mode}_{task}.mp4" if (
-            variant == "physiflow" and mode == "physics" and task in videos) else None
+            variant in ("physiflow", "ground_truth_motion") and mode == "physics" and task in videos) else None
         records += run_episodes(system, variant, mode, task, episodes=episodes, seed=seed, video=video)
     rows = summarize(records)
     write_table(rows, out)

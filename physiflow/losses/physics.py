@@ -8,8 +8,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
+from physiflow.envs.tracking import state_anchor_error
 from physiflow.losses.flow import FlowMatchingLoss, _MotionLoss
 from physiflow.robot.conventions import rot6d_to_matrix
+from physiflow.robot.kinematics import TorchForwardKinematics
 
 
 def reference_features(state: torch.Tensor, frames: torch.Tensor, *, dt: float = 0.02) -> torch.Tensor:
@@ -40,7 +42,8 @@ class PhysicsAwareFinetuneLoss(LossModule):
     """Flow matching + the frozen tracker's action error on generated motion (the paper's stage 4).
 
     The flow model samples a chunk with gradients (``sample_steps`` Euler steps); the first ``frames``
-    frames become the tracker's reference features; the frozen student tracker maps them, with the
+    frames become the tracker's reference features (and, for a tracker trained with it, its anchor error
+    with the robot taken to be at the conditioning state); the frozen student tracker maps them, with the
     recorded proprioception (key ``proprio``, ``[B, history * 93]``), to actions. The error against the
     tracker's actions on the ground-truth reference is back-propagated through the tracker into the flow
     model. The tracker's parameters are frozen (``requires_grad=False``) and never updated.
@@ -56,10 +59,14 @@ class PhysicsAwareFinetuneLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    def __init__(self, flow, tracker_head, *, flow_weight: float = 1.0, tracking_weight: float = 1.0,
+    def __init__(self, flow, tracker, *, flow_weight: float = 1.0, tracking_weight: float = 1.0,
                  sample_steps: int = 4, frames: int = 5):
         super().__init__()
-        self.flow, self.tracker_head = flow, tracker_head
+        self.flow = flow
+        self.tracker_head = getattr(tracker, "student_head", tracker)  # a MotionTracker, or a bare student head
+        config = getattr(tracker, "config", None)
+        self.anchor_mode = config.anchor_observation if config is not None else "none"
+        self.kinematics = TorchForwardKinematics() if self.anchor_mode != "none" else None
         for p in self.tracker_head.parameters():
             p.requires_grad_(False)
         self.tracker_head.eval()
@@ -74,8 +81,13 @@ class PhysicsAwareFinetuneLoss(LossModule):
 
     def _actions(self, proprio: torch.Tensor, state: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
         features = reference_features(state, frames)
-        obs = torch.cat([proprio[:, None].expand(-1, frames.shape[1], -1), features], dim=-1)
-        return self.tracker_head(obs)[0]
+        parts = [proprio[:, None].expand(-1, frames.shape[1], -1), features]
+        if self.kinematics is not None:  # the robot taken to be where the reference state is
+            b, k = frames.shape[:2]
+            robot = state[:, None].expand(b, k, -1).reshape(b * k, -1)
+            anchor = state_anchor_error(robot, frames.reshape(b * k, -1), self.anchor_mode, self.kinematics)
+            parts.append(anchor.reshape(b, k, -1).to(features.dtype))
+        return self.tracker_head(torch.cat(parts, dim=-1))[0]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys

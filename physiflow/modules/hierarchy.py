@@ -40,9 +40,11 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 
+from physiflow.envs.tracking import state_anchor_error
 from physiflow.losses.physics import reference_features
 from physiflow.modules.chunking import fuse_chunks, heading_to_world, world_to_frame, world_to_heading_state
 from physiflow.robot.conventions import STATE_DIM
+from physiflow.robot.kinematics import TorchForwardKinematics
 
 STATE = "hierarchy"
 NUM_JOINTS = 29
@@ -138,14 +140,20 @@ class TrackerController(nn.Module):
     """The student tracker in closed loop: ``target joints + action_scale * head(observation)``.
 
     The observation is the tracking task's student vector: the proprioception history with its last-action
-    slots holding the tracker's own residual actions, and the 41-d features of the current reference frame
-    (:func:`~physiflow.losses.physics.reference_features`, in the robot's heading frame).
+    slots holding the tracker's own residual actions, the 41-d features of the current reference frame
+    (:func:`~physiflow.losses.physics.reference_features`, in the robot's heading frame) and, for a tracker
+    trained with it, the anchor error (:func:`~physiflow.envs.tracking.anchor_error`: the reference's torso
+    relative to the robot's, both from forward kinematics of the 38-d states). ``action_scale``,
+    ``control_dt`` and the anchor mode are the tracker's own (:meth:`TrackerConfig.tracking_contract`).
     """
 
-    def __init__(self, head: nn.Module, *, action_scale: float = 0.25, proprio_key=("observation", "proprio"),
-                 control_dt: float = 0.02):
+    def __init__(self, tracker, *, proprio_key=("observation", "proprio")):
         super().__init__()
-        self.head, self.action_scale, self.proprio_key, self.dt = head, action_scale, proprio_key, control_dt
+        contract = tracker.config.tracking_contract()
+        self.head, self.proprio_key = tracker.student_head, proprio_key
+        self.action_scale, self.dt = contract["action_scale"], contract["control_dt"]
+        self.anchor_mode = contract["anchor_observation"]
+        self.kinematics = TorchForwardKinematics() if self.anchor_mode != "none" else None
 
     def observation(self, inp: ControlInput) -> torch.Tensor:
         proprio = inp.td.get(self.proprio_key)
@@ -153,7 +161,11 @@ class TrackerController(nn.Module):
         frames[..., -NUM_JOINTS:] = inp.action_history[:, : frames.shape[1]]
         refs = world_to_frame(torch.stack([inp.previous, inp.current], dim=1), inp.robot)
         features = reference_features(refs[:, 0], refs[:, 1:], dt=self.dt)[:, 0]
-        return torch.cat([frames.flatten(1), features], dim=-1)
+        parts = [frames.flatten(1), features]
+        if self.kinematics is not None:
+            anchor = state_anchor_error(inp.robot, inp.current, self.anchor_mode, self.kinematics)
+            parts.append(anchor.to(features.dtype))
+        return torch.cat(parts, dim=-1)
 
     def forward(self, inp: ControlInput) -> tuple[torch.Tensor, torch.Tensor]:
         raw = self.head(self.observation(inp))

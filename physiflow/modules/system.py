@@ -21,6 +21,8 @@ import json
 import shutil
 from pathlib import Path
 
+import torch
+
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import (
     CVAEIntent,
@@ -31,6 +33,7 @@ from physiflow.modules.hierarchy import (
     LatentVerbController,
     OpenLoopController,
     ReferencePlanner,
+    TaskIntent,
     TrackerController,
 )
 from physiflow.modules.intent import IntentCVAE, IntentPrior
@@ -54,8 +57,37 @@ def scene_mode(mode: str) -> str:
     return "kinematic" if mode == "kinematic" else "physics"
 
 
+class GroundTruthSystem:
+    """The tracker alone, on the scene's ground-truth motion (the ``ground_truth_motion`` variant): the
+    measure of the controller in the world, with no intent or planner to train. Reads no pixels."""
+
+    reads_pixels = False
+    image_size = 64  # unused: no brain reads the cameras
+
+    def __init__(self, tracker: MotionTracker, *, hierarchy: HierarchyConfig | None = None):
+        self.tracker, self.hierarchy = tracker, hierarchy or HierarchyConfig()
+
+    def available(self, variant: str, mode: str) -> bool:
+        scene_mode(mode)
+        return variant == "ground_truth_motion"
+
+    def policy(self, variant: str = "ground_truth_motion", mode: str = "physics", *, profile: bool = False,
+               action_key: str = "action") -> HierarchicalPolicy:
+        if not self.available(variant, mode):
+            raise ValueError(f"a GroundTruthSystem runs only 'ground_truth_motion', not {variant!r}")
+        from physiflow.motion.tasks import TASKS
+
+        controller = {"kinematic": KinematicController, "open_loop": OpenLoopController,
+                      "physics": lambda: TrackerController(self.tracker)}[mode]()
+        intent = TaskIntent(torch.zeros(len(TASKS), self.hierarchy.latent_dim))  # no brain reads z here
+        return HierarchicalPolicy(intent=intent, planner=ReferencePlanner(), controller=controller,
+                                  config=self.hierarchy, profile=profile, action_key=action_key)
+
+
 class PhysiFlowSystem:
     """The brains of one training run (any may be ``None`` except the intent and the tracker)."""
+
+    reads_pixels = True
 
     def __init__(self, *, intent: IntentCVAE, tracker: MotionTracker, flow: MotionFlowMatcher | None = None,
                  flow_no_stage4: MotionFlowMatcher | None = None, leverb: LatentVerbPolicy | None = None,
@@ -100,8 +132,7 @@ class PhysiFlowSystem:
                    "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
         controller = {"kinematic": KinematicController, "open_loop": OpenLoopController,
-                      "physics": lambda: TrackerController(self.tracker.student_head,
-                                                           control_dt=0.02)}[mode]()
+                      "physics": lambda: TrackerController(self.tracker)}[mode]()
         return HierarchicalPolicy(intent=intent, planner=planner, controller=controller, config=hierarchy,
                                   profile=profile, action_key=action_key)
 

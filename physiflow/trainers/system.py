@@ -79,7 +79,7 @@ def train_stage4(flow: MotionFlowMatcher, tracker: MotionTracker, latents: torch
     """Physics-aware fine-tuning of ``flow`` (in place) through the frozen student tracker."""
     motions = [synthesize(task, seed=10_000 + config.seed) for task in TASKS]
     rollouts = collect_tracker_rollouts(tracker, motions, latents=latents)
-    loss = PhysicsAwareFinetuneLoss(flow, tracker.student_head)
+    loss = PhysicsAwareFinetuneLoss(flow, tracker)
     return train_generator(loss, rollouts, steps=config.finetune_steps, batch_size=config.batch_size, lr=1e-4,
                            logger=logger, parameters=list(flow.parameters()), desc="stage4")
 
