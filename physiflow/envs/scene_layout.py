@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from physiflow.motion.clip import Seat
 from physiflow.motion.synth import ITEMS
+from physiflow.motion.tasks import SEATED_TASKS
 
 SCENES = ("lab", "living_room")
 COLOR_RGBA = {
@@ -161,6 +163,32 @@ def _distance_to_wall(point: np.ndarray, direction: np.ndarray, layout: Layout, 
     return float(min(steps))
 
 
+SEAT_BODY = "chair0"  # the chair a seated task's motion sits on
+
+
+def seat_pose(seat: Seat) -> tuple[np.ndarray, float]:
+    """Where the chair body goes for ``seat``: ``(position [3], yaw)``, lowered into the floor so that the
+    top of its seat is at the seat's height."""
+    return np.array([seat.x, seat.y, seat.height - CHAIR_SEAT_HEIGHT]), seat.yaw
+
+
+def add_seat(spec: mujoco.MjSpec) -> None:
+    """The seated tasks' chair (hidden until :func:`place_seat` moves it), in a scene with no other props."""
+    spec.add_material(name=f"{SEAT_BODY}_mat", rgba=[0.5, 0.35, 0.2, 1.0])
+    _add_chair(spec.worldbody, SEAT_BODY)
+
+
+def place_seat(model: mujoco.MjModel, seat: Seat | None) -> None:
+    """Put the chair at ``seat`` (``None``: hide it)."""
+    _place_body(model, SEAT_BODY, *(seat_pose(seat) if seat is not None else (HIDDEN, 0.0)))
+
+
+def _place_body(model: mujoco.MjModel, name: str, pos: np.ndarray, yaw: float) -> None:
+    body = model.body(name).id
+    model.body_pos[body] = pos
+    model.body_quat[body] = _yaw_quat(yaw)
+
+
 def sample_layout(rng: np.random.RandomState, metadata: dict, path: np.ndarray, *, scene: str | None = None,
                   num_exo: int = 1) -> Layout:
     """A layout consistent with the task ``metadata``; distractors stay 0.9 m away from ``path [T, 2]``."""
@@ -170,10 +198,8 @@ def sample_layout(rng: np.random.RandomState, metadata: dict, path: np.ndarray, 
     layout = Layout(scene=scene, floor=FLOORS[rng.randint(len(FLOORS))], wall=WALLS[rng.randint(len(WALLS))])
     keep: list[np.ndarray] = []
     task = metadata["task"]
-    if task in ("navigate_sit", "stand_up"):
-        yaw = float(metadata["chair_yaw"])
-        sink = metadata["seat_height"] - CHAIR_SEAT_HEIGHT  # lowered into the floor to the task's seat height
-        layout.bodies["chair0"] = (np.append(metadata["seat_position"], sink), yaw)
+    if task in SEATED_TASKS:
+        layout.bodies[SEAT_BODY] = seat_pose(Seat.of_metadata(metadata))
         keep.append(np.asarray(metadata["seat_position"]))
         layout.colors["chair0_mat"] = COLOR_RGBA[metadata["color"]]
     if "item_position" in metadata:
@@ -231,10 +257,7 @@ def look_at_quat(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
 def apply_layout(model: mujoco.MjModel, layout: Layout) -> None:
     """Write ``layout`` into ``model`` (body poses, materials, tints, walls, lights, cameras)."""
     for name in [*PROPS, *(f"item_{k}" for k in ITEMS)]:
-        pos, yaw = layout.bodies.get(name, (HIDDEN, 0.0))
-        body = model.body(name).id
-        model.body_pos[body] = pos
-        model.body_quat[body] = _yaw_quat(yaw)
+        _place_body(model, name, *layout.bodies.get(name, (HIDDEN, 0.0)))
     for material, rgb in layout.colors.items():
         model.mat_rgba[model.material(material).id, :3] = rgb
     model.geom_matid[model.geom("floor").id] = model.material(layout.floor).id

@@ -14,7 +14,7 @@ import torch
 from physiflow.envs.base import G1Environment
 from physiflow.envs.physics import build_physics
 from physiflow.envs.scene import SceneConfig, SceneTask
-from physiflow.envs.scene_layout import add_scene
+from physiflow.envs.scene_layout import add_scene, add_seat
 from physiflow.envs.torchrl_env import G1Env
 from physiflow.envs.tracking import TrackingConfig, TrackingTask, default_tracking_clips
 from physiflow.envs.tracking_env import TrackingEnv
@@ -40,9 +40,10 @@ def _library(motions: Sequence[MotionClip] | MotionLibrary | None) -> MotionLibr
 
 
 def tracking_spec(config: TrackingConfig) -> mujoco.MjSpec:
-    """The tracking scene: the G1 with PD servos on a floor, physics at ``config.timestep``."""
+    """The tracking scene: the G1 with PD servos on a floor with a chair, physics at ``config.timestep``."""
     spec = g1_spec()
     add_ground_plane(spec)
+    add_seat(spec)  # where the seated tasks' motions sit (hidden for the others)
     attach_pd_servos(spec)
     spec.option.timestep = config.timestep
     return spec

@@ -51,6 +51,7 @@ from physiflow.envs.batch import ControlBatch
 from physiflow.envs.config import NUM_JOINTS, PROPRIO_DIM, ControlConfig
 from physiflow.envs.physics import G1Physics
 from physiflow.envs.randomization import privileged_vector
+from physiflow.envs.scene_layout import place_seat
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.library import MotionLibrary
 from physiflow.robot.conventions import axis_angle_to_quat, quat_mul, quat_to_matrix
@@ -384,6 +385,10 @@ class TrackingBatch:
             qpos[k, 7:] = np.clip(qpos[k, 7:] + r.uniform(-1, 1, NUM_JOINTS) * noise.joints, lo, hi)
         return qpos, qvel
 
+    def seats(self, rows: np.ndarray) -> list:
+        """The :class:`~physiflow.motion.clip.Seat` (or ``None``) of each env's clip in ``rows``."""
+        return [self.library.clips[int(self.clip_id[i])].seat for i in rows]
+
     def record_episode_ends(self, rows: torch.Tensor, failed: torch.Tensor) -> None:
         """Tell the library whether each episode of ``rows`` failed at its current phase (adaptive sampling)."""
         if len(rows):
@@ -532,6 +537,7 @@ class TrackingTask(G1Task):
     # ----------------------------------------------------------------- episodes
     def _set_initial_state(self, physics: G1Physics) -> None:
         qpos, qvel = self._batch(physics).reset(self._ROW, [self.params])
+        place_seat(physics.model.ptr, self.tracking.seats(self._ROW)[0])
         physics.set_state(qpos[0], qvel[0])
         self._step = None
 

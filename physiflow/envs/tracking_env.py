@@ -22,6 +22,7 @@ from torchrl.envs import EnvBase
 from physiflow.envs.batch import ControlBatch, PhysicsBatch
 from physiflow.envs.config import NUM_JOINTS
 from physiflow.envs.physics import G1Indices
+from physiflow.envs.scene_layout import place_seat
 from physiflow.envs.tracking import METRICS, TrackingBatch, TrackingConfig, observation_sizes, tracking_bodies
 from physiflow.motion.library import MotionLibrary
 
@@ -114,6 +115,8 @@ class TrackingEnv(EnvBase):
         params = self.control.sample_randomization(rows)
         self.physics.randomize(rows, params)
         qpos, qvel = self.tracking.reset(rows, params)
+        for i, seat in zip(rows, self.tracking.seats(rows), strict=True):
+            place_seat(self.physics.models[i], seat)
         self.physics.reset(rows, qpos, qvel)
         targets = self.control.start(rows, self._state())
         self.physics.set_targets(rows, targets.cpu().numpy())

@@ -89,6 +89,23 @@ def _linear_velocity(x: np.ndarray, dt: float) -> np.ndarray:
     return np.gradient(x, dt, axis=0) if len(x) > 1 else np.zeros_like(x)
 
 
+@dataclass(frozen=True)
+class Seat:
+    """The seat a motion sits on or stands up from: its centre ``(x, y)`` (m, world), the height of its
+    top (m) and the yaw the chair faces (rad)."""
+
+    x: float
+    y: float
+    height: float
+    yaw: float
+
+    @classmethod
+    def of_metadata(cls, metadata: dict) -> Seat:
+        """The seat of a synthesized motion's metadata (``seat_position``, ``seat_height``, ``chair_yaw``)."""
+        x, y = (float(v) for v in metadata["seat_position"])
+        return cls(x, y, float(metadata["seat_height"]), float(metadata["chair_yaw"]))
+
+
 @dataclass(frozen=True, eq=False)
 class MotionClip:
     """A G1 motion sampled at ``fps``.
@@ -100,6 +117,8 @@ class MotionClip:
         joint_pos: ``[T, 29]`` joint angles (rad) in :data:`~physiflow.robot.G1_JOINT_NAMES` order.
         name: a label (file stem, task name).
         source: where it came from (named in error messages).
+        seat: the :class:`Seat` the motion sits on or stands up from (kept by ``resample``, ``slice`` and
+            ``grounded``; the tracking task places a chair there).
     """
 
     fps: float
@@ -108,6 +127,7 @@ class MotionClip:
     joint_pos: np.ndarray
     name: str = ""
     source: str = "<memory>"
+    seat: Seat | None = None
 
     def __post_init__(self):
         src = self.source
@@ -317,7 +337,7 @@ class MotionClip:
         fps = check_fps(fps, self.source)
         count = math.floor(self.duration * fps + 1e-6) + 1
         root_pos, root_quat, joint_pos = self.sample(np.arange(count) / fps)
-        return MotionClip(fps, root_pos, root_quat, joint_pos, name=self.name, source=self.source)
+        return MotionClip(fps, root_pos, root_quat, joint_pos, name=self.name, source=self.source, seat=self.seat)
 
     def slice(self, start: int, stop: int | None = None) -> MotionClip:
         """Frames ``[start, stop)`` as a new clip."""
@@ -325,7 +345,7 @@ class MotionClip:
         if not 0 <= start < stop <= self.num_frames:
             raise ValueError(f"{self.source}: invalid frame slice [{start}, {stop}) of {self.num_frames} frames")
         return MotionClip(self.fps, self.root_pos[start:stop], self.root_quat[start:stop],
-                          self.joint_pos[start:stop], name=self.name, source=self.source)
+                          self.joint_pos[start:stop], name=self.name, source=self.source, seat=self.seat)
 
     def concatenate(self, other: MotionClip) -> MotionClip:
         """``other`` appended after this clip as recorded (same fps required)."""
@@ -389,4 +409,4 @@ class MotionClip:
         """
         lift = -float(self.sole_points[..., 2].min())
         return MotionClip(self.fps, self.root_pos + np.array([0.0, 0.0, lift]), self.root_quat, self.joint_pos,
-                          name=self.name, source=self.source)
+                          name=self.name, source=self.source, seat=self.seat)

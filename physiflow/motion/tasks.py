@@ -29,6 +29,8 @@ TASKS: tuple[str, ...] = (
     "raise_arm",
 )
 """Task names in the order of the paper's Table II."""
+SEATED_TASKS: tuple[str, ...] = ("navigate_sit", "stand_up")
+"""The tasks whose motion sits on or stands up from a chair (their clips carry its :class:`Seat`)."""
 
 TASK_LABELS: Mapping[str, str] = {
     "navigation_long": "Navigation (long)",

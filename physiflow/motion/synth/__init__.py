@@ -8,6 +8,7 @@ randomised from the seed; any of them can be fixed through ``params``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
@@ -15,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from physiflow.motion.clip import MotionClip
+from physiflow.motion.clip import MotionClip, Seat
 from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET
 from physiflow.motion.synth.builder import GaitParams, MotionBuilder, seat_back_offset
-from physiflow.motion.tasks import TASKS, check_task, instruction_for
+from physiflow.motion.tasks import SEATED_TASKS, TASKS, check_task, instruction_for
 
 ITEMS = ("box", "ball", "bottle", "cone", "plant", "lamp", "bucket", "backpack")
 COLORS = ("red", "green", "blue", "yellow", "orange", "purple", "white", "black")
@@ -210,8 +211,10 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
         raise SynthesisError(f"{task} seed {seed}: leg IK residual {residual:.2e} exceeds {MAX_IK_RESIDUAL}")
     words["side"] = meta.get("side", "")
     meta.update(task=task, seed=seed, duration=clip.duration, stand_height=builder.stand_height,
-                color=words["color"], item=words["item"] if task not in ("navigate_sit", "stand_up") else "chair",
+                color=words["color"], item=words["item"] if task not in SEATED_TASKS else "chair",
                 pelvis_seat_offset=PELVIS_SEAT_OFFSET)
+    if task in SEATED_TASKS:
+        clip = dataclasses.replace(clip, seat=Seat.of_metadata(meta))
     return SynthesizedMotion(clip, instruction_for(task, rng, **words), meta)
 
 
