@@ -112,3 +112,28 @@ def test_task_evaluation_writes_table_ii(system, tmp_path):
     table = (tmp_path / "table2.md").read_text()
     assert "ground_truth_motion (kinematic) | 100 [21, 100]" in table and "leverb (physics) | 0 [0, 79]" in table
     assert (tmp_path / "table2.csv").is_file() and (tmp_path / "table2.json").is_file()
+
+
+def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
+    """`eval tasks` without --system: the ground-truth motion through a tracker, no rendering, each episode's
+    predicate figures in the JSON; usage errors before any work."""
+    import json
+
+    from physiflow.eval.__main__ import main
+
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+    path = tracker.save(tmp_path / "tracker.safetensors")
+    out = tmp_path / "result.json"
+    assert main(["tasks", "--tracker", str(path), "--tasks", "raise_arm", "--modes", "physics", "--episodes", "1",
+                 "--out", str(tmp_path / "eval"), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    (row,) = result["rows"]
+    assert row["variant"] == "ground_truth_motion" and set(row["tasks"]) == {"raise_arm"}
+    (episode,) = result["episode_records"]
+    assert "hand_above_head_m" in episode["outcome"] and isinstance(episode["outcome"]["success"], bool)
+    for bad, message in ((["--episodes", "0"], "must be > 0"), (["--json", str(tmp_path)], "is a folder"),
+                         (["--variants", "physiflow"], "need --system")):
+        args = ["tasks", "--tracker", str(path), "--json", str(out), *bad]
+        with pytest.raises(SystemExit) as exit_info:
+            main(args)
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err

@@ -251,3 +251,19 @@ def test_a_tracker_widened_for_new_inputs_acts_as_before():
     assert new.config.tracking_contract()["anchor_observation"] == "orientation"
     with pytest.raises(ValueError, match="must be the old ones"):
         old.with_inputs_inserted(student_at=12, teacher_at=12, count=2, config=new.config)
+
+
+def test_damaged_checkpoints_are_refused_by_file_name(tmp_path):
+    tracker = MotionTracker(TrackerConfig(student_dim=12, teacher_dim=20, hidden=(8,)))
+    path = tracker.save(tmp_path / "t.safetensors")
+    data = bytearray(path.read_bytes())
+    truncated = tmp_path / "truncated.safetensors"
+    truncated.write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(ValueError, match="truncated.safetensors: damaged"):
+        MotionTracker.load(truncated)
+    nan = tmp_path / "nan.safetensors"
+    with torch.no_grad():
+        tracker.student_head.net[0].weight[0, 0] = float("nan")
+    tracker.save(nan)
+    with pytest.raises(ValueError, match="nan.safetensors: non-finite values"):
+        MotionTracker.load(nan)

@@ -169,3 +169,12 @@ def test_episodes_hold_the_last_frame_and_start_perturbed(clips):
     assert not np.allclose(held.physics.data.qpos[:36], plain.physics.data.qpos[:36])  # perturbed start
     np.testing.assert_allclose(held.task.reference.qpos[-50:], np.repeat(clip.qpos[-1:], 50, axis=0))
     assert first_plain.observation["student"].shape == first_held.observation["student"].shape
+
+
+def test_dm_specs_are_available_before_reset(clips):
+    """dm_env tooling (acme's make_environment_spec) asks for specs before the first reset."""
+    env = make_dm_env("tracking", motions=clips)
+    spec = env.observation_spec()
+    assert spec["student"].shape == (515,) and spec["teacher"].shape == (764,)
+    first = env.reset().observation
+    assert {k: v.shape for k, v in first.items()} == {k: v.shape for k, v in spec.items()}

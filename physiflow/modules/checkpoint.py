@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from safetensors import safe_open
+import torch
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_model, save_model
 from torch import nn
 
@@ -24,8 +25,11 @@ def read_checkpoint_config(path: str | Path, *, kind: str) -> tuple[dict, dict[s
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{kind} checkpoint not found: {path}")
-    with safe_open(str(path), framework="pt") as f:
-        metadata = f.metadata() or {}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except SafetensorError as error:
+        raise ValueError(f"{path}: damaged safetensors file ({error})") from error
     if "kind" not in metadata:  # files written before the shared format (physiflow 0.1 development builds)
         legacy = metadata.get("tracker_config") if kind == "MotionTracker" else (
             metadata.get("config") if metadata.get("generator") == kind else None)
@@ -37,8 +41,17 @@ def read_checkpoint_config(path: str | Path, *, kind: str) -> tuple[dict, dict[s
 
 
 def load_weights(module: nn.Module, path: str | Path, *, device: str = "cpu") -> nn.Module:
-    """Load ``path`` into ``module`` strictly; a mismatch names the missing and unexpected tensors."""
-    missing, unexpected = load_model(module, str(path), strict=False, device=str(device))
+    """Load ``path`` into ``module`` strictly; a mismatch names the missing and unexpected tensors, a damaged
+    file (truncated, or with non-finite weights) raises a ``ValueError`` naming the file."""
+    try:
+        missing, unexpected = load_model(module, str(path), strict=False, device=str(device))
+    except SafetensorError as error:
+        raise ValueError(f"{path}: damaged safetensors file ({error})") from error
     if missing or unexpected:
         raise ValueError(f"{path}: checkpoint does not match the model (missing {missing}, extra {unexpected})")
+    bad = [name for name, value in module.state_dict().items() if value.is_floating_point() and
+           not torch.isfinite(value).all()]
+    if bad:
+        raise ValueError(f"{path}: non-finite values in {bad[:5]}{' ...' if len(bad) > 5 else ''}: the file is "
+                         "damaged or came from a diverged run")
     return module
