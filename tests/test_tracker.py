@@ -259,11 +259,11 @@ def test_damaged_checkpoints_are_refused_by_file_name(tmp_path):
     data = bytearray(path.read_bytes())
     truncated = tmp_path / "truncated.safetensors"
     truncated.write_bytes(bytes(data[: len(data) // 2]))
-    with pytest.raises(ValueError, match="truncated.safetensors: damaged"):
+    with pytest.raises(ValueError, match=r"truncated\.safetensors: damaged"):
         MotionTracker.load(truncated)
     nan = tmp_path / "nan.safetensors"
     with torch.no_grad():
         tracker.student_head.net[0].weight[0, 0] = float("nan")
     tracker.save(nan)
-    with pytest.raises(ValueError, match="nan.safetensors: non-finite values"):
+    with pytest.raises(ValueError, match=r"nan\.safetensors: non-finite values"):
         MotionTracker.load(nan)
