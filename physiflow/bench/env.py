@@ -100,8 +100,7 @@ def _training_env(clips):
     from physiflow.trainers.tracker import TrackerTrainConfig
 
     c = TrackerTrainConfig()
-    env = make_env("tracking", num_envs=c.num_envs, timestep=c.timestep, randomization=c.randomization, motions=clips)
-    return env, c
+    return make_env("tracking", num_envs=c.num_envs, motions=clips, **c.task_kwargs()), c
 
 
 def _collector_rate(env, steps_per_env: int, batches: int) -> float:

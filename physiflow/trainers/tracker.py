@@ -77,10 +77,14 @@ class TrackerTrainConfig:
     def frames_per_batch(self) -> int:
         return self.num_envs * self.steps_per_env
 
+    def task_kwargs(self) -> dict:
+        """The :class:`TrackingConfig` fields of the task trained on (``make_env("tracking", **task_kwargs())``)."""
+        return {"timestep": self.timestep, "randomization": self.randomization, "hold_seconds": self.hold_seconds,
+                "anchor_observation": self.anchor_observation, "start_noise": self.start_noise}
+
     def task_config(self) -> TrackingConfig:
         """The tracking task trained on."""
-        return TrackingConfig(timestep=self.timestep, randomization=self.randomization, hold_seconds=self.hold_seconds,
-                              anchor_observation=self.anchor_observation, start_noise=self.start_noise)
+        return TrackingConfig(**self.task_kwargs())
 
 
 class TrackerTrainer:
@@ -345,9 +349,7 @@ def training_env(library: MotionLibrary, config: TrackerTrainConfig, seed: int) 
     """The batched tracking env of stage 1 (``config.num_envs`` envs, training physics, domain randomisation),
     with the episode return (``"episode_reward"``) and ``"step_count"``. A module-level function, so that a
     collector process can build it."""
-    task = config.task_config()
-    fields = {f.name: getattr(task, f.name) for f in dataclasses.fields(task)}
-    env = make_env("tracking", num_envs=config.num_envs, seed=seed, motions=library, **fields)
+    env = make_env("tracking", num_envs=config.num_envs, seed=seed, motions=library, **config.task_kwargs())
     return TransformedEnv(env, RewardSum(in_keys=["reward"], out_keys=["episode_reward"])).append_transform(
         StepCounter())
 
