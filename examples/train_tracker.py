@@ -35,7 +35,8 @@ DEFAULT_CLIPS = Path("..") / "shared" / "reference" / "motions" / "g1_moves"
 def general_motions(clips_dir: Path | None, synth_seeds: int, val_real: int, seed: int):
     """Train/validation libraries: real clips (some held out) + synthesized motions of every task."""
     synthesized = [synthesize(task, seed=s).clip for task in TASKS for s in range(synth_seeds)]
-    real = [c.grounded() for c in read_clips(clips_dir)] if clips_dir is not None and clips_dir.is_dir() else []
+    real = [c.grounded(window_seconds=0.5) for c in read_clips(clips_dir)] if clips_dir is not None and \
+        clips_dir.is_dir() else []  # grounded phase by phase: retargeted clips drift in height
     if real:
         library = MotionLibrary(real, with_bodies=False)
         train_real, val_real_lib = library.split(val_real / len(real), seed=seed)

@@ -244,3 +244,22 @@ def test_grounded_puts_the_lowest_sole_on_the_floor(real_clip):
     grounded = real_clip.grounded()
     assert grounded.sole_points[..., 2].min() == pytest.approx(0.0, abs=1e-9)
     np.testing.assert_allclose(grounded.joint_pos, real_clip.joint_pos)
+
+
+def test_grounding_by_window_keeps_a_drifting_clip_on_the_floor():
+    from physiflow.motion import synthesize
+
+    clip = synthesize("locomotion", seed=0).clip
+    t = np.arange(clip.num_frames) / clip.fps
+    drift = 0.02 + 0.015 * np.sin(2 * np.pi * t / 4.0)  # floats 0.5 to 3.5 cm, slowly
+    floating = MotionClip(clip.fps, clip.root_pos + np.stack([0 * t, 0 * t, drift], axis=1), clip.root_quat,
+                          clip.joint_pos)
+    once, windowed = floating.grounded(), floating.grounded(window_seconds=0.5)
+    assert once.sole_points[..., 2].min() == pytest.approx(0.0, abs=1e-9)
+    per_second = [slice(i, i + round(clip.fps)) for i in range(0, clip.num_frames - round(clip.fps), round(clip.fps))]
+    lowest_once = [once.sole_points[s][..., 2].min() for s in per_second]
+    lowest_windowed = [windowed.sole_points[s][..., 2].min() for s in per_second]
+    assert max(lowest_once) > 0.01  # one shift leaves much of the clip in the air
+    assert max(np.abs(lowest_windowed)) < 0.004  # the windowed shift grounds every second of it
+    with pytest.raises(ValueError, match="window_seconds must be positive"):
+        floating.grounded(window_seconds=0)

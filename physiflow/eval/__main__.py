@@ -19,7 +19,7 @@ def _tracking(args: argparse.Namespace) -> dict:
     result = {"checkpoint": str(args.checkpoint), "policy": args.policy}
     if args.clips is not None:
         clips = read_clips(args.clips, fps=args.fps)
-        clips = [c.grounded() for c in clips] if args.ground else clips
+        clips = [c.grounded(window_seconds=0.5) for c in clips] if args.ground else clips
         result.update(evaluate_tracker(tracker, clips, policy=args.policy, timestep=args.timestep))
     if args.synthesized > 0:
         per_task = {}
@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     tracking = sub.add_parser("tracking", help="closed-loop tracking of CSV clips and/or synthesized motions")
     tracking.add_argument("--clips", type=Path, help="folder of CSV clips (g1_moves layout)")
     tracking.add_argument("--fps", type=float, default=60.0, help="frame rate of the CSV clips")
-    tracking.add_argument("--ground", action="store_true", help="put each clip's lowest sole on the floor first")
+    tracking.add_argument("--ground", action="store_true",
+                          help="ground each clip phase by phase first (grounded(window_seconds=0.5))")
     tracking.add_argument("--checkpoint", type=Path, default=SHIPPED_STUDENT)
     tracking.add_argument("--policy", choices=("student", "teacher"), default="student")
     tracking.add_argument("--timestep", type=float, default=0.001, help="physics/PD period (default 1 kHz)")

@@ -401,12 +401,27 @@ class MotionClip:
 
         return sole_points(self.body_pos, self.body_quat)
 
-    def grounded(self) -> MotionClip:
-        """The clip shifted vertically so that its lowest sole point over the whole clip is at z = 0.
+    def grounded(self, *, window_seconds: float | None = None) -> MotionClip:
+        """The clip shifted vertically so that its feet meet the floor.
 
-        Retargeted data often floats or sinks by a centimetre or two relative to our feet; this is
-        the explicit fix (nothing is shifted on load).
+        Retargeted data often floats or sinks by a centimetre or two relative to our feet; this is the explicit
+        fix (nothing is shifted on load). By default one shift for the whole clip puts its lowest sole point at
+        z = 0. With ``window_seconds`` the shift follows the clip: at each frame, the lowest sole point within
+        ``window_seconds`` around it (smoothed over half that) goes to z = 0, so that a clip whose height
+        drifts touches the floor throughout (its supporting foot is grounded in every phase).
         """
-        lift = -float(self.sole_points[..., 2].min())
-        return MotionClip(self.fps, self.root_pos + np.array([0.0, 0.0, lift]), self.root_quat, self.joint_pos,
-                          name=self.name, source=self.source, seat=self.seat)
+        lowest = self.sole_points[..., 2].min(axis=(1, 2))  # [T]
+        if window_seconds is None:
+            lift = np.full(self.num_frames, -float(lowest.min()))
+        else:
+            if not window_seconds > 0:
+                raise ValueError(f"window_seconds must be positive, got {window_seconds!r}")
+            half = max(1, round(window_seconds * self.fps / 2))
+            padded = np.pad(lowest, half, mode="edge")
+            floor = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1).min(axis=1)
+            smooth = max(1, half // 2)  # over half the window: no steps in the root height, little lag
+            kernel = np.ones(2 * smooth + 1) / (2 * smooth + 1)
+            lift = -np.convolve(np.pad(floor, smooth, mode="edge"), kernel, mode="valid")
+        root_pos = self.root_pos + np.stack([np.zeros_like(lift), np.zeros_like(lift), lift], axis=1)
+        return MotionClip(self.fps, root_pos, self.root_quat, self.joint_pos, name=self.name, source=self.source,
+                          seat=self.seat)
