@@ -22,8 +22,8 @@ def test_tracking_env_passes_check_env_specs(clips):
     env = make_env("tracking", motions=clips, num_envs=2, seed=3)
     check_env_specs(env)
     td = env.rollout(5, break_when_any_done=False)
-    assert td["next", "observation", "student"].shape == (2, 5, 506)
-    assert td["next", "observation", "teacher"].shape == (2, 5, 755)
+    assert td["next", "observation", "student"].shape == (2, 5, 515)
+    assert td["next", "observation", "teacher"].shape == (2, 5, 764)
     assert td["next", "metrics", "joint_error_rad"].shape == (2, 5, 1)
     assert torch.isfinite(td["next", "reward"]).all()
 

@@ -67,7 +67,8 @@ def _quantities(**overrides):
          "height_error": torch.zeros(1), "tilt": torch.zeros(1), "yaw_error": torch.zeros(1),
          "lin_vel_error": torch.zeros(1, 3), "ang_vel_error": torch.zeros(1, 3), "last_action": torch.zeros(1, 29),
          "previous_action": torch.zeros(1, 29), "joints": torch.zeros(1, 29), "soft_low": -torch.ones(29),
-         "soft_high": torch.ones(29), "feet_vel": torch.zeros(1, 2, 2), "feet_height": torch.zeros(1, 2)}
+         "soft_high": torch.ones(29), "feet_vel": torch.zeros(1, 2, 2), "feet_height": torch.zeros(1, 2),
+         "anchor_pos_error": torch.zeros(1), "anchor_ori_error": torch.zeros(1)}
     q.update(overrides)
     return q
 
@@ -80,6 +81,8 @@ def _quantities(**overrides):
     ("root_yaw", {"yaw_error": torch.tensor([0.2])}, 0.5 * math.exp(-0.25)),
     ("root_lin_vel", {"lin_vel_error": torch.tensor([[0.3, 0.4, 0.0]])}, 0.5 * math.exp(-1.0)),
     ("root_ang_vel", {"ang_vel_error": torch.tensor([[0.0, 0.0, 3.0]])}, 0.25 * math.exp(-4.0)),
+    ("anchor_pos", {"anchor_pos_error": torch.tensor([0.3])}, 0.5 * math.exp(-1.0)),  # 0.3 m = width
+    ("anchor_ori", {"anchor_ori_error": torch.tensor([0.2])}, 0.5 * math.exp(-0.25)),
     ("action_rate", {"last_action": torch.cat([torch.full((1, 1), 2.0), torch.zeros(1, 28)], dim=1)}, -0.02 * 4.0),
     ("joint_limit", {"joints": torch.cat([torch.tensor([[1.5, -1.25]]), torch.zeros(1, 27)], dim=1)}, -1.0 * 0.75),
     ("foot_slip", {"feet_vel": torch.tensor([[[0.3, 0.4], [1.0, 0.0]]]), "feet_height": torch.tensor([[0.05, 0.2]])},
