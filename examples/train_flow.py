@@ -31,7 +31,7 @@ from torchrl.record.loggers.csv import CSVLogger
 from physiflow.bench.flow import smoothness
 from physiflow.collectors.motion_chunks import motion_chunk_dataset
 from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
-from physiflow.eval.tracking import SHIPPED_STUDENT
+from physiflow.eval import SHIPPED_STUDENT
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
 from physiflow.modules.chunking import rollout_chunks

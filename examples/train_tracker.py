@@ -23,7 +23,8 @@ import json
 import shutil
 from pathlib import Path
 
-from physiflow.eval.tracking import SHIPPED_STUDENT, evaluate_tracker
+from physiflow.eval import SHIPPED_STUDENT
+from physiflow.eval.tracking import evaluate_tracker
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import TASKS, MotionLibrary, read_clips, synthesize
 from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer

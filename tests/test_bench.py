@@ -25,3 +25,26 @@ def test_flow_benchmark_writes_every_named_figure_and_reuses_its_trained_generat
     again = json.loads((tmp_path / "again.json").read_text())["figures"]
     for key in ("fm_tv", "fm_white_jerk", "ddpm_tv", "ar_jerk", "fm_cool_fused_tv"):
         assert again[key] == figures[key], key
+
+
+def test_cli_usage_errors_exit_2_before_any_work(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    import pytest
+
+    for args, message in (
+        (["env", "--steps", "0"], "--steps: must be > 0"),
+        (["tracker", "--envs", "-1"], "--envs: must be > 0"),
+        (["robot", "--seconds", "0"], "--seconds: must be a finite number > 0"),
+        (["env", "--json", str(tmp_path)], "is a folder"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*args, "--json", str(tmp_path / "x.json")] if "--json" not in args else args)
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    probe = ("import runpy, sys\nsys.argv = ['x', '--help']\ntry:\n    runpy.run_module(sys.argv0, run_name='__main__')\n"
+             "except SystemExit:\n    pass\nprint(sorted(m for m in ('torch', 'mujoco', 'transformers') if m in sys.modules))")
+    for module in ("physiflow.bench", "physiflow.eval"):  # --help answers without importing the heavy libraries
+        done = subprocess.run([sys.executable, "-c", probe.replace("sys.argv0", repr(module))], capture_output=True,
+                              text=True)
+        assert "usage:" in done.stdout and done.stdout.strip().endswith("[]"), (module, done.stdout, done.stderr)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import platform
 import sys
@@ -11,13 +12,10 @@ from importlib import metadata
 from pathlib import Path
 
 from physiflow.bench import BENCHMARKS, format_table
-from physiflow.bench import cvae as _cvae  # noqa: F401  (registers "cvae")
-from physiflow.bench import env as _env  # noqa: F401  (registers "env")
-from physiflow.bench import flow as _flow  # noqa: F401  (registers "flow")
-from physiflow.bench import motion as _motion  # noqa: F401  (registers "motion")
-from physiflow.bench import pipeline as _pipeline  # noqa: F401  (registers "pipeline")
-from physiflow.bench import robot as _robot  # noqa: F401  (registers "robot")
-from physiflow.bench import tracker as _tracker  # noqa: F401  (registers "tracker")
+
+NAMES = ("cvae", "env", "flow", "motion", "pipeline", "robot", "tracker")
+"""Each benchmark lives in ``physiflow.bench.<name>``, imported only when it is asked for (its module pulls in
+torch, MuJoCo or transformers), so that ``--help`` and usage errors answer at once."""
 
 _PACKAGES = ("physiflow", "torch", "torchrl", "tensordict", "mujoco", "dm-control", "transformers", "peft")
 
@@ -36,11 +34,19 @@ def _environment() -> dict[str, object]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m physiflow.bench", description=__doc__)
     sub = parser.add_subparsers(dest="name", required=True, metavar="NAME")
-    for name, (fn, add_arguments) in sorted(BENCHMARKS.items()):
-        bench_parser = sub.add_parser(name, help=(fn.__doc__ or "").strip().splitlines()[0])
+    words = sys.argv[1:] if argv is None else argv
+    for name in NAMES:
+        if name in words[:1]:
+            importlib.import_module(f"physiflow.bench.{name}")  # registers it
+            fn, add_arguments = BENCHMARKS[name]
+            bench_parser = sub.add_parser(name, help=(fn.__doc__ or "").strip().splitlines()[0])
+            add_arguments(bench_parser)
+        else:
+            bench_parser = sub.add_parser(name, help=f"see: python -m physiflow.bench {name} --help")
         bench_parser.add_argument("--json", type=Path, required=True, metavar="PATH", help="where to write figures")
-        add_arguments(bench_parser)
     args = parser.parse_args(argv)
+    if args.json.is_dir():
+        parser.error(f"--json {args.json} is a folder; give a file path")
     fn, _ = BENCHMARKS[args.name]
     start = time.perf_counter()
     result = fn(args)

@@ -18,7 +18,7 @@ from torchrl.envs.utils import step_mdp
 
 from physiflow.bench import BenchResult, positive_int, register
 from physiflow.bench.cvae import TINY, VIT_B16
-from physiflow.eval.tracking import SHIPPED_STUDENT
+from physiflow.eval import SHIPPED_STUDENT
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.modules.hierarchy import hierarchical_env
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig

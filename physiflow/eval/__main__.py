@@ -8,10 +8,14 @@ import sys
 from pathlib import Path
 
 from physiflow.bench import positive_int
-from physiflow.eval.tracking import SHIPPED_STUDENT, evaluate_tracker
+from physiflow.eval import SHIPPED_STUDENT
+
+# Heavy modules (torch, MuJoCo, transformers) are imported only once the arguments are parsed and checked, so
+# that --help and usage errors answer at once.
 
 
 def _tracking(args: argparse.Namespace) -> dict:
+    from physiflow.eval.tracking import evaluate_tracker
     from physiflow.modules.tracker import MotionTracker
     from physiflow.motion import TASKS, read_clips, synthesize
 
@@ -61,9 +65,6 @@ def _tasks(args: argparse.Namespace) -> dict:
 
 
 def _add_tasks_parser(sub) -> None:
-    from physiflow.modules.system import MODES, VARIANTS
-    from physiflow.motion import TASKS
-
     tasks = sub.add_parser("tasks", help="the nine-task evaluation (Table II) of a trained system")
     tasks.add_argument("--system", type=Path, default=None,
                        help="folder written by PhysiFlowSystem.save (without it: the ground_truth_motion variant "
@@ -72,11 +73,30 @@ def _add_tasks_parser(sub) -> None:
                        help="tracker checkpoint of the ground_truth_motion variant when --system is not given")
     tasks.add_argument("--episodes", type=positive_int, default=5, help="seeded episodes per task")
     tasks.add_argument("--seed", type=int, default=0)
-    tasks.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
-    tasks.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
-    tasks.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
+    tasks.add_argument("--variants", nargs="+", default=None,
+                       help="physiflow, no_stage4, no_curriculum, ground_truth_motion, leverb (default: all)")
+    tasks.add_argument("--modes", nargs="+", default=None, help="kinematic, open_loop, physics (default: all)")
+    tasks.add_argument("--tasks", nargs="+", default=None, help="names of physiflow.motion.TASKS (default: all nine)")
     tasks.add_argument("--out", type=Path, default=Path("outputs/eval_tasks"))
     tasks.add_argument("--json", type=Path, required=True)
+
+
+def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Names checked against the package's lists (imported only now), defaults filled in; exit 2 on a bad one."""
+    from physiflow.modules.system import MODES, VARIANTS
+    from physiflow.motion import TASKS
+
+    for name, known in (("variants", VARIANTS), ("modes", MODES), ("tasks", TASKS)):
+        given = getattr(args, name)
+        unknown = [v for v in given or () if v not in known]
+        if unknown:
+            parser.error(f"--{name}: unknown {unknown}; expected some of {list(known)}")
+        setattr(args, name, list(given) if given else list(known))
+    if args.system is None:
+        others = [v for v in args.variants if v != "ground_truth_motion"]
+        if others and "--variants" in (sys.argv if args.argv is None else args.argv):
+            parser.error(f"variants {others} need --system DIR (without it only ground_truth_motion runs)")
+        args.variants = ["ground_truth_motion"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,13 +114,11 @@ def main(argv: list[str] | None = None) -> int:
     tracking.add_argument("--json", type=Path, required=True)
     _add_tasks_parser(sub)
     args = parser.parse_args(argv)
+    args.argv = argv
     if args.json.is_dir():
         parser.error(f"--json {args.json} is a folder; give a file path")
-    if args.name == "tasks" and args.system is None:
-        others = [v for v in args.variants if v != "ground_truth_motion"]
-        if others and "--variants" in (argv if argv is not None else sys.argv):
-            parser.error(f"variants {others} need --system DIR (without it only ground_truth_motion runs)")
-        args.variants = ["ground_truth_motion"]
+    if args.name == "tasks":
+        _check_tasks_arguments(parser, args)
     if args.name == "tasks":
         result = _tasks(args)
     else:

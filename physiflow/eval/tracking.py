@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from physiflow.envs import NO_RANDOMIZATION, make_dm_env
 from physiflow.motion.clip import MotionClip
-
-SHIPPED_STUDENT = Path(__file__).resolve().parents[1] / "checkpoints" / "tracker_student.safetensors"
 
 
 def run_clip(tracker, clip: MotionClip, *, policy: str = "student", timestep: float = 0.001) -> dict:

@@ -24,7 +24,7 @@ from torchrl.record.loggers.csv import CSVLogger
 from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
 from physiflow.collectors.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
 from physiflow.envs import make_env
-from physiflow.eval.tracking import SHIPPED_STUDENT
+from physiflow.eval import SHIPPED_STUDENT
 from physiflow.losses.flow import FlowMatchingLoss
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
