@@ -42,8 +42,9 @@ def test_cli_usage_errors_exit_2_before_any_work(tmp_path, capsys):
         with pytest.raises(SystemExit) as exit_info:
             main([*args, "--json", str(tmp_path / "x.json")] if "--json" not in args else args)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
-    probe = ("import runpy, sys\nsys.argv = ['x', '--help']\ntry:\n    runpy.run_module(sys.argv0, run_name='__main__')\n"
-             "except SystemExit:\n    pass\nprint(sorted(m for m in ('torch', 'mujoco', 'transformers') if m in sys.modules))")
+    probe = ("import runpy, sys\nsys.argv = ['x', '--help']\ntry:\n"
+             "    runpy.run_module(sys.argv0, run_name='__main__')\nexcept SystemExit:\n    pass\n"
+             "print(sorted(m for m in ('torch', 'mujoco', 'transformers') if m in sys.modules))")
     for module in ("physiflow.bench", "physiflow.eval"):  # --help answers without importing the heavy libraries
         done = subprocess.run([sys.executable, "-c", probe.replace("sys.argv0", repr(module))], capture_output=True,
                               text=True)
