@@ -36,6 +36,7 @@ def test_scene_env_with_pixels_passes_check_env_specs():
     assert td["pixels", "exo"].shape == (2, 64, 64, 3)
     assert isinstance(td["instruction"][0], str) and td["instruction"][0]
     assert not torch.equal(td["pixels", "ego"][0], td["pixels", "exo"][0])
+    env.close()  # frees each renderer on the thread whose GL context it uses
 
 
 def test_scene_kinematic_mode_takes_states():

@@ -50,7 +50,9 @@ def _first_actions(system: PhysiFlowSystem, variant: str, mode: str) -> torch.Te
     env = hierarchical_env(hierarchical_scene_env(mode="kinematic" if mode == "kinematic" else "physics",
                                                   from_pixels=True, image_size=32, scene_task="turn_left",
                                                   seed=1).base_env, policy)
-    return env.rollout(6, policy)["action"]
+    actions = env.rollout(6, policy)["action"]
+    env.close()  # frees each renderer on the thread whose GL context it uses
+    return actions
 
 
 def test_folder_round_trip_gives_the_same_actions(system, tmp_path):

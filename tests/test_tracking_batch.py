@@ -181,3 +181,27 @@ def test_dm_specs_are_available_before_reset(clips):
     assert spec["student"].shape == (515,) and spec["teacher"].shape == (764,)
     first = env.reset().observation
     assert {k: v.shape for k, v in first.items()} == {k: v.shape for k, v in spec.items()}
+
+
+def test_actions_have_bounds_and_out_of_range_ones_are_clipped_and_flagged(clips):
+    """Both specs carry the documented range (TorchRL's TanhNormal scales to it); an action outside it is
+    clipped into it and the step says so."""
+    env = make_env("tracking", motions=clips, num_envs=2, randomization=DomainRandomization(push_velocity=0.0))
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    torch.testing.assert_close(high[0], torch.full((29,), 4.0))  # 1 rad of residual at the 0.25 scale
+    torch.testing.assert_close(low, -high)
+    td = env.reset()
+    action = torch.zeros(2, 29)
+    action[1, 3] = 1e6
+    out = env.step(td.set("action", action))["next"]
+    assert out["action_clipped"].reshape(-1).tolist() == [False, True]
+    assert torch.isfinite(out["observation", "student"]).all() and out["reward"].abs().max() < 100
+    dm = make_dm_env("tracking", motions=clips)
+    spec = dm.action_spec()
+    np.testing.assert_allclose(spec.maximum, high[0].numpy())
+    dm.reset()
+    assert not dm.step(np.zeros(29)).observation["action_clipped"][0]
+    assert dm.step(np.full(29, 1e6)).observation["action_clipped"][0]
+    scene = make_env("scene", num_envs=1, scene_task="raise_arm")  # absolute targets: joint ranges + 0.1 rad
+    joint_range = dm.physics.model.ptr.jnt_range[1:]
+    np.testing.assert_allclose(scene.action_spec.space.low[0].numpy(), joint_range[:, 0] - 0.1, atol=1e-6)

@@ -13,7 +13,7 @@ from dm_control.suite import base
 from dm_env import specs
 
 from physiflow.envs.batch import ControlBatch, PhysicsBatch
-from physiflow.envs.config import NUM_JOINTS, PROPRIO_DIM, ControlConfig
+from physiflow.envs.config import NUM_JOINTS, PROPRIO_DIM, ControlConfig, action_bounds
 from physiflow.envs.physics import G1Physics
 
 __all__ = ["NUM_JOINTS", "PROPRIO_DIM", "ControlConfig", "G1Environment", "G1Task", "check_action"]
@@ -31,6 +31,7 @@ class G1Task(base.Task):
         self.config = config
         self.control = ControlBatch(config, [self.random])
         self.diverged = False
+        self.action_clipped = False  # whether the last step's action was outside action_bounds (and clipped)
         self._view: PhysicsBatch | None = None
 
     simulates_dynamics = True  # False: the task sets states itself and the environment only runs kinematics
@@ -63,7 +64,7 @@ class G1Task(base.Task):
     def initialize_episode(self, physics: G1Physics) -> None:
         view = self.physics_view(physics)
         view.randomize(self._ROW, self.control.sample_randomization(self._ROW))
-        self.diverged = False
+        self.diverged = self.action_clipped = False
         self._set_initial_state(physics)
         targets = self.control.start(self._ROW, self.state(physics))
         physics.set_joint_targets(targets[0].numpy())
@@ -77,8 +78,15 @@ class G1Task(base.Task):
         return self.control.last_action[0].numpy()
 
     # ----------------------------------------------------------------- actions
-    def action_spec(self, physics: G1Physics) -> specs.Array:
-        return specs.Array(shape=(NUM_JOINTS,), dtype=np.float64, name="action")
+    def action_bounds(self, physics: G1Physics) -> tuple[np.ndarray, np.ndarray]:
+        """The actions' range (:func:`~physiflow.envs.config.action_bounds`); outside it they are clipped and
+        ``action_clipped`` is set for the step."""
+        view = self.physics_view(physics)
+        return action_bounds(self.config, *view.joint_ranges())
+
+    def action_spec(self, physics: G1Physics) -> specs.BoundedArray:
+        low, high = self.action_bounds(physics)
+        return specs.BoundedArray(shape=(NUM_JOINTS,), dtype=np.float64, minimum=low, maximum=high, name="action")
 
     def action_to_targets(self, action: np.ndarray, physics: G1Physics) -> np.ndarray:
         """Joint-position targets of an action (absolute by default)."""
@@ -86,6 +94,10 @@ class G1Task(base.Task):
 
     def before_step(self, action, physics: G1Physics) -> None:
         action = check_action(action)
+        low, high = self.action_bounds(physics)
+        clipped = np.clip(action, low, high)
+        self.action_clipped = bool((clipped != action).any())
+        action = clipped
         targets = torch.as_tensor(self.action_to_targets(action, physics))[None]
         applied, pushed, kicks = self.control.act(targets, torch.as_tensor(action)[None],
                                                   np.array([physics.data.time]))

@@ -171,11 +171,16 @@ class PhysicsBatch:
         for i in rows:
             self._read(i)
 
-    def soft_joint_limits(self, margin: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
-        """Joint ranges ``(low [29], high [29])`` shrunk by ``margin`` of their width at each end."""
+    def joint_ranges(self) -> tuple[np.ndarray, np.ndarray]:
+        """The 29 joints' ranges ``(low [29], high [29])`` (rad)."""
         m = self.models[0]
         joints = np.array([m.dof_jntid[a] for a in np.arange(m.nv)[self.index.qvel]])
         lo, hi = m.jnt_range[joints].T
+        return lo.copy(), hi.copy()
+
+    def soft_joint_limits(self, margin: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
+        """Joint ranges ``(low [29], high [29])`` shrunk by ``margin`` of their width at each end."""
+        lo, hi = self.joint_ranges()
         return lo + margin * (hi - lo), hi - margin * (hi - lo)
 
     def close(self) -> None:

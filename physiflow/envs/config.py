@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from physiflow.envs.randomization import DomainRandomization
 from physiflow.robot.g1 import G1_JOINT_NAMES
 
@@ -26,6 +28,7 @@ class ControlConfig:
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
     fall_height: float = 0.3  # pelvis height (m) under which the robot has fallen
     max_speed: float = 100.0  # any |qvel| above this (m/s, rad/s) counts as a physics divergence
+    target_margin: float = 0.1  # absolute joint targets may lie this far (rad) outside the joint ranges
 
     def __post_init__(self):
         for name in ("control_dt", "timestep", "history"):
@@ -43,3 +46,15 @@ class ControlConfig:
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(f"control_dt {self.control_dt} must be a multiple of timestep {self.timestep}")
         return round(steps)
+
+
+def action_bounds(config: ControlConfig, joint_low: np.ndarray,
+                  joint_high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The range ``(low [29], high [29])`` of a task's actions. Absolute joint targets: the joint ranges widened
+    by ``target_margin``; residual ones (a config with ``action_mode="residual"``): the actions that move a target
+    at most ``max_residual`` rad from the reference. Actions outside are clipped into it and flagged
+    (``action_clipped``)."""
+    if getattr(config, "action_mode", "absolute") == "residual":
+        bound = np.full(NUM_JOINTS, config.max_residual / config.action_scale)
+        return -bound, bound
+    return joint_low - config.target_margin, joint_high + config.target_margin

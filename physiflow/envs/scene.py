@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from dm_env import specs
 
-from physiflow.envs.base import NUM_JOINTS, PROPRIO_DIM, ControlConfig, G1Task
+from physiflow.envs.base import PROPRIO_DIM, ControlConfig, G1Task
 from physiflow.envs.physics import G1Physics
 from physiflow.envs.randomization import NO_RANDOMIZATION, DomainRandomization
 from physiflow.envs.scene_layout import apply_layout, sample_layout
@@ -106,8 +106,9 @@ class SceneTask(G1Task):
         self._images = None
 
     def action_spec(self, physics: G1Physics) -> specs.Array:
-        size = STATE_DIM if self.config.mode == "kinematic" else NUM_JOINTS
-        return specs.Array(shape=(size,), dtype=np.float64, name="action")
+        if self.config.mode == "physics":
+            return super().action_spec(physics)
+        return specs.Array(shape=(STATE_DIM,), dtype=np.float64, name="action")
 
     def before_step(self, action, physics: G1Physics) -> None:
         self.step_index += 1
@@ -140,6 +141,7 @@ class SceneTask(G1Task):
             "task_id": specs.Array((1,), np.int64),
             "success": specs.Array((1,), np.bool_),
             "fallen": specs.Array((1,), np.bool_),
+            "action_clipped": specs.Array((1,), np.bool_),
         }
         if cfg.from_pixels:
             out["pixels/ego"] = specs.Array((size, size, 3), np.uint8)
@@ -164,6 +166,7 @@ class SceneTask(G1Task):
             "task_id": np.array([TASKS.index(self.motion.metadata["task"])], dtype=np.int64),
             "success": np.array([self.success]),
             "fallen": np.array([self.fallen(physics)]),
+            "action_clipped": np.array([self.action_clipped]),
         }
         if self.config.from_pixels:
             out.update(self._pixels(physics))

@@ -17,6 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 import dm_env
 import numpy as np
 import torch
+from dm_env import specs as dm_specs
 from tensordict import NonTensorData, NonTensorStack, TensorDict
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
@@ -98,8 +99,15 @@ class G1Env(EnvBase):
         for key, leaf in entries.items():
             spec[key] = leaf
         self.observation_spec = spec
-        self._action_size = int(self.envs[0].action_spec().shape[0])
-        self.action_spec = Unbounded(shape=(*n, self._action_size), dtype=torch.float32, device=self.device)
+        dm_action = self.envs[0].action_spec()
+        self._action_size = int(dm_action.shape[0])
+        if isinstance(dm_action, dm_specs.BoundedArray):
+            low, high = (torch.as_tensor(np.broadcast_to(b, dm_action.shape).copy(), dtype=torch.float32)
+                         for b in (dm_action.minimum, dm_action.maximum))
+            self.action_spec = Bounded(low.expand(*n, -1), high.expand(*n, -1), shape=(*n, self._action_size),
+                                       dtype=torch.float32, device=self.device)
+        else:
+            self.action_spec = Unbounded(shape=(*n, self._action_size), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=(*n, 1), dtype=torch.float32, device=self.device)
         flag = Categorical(2, shape=(*n, 1), dtype=torch.bool, device=self.device)
         self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=n,

@@ -121,6 +121,7 @@ class TrackingConfig(ControlConfig):
 
     action_mode: str = "residual"  # "residual": target = reference + scale * action; "absolute": target = action
     action_scale: float = 0.25
+    max_residual: float = 1.0  # the largest target offset from the reference (rad) an action may ask for
     future_steps: tuple[int, ...] = (1, 2, 5, 10, 25)  # reference frames ahead (control steps) for the teacher
     random_start: bool = True  # reference-state initialisation at a random phase (else at the clip start)
     adaptive_sampling: bool = True
@@ -563,12 +564,15 @@ class TrackingTask(G1Task):
         sizes = observation_sizes(self.config)
         shapes = {"student": (sizes["student"],), "teacher": (sizes["teacher"],),
                   "reference_joint_pos": (NUM_JOINTS,), "metrics": (len(METRICS),)}
-        return {k: specs.Array(shape, np.float64, name=k) for k, shape in shapes.items()}
+        out = {k: specs.Array(shape, np.float64, name=k) for k, shape in shapes.items()}
+        out["action_clipped"] = specs.Array((1,), np.bool_, name="action_clipped")
+        return out
 
     def get_observation(self, physics: G1Physics) -> dict[str, np.ndarray]:
         step = self._outputs(physics)
         out = {k: v[0].numpy() for k, v in step.observation.items()}
         out["metrics"] = step.metrics[0].numpy()
+        out["action_clipped"] = np.array([self.action_clipped])
         return out
 
     def get_reward(self, physics: G1Physics) -> float:

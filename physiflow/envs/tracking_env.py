@@ -16,11 +16,11 @@ import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from physiflow.envs.batch import ControlBatch, PhysicsBatch
-from physiflow.envs.config import NUM_JOINTS
+from physiflow.envs.config import NUM_JOINTS, action_bounds
 from physiflow.envs.physics import G1Indices
 from physiflow.envs.scene_layout import place_seat
 from physiflow.envs.tracking import METRICS, TrackingBatch, TrackingConfig, observation_sizes, tracking_bodies
@@ -77,9 +77,13 @@ class TrackingEnv(EnvBase):
             observation=Composite({k: vector(sizes[k]) for k in OBSERVATIONS}, shape=n, device=self.device),
             metrics=Composite({k: vector(1) for k in METRICS}, shape=n, device=self.device),
             reward_terms=Composite({f: vector(1) for f in self._term_names()}, shape=n, device=self.device),
-            diverged=flag.clone(), shape=n, device=self.device,
+            diverged=flag.clone(), action_clipped=flag.clone(), shape=n, device=self.device,
         )  # fmt: skip
-        self.action_spec = vector(NUM_JOINTS)
+        low, high = (torch.as_tensor(b, dtype=torch.float32, device=self.device)
+                     for b in action_bounds(self.config, *self.physics.joint_ranges()))
+        self.action_spec = Bounded(low.expand(*n, -1), high.expand(*n, -1), shape=(*n, NUM_JOINTS),
+                                   dtype=torch.float32, device=self.device)
+        self._low, self._high = low.double(), high.double()
         self.reward_spec = vector(1)
         self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=n,
                                    device=self.device)
@@ -103,6 +107,7 @@ class TrackingEnv(EnvBase):
             "metrics": {name: scalars[:, i, None] for i, name in enumerate(METRICS)},
             "reward_terms": terms,
             "diverged": torch.zeros(k, 1, dtype=torch.bool, device=self.device),
+            "action_clipped": torch.zeros(k, 1, dtype=torch.bool, device=self.device),
         }, batch_size=[k], device=self.device)  # fmt: skip
         return td, step.reward, step
 
@@ -133,7 +138,8 @@ class TrackingEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = self._checked_action(tensordict["action"])
+        raw = self._checked_action(tensordict["action"])
+        action = raw.clamp(self._low, self._high)  # out of range: clipped, and flagged in "action_clipped"
         targets = self.tracking.targets(action)
         applied, pushed, kicks = self.control.act(targets, action, self.physics.state["time"])
         self.physics.kick(pushed, kicks)
@@ -154,6 +160,7 @@ class TrackingEnv(EnvBase):
         ended = torch.nonzero(failed | truncated).reshape(-1)
         self.tracking.record_episode_ends(ended, failed[ended])
         self._last = out
+        out["action_clipped"] = (action != raw).any(dim=-1, keepdim=True)
         flags = torch.stack([terminated, truncated, terminated | truncated], dim=1)[..., None]
         result = out.clone(False)
         result.update({"reward": reward.float()[:, None], "terminated": flags[:, 0], "truncated": flags[:, 1],
