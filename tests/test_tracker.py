@@ -151,6 +151,8 @@ def test_eval_cli_on_synthesized_motions(tracker, tmp_path):
                                                    "turn_left", "raise_arm"}
     for summary in result["synthesized_per_task"].values():
         assert 0.0 <= summary["success_rate"] <= 1.0 and summary["body_pos_error_mm"] >= 0
+        assert 0.0 <= summary["anchor_success_rate"] <= summary["success_rate"]
+        assert summary["anchor_pos_error_end_m"] >= 0 and summary["heading_error_end_rad"] >= 0
 
 
 def test_eval_on_real_clips(tracker, g1_moves_dir, tmp_path):

@@ -26,7 +26,8 @@ Observations:
 * ``reference_joint_pos`` — the current reference joints (what residual actions are added to).
 * ``metrics`` — ``joint_error_rad`` (mean |q - q_ref|), ``body_pos_error_m`` (mean key-body error,
   root-relative in the heading frame), ``body_pos_error_world_m``, ``anchor_pos_error_m`` (the anchor's
-  global position error), ``anchor_ori_error_rad`` (its global orientation error).
+  global position error), ``anchor_ori_error_rad`` (its global orientation error), ``heading_error_rad``
+  (the pelvis's heading against the reference's).
 
 Episodes start on the reference state at a random phase, perturbed by ``start_noise``, and run
 ``hold_seconds`` past the clip's end on its last frame held still (the scenes hold 2 s after a motion).
@@ -76,7 +77,7 @@ _RECORD = {"joints": slice(0, 29), "lin_vel": slice(29, 32), "ang_vel": slice(32
            "body": slice(82, 124), "anchor_rotation": slice(124, 133)}  # fmt: skip  # columns of ReferenceTrack.record
 PRIVILEGED_PARAMS_DIM = 13
 METRICS = ("joint_error_rad", "body_pos_error_m", "body_pos_error_world_m", "anchor_pos_error_m",
-           "anchor_ori_error_rad")
+           "anchor_ori_error_rad", "heading_error_rad")
 
 
 @dataclass(frozen=True)
@@ -444,7 +445,7 @@ class TrackingBatch:
         observation = {"student": student, "teacher": torch.cat([student, privileged], dim=1),
                        "reference_joint_pos": record[:, _RECORD["joints"]]}
         metrics = torch.stack([q["joint_diff"].abs().mean(dim=1), q["body_error"], q["body_error_world"],
-                               q["anchor_pos_error"], q["anchor_ori_error"]], dim=1)
+                               q["anchor_pos_error"], q["anchor_ori_error"], q["yaw_error"].abs()], dim=1)
         c = self.config
         failed = ((root[:, 2] < c.fall_height) | (q["height_error"].abs() > c.max_height_error)
                   | (q["tilt"] > c.max_tilt_error)

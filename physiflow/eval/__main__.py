@@ -44,7 +44,9 @@ def _print_tracking(result: dict) -> None:
     if "summary" in result:
         s = result["summary"]
         print(f"success_rate {s['success_rate']:.3f}  body_pos_error_mm {s['body_pos_error_mm']:.1f}  "
-              f"joint_error_rad {s['joint_error_rad']:.3f}")
+              f"joint_error_rad {s['joint_error_rad']:.3f}  anchor_success_rate {s['anchor_success_rate']:.3f}  "
+              f"anchor_pos_error_end_m {s['anchor_pos_error_end_m']:.3f}  "
+              f"heading_error_end_rad {s['heading_error_end_rad']:.3f}")
 
 
 def _tasks(args: argparse.Namespace) -> dict:
