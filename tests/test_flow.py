@@ -9,8 +9,9 @@ import torch
 from tensordict import TensorDict
 
 from physiflow.collectors.motion_chunks import motion_chunk_dataset
+from physiflow.envs.tracking import reference_features
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
-from physiflow.losses.physics import PhysicsAwareFinetuneLoss, reference_features
+from physiflow.losses.physics import PhysicsAwareFinetuneLoss
 from physiflow.modules.chunking import ChunkExecutor, heading_to_world, rollout_chunks, world_to_heading_state
 from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
@@ -197,9 +198,8 @@ def test_reference_features_match_the_tracking_environment():
     state = torch.tensor(clip.state_heading[frame - 1 : frame])
     windows, _ = clip.future_windows(1, frame="heading")
     ours = reference_features(state, torch.tensor(windows[frame - 1 : frame]))[0, 0].numpy()
-    np.testing.assert_allclose(ours[:29], env_features[:29], atol=1e-6)  # joints
-    np.testing.assert_allclose(ours[35:39], env_features[35:39], atol=1e-6)  # height, gravity
-    np.testing.assert_allclose(ours[29:35], env_features[29:35], atol=0.15)  # velocities: backward vs central
+    # one implementation: joints, velocities (backward differences), height and gravity all equal
+    np.testing.assert_allclose(ours[:39], env_features[:39], atol=1e-6)
     # the yaw features are relative to the robot in the env, to the conditioning state here
     assert np.allclose(ours[39:], [np.sin(0.0), 1.0], atol=0.2)
 

@@ -55,7 +55,7 @@ from physiflow.envs.randomization import privileged_vector
 from physiflow.envs.scene_layout import place_seat
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.library import MotionLibrary
-from physiflow.robot.conventions import axis_angle_to_quat, quat_mul, quat_to_matrix
+from physiflow.robot.conventions import axis_angle_to_quat, quat_mul, quat_to_matrix, rot6d_to_matrix
 from physiflow.robot.g1 import G1_BODY_NAMES
 
 KEY_BODIES: tuple[str, ...] = (
@@ -66,6 +66,7 @@ KEY_BODIES: tuple[str, ...] = (
 KEY_INDEX = np.array([G1_BODY_NAMES.index(b) for b in KEY_BODIES])
 FEET = np.array([KEY_BODIES.index("left_ankle_roll_link"), KEY_BODIES.index("right_ankle_roll_link")])
 REFERENCE_DIM = NUM_JOINTS + 3 + 3 + 1 + 3 + 2  # without the anchor error
+REFERENCE_FEATURES = REFERENCE_DIM - 2  # the part stored per frame (the relative yaw's sin/cos is per step)
 ANCHOR = KEY_BODIES.index("torso_link")  # the anchor body, among the key bodies
 ANCHOR_DIMS = {"pose": 9, "orientation": 6, "none": 0}  # anchor error in the student input, per mode
 END_EFFECTORS = np.array([KEY_BODIES.index(b) for b in ("left_ankle_roll_link", "right_ankle_roll_link",
@@ -163,8 +164,10 @@ class ReferenceTrack:
         rot = quat_to_matrix(torch.tensor(clip.root_quat)).numpy()  # [T, 3, 3]
         anchor = quat_to_matrix(torch.tensor(clip.body_quat[:, KEY_INDEX[ANCHOR]])).numpy()
         ang_local = np.einsum("tji,tj->ti", rot, clip.root_ang_vel)
-        features = np.concatenate([clip.qpos[:, 7:], clip.root_lin_vel_heading, ang_local, clip.qpos[:, 2:3],
-                                   -rot[:, 2, :]], axis=1)  # the yaw-independent part of the student's reference
+        # the yaw-independent part of the student's reference, by the function the deployed controller and stage 4
+        # use (velocities by backward differences), so that a tracker sees the same features everywhere
+        states = torch.as_tensor(clip.state)
+        features = reference_features(states[:1], states[None], dt=1.0 / fps)[0, :, :REFERENCE_FEATURES].numpy()
         record = np.concatenate([features, clip.heading[:, None], clip.body_pos_heading[:, KEY_INDEX].reshape(-1, 42),
                                  clip.body_pos[:, KEY_INDEX].reshape(-1, 42), anchor.reshape(-1, 9)], axis=1)
         future = np.concatenate([clip.qpos[:, 7:], clip.qpos[:, :3], rot.reshape(-1, 9)], axis=1)
@@ -284,6 +287,30 @@ def _future_observation(future: torch.Tensor, root: torch.Tensor, rz: torch.Tens
     rotation = future[..., NUM_JOINTS + 3 :].reshape(n, k, 3, 3)
     rot6d = (rz.transpose(1, 2)[:, None] @ rotation[..., :2]).transpose(-1, -2).reshape(n, k, 6)
     return torch.cat([future[..., :NUM_JOINTS], rel, rot6d], dim=-1).reshape(n, -1)
+
+
+def reference_features(state: torch.Tensor, frames: torch.Tensor, *, dt: float = 0.02) -> torch.Tensor:
+    """The tracker's 41-d reference features of motion ``frames [B, K, 38]`` (heading frame of ``state``).
+
+    The tracking environment's layout (joint positions 29, root linear velocity in the frame's
+    heading 3, root angular velocity in the root frame 3, root height 1, gravity in the root frame 3,
+    sin/cos of the frame's yaw relative to the robot 2), with backward differences for the velocities.
+    The environment computes its reference features with it too. Differentiable.
+    """
+    previous = torch.cat([state[:, None], frames[:, :-1]], dim=1)
+    rot = rot6d_to_matrix(frames[..., 3:9])  # [B, K, 3, 3], yaw relative to the robot's heading
+    rot_prev = rot6d_to_matrix(previous[..., 3:9])
+    yaw = torch.atan2(rot[..., 1, 0], rot[..., 0, 0])
+    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    velocity = (frames[..., :3] - previous[..., :3]) / dt
+    lin_heading = torch.stack([cos * velocity[..., 0] + sin * velocity[..., 1],
+                               -sin * velocity[..., 0] + cos * velocity[..., 1], velocity[..., 2]], dim=-1)
+    relative = rot_prev.transpose(-1, -2) @ rot
+    skew = 0.5 * (relative - relative.transpose(-1, -2))
+    ang_local = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1) / dt
+    gravity = -rot[..., 2, :]
+    return torch.cat([frames[..., 9:], lin_heading, ang_local, frames[..., 2:3], gravity, sin[..., None],
+                      cos[..., None]], dim=-1)
 
 
 def anchor_error(robot_pos: torch.Tensor, robot_rot: torch.Tensor, ref_pos: torch.Tensor, ref_rot: torch.Tensor,

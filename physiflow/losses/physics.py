@@ -8,34 +8,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
-from physiflow.envs.tracking import state_anchor_error
+from physiflow.envs.tracking import reference_features, state_anchor_error
 from physiflow.losses.flow import FlowMatchingLoss, _MotionLoss
-from physiflow.robot.conventions import rot6d_to_matrix
 from physiflow.robot.kinematics import TorchForwardKinematics
-
-
-def reference_features(state: torch.Tensor, frames: torch.Tensor, *, dt: float = 0.02) -> torch.Tensor:
-    """The tracker's 41-d reference features of motion ``frames [B, K, 38]`` (heading frame of ``state``).
-
-    Same layout as the tracking environment's (joint positions 29, root linear velocity in the frame's
-    heading 3, root angular velocity in the root frame 3, root height 1, gravity in the root frame 3,
-    sin/cos of the frame's yaw relative to the robot 2), with backward differences for the velocities
-    (the environment uses central ones). Differentiable.
-    """
-    previous = torch.cat([state[:, None], frames[:, :-1]], dim=1)
-    rot = rot6d_to_matrix(frames[..., 3:9])  # [B, K, 3, 3], yaw relative to the robot's heading
-    rot_prev = rot6d_to_matrix(previous[..., 3:9])
-    yaw = torch.atan2(rot[..., 1, 0], rot[..., 0, 0])
-    cos, sin = torch.cos(yaw), torch.sin(yaw)
-    velocity = (frames[..., :3] - previous[..., :3]) / dt
-    lin_heading = torch.stack([cos * velocity[..., 0] + sin * velocity[..., 1],
-                               -sin * velocity[..., 0] + cos * velocity[..., 1], velocity[..., 2]], dim=-1)
-    relative = rot_prev.transpose(-1, -2) @ rot
-    skew = 0.5 * (relative - relative.transpose(-1, -2))
-    ang_local = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1) / dt
-    gravity = -rot[..., 2, :]
-    return torch.cat([frames[..., 9:], lin_heading, ang_local, frames[..., 2:3], gravity, sin[..., None],
-                      cos[..., None]], dim=-1)
 
 
 class PhysicsAwareFinetuneLoss(LossModule):

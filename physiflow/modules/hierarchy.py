@@ -40,8 +40,7 @@ from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 
-from physiflow.envs.tracking import state_anchor_error
-from physiflow.losses.physics import reference_features
+from physiflow.envs.tracking import reference_features, state_anchor_error
 from physiflow.modules.chunking import fuse_chunks, heading_to_world, world_to_frame, world_to_heading_state
 from physiflow.robot.conventions import STATE_DIM
 from physiflow.robot.kinematics import TorchForwardKinematics
