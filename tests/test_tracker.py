@@ -269,3 +269,23 @@ def test_damaged_checkpoints_are_refused_by_file_name(tmp_path):
     tracker.save(nan)
     with pytest.raises(ValueError, match=r"nan\.safetensors: non-finite values"):
         MotionTracker.load(nan)
+
+
+def test_async_batches_are_measured_from_the_proximal_policy(tmp_path):
+    """The asynchronous collector's batch comes from the policy one update older: its log-probs are replaced
+    by the current policy's (decoupled PPO's proximal policy), so that the KL-adaptive rate sees this update."""
+    library = MotionLibrary([synthesize("raise_arm", seed=0).clip], with_bodies=False)
+    trainer = TrackerTrainer(library, TrackerTrainConfig(num_envs=2, steps_per_env=4, collector="sync"), tmp_path)
+    collector = trainer._make_collector(8)
+    batch = next(iter(collector))
+    collector.shutdown()
+    key = trainer.loss.tensor_keys.sample_log_prob
+    recorded = batch[key].clone()
+    trainer._use_proximal_log_probs(batch)
+    torch.testing.assert_close(batch[key], recorded)  # the same policy: the same log-probs
+    with torch.no_grad():
+        trainer.tracker.teacher_head.net[-1].bias.add_(0.05)  # the policy moved on
+    trainer._use_proximal_log_probs(batch)
+    assert not torch.allclose(batch[key], recorded)
+    expected = trainer.actor.get_dist(batch).log_prob(batch["action"])
+    torch.testing.assert_close(batch[key], expected)

@@ -164,11 +164,25 @@ class TrackerTrainer:
     @torch.no_grad()
     def _prepare(self, batch: TensorDictBase) -> TensorDictBase:
         batch["next", "reward"] = batch["next", "reward"] * self.config.reward_scale
+        if self.config.collector == "async":
+            self._use_proximal_log_probs(batch)
         self.loss.value_estimator(batch)
         if self.config.phase == "student":
             labels = self.tracker.teacher_actor.module[0](batch.select(*self.tracker.teacher_actor.in_keys).clone())
             batch["teacher_loc"], batch["teacher_scale"] = labels["loc"], labels["scale"]
         return batch.select(*self._update_keys(), strict=False).reshape(-1)
+
+    def _use_proximal_log_probs(self, batch: TensorDictBase) -> None:
+        """Replace the recorded log-probs by the current policy's (decoupled PPO's proximal policy).
+
+        The asynchronous collector's batch comes from the policy one update older; with its log-probs, PPO's
+        ratio, clipping and KL would include the previous update's step, and the KL-adaptive learning rate
+        would shrink to its floor. Measured from the policy at the start of this update, they see only this
+        update's step (the one-update lag itself is left uncorrected)."""
+        keys = self.loss.tensor_keys
+        distribution = self.actor.get_dist(batch)
+        batch[keys.sample_log_prob] = distribution.log_prob(batch[keys.action]).reshape(
+            batch[keys.sample_log_prob].shape)
 
     def _update_keys(self) -> list:
         """The entries the PPO epochs read: indexing minibatches out of only these is ~2x cheaper."""
