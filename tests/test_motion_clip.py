@@ -160,19 +160,19 @@ def _row():
 
 
 def test_bad_csv_input_names_file_and_row(tmp_path):
-    with pytest.raises(ValueError, match=r"short\.csv: row 1 has 35 columns, expected 36"):
+    with pytest.raises(ValueError, match=r"short\.csv: line 2 has 35 columns, expected 36"):
         MotionClip.from_csv(_write_rows(tmp_path / "short.csv", [_row(), _row()[:-1]]), fps=60)
     nan = _row()
     nan[10] = float("nan")
-    with pytest.raises(ValueError, match=r"nan\.csv: joint_pos has a non-finite value nan at row 1, column 3"):
+    with pytest.raises(ValueError, match=r"nan\.csv: line 2, column 11 holds nan"):
         MotionClip.from_csv(_write_rows(tmp_path / "nan.csv", [_row(), nan]), fps=60)
     inf = _row()
     inf[0] = float("inf")
-    with pytest.raises(ValueError, match=r"inf\.csv: root_pos has a non-finite value inf at row 0"):
+    with pytest.raises(ValueError, match=r"inf\.csv: line 1, column 1 holds inf"):
         MotionClip.from_csv(_write_rows(tmp_path / "inf.csv", [inf]), fps=60)
     quat = _row()
     quat[6] = 0.5
-    with pytest.raises(ValueError, match=r"quat\.csv: root quaternion at row 2 has norm 0\.5000"):
+    with pytest.raises(ValueError, match=r"quat\.csv: line 3: the quaternion in columns 4-7 \(xyzw\) has norm 0\.5000"):
         MotionClip.from_csv(_write_rows(tmp_path / "quat.csv", [_row(), _row(), quat]), fps=60)
     near = _row()
     near[6] = 1.004  # within tolerance: normalised, not rejected
@@ -181,7 +181,7 @@ def test_bad_csv_input_names_file_and_row(tmp_path):
     for fps in (0, -5, float("nan"), None):
         with pytest.raises(ValueError, match=r"fps\.csv: fps must be a positive"):
             MotionClip.from_csv(_write_rows(tmp_path / "fps.csv", [_row()]), fps=fps)
-    with pytest.raises(ValueError, match=r"text\.csv: row 0 has a value that is not a number"):
+    with pytest.raises(ValueError, match=r"text\.csv: line 1 has a value that is not a number"):
         (tmp_path / "text.csv").write_text(",".join(["x"] * 36))
         MotionClip.from_csv(tmp_path / "text.csv", fps=60)
 
@@ -263,3 +263,19 @@ def test_grounding_by_window_keeps_a_drifting_clip_on_the_floor():
     assert max(np.abs(lowest_windowed)) < 0.004  # the windowed shift grounds every second of it
     with pytest.raises(ValueError, match="window_seconds must be positive"):
         floating.grounded(window_seconds=0)
+
+
+def test_unreadable_files_are_refused_by_name(tmp_path):
+    from physiflow.envs import make_dm_env
+
+    (tmp_path / "binary.csv").write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(ValueError, match=r"binary\.csv: not a text CSV file"):
+        MotionClip.from_csv(tmp_path / "binary.csv", fps=60)
+    (tmp_path / "empty.pkl").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"empty\.pkl: not a readable pickle"):
+        MotionClip.from_pkl(tmp_path / "empty.pkl")
+    (tmp_path / "broken.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(ValueError, match=r"broken\.npz: not a readable NPZ archive"):
+        MotionClip.from_npz(tmp_path / "broken.npz")
+    with pytest.raises(ValueError, match=r"motions must be MotionClips or a MotionLibrary, got the path 'walk\.csv'"):
+        make_dm_env("tracking", motions="walk.csv")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import dm_env
@@ -36,6 +37,12 @@ def _split_config(config_type, cfg: dict[str, Any]):
 def _library(motions: Sequence[MotionClip] | MotionLibrary | None) -> MotionLibrary:
     if isinstance(motions, MotionLibrary):
         return motions
+    if isinstance(motions, (str, Path)):
+        raise ValueError(f"motions must be MotionClips or a MotionLibrary, got the path {str(motions)!r}: read it "
+                         "first, e.g. motions=[MotionClip.from_csv(path, fps=60)] or read_clips(folder)")
+    if motions is not None and not all(isinstance(m, MotionClip) for m in motions):
+        kinds = sorted({type(m).__name__ for m in motions if not isinstance(m, MotionClip)})
+        raise ValueError(f"motions must be MotionClips or a MotionLibrary; got items of type {kinds}")
     return MotionLibrary(list(motions) if motions is not None else list(default_tracking_clips()), with_bodies=False)
 
 

@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import io
 import pickle
+import zipfile
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
-from physiflow.motion.clip import MotionClip, check_fps
+from physiflow.motion.clip import QUAT_NORM_TOLERANCE, MotionClip, check_fps
 from physiflow.robot.g1 import G1_JOINT_NAMES
 
 CSV_COLUMNS = 36
@@ -35,21 +36,43 @@ def _wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
 
 
 def _parse_csv_rows(path: Path) -> np.ndarray:
-    rows = []
-    for number, line in enumerate(path.read_text().splitlines()):
+    """The rows of a CSV clip; errors name the file's line and column (1-based, as an editor shows them)."""
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text CSV file (it does not decode as UTF-8)") from None
+    rows, lines = [], []
+    for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         cells = line.split(",")
         if len(cells) != CSV_COLUMNS:
-            raise ValueError(f"{path}: row {number} has {len(cells)} columns, expected {CSV_COLUMNS} "
+            raise ValueError(f"{path}: line {number} has {len(cells)} columns, expected {CSV_COLUMNS} "
                              "(root xyz, quaternion xyzw, 29 joints)")
         try:
             rows.append([float(c) for c in cells])
         except ValueError:
-            raise ValueError(f"{path}: row {number} has a value that is not a number: {line[:80]!r}") from None
+            raise ValueError(f"{path}: line {number} has a value that is not a number: {line[:80]!r}") from None
+        lines.append(number)
     if not rows:
         raise ValueError(f"{path}: no motion frames")
-    return np.array(rows)
+    data = np.array(rows)
+    _check_csv_values(data, np.array(lines), path)
+    return data
+
+
+def _check_csv_values(data: np.ndarray, lines: np.ndarray, path: Path) -> None:
+    bad = ~np.isfinite(data)
+    if bad.any():
+        row, column = np.argwhere(bad)[0]
+        raise ValueError(f"{path}: line {lines[row]}, column {column + 1} holds {data[row, column]} "
+                         "(every value must be finite)")
+    norms = np.linalg.norm(data[:, 3:7], axis=1)
+    off = np.abs(norms - 1.0) > QUAT_NORM_TOLERANCE
+    if off.any():
+        row = int(np.argmax(off))
+        raise ValueError(f"{path}: line {lines[row]}: the quaternion in columns 4-7 (xyzw) has norm "
+                         f"{norms[row]:.4f}, not a unit quaternion")
 
 
 def read_csv(path: str | Path, *, fps: float) -> MotionClip:
@@ -86,9 +109,18 @@ def _check_joint_names(names, path: Path) -> None:
 def read_npz(path: str | Path) -> MotionClip:
     """Read a BeyondMimic/holosoma NPZ clip (``fps``, ``joint_pos [T, 36]`` qpos, optional ``joint_names``)."""
     path = Path(path)
-    with np.load(path, allow_pickle=False) as archive:
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+        raise ValueError(f"{path}: not a readable NPZ archive ({error})") from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: a single .npy array, not an NPZ archive with 'fps' and 'joint_pos'")
+    with archive:
         fps = check_fps(np.asarray(_required(archive, "fps", path)).reshape(-1)[0], f"{path}: key 'fps'")
-        qpos = np.asarray(_required(archive, "joint_pos", path), dtype=np.float64)
+        try:
+            qpos = np.asarray(_required(archive, "joint_pos", path), dtype=np.float64)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{path}: key 'joint_pos' is not a numeric array ({error})") from None
         if "joint_names" in archive:
             _check_joint_names(archive["joint_names"], path)
     if qpos.ndim != 2 or qpos.shape[1] != 7 + len(G1_JOINT_NAMES):
@@ -128,6 +160,8 @@ def read_pkl(path: str | Path) -> MotionClip:
         data = RestrictedUnpickler(io.BytesIO(path.read_bytes())).load()
     except pickle.UnpicklingError as error:
         raise ValueError(f"{path}: {error}") from None
+    except (EOFError, ValueError, IndexError, TypeError) as error:
+        raise ValueError(f"{path}: not a readable pickle ({type(error).__name__}: {error or 'empty file'})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a dict, got {type(data).__name__}")
     fps = check_fps(_required(data, "fps", path), f"{path}: key 'fps'")
