@@ -202,3 +202,16 @@ def test_scene_layout_matches_the_metadata():
     top = env.physics.data.geom_xpos[seat_geom, 2] + model.geom_size[seat_geom, 2]
     assert top == pytest.approx(meta["seat_height"], abs=1e-6)
     assert meta["color"] in env.task.motion.instruction
+
+
+def test_tracking_env_passes_check_env_specs_in_torchrl_batches_and_transforms(clips):
+    """TorchRL users wrap our env in its own batching and transforms (factories that pickle: functools.partial)."""
+    import functools
+
+    from torchrl.envs import ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+
+    factory = functools.partial(make_env, "tracking", motions=clips, seed=0)
+    for env in (SerialEnv(2, factory), ParallelEnv(2, factory), TransformedEnv(factory(), StepCounter())):
+        check_env_specs(env)
+        assert env.rollout(3)["next", "observation", "student"].shape[-1] == 515
+        env.close()
