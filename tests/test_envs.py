@@ -215,3 +215,15 @@ def test_tracking_env_passes_check_env_specs_in_torchrl_batches_and_transforms(c
         check_env_specs(env)
         assert env.rollout(3)["next", "observation", "student"].shape[-1] == 515
         env.close()
+
+
+def test_partial_steps_leave_the_other_scene_envs_as_they_are():
+    """torchrl's "_step" mask: an evaluation stops the envs whose episode is over (no re-synthesis, no physics)."""
+    env = make_env("scene", num_envs=2, seed=0, mode="kinematic", scene_task="raise_arm")
+    td = env.reset()
+    td.set("action", td["reference", "future"][:, 0].clone())
+    before = env.envs[1].task.step_index
+    out = env.step(td.clone().set("_step", torch.tensor([[True], [False]])))["next"]
+    assert env.envs[0].task.step_index == 1 and env.envs[1].task.step_index == before
+    torch.testing.assert_close(out["observation", "state"][1], td["observation", "state"][1])
+    assert out["reward"][1] == 0

@@ -1,11 +1,13 @@
-"""``G1Env``: a batch of dm_control G1 environments as one TorchRL ``EnvBase``.
+"""``G1Env``: a batch of dm_control G1 environments as one TorchRL ``EnvBase`` (the scenes; the tracking task
+has its own batched env, :class:`~physiflow.envs.TrackingEnv`).
 
-The N environments step in-process on worker threads (each one's 20 physics steps run in C inside
-``mj_step``, which releases the GIL); tasks that can (tracking) then compute the whole batch's rewards and
-observations in one vectorised NumPy pass. The observations are packed into one buffer and handed to TorchRL
-as one TensorDict ``[N]``. Observation names of the dm_control task with ``/`` become nested keys
-(``"observation/student"`` -> ``("observation", "student")``); string observations (the instruction)
-become non-tensor entries. Partial resets follow TorchRL's ``"_reset"`` mask.
+The N environments step in-process on worker threads (each one's physics steps run in C inside ``mj_step``,
+which releases the GIL). The observations are packed into one buffer and handed to TorchRL as one TensorDict
+``[N]``. TorchRL's partial steps are supported: with a ``"_step"`` mask in the input only those envs step (an
+evaluation stops the envs whose episode is over); the others keep their last outputs. Observation names of
+the dm_control task with ``/`` become nested keys (``"observation/proprio"`` -> ``("observation",
+"proprio")``); string observations (the instruction) become non-tensor entries. Partial resets follow
+TorchRL's ``"_reset"`` mask.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class G1Env(EnvBase):
         self._workers = [ThreadPoolExecutor(1) for _ in range(threads)] if threads > 1 else []
         self.envs = [factory(seed + i) for i in range(num_envs)]
         self._last = [t.observation for t in self._on_workers(lambda env, _: env.reset())]
-        self._batched = hasattr(self.envs[0], "finish_batch") and hasattr(type(self.envs[0].task), "batch_outputs")
+        self._flags = np.zeros((num_envs, 2), dtype=bool)  # each env's last (terminated, truncated)
         first = self._last[0]
         self._text = [k for k, v in first.items() if np.asarray(v).dtype.kind in "OUS"]
         self._names = [k for k in first if k not in self._text]
@@ -164,6 +166,7 @@ class G1Env(EnvBase):
         chosen = range(len(self.envs)) if mask is None else np.flatnonzero(mask)
         for i, timestep in zip(chosen, self._on_workers(lambda env, _: env.reset(), only=mask), strict=True):
             self._last[i] = timestep.observation
+            self._flags[i] = False
         out = self._gather(self._last, self._diverged())
         done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         out.update({"done": done, "terminated": done.clone(), "truncated": done.clone()})
@@ -178,32 +181,23 @@ class G1Env(EnvBase):
         if not np.isfinite(actions).all():
             bad = np.flatnonzero(~np.isfinite(actions).all(axis=-1)).tolist()
             raise ValueError(f"key 'action' holds non-finite values for envs {bad}")
+        stepping = tensordict.get("_step", None)  # torchrl's partial steps: the other envs stay as they are
+        stepping = None if stepping is None else stepping.reshape(-1).cpu().numpy()
         rewards = np.zeros(len(self.envs))
-        terminated = np.zeros(len(self.envs), dtype=bool)
-        truncated = np.zeros(len(self.envs), dtype=bool)
-        for i, timestep in enumerate(self._step_envs(actions)):
+        terminated, truncated = self._flags[:, 0].copy(), self._flags[:, 1].copy()
+        chosen = range(len(self.envs)) if stepping is None else np.flatnonzero(stepping)
+        for i, timestep in zip(chosen, self._on_workers(lambda env, a: env.step(a), actions, only=stepping),
+                               strict=True):
             self._last[i] = timestep.observation
             rewards[i] = timestep.reward or 0.0
-            if timestep.last():
-                terminated[i] = timestep.discount == 0.0
-                truncated[i] = timestep.discount != 0.0
+            terminated[i] = timestep.last() and timestep.discount == 0.0
+            truncated[i] = timestep.last() and timestep.discount != 0.0
+        self._flags = np.stack([terminated, truncated], axis=-1)
         out = self._gather(self._last, self._diverged())
         flags = torch.from_numpy(np.stack([terminated, truncated, terminated | truncated], axis=-1)).to(self.device)
         out.update({"reward": torch.from_numpy(rewards[:, None]).to(self.device, torch.float32),
                     "terminated": flags[:, 0:1], "truncated": flags[:, 1:2], "done": flags[:, 2:3]})
         return out
-
-    def _step_envs(self, actions: np.ndarray) -> list[dm_env.TimeStep]:
-        """One ``TimeStep`` per env. Envs whose task computes a batch's outputs at once (``batch_outputs``)
-        advance their physics on the workers, then finish together in one vectorised pass."""
-        if not self._batched:
-            return self._on_workers(lambda env, a: env.step(a), actions)
-        timesteps = self._on_workers(lambda env, a: env.advance(a), actions)
-        pending = [i for i, timestep in enumerate(timesteps) if timestep is None]
-        finished = type(self.envs[0]).finish_batch([self.envs[i] for i in pending])
-        for i, timestep in zip(pending, finished, strict=True):
-            timesteps[i] = timestep
-        return timesteps
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         """Free each env's renderer on its own worker thread, then stop the workers."""
@@ -217,3 +211,4 @@ class G1Env(EnvBase):
         seed = 0 if seed is None else int(seed)
         self.envs = [self._factory(seed + i) for i in range(len(self.envs))]
         self._last = [t.observation for t in self._on_workers(lambda env, _: env.reset())]
+        self._flags[:] = False

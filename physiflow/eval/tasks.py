@@ -71,12 +71,12 @@ def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode
     outcomes: list[dict] = [{} for _ in range(episodes)]
     td = env.reset()
     while not finished.all():
-        td = env.step(policy(td))
+        td = env.step(policy(td).set("_step", ~finished.reshape(-1, 1)))  # finished episodes stop stepping
         nxt = td["next"]
         done = nxt["done"].reshape(-1).cpu() & ~finished
         success[done] = nxt["success"].reshape(-1).cpu()[done]
         fell[done] = nxt["fallen"].reshape(-1).cpu()[done] | nxt["diverged"].reshape(-1).cpu()[done]
-        for i in torch.nonzero(done).reshape(-1).tolist():  # before the next step starts a new episode there
+        for i in torch.nonzero(done).reshape(-1).tolist():
             outcomes[i] = _outcome(dm_envs[i].task.evaluate())
         steps[~finished] += 1
         if recorder is not None and not finished[0]:
