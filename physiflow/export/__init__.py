@@ -7,7 +7,8 @@ runtime needs only the three ``.pt`` files and libtorch:
   (images already in [-1, 1], see :func:`~physiflow.modules.intent.preprocess_images`);
 * ``flow_sampler.pt`` — ``(z_vl [B, D], state_heading [B, 38], noise [B, H, 38]) -> chunk [B, H, 38]``
   (the Euler sampler unrolled over the configured steps; the noise is an input so runs are reproducible);
-* ``tracker.pt`` — ``(student observation [B, 506]) -> residual action [B, 29]`` (the mean action).
+* ``tracker.pt`` — ``(student observation [B, S]) -> residual action [B, 29]`` (the mean action; S = 515 with
+  the anchor error, see ``physiflow.envs.tracking.student_layout``).
 
 :func:`export_inference_path` writes them and checks each traced graph against the eager module.
 """
