@@ -205,3 +205,19 @@ def test_actions_have_bounds_and_out_of_range_ones_are_clipped_and_flagged(clips
     scene = make_env("scene", num_envs=1, scene_task="raise_arm")  # absolute targets: joint ranges + 0.1 rad
     joint_range = dm.physics.model.ptr.jnt_range[1:]
     np.testing.assert_allclose(scene.action_spec.space.low[0].numpy(), joint_range[:, 0] - 0.1, atol=1e-6)
+
+
+def test_chosen_clips_and_partial_steps(clips):
+    """A reset can name each env's clip ("clip_id", from its first frame); a "_step" mask steps only some envs."""
+    from tensordict import TensorDict
+
+    env = make_env("tracking", motions=clips, num_envs=2, random_start=True)
+    td = env.reset(TensorDict({"clip_id": torch.tensor([[1], [0]])}, batch_size=[2]))
+    assert env.tracking.clip_id.tolist() == [1, 0] and env.tracking.frame.tolist() == [0, 0]
+    td.set("action", torch.zeros(2, 29)).set("_step", torch.tensor([[True], [False]]))
+    out = env.step(td)["next"]
+    assert env.tracking.frame.tolist() == [1, 0]
+    torch.testing.assert_close(out["observation", "student"][1], td["observation", "student"][1])
+    assert out["reward"][1] == 0 and out["reward"][0] != 0
+    with pytest.raises(ValueError, match="clip_id must index the library's 2 clips"):
+        env.reset(TensorDict({"clip_id": torch.tensor([[5], [0]])}, batch_size=[2]))

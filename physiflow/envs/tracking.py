@@ -376,15 +376,22 @@ class TrackingBatch:
         return len(self.randoms)
 
     # ----------------------------------------------------------------- episodes
-    def reset(self, rows: np.ndarray, params: Sequence[dict[str, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-        """Draw a clip and start phase for each env of ``rows``; returns their start states ``qpos [k, 36]``,
-        ``qvel [k, 35]`` (the reference's). ``params``: their episodes' randomisation (the teacher sees it)."""
+    def reset(self, rows: np.ndarray, params: Sequence[dict[str, np.ndarray]], *,
+              clip_ids: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Draw a clip and start phase for each env of ``rows`` (or start ``clip_ids [k]`` at their first frame);
+        returns their start states ``qpos [k, 36]``, ``qvel [k, 35]`` (the reference's, with ``start_noise``).
+        ``params``: their episodes' randomisation (the teacher sees it)."""
+        if clip_ids is not None and not all(0 <= int(c) < len(self.library) for c in clip_ids):
+            raise ValueError(f"clip_id must index the library's {len(self.library)} clips, got {list(clip_ids)}")
         clips, starts = [], []
-        for i in rows:
+        for k, i in enumerate(rows):
             generator = torch.Generator().manual_seed(int(self.randoms[i].randint(2**31 - 1)))
-            clip_ids, times = self.library.sample(1, adaptive=self.config.adaptive_sampling, generator=generator)
-            clip = int(clip_ids[0])
-            start = round(float(times[0]) * self.fps) if self.config.random_start else 0
+            if clip_ids is None:
+                drawn, times = self.library.sample(1, adaptive=self.config.adaptive_sampling, generator=generator)
+                clip = int(drawn[0])
+                start = round(float(times[0]) * self.fps) if self.config.random_start else 0
+            else:
+                clip, start = int(clip_ids[k]), 0
             clips.append(clip)
             clip_frames = len(self.table.tracks[clip]) - round(self.config.hold_seconds * self.fps)
             starts.append(min(start, clip_frames - 2))
@@ -427,7 +434,8 @@ class TrackingBatch:
         """PD targets ``[N, 29]`` of ``action [N, 29]`` for the step to the next reference frame."""
         if self.config.action_mode == "absolute":
             return action
-        next_frame = self.table.offset[self.clip_id] + self.frame + 1
+        next_frame = torch.minimum(self.frame + 1, self.table.length[self.clip_id] - 1)  # held at the end
+        next_frame = self.table.offset[self.clip_id] + next_frame
         return self.table.qpos[next_frame, 7:] + self.config.action_scale * action
 
     def advance(self, rows: torch.Tensor | None = None) -> None:

@@ -33,8 +33,11 @@ class TrackingEnv(EnvBase):
     """Batch-locked TorchRL env of ``len(models)`` tracking envs; see the module docstring.
 
     Keys: ``("observation", "student" | "teacher" | "reference_joint_pos")``, ``("metrics", name)`` and
-    ``("reward_terms", name)`` (``[N, 1]`` each), ``"diverged"``; actions ``[N, 29]`` (residual on the
-    reference by default, see :class:`TrackingConfig`). Partial resets follow TorchRL's ``"_reset"`` mask.
+    ``("reward_terms", name)`` (``[N, 1]`` each), ``"diverged"``, ``"action_clipped"``; actions ``[N, 29]``
+    (residual on the reference by default, see :class:`TrackingConfig`; bounded, see
+    :func:`~physiflow.envs.config.action_bounds`). Partial resets follow TorchRL's ``"_reset"`` mask, partial
+    steps its ``"_step"`` mask (the other envs keep their last outputs). A ``"clip_id"`` entry ``[N, 1]`` in
+    the reset tensordict starts those clips of the library from their first frame instead of drawing.
     Use :func:`physiflow.envs.make_env` to build one.
 
     Args:
@@ -59,6 +62,7 @@ class TrackingEnv(EnvBase):
                                       device=self.device)
         self._make_specs()
         self._last: TensorDict | None = None
+        self._flags = torch.zeros(len(models), 2, 1, dtype=torch.bool, device=self.device)  # terminated, truncated
         self.last_outputs = None  # the TrackingStep (float64) of the last step or reset, before divergence handling
 
     @property
@@ -119,7 +123,10 @@ class TrackingEnv(EnvBase):
         rows = np.arange(self.batch_size[0]) if mask is None or self._last is None else np.flatnonzero(mask)
         params = self.control.sample_randomization(rows)
         self.physics.randomize(rows, params)
-        qpos, qvel = self.tracking.reset(rows, params)
+        clip_ids = None
+        if tensordict is not None and "clip_id" in tensordict.keys():  # chosen clips, from their first frame
+            clip_ids = tensordict["clip_id"].reshape(-1).cpu().numpy()[rows].tolist()
+        qpos, qvel = self.tracking.reset(rows, params, clip_ids=clip_ids)
         for i, seat in zip(rows, self.tracking.seats(rows), strict=True):
             place_seat(self.physics.models[i], seat)
         self.physics.reset(rows, qpos, qvel)
@@ -132,6 +139,7 @@ class TrackingEnv(EnvBase):
         else:
             self._last = self._last.clone()
             self._last[rows_t] = fresh
+        self._flags[rows_t] = False
         out = self._last.clone(False)
         done = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         out.update({"done": done, "terminated": done.clone(), "truncated": done.clone()})
@@ -140,32 +148,61 @@ class TrackingEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         raw = self._checked_action(tensordict["action"])
         action = raw.clamp(self._low, self._high)  # out of range: clipped, and flagged in "action_clipped"
+        n = self.batch_size[0]
+        mask = tensordict.get("_step", None)  # torchrl's partial steps: only these envs step
+        stepping = torch.ones(n, dtype=torch.bool, device=self.device) if mask is None else \
+            mask.reshape(-1).to(self.device, torch.bool)
+        rows = None if mask is None else torch.nonzero(stepping).reshape(-1)
+        rows_np = None if rows is None else rows.cpu().numpy()
         targets = self.tracking.targets(action)
-        applied, pushed, kicks = self.control.act(targets, action, self.physics.state["time"])
+        applied, pushed, kicks = self.control.act(targets, action, self.physics.state["time"], rows=rows_np)
         self.physics.kick(pushed, kicks)
-        self.tracking.advance()
-        diverged = self.physics.step(applied.cpu().numpy())
-        diverged |= self.physics.too_fast(self.config.max_speed)
-        self.control.record(self._state())
-        out, reward, step = self._outputs()
+        self.tracking.advance(rows)
+        diverged = self.physics.step(applied.cpu().numpy(), rows_np)
+        diverged &= stepping.cpu().numpy()
+        diverged |= self.physics.too_fast(self.config.max_speed) & stepping.cpu().numpy()
+        self.control.record(self._state(), rows_np)
+        out, reward, failed, clip_over = self._step_outputs(rows)
         diverged_t = torch.as_tensor(diverged, device=self.device)
         if diverged.any():  # the last valid observation, reward 0, a failure
             bad = torch.nonzero(diverged_t).reshape(-1)
             out[bad] = self._last[bad]
             out["diverged"] = diverged_t[:, None]
             reward = torch.where(diverged_t, 0.0, reward)
-        failed = step.failed & ~diverged_t
+        failed = failed & ~diverged_t
         terminated = failed | diverged_t
-        truncated = step.clip_over & ~terminated
+        truncated = clip_over & ~terminated
         ended = torch.nonzero(failed | truncated).reshape(-1)
         self.tracking.record_episode_ends(ended, failed[ended])
-        self._last = out
-        out["action_clipped"] = (action != raw).any(dim=-1, keepdim=True)
-        flags = torch.stack([terminated, truncated, terminated | truncated], dim=1)[..., None]
+        flags = torch.stack([terminated, truncated], dim=1)[..., None]
+        if rows is not None:  # the envs that did not step keep their last flags
+            flags = torch.where(stepping[:, None, None], flags, self._flags)
+            out["action_clipped"] = torch.where(stepping[:, None], (action != raw).any(dim=-1, keepdim=True),
+                                                self._last["action_clipped"])
+        else:
+            out["action_clipped"] = (action != raw).any(dim=-1, keepdim=True)
+        self._last, self._flags = out, flags.clone()  # the outputs hold views of flags: a reset must not change them
         result = out.clone(False)
         result.update({"reward": reward.float()[:, None], "terminated": flags[:, 0], "truncated": flags[:, 1],
-                       "done": flags[:, 2]})
+                       "done": flags[:, 0] | flags[:, 1]})
         return result
+
+    def _step_outputs(self, rows: torch.Tensor | None):
+        """``(outputs [N], reward [N], failed [N], clip_over [N])`` after a step of ``rows`` (default: all);
+        the other envs keep their last outputs, reward 0 and no new ending."""
+        out, reward, step = self._outputs(rows)
+        if rows is None:
+            return out, reward, step.failed, step.clip_over
+        n = self.batch_size[0]
+        full = self._last.clone()
+        full[rows] = out
+
+        def spread(values, fill):
+            whole = torch.full((n,), fill, dtype=values.dtype, device=self.device)
+            whole[rows] = values
+            return whole
+
+        return full, spread(reward, 0.0), spread(step.failed, False), spread(step.clip_over, False)
 
     def _checked_action(self, action: torch.Tensor) -> torch.Tensor:
         expected = (*self.batch_size, NUM_JOINTS)
