@@ -289,3 +289,14 @@ def test_async_batches_are_measured_from_the_proximal_policy(tmp_path):
     assert not torch.allclose(batch[key], recorded)
     expected = trainer.actor.get_dist(batch).log_prob(batch["action"])
     torch.testing.assert_close(batch[key], expected)
+
+
+def test_eval_tracking_usage_errors_exit_2(tmp_path, capsys):
+    from physiflow.eval.__main__ import main
+
+    for args, message in ((["--synthesized", "-1"], "--synthesized must be >= 0"),
+                          (["--synthesized", "1", "--timestep", "-0.001"], "must be a finite number > 0"),
+                          (["--synthesized", "1", "--timestep", "0.003"], "must be a multiple of it")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["tracking", *args, "--json", str(tmp_path / "x.json")])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from physiflow.bench import positive_int
+from physiflow.bench import positive_float, positive_int
 from physiflow.eval import SHIPPED_STUDENT
 
 # Heavy modules (torch, MuJoCo, transformers) are imported only once the arguments are parsed and checked, so
@@ -106,12 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="name", required=True)
     tracking = sub.add_parser("tracking", help="closed-loop tracking of CSV clips and/or synthesized motions")
     tracking.add_argument("--clips", type=Path, help="folder of CSV clips (g1_moves layout)")
-    tracking.add_argument("--fps", type=float, default=60.0, help="frame rate of the CSV clips")
+    tracking.add_argument("--fps", type=positive_float, default=60.0, help="frame rate of the CSV clips")
     tracking.add_argument("--ground", action="store_true",
                           help="ground each clip phase by phase first (grounded(window_seconds=0.5))")
     tracking.add_argument("--checkpoint", type=Path, default=SHIPPED_STUDENT)
     tracking.add_argument("--policy", choices=("student", "teacher"), default="student")
-    tracking.add_argument("--timestep", type=float, default=0.001, help="physics/PD period (default 1 kHz)")
+    tracking.add_argument("--timestep", type=positive_float, default=0.001,
+                          help="physics/PD period (default 1 kHz); 0.02 s must be a multiple of it")
     tracking.add_argument("--synthesized", type=int, default=0, help="also evaluate N synthesized motions per task")
     tracking.add_argument("--json", type=Path, required=True)
     _add_tasks_parser(sub)
@@ -126,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         if args.synthesized < 0:
             parser.error(f"--synthesized must be >= 0, got {args.synthesized}")
+        steps = 0.02 / args.timestep
+        if abs(steps - round(steps)) > 1e-9:
+            parser.error(f"--timestep {args.timestep}: the 0.02 s control period must be a multiple of it")
         if args.clips is None and args.synthesized == 0:
             parser.error("tracking needs --clips DIR and/or --synthesized N")
         result = _tracking(args)
