@@ -127,14 +127,15 @@ def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
     path = tracker.save(tmp_path / "tracker.safetensors")
     out = tmp_path / "result.json"
     assert main(["tasks", "--tracker", str(path), "--tasks", "raise_arm", "--modes", "physics", "--episodes", "1",
-                 "--out", str(tmp_path / "eval"), "--json", str(out)]) == 0
+                 "--pushes", "0.3", "--out", str(tmp_path / "eval"), "--json", str(out)]) == 0
     result = json.loads(out.read_text())
+    assert result["pushes"] == 0.3
     (row,) = result["rows"]
     assert row["variant"] == "ground_truth_motion" and set(row["tasks"]) == {"raise_arm"}
     (episode,) = result["episode_records"]
     assert "hand_above_head_m" in episode["outcome"] and isinstance(episode["outcome"]["success"], bool)
     for bad, message in ((["--episodes", "0"], "must be > 0"), (["--json", str(tmp_path)], "is a folder"),
-                         (["--variants", "physiflow"], "need --system")):
+                         (["--variants", "physiflow"], "need --system"), (["--pushes", "-1"], "--pushes must be")):
         args = ["tasks", "--tracker", str(path), "--json", str(out), *bad]
         with pytest.raises(SystemExit) as exit_info:
             main(args)

@@ -59,11 +59,12 @@ def _tasks(args: argparse.Namespace) -> dict:
     else:
         system = PhysiFlowSystem.load(args.system)
     rows = evaluate_tasks(system, args.out, variants=args.variants, modes=args.modes, tasks=args.tasks,
-                          episodes=args.episodes, seed=args.seed)
+                          episodes=args.episodes, seed=args.seed, pushes=args.pushes)
     print((args.out / "table2.md").read_text())
     episodes = json.loads((args.out / "episodes.json").read_text())
     return {"system": str(args.system) if args.system else None, "tracker": str(args.tracker),
-            "episodes": args.episodes, "seed": args.seed, "rows": rows, "episode_records": episodes}
+            "episodes": args.episodes, "seed": args.seed, "pushes": args.pushes, "rows": rows,
+            "episode_records": episodes}
 
 
 def _add_tasks_parser(sub) -> None:
@@ -75,6 +76,8 @@ def _add_tasks_parser(sub) -> None:
                        help="tracker checkpoint of the ground_truth_motion variant when --system is not given")
     tasks.add_argument("--episodes", type=positive_int, default=5, help="seeded episodes per task")
     tasks.add_argument("--seed", type=int, default=0)
+    tasks.add_argument("--pushes", type=float, default=0.0,
+                       help="push the robot every 2-4 s by up to this horizontal velocity (m/s); default none")
     tasks.add_argument("--variants", nargs="+", default=None,
                        help="physiflow, no_stage4, no_curriculum, ground_truth_motion, leverb (default: all)")
     tasks.add_argument("--modes", nargs="+", default=None, help="kinematic, open_loop, physics (default: all)")
@@ -94,6 +97,8 @@ def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Names
         if unknown:
             parser.error(f"--{name}: unknown {unknown}; expected some of {list(known)}")
         setattr(args, name, list(given) if given else list(known))
+    if not args.pushes >= 0:
+        parser.error(f"--pushes must be >= 0 m/s, got {args.pushes}")
     if args.system is None:
         others = [v for v in args.variants if v != "ground_truth_motion"]
         if others and "--variants" in (sys.argv if args.argv is None else args.argv):

@@ -10,6 +10,7 @@ confidence intervals.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from collections.abc import Sequence
@@ -20,7 +21,7 @@ import torch
 from torchrl.envs.utils import step_mdp
 from tqdm import tqdm
 
-from physiflow.envs import make_env
+from physiflow.envs import NO_RANDOMIZATION, make_env
 from physiflow.modules.hierarchy import hierarchical_env
 from physiflow.modules.system import MODES, VARIANTS, GroundTruthSystem, PhysiFlowSystem, scene_mode
 from physiflow.motion.tasks import TASKS
@@ -56,13 +57,14 @@ class _VideoRecorder:
 
 
 def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode: str, task: str, *, episodes: int,
-                 seed: int = 0,
-                 video: Path | None = None) -> list[dict]:
-    """``episodes`` seeded episodes of ``task``; one record per episode (success, fell, steps)."""
+                 seed: int = 0, video: Path | None = None, pushes: float = 0.0) -> list[dict]:
+    """``episodes`` seeded episodes of ``task``; one record per episode (success, fell, steps, the predicate's
+    figures). ``pushes``: the largest horizontal velocity change (m/s) of a push every 2-4 s (0: none)."""
     policy = system.policy(variant, mode)
+    randomization = dataclasses.replace(NO_RANDOMIZATION, push_velocity=pushes)
     env = hierarchical_env(make_env("scene", num_envs=episodes, scene_task=task, mode=scene_mode(mode),
-                                    from_pixels=system.reads_pixels, image_size=system.image_size, seed=seed),
-                           policy)
+                                    from_pixels=system.reads_pixels, image_size=system.image_size, seed=seed,
+                                    randomization=randomization), policy)
     dm_envs = env.base_env.envs
     recorder = _VideoRecorder(env) if video is not None else None
     finished = torch.zeros(episodes, dtype=torch.bool)
@@ -162,7 +164,8 @@ def plot_table(rows: Sequence[dict], path: Path) -> None:
 
 def evaluate_tasks(system: PhysiFlowSystem | GroundTruthSystem, out: str | Path, *, variants: Sequence[str] = VARIANTS,
                    modes: Sequence[str] = MODES, tasks: Sequence[str] = TASKS, episodes: int = 5, seed: int = 0,
-                   videos: Sequence[str] = ("navigate_sit", "raise_arm"), progress: bool = True) -> list[dict]:
+                   videos: Sequence[str] = ("navigate_sit", "raise_arm"), progress: bool = True,
+                   pushes: float = 0.0) -> list[dict]:
     """Run every available (variant, mode) on ``tasks`` and write the table, CSV, JSON, plot and videos of
     the first episode of ``videos`` tasks (PhysiFlow in physics mode) into ``out``; returns the rows."""
     out = Path(out)
@@ -171,7 +174,8 @@ def evaluate_tasks(system: PhysiFlowSystem | GroundTruthSystem, out: str | Path,
     for variant, mode, task in tqdm(combos, desc="nine-task evaluation", disable=not progress):
         video = out / "videos" / f"{variant}_{mode}_{task}.mp4" if (
             variant in ("physiflow", "ground_truth_motion") and mode == "physics" and task in videos) else None
-        records += run_episodes(system, variant, mode, task, episodes=episodes, seed=seed, video=video)
+        records += run_episodes(system, variant, mode, task, episodes=episodes, seed=seed, video=video,
+                                pushes=pushes)
     rows = summarize(records)
     write_table(rows, out)
     plot_table(rows, out / "table2.png")
