@@ -29,14 +29,6 @@ def _nested(name: str) -> tuple[str, ...]:
     return tuple(name.split("/"))
 
 
-def _tensordict(tree: dict, batch_size: torch.Size, device: torch.device) -> TensorDict:
-    """A TensorDict from a nested dict of tensors of the right batch size (no checks: built internally)."""
-    return TensorDict._new_unsafe(
-        {k: _tensordict(v, batch_size, device) if isinstance(v, dict) else v for k, v in tree.items()},
-        batch_size=batch_size, device=device,
-    )
-
-
 def _insert(tree: dict, key: tuple[str, ...], value) -> None:
     for part in key[:-1]:
         tree = tree.setdefault(part, {})
@@ -153,7 +145,7 @@ class G1Env(EnvBase):
                                    batch_size=self.batch_size)
             _insert(tree, _nested(name), texts)
         tree["diverged"] = torch.from_numpy(np.array(diverged, dtype=bool)[:, None]).to(self.device)
-        return _tensordict(tree, self.batch_size, self.device)
+        return TensorDict(tree, batch_size=self.batch_size, device=self.device)
 
     def _diverged(self) -> list[bool]:
         return [bool(getattr(env.task, "diverged", False)) for env in self.envs]
