@@ -33,6 +33,7 @@ class G1Task(base.Task):
         self.diverged = False
         self.action_clipped = False  # whether the last step's action was outside action_bounds (and clipped)
         self._view: PhysicsBatch | None = None
+        self._step_state: dict[str, torch.Tensor] | None = None  # this step's state, once read
 
     simulates_dynamics = True  # False: the task sets states itself and the environment only runs kinematics
     _ROW = np.zeros(1, dtype=int)
@@ -55,10 +56,13 @@ class G1Task(base.Task):
         return {"bodies": index.bodies[:1], "feet": index.bodies[:0]}
 
     def state(self, physics: G1Physics) -> dict[str, torch.Tensor]:
-        """The state the task reads now, as a batch of one (``[1, ...]`` tensors)."""
-        view = self.physics_view(physics)
-        view.refresh(self._ROW)
-        return {k: torch.from_numpy(v.copy()) for k, v in view.state.items()}
+        """The state the task reads now, as a batch of one (``[1, ...]`` tensors, read once per step; they view
+        a buffer the next read overwrites)."""
+        if self._step_state is None:
+            view = self.physics_view(physics)
+            view.refresh(self._ROW)
+            self._step_state = {k: torch.from_numpy(v) for k, v in view.state.items()}
+        return self._step_state
 
     # ----------------------------------------------------------------- episode
     def initialize_episode(self, physics: G1Physics) -> None:
@@ -66,6 +70,7 @@ class G1Task(base.Task):
         view.randomize(self._ROW, self.control.sample_randomization(self._ROW))
         self.diverged = self.action_clipped = False
         self._set_initial_state(physics)
+        self._step_state = None
         targets = self.control.start(self._ROW, self.state(physics))
         physics.set_joint_targets(targets[0].numpy())
 
@@ -93,6 +98,7 @@ class G1Task(base.Task):
         return action
 
     def before_step(self, action, physics: G1Physics) -> None:
+        self._step_state = None  # the physics will move
         action = check_action(action)
         low, high = self.action_bounds(physics)
         clipped = np.clip(action, low, high)
