@@ -48,6 +48,7 @@ class G1Task(base.Task):
         if self._view is None or self._view.models[0] is not physics.model.ptr:
             self._view = PhysicsBatch([physics.model.ptr], [physics.data.ptr], substeps=self.config.substeps,
                                       **self.batch_bodies(physics))
+            self._action_bounds = action_bounds(self.config, *self._view.joint_ranges())  # fixed per model
         return self._view
 
     def batch_bodies(self, physics: G1Physics) -> dict[str, np.ndarray]:
@@ -86,8 +87,8 @@ class G1Task(base.Task):
     def action_bounds(self, physics: G1Physics) -> tuple[np.ndarray, np.ndarray]:
         """The actions' range (:func:`~physiflow.envs.config.action_bounds`); outside it they are clipped and
         ``action_clipped`` is set for the step."""
-        view = self.physics_view(physics)
-        return action_bounds(self.config, *view.joint_ranges())
+        self.physics_view(physics)
+        return self._action_bounds
 
     def action_spec(self, physics: G1Physics) -> specs.BoundedArray:
         low, high = self.action_bounds(physics)

@@ -22,6 +22,7 @@ import torch
 from physiflow.envs.config import NUM_JOINTS, PROPRIO_DIM, ControlConfig
 from physiflow.envs.physics import G1Indices
 from physiflow.envs.randomization import NominalModel, apply_randomization
+from physiflow.robot.g1 import G1_BODY_NAMES
 
 _NOISE_SCALE = np.concatenate([np.full(3, 20.0), np.full(3, 5.0), np.ones(NUM_JOINTS), np.full(NUM_JOINTS, 50.0),
                                np.zeros(NUM_JOINTS)])  # fmt: skip  # per proprioception entry, times the noise std
@@ -215,8 +216,6 @@ class ControlBatch:
 
     def sample_randomization(self, rows: np.ndarray) -> list[dict[str, np.ndarray]]:
         """Draw the next episode's physical parameters of each env in ``rows`` (kept in ``params``)."""
-        from physiflow.robot.g1 import G1_BODY_NAMES
-
         for i in rows:
             self.params[i] = self.config.randomization.sample(self.randoms[i], NUM_JOINTS, len(G1_BODY_NAMES))
         return [self.params[i] for i in rows]

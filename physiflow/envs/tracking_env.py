@@ -10,6 +10,7 @@ for the batch at once. Each env does what the dm_control env of the same seed
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import mujoco
@@ -93,8 +94,6 @@ class TrackingEnv(EnvBase):
                                    device=self.device)
 
     def _term_names(self) -> list[str]:
-        import dataclasses
-
         return [f.name for f in dataclasses.fields(self.config.rewards)]
 
     # ----------------------------------------------------------------- helpers
