@@ -80,7 +80,7 @@ if __name__ == "__main__":
     args.out.mkdir(parents=True, exist_ok=True)
     dataset = generate_vla_dataset(args.out / "dataset", VLADatasetConfig(episodes=args.episodes, seed=args.seed,
                                                                           image_size=args.image_size))
-    samples = prepare_samples(dataset, load_tokenizer(args.siglip), args.image_size)
+    samples = prepare_samples(dataset, load_tokenizer(args.siglip))
     train_set, val_set = split_by_episode(samples, set(range(args.episodes - 9, args.episodes)))  # last 9 held out
     variants = ABLATIONS if args.ablations else {"full": {}}
     rows = []

@@ -204,6 +204,19 @@ def test_scene_layout_matches_the_metadata():
     assert meta["color"] in env.task.motion.instruction
 
 
+def test_exo_cameras_stand_behind_the_start_and_see_it():
+    from physiflow.envs.scene_layout import EXO_AZIMUTH_DEG
+
+    for seed, task in enumerate(["navigation_long", "turn_left", "navigate_circle", "stand_up"]):
+        env = make_dm_env("scene", seed=seed, scene_task=task, mode="kinematic")
+        env.reset()
+        camera, target = env.task.layout.cameras[0]
+        azimuth = np.degrees(np.arctan2(camera[1] - target[1], camera[0] - target[0]))
+        # behind the start, which faces +x (the look-at point is jittered by up to 0.3 m around the task area)
+        assert abs(abs(azimuth) - 180.0) <= EXO_AZIMUTH_DEG + 20.0
+        assert camera[0] < target[0]
+
+
 def test_tracking_env_passes_check_env_specs_in_torchrl_batches_and_transforms(clips):
     """TorchRL users wrap our env in its own batching and transforms (factories that pickle: functools.partial)."""
     import functools

@@ -14,8 +14,8 @@ TINY_TEXT = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1,
 
 
 def _config(**kw):
-    return IntentCVAEConfig(latent_dim=16, fusion_dim=32, fusion_layers=1, fusion_heads=2, image_size=32,
-                            vision_config=TINY_VISION, text_config=TINY_TEXT, **kw)
+    kw = {"image_size": 32, "vision_config": TINY_VISION, **kw}
+    return IntentCVAEConfig(latent_dim=16, fusion_dim=32, fusion_layers=1, fusion_heads=2, text_config=TINY_TEXT, **kw)
 
 
 def _batch(n=4, images=True):
@@ -166,3 +166,79 @@ def test_checkpoint_round_trip_and_inference_module(tmp_path):
 
         save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"))
         IntentCVAE.load(tmp_path / "other.safetensors")
+
+
+def test_motion_statistics_standardise_and_round_trip():
+    model = IntentCVAE(_config())
+    gen = torch.Generator().manual_seed(1)
+    motion = torch.randn(50, 10, 38, generator=gen) * torch.linspace(1e-3, 1.0, 38) + 0.5
+    motion[..., 5] = 0.0  # a feature that never moves: floored, not divided by zero
+    mask = torch.ones(50, 10, dtype=torch.bool)
+    mask[:, -2:] = False
+    model.fit_motion_statistics(motion, mask)
+    standard = model.standardize(motion[mask])
+    torch.testing.assert_close(standard.mean(0)[torch.arange(38) != 5], torch.zeros(37), atol=1e-5, rtol=0)
+    torch.testing.assert_close(standard.std(0)[torch.arange(38) != 5], torch.ones(37), atol=1e-5, rtol=0)
+    assert float(model.motion_std[5]) == pytest.approx(model.config.motion_std_floor)
+    torch.testing.assert_close(model.destandardize(model.standardize(motion)), motion)
+    with pytest.raises(ValueError, match=r"motion: expected \[N, H, 38\]"):
+        model.fit_motion_statistics(motion[..., :10])
+
+
+def test_statistics_travel_with_the_checkpoint(tmp_path):
+    model = IntentCVAE(_config())
+    model.fit_motion_statistics(torch.randn(20, 10, 38) * 3.0)
+    model.save(tmp_path / "cvae.safetensors")
+    loaded = IntentCVAE.load(tmp_path / "cvae.safetensors")
+    torch.testing.assert_close(loaded.motion_std, model.motion_std)
+    torch.testing.assert_close(loaded.motion_mean, model.motion_mean)
+
+
+def test_free_bits_floor_each_latent_dimension():
+    model = IntentCVAE(_config())
+    td = _batch()
+    torch.manual_seed(0)
+    plain = CVAECurriculumLoss(model, CurriculumWeights(beta=1.0))(td)
+    torch.manual_seed(0)
+    floored = CVAECurriculumLoss(model, CurriculumWeights(beta=1.0, free_bits=100.0))(td)
+    torch.testing.assert_close(floored["raw_kl"], plain["raw_kl"])  # the metric is the true KL
+    assert float(floored["loss_kl"].detach()) == pytest.approx(100.0 * model.config.latent_dim)  # every dimension floored
+
+
+def test_goal_regression_uses_samples_with_images_and_a_goal():
+    model = IntentCVAE(_config())
+    td = _batch()
+    td["goal"] = torch.tensor([[1.0, 0.0], [2.0, 1.0], [50.0, 50.0], [0.0, -1.0]])
+    td["goal_valid"] = torch.tensor([True, False, True, True])
+    loss = CVAECurriculumLoss(model, CurriculumWeights(goal=1.0))
+    out = model(td["pixels", "ego"], td["pixels", "exo"], td["input_ids"], td["attention_mask"],
+                td["motion_increments"], td["has_images"])
+    use = torch.tensor([True, False, False, True])  # sample 1 has no goal, sample 2 no images
+    expected = (out["goal"][use] - td["goal"][use]).square().sum(-1).mean()
+    torch.testing.assert_close(loss._goal(td, out["goal"], td["has_images"]), expected)
+    del td["goal"]
+    assert float(loss._goal(td, out["goal"], td["has_images"])) == 0.0
+
+
+def test_vision_pooling_shrinks_the_fusion_sequence():
+    pooled = IntentCVAE(_config(vision_pool=2, image_size=64, vision_config={**TINY_VISION, "patch_size": 8}))
+    td = _batch()
+    images = torch.randint(0, 256, (4, 64, 64, 3), dtype=torch.uint8)  # uint8 views are converted by the model
+    tokens = pooled._view_tokens(images, td["has_images"], 0, 4)
+    assert tokens.shape == (4, 16, 32)  # an 8 x 8 patch grid pooled 2 x 2
+    with pytest.raises(ValueError, match="vision_pool=3 needs a square patch grid"):
+        IntentCVAE(_config(vision_pool=3, image_size=64, vision_config={**TINY_VISION, "patch_size": 8}))._view_tokens(
+            images, td["has_images"], 0, 4)
+
+
+def test_goal_probe_r2_is_one_for_a_linear_goal_and_near_zero_for_noise():
+    from physiflow.eval.intent_metrics import goal_probe_r2
+
+    gen = torch.Generator().manual_seed(0)
+    z_train, z_test = torch.randn(400, 8, generator=gen), torch.randn(200, 8, generator=gen)
+    mix = torch.randn(8, 2, generator=gen)
+    assert goal_probe_r2(z_train, z_train @ mix, z_test, z_test @ mix, ridge=1e-6) == pytest.approx(1.0, abs=1e-6)
+    noise = goal_probe_r2(z_train, torch.randn(400, 2, generator=gen), z_test, torch.randn(200, 2, generator=gen))
+    assert noise < 0.05
+    with pytest.raises(ValueError, match="goal probe: need at least 2"):
+        goal_probe_r2(z_train[:1], z_train[:1, :2], z_test, z_test[:, :2])

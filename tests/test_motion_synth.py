@@ -67,3 +67,19 @@ def test_checks_catch_implausible_motion():
     meta = dict(synthesize("turn_left", seed=0).metadata, turn_angle=3.0)
     assert any("not achieved" in f for f in check_motion(synthesize("turn_left", seed=0).clip, meta).failures)
     assert QualityLimits().penetration_m == 0.01
+
+
+def test_task_goals_in_the_world_and_seen_from_the_robot():
+    from physiflow.motion.tasks import goal_in_heading_frame, task_goal
+
+    nav = synthesize("navigation_short", seed=3)
+    goal = task_goal("navigation_short", nav.metadata)
+    np.testing.assert_allclose(goal, nav.metadata["target_position"])
+    assert task_goal("raise_arm", synthesize("raise_arm", seed=0).metadata) is None
+    np.testing.assert_allclose(task_goal("turn_left", {"turn_angle": np.pi / 2}), [0.0, 1.0], atol=1e-12)
+    clip = nav.clip
+    seen = goal_in_heading_frame(goal, clip.root_pos, clip.heading)
+    assert np.linalg.norm(seen[-1]) < 0.05  # the motion ends on its target
+    # a robot at (1, 1) facing +y sees the point (1, 3) 2 m straight ahead
+    np.testing.assert_allclose(goal_in_heading_frame(np.array([1.0, 3.0]), np.array([[1.0, 1.0, 0.7]]),
+                                                     np.array([np.pi / 2])), [[2.0, 0.0]], atol=1e-12)

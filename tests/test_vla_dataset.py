@@ -31,6 +31,13 @@ def test_generates_records_at_10hz_with_future_motion(tmp_path, config):
     meta = dataset.meta
     assert meta["episodes"] == 3 and meta["versions"]["torch"] and sum(meta["task_mix"].values()) == 3
     assert flags <= {True, False}
+    for e in dataset.episodes:  # the goal: for a turn, a point 1 m along the final heading, ahead once turned
+        rows = data["episode"] == e["episode"]
+        assert bool(data["goal_valid"][rows].all()) == (e["task"] != "raise_arm")
+        if e["task"] != "raise_arm":
+            angle = e["metadata"]["turn_angle"]
+            np.testing.assert_allclose(data["goal"][rows][0], [np.cos(angle), np.sin(angle)], atol=1e-5)
+            np.testing.assert_allclose(data["goal"][rows][-1], [1.0, 0.0], atol=0.05)
 
 
 def test_interrupted_runs_leave_complete_episodes_and_resume(tmp_path, config):

@@ -4,7 +4,9 @@ Each episode synthesizes a task motion with its instruction, lays out a scene co
 the motion (kinematically, or through a tracker policy so that what is recorded is what the robot did),
 and records every ``record_every`` control steps (10 Hz): ego and exo images (uint8), the 38-d state (world
 and heading frame), the future motion ``m_{t+1:t+H}`` of the *executed* trajectory at 50 Hz in the heading
-frame with its validity mask, task id and episode id. A fraction of episodes is language-only (no images,
+frame with its validity mask, the task's goal point in the robot's heading frame (``goal [2]``,
+:func:`~physiflow.motion.tasks.task_goal`; ``goal_valid`` is false for a task without one), task id and
+episode id. A fraction of episodes is language-only (no images,
 ``has_images=False``) for the modality discriminator.
 
 Storage: one ``TensorDict.memmap`` folder per episode, written under a temporary name and renamed into
@@ -32,7 +34,7 @@ from tqdm import tqdm
 
 from physiflow.envs import make_dm_env
 from physiflow.motion.clip import MotionClip
-from physiflow.motion.tasks import TASKS
+from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal
 
 INDEX, META = "index.json", "meta.json"
 
@@ -92,6 +94,9 @@ def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[Tensor
     ego = np.stack([e for e, _ in images]) if with_images else np.zeros((len(frames), size, size, 3), np.uint8)
     exo = np.stack([x for _, x in images]) if with_images else np.zeros((len(frames), size, size, 3), np.uint8)
     n = len(frames)
+    goal = task_goal(task, env.task.motion.metadata)
+    goal_heading = (goal_in_heading_frame(goal, executed.root_pos[frames], executed.heading[frames])
+                    if goal is not None else np.zeros((n, 2)))
     data = TensorDict({
         "pixels": {"ego": torch.from_numpy(ego), "exo": torch.from_numpy(exo)},
         "state": torch.as_tensor(executed.state[frames], dtype=torch.float32),
@@ -100,6 +105,7 @@ def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[Tensor
         "motion_mask": torch.as_tensor(valid[frames]),
         "task_id": torch.full((n,), TASKS.index(task)), "episode": torch.full((n,), index),
         "has_images": torch.full((n,), with_images), "frame": torch.as_tensor(frames),
+        "goal": torch.as_tensor(goal_heading, dtype=torch.float32), "goal_valid": torch.full((n,), goal is not None),
     }, batch_size=[n])  # fmt: skip
     meta = {"episode": index, "task": task, "instruction": env.task.motion.instruction, "scene_seed": scene_seed,
             "scene": env.task.layout.scene, "has_images": bool(with_images), "samples": n,

@@ -163,6 +163,8 @@ def _distance_to_wall(point: np.ndarray, direction: np.ndarray, layout: Layout, 
     return float(min(steps))
 
 
+EXO_AZIMUTH_DEG = 35.0
+"""Exo cameras stand behind the robot's start (its heading is +x), up to this far to either side."""
 SEAT_BODY = "chair0"  # the chair a seated task's motion sits on
 
 
@@ -209,15 +211,15 @@ def sample_layout(rng: np.random.RandomState, metadata: dict, path: np.ndarray, 
         keep.append(np.asarray(metadata["item_position"]))
     extent = np.concatenate([path, np.array(keep).reshape(-1, 2), np.zeros((1, 2))])
     layout.room_center = (extent.min(0) + extent.max(0)) / 2
-    layout.room_half = float(max(3.5, np.abs(extent - layout.room_center).max() + 2.0))
+    layout.room_half = float(max(3.5, np.abs(extent - layout.room_center).max() + 2.5))
     target = np.append(extent.mean(0), 0.6)
-    for _ in range(num_exo):  # inside the room, looking at the task area, with nothing placed in front
+    for _ in range(num_exo):  # inside the room, behind the start, looking at the task area, nothing in front
         dist, direction = 0.0, np.zeros(2)
         while dist < 1.5:
-            angle = rng.uniform(-np.pi, np.pi)
+            angle = math.pi + math.radians(rng.uniform(-EXO_AZIMUTH_DEG, EXO_AZIMUTH_DEG))
             direction = np.array([math.cos(angle), math.sin(angle)])
-            dist = min(rng.uniform(2.5, 4.0), _distance_to_wall(target[:2], direction, layout, margin=0.4))
-        pos = np.append(target[:2] + dist * direction, rng.uniform(1.2, 2.2))
+            dist = min(rng.uniform(3.0, 5.0), _distance_to_wall(target[:2], direction, layout, margin=0.4))
+        pos = np.append(target[:2] + dist * direction, rng.uniform(1.6, 2.6))
         layout.cameras.append((pos, target + np.append(rng.uniform(-0.3, 0.3, 2), 0.0)))
         keep.extend(pos[:2] + t * (target[:2] - pos[:2]) for t in (0.0, 0.25, 0.5))
     others = [c for c in COLOR_RGBA if c != metadata.get("color")]

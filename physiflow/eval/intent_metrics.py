@@ -1,7 +1,8 @@
 """The nine metrics of the paper's Table I for the intent CVAE (definitions in each docstring line).
 
 The paper names the metrics without defining all of them; these are our definitions, computed on a
-held-out batch (motion increments ``m``; errors are MSE over horizon and features):
+held-out batch (motion increments ``m``, standardised by the model's fitted statistics so that every
+feature weighs the same; errors are MSE over horizon and features):
 
 * ``recon_post`` — error of the decoder at the posterior mean ``mu_post`` (what training reconstructs).
 * ``recon_prior`` — error of the decoder at the prior mean ``mu_rho`` (what inference can reconstruct).
@@ -18,6 +19,13 @@ held-out batch (motion increments ``m``; errors are MSE over horizon and feature
 * ``text_use_gap_zero`` — prior reconstruction error with the decoder's text input zeroed, minus
   ``recon_prior``: how much the decoder uses the text.
 * ``z_use_gap`` — error with ``z = 0`` minus ``recon_post``: how much the decoder uses the latent.
+
+and, beyond the paper:
+
+* ``goal_probe_r2`` — a ridge regression from the prior mean ``mu_rho`` to the task's goal point in the
+  robot's heading frame (:func:`~physiflow.motion.tasks.task_goal`), fitted on the ``gallery`` (the training
+  episodes) and scored on the batch: ``1 - SSE / SST`` pooled over both coordinates, on the samples with
+  images and a goal. How well the prior says where to go from the two views and the instruction.
 """
 
 from __future__ import annotations
@@ -25,14 +33,47 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from physiflow.losses.intent import gaussian_kl
 
-def _mse(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float((a - b).square().mean())
+PROBE_RIDGE = 1.0  # ridge penalty of the goal probe (on latents centred by the training mean)
 
 
-def _prior_means(model, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    feature, _ = model.encode(batch["ego"], batch["exo"], batch["input_ids"], batch["attention_mask"])
-    return model.prior(feature)[0]
+def _chunks(batch: dict[str, torch.Tensor], size: int):
+    n = len(batch["task_id"])
+    for start in range(0, n, size):
+        yield {k: v[start : start + size] for k, v in batch.items()}
+
+
+def _per_sample_mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a - b).square().flatten(1).mean(1)
+
+
+def _prior_means(model, batch: dict[str, torch.Tensor], chunk: int) -> torch.Tensor:
+    out = []
+    for part in _chunks(batch, chunk):
+        feature, _ = model.encode(part["ego"], part["exo"], part["input_ids"], part["attention_mask"],
+                                  part.get("has_images"))
+        out.append(model.prior(feature)[0])
+    return torch.cat(out)
+
+
+def _sample_terms(model, part: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Per-sample errors and latents of one chunk (``shuffled``: the future of the chunk's previous sample)."""
+    feature, text = model.encode(part["ego"], part["exo"], part["input_ids"], part["attention_mask"],
+                                 part.get("has_images"))
+    target = model.standardize(part["motion"])
+    mu_prior, sigma_prior = model.prior(feature)
+    mu_post, sigma_post = model.posterior(feature, target, mu_prior)
+    shuffled, _ = model.posterior(feature, target.roll(1, dims=0), mu_prior)
+    return {
+        "recon_post": _per_sample_mse(model.decode(mu_post, text), target),
+        "recon_prior": _per_sample_mse(model.decode(mu_prior, text), target),
+        "shuffled": _per_sample_mse(model.decode(shuffled, text), target),
+        "text_zero": _per_sample_mse(model.decode(mu_prior, torch.zeros_like(text)), target),
+        "z_zero": _per_sample_mse(model.decode(torch.zeros_like(mu_post), text), target),
+        "kl": gaussian_kl(mu_post, sigma_post, mu_prior, sigma_prior).sum(-1),
+        "mu_prior": mu_prior, "text_latent": model.text_latent(text),
+    }
 
 
 def _retrieval(query: torch.Tensor, q_task, q_episode, gallery: torch.Tensor, g_task, g_episode) -> tuple[float, float]:
@@ -50,32 +91,52 @@ def _retrieval(query: torch.Tensor, q_task, q_episode, gallery: torch.Tensor, g_
     return float(nearest), sum(hits) / len(hits)
 
 
+def _goal_rows(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    n = len(batch["task_id"])
+    use = batch.get("goal_valid", torch.ones(n, dtype=torch.bool))
+    return use & batch.get("has_images", torch.ones(n, dtype=torch.bool))
+
+
+def goal_probe_r2(train_z: torch.Tensor, train_goal: torch.Tensor, test_z: torch.Tensor, test_goal: torch.Tensor,
+                  *, ridge: float = PROBE_RIDGE) -> float:
+    """R^2 on ``test`` of a ridge regression ``z [N, D] -> goal [N, G]`` fitted on ``train`` (pooled over G)."""
+    if len(train_z) < 2 or len(test_z) < 2:
+        raise ValueError(f"goal probe: need at least 2 training and 2 test samples, got {len(train_z)} and "
+                         f"{len(test_z)}")
+    z_mean, g_mean = train_z.mean(0), train_goal.mean(0)
+    x, y = (train_z - z_mean).double(), (train_goal - g_mean).double()
+    weights = torch.linalg.solve(x.T @ x + ridge * torch.eye(x.shape[1], dtype=x.dtype), x.T @ y)
+    predicted = (test_z - z_mean).double() @ weights + g_mean.double()
+    sse = (predicted - test_goal.double()).square().sum()
+    sst = (test_goal.double() - test_goal.double().mean(0)).square().sum()
+    return float(1.0 - sse / sst)
+
+
 @torch.no_grad()
-def intent_metrics(model, batch: dict[str, torch.Tensor], gallery: dict[str, torch.Tensor] | None = None
-                   ) -> dict[str, float]:
-    """Table I metrics on ``batch`` (keys: ego, exo, input_ids, attention_mask, motion, task_id, episode);
-    retrieval searches ``gallery`` (same keys, default: the batch itself)."""
+def intent_metrics(model, batch: dict[str, torch.Tensor], gallery: dict[str, torch.Tensor] | None = None, *,
+                   chunk: int = 256) -> dict[str, float]:
+    """Table I metrics and the goal probe on ``batch`` (keys: ego, exo, input_ids, attention_mask, motion,
+    task_id, episode; optional has_images, goal, goal_valid); retrieval searches and the goal probe is fitted on
+    ``gallery`` (same keys, default: the batch itself). Evaluated in chunks of ``chunk`` samples."""
     model.eval()
-    ego, exo, ids, mask, m = batch["ego"], batch["exo"], batch["input_ids"], batch["attention_mask"], batch["motion"]
-    task, episode = batch["task_id"], batch["episode"]
-    feature, text = model.encode(ego, exo, ids, mask)
-    mu_prior, sigma_prior = model.prior(feature)
-    mu_post, sigma_post = model.posterior(feature, m, mu_prior)
-    recon_post = _mse(model.decode(mu_post, text), m)
-    recon_prior = _mse(model.decode(mu_prior, text), m)
-    shuffled, _ = model.posterior(feature, m.roll(1, dims=0), mu_prior)
-    kl = 0.5 * (torch.log(sigma_prior**2 / sigma_post**2) + (sigma_post**2 + (mu_post - mu_prior) ** 2)
-                / sigma_prior**2 - 1).sum(-1).mean()
+    parts = [_sample_terms(model, part) for part in _chunks(batch, chunk)]
+    terms = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    mean = {k: float(v.mean()) for k, v in terms.items() if v.dim() == 1}
+    task, episode, mu_prior = batch["task_id"], batch["episode"], terms["mu_prior"]
     gallery = batch if gallery is None else gallery
-    g_latent = mu_prior if gallery is batch else _prior_means(model, gallery)
+    g_latent = mu_prior if gallery is batch else _prior_means(model, gallery, chunk)
     cross, same_task = _retrieval(mu_prior, task, episode, g_latent, gallery["task_id"], gallery["episode"])
-    text_latent = model.text_latent(text)
-    text_hits = (F.normalize(text_latent, dim=-1) @ F.normalize(mu_prior, dim=-1).T).argmax(dim=1)
-    return {
-        "recon_post": recon_post, "recon_prior": recon_prior,
-        "future_shuffle_gap": _mse(model.decode(shuffled, text), m) - recon_post, "kl": float(kl),
+    text_hits = (F.normalize(terms["text_latent"], dim=-1) @ F.normalize(mu_prior, dim=-1).T).argmax(dim=1)
+    metrics = {
+        "recon_post": mean["recon_post"], "recon_prior": mean["recon_prior"],
+        "future_shuffle_gap": mean["shuffled"] - mean["recon_post"], "kl": mean["kl"],
         "retrieval_cross_episode": cross, "retrieval_same_task": same_task,
         "retrieval_top1": float((task[text_hits] == task).float().mean()),
-        "text_use_gap_zero": _mse(model.decode(mu_prior, torch.zeros_like(text)), m) - recon_prior,
-        "z_use_gap": _mse(model.decode(torch.zeros_like(mu_post), text), m) - recon_post,
+        "text_use_gap_zero": mean["text_zero"] - mean["recon_prior"],
+        "z_use_gap": mean["z_zero"] - mean["recon_post"],
     }  # fmt: skip
+    if "goal" in batch and "goal" in gallery:
+        train_rows, test_rows = _goal_rows(gallery), _goal_rows(batch)
+        metrics["goal_probe_r2"] = goal_probe_r2(g_latent[train_rows], gallery["goal"][train_rows],
+                                                 mu_prior[test_rows], batch["goal"][test_rows])
+    return metrics

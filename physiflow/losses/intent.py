@@ -2,13 +2,18 @@
 
 ``L = L_recon + beta KL(post || prior) + L_PC + L_VL + L_aux + lambda_disc L_disc`` where
 
-* ``L_recon`` — time-weighted MSE of the reconstructed motion increments (``w_t = decay^(t-1)``, normalised);
-* ``KL`` — ``KL(N(mu_post, sigma_post^2) || N(mu_rho, sigma_rho^2))`` summed over latent dimensions;
+* ``L_recon`` — time-weighted MSE of the reconstructed motion increments, standardised by the model's fitted
+  statistics (``w_t = decay^(t-1)``, normalised);
+* ``KL`` — ``KL(N(mu_post, sigma_post^2) || N(mu_rho, sigma_rho^2))`` summed over latent dimensions, each
+  dimension's batch mean floored at ``free_bits`` nats (free bits: a dimension below the floor costs nothing,
+  so the posterior can carry the future without the KL pulling it back onto the prior);
 * ``L_PC`` — prior/posterior consistency: decoder output from ``mu_rho`` vs from ``mu_post`` (posterior
   side detached, so the prior learns to imitate the posterior);
 * ``L_VL`` — InfoNCE between ``mu_rho`` and the text embeddings of the batch (cosine / ``tau``);
 * ``L_aux`` — instruction (task) classification from ``mu_rho`` + a z-use margin (decoding with z must beat
-  decoding with z = 0 by ``zuse_margin``) + a ``sigma_rho`` regulariser (``mean(log(sigma_rho)^2)``);
+  decoding with z = 0 by ``zuse_margin``) + a ``sigma_rho`` regulariser (``mean(log(sigma_rho)^2)``) + goal
+  regression from ``mu_rho`` (MSE to the task's goal point in the robot's heading frame, in metres, on the
+  samples with images and a goal; skipped when the batch has no ``goal``);
 * ``L_disc`` — the modality discriminator (vision-language vs language-only) behind gradient reversal.
 
 Phase 1 (``step < phase1_steps``) optimises recon + KL only; phase 2 warms PC, VL, aux and disc in linearly over
@@ -22,6 +27,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from torch.distributions import Normal, kl_divergence
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
@@ -31,6 +37,7 @@ class CurriculumWeights:
     """Weights, schedule and ablation switches of :class:`CVAECurriculumLoss`."""
 
     beta: float = 0.01
+    free_bits: float = 0.0  # nats per latent dimension below which the KL costs nothing
     pc: float = 1.0
     vl: float = 0.1
     classification: float = 0.1
@@ -38,6 +45,7 @@ class CurriculumWeights:
     sigma: float = 0.01
     disc: float = 0.1
     tau: float = 0.07
+    goal: float = 0.0
     zuse_margin: float = 0.05
     time_decay: float = 0.9
     phase1_steps: int = 1000
@@ -62,6 +70,8 @@ class CVAECurriculumLoss(LossModule):
         motion: str = "motion_increments"
         has_images: str = "has_images"
         task_id: str = "task_id"
+        goal: str = "goal"
+        goal_valid: str = "goal_valid"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -102,28 +112,50 @@ class CVAECurriculumLoss(LossModule):
         out = self.model(tensordict.get(k.ego, None), tensordict.get(k.exo, None), tensordict.get(k.input_ids),
                          tensordict.get(k.attention_mask), motion, has_images)
         weights = self.phase_weights()
-        recon = self._weighted_mse(out["recon"], motion)
-        var_post, var_prior = out["sigma_post"].square(), out["sigma_prior"].square()
-        kl = 0.5 * (torch.log(var_prior / var_post) + (var_post + (out["mu_post"] - out["mu_prior"]).square())
-                    / var_prior - 1).sum(-1).mean()
+        recon = self._weighted_mse(out["recon"], out["target"])
+        kl_dims = gaussian_kl(out["mu_post"], out["sigma_post"], out["mu_prior"], out["sigma_prior"]).mean(0)
+        kl = kl_dims.sum()
+        kl_cost = kl_dims.clamp_min(w.free_bits).sum() if w.free_bits > 0 else kl
         pc = self._weighted_mse(out["recon_prior"], out["recon_post_mean"].detach())
         logits = F.normalize(out["mu_prior"], dim=-1) @ F.normalize(out["text_latent"], dim=-1).T / w.tau
         vl = F.cross_entropy(logits, torch.arange(logits.shape[0], device=logits.device))
-        aux = self._aux(tensordict.get(k.task_id), out, motion)
-        modality = has_images if has_images is not None else torch.ones(motion.shape[0], dtype=torch.bool)
+        aux = self._aux(tensordict, out, has_images)
+        modality = has_images if has_images is not None else torch.ones(motion.shape[0], dtype=torch.bool,
+                                                                        device=motion.device)
         disc = F.binary_cross_entropy_with_logits(self.model.discriminate(out["z"]), modality.float())
         terms = {"recon": recon, "kl": kl, "pc": pc, "vl": vl, "aux": aux, "disc": disc}
-        result = {f"loss_{name}": weights[name] * value for name, value in terms.items()}
+        result = {f"loss_{name}": weights[name] * (kl_cost if name == "kl" else value)
+                  for name, value in terms.items()}
         result.update({f"raw_{name}": value.detach() for name, value in terms.items()})
         result.update({f"weight_{name}": torch.tensor(value) for name, value in weights.items()})
         result["phase"] = torch.tensor(1 if w.curriculum and int(self.step) < w.phase1_steps else 2)
         return TensorDict(result)
 
-    def _aux(self, task_id: torch.Tensor, out: dict, motion: torch.Tensor) -> torch.Tensor:
-        w = self.weights
-        classification = F.cross_entropy(out["task_logits"], task_id)
-        with_z = (out["recon"] - motion).square().mean()
-        without_z = (self.model.decode(torch.zeros_like(out["z"]), out["text_feature"]) - motion).square().mean()
+    def _aux(self, tensordict: TensorDictBase, out: dict, has_images: torch.Tensor | None) -> torch.Tensor:
+        k, w = self.tensor_keys, self.weights
+        classification = F.cross_entropy(out["task_logits"], tensordict.get(k.task_id))
+        target = out["target"]
+        with_z = (out["recon"] - target).square().mean()
+        without_z = (self.model.decode(torch.zeros_like(out["z"]), out["text_feature"]) - target).square().mean()
         zuse = F.relu(w.zuse_margin - (without_z - with_z))
         sigma = torch.log(out["sigma_prior"]).square().mean()
-        return w.classification * classification + w.zuse * zuse + w.sigma * sigma
+        return w.classification * classification + w.zuse * zuse + w.sigma * sigma + w.goal * self._goal(
+            tensordict, out["goal"], has_images)
+
+    def _goal(self, tensordict: TensorDictBase, predicted: torch.Tensor, has_images: torch.Tensor | None):
+        """MSE of the goal head on the samples with images and a goal (0 when there are none)."""
+        k = self.tensor_keys
+        goal = tensordict.get(k.goal, None)
+        if goal is None or self.weights.goal == 0:
+            return predicted.sum() * 0.0
+        use = tensordict.get(k.goal_valid, torch.ones(goal.shape[0], dtype=torch.bool, device=goal.device))
+        if has_images is not None:
+            use = use & has_images
+        if not use.any():
+            return predicted.sum() * 0.0
+        return (predicted[use] - goal[use]).square().sum(-1).mean()
+
+
+def gaussian_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
+    """``KL(N(mu_q, sigma_q^2) || N(mu_p, sigma_p^2))`` per dimension, ``[..., D]`` (torch.distributions')."""
+    return kl_divergence(Normal(mu_q, sigma_q), Normal(mu_p, sigma_p))

@@ -3,21 +3,27 @@
 * Towers: SigLIP vision (ego and exo views) and SigLIP text, loaded with ``from_pretrained`` (a model id
   such as ``google/siglip-base-patch16-224`` or a local directory) or built from configs; frozen, with
   LoRA adapters (peft) on their attention projections unless ``use_lora=False``.
-* A fusion transformer over ``[ego tokens, exo tokens, text tokens]`` (a learned "no image" token stands in
+* A fusion transformer over ``[ego tokens, exo tokens, text tokens]`` (patch tokens optionally average-pooled
+  ``vision_pool`` x ``vision_pool``) (a learned "no image" token stands in
   for language-only samples) gives a pooled vision-language feature.
 * Prior ``p(z | V, T) = N(mu_rho, sigma_rho^2)``; posterior encoder ``q(mu_E, sigma_E | V, T, m_{t+1:t+H})``;
   residual posterior ``mu_post = mu_rho + mu_E``, ``sigma_post = sigma_E``. ``z_vl`` is sampled from the
   posterior in training and from the prior at inference.
 * A motion decoder reconstructs the motion increments ``[H, 38]`` from ``z`` and the text feature scaled by
-  ``text_scale``; a modality discriminator behind gradient reversal; an instruction (task) classifier.
+  ``text_scale``; a modality discriminator behind gradient reversal; an instruction (task) classifier; a goal
+  head (the task's goal point in the robot's heading frame from the prior mean).
+* Motion increments are standardised per feature with statistics fitted on the training set
+  (:meth:`IntentCVAE.fit_motion_statistics`, stored with the weights): the posterior reads and the decoder
+  writes standardised increments, so every feature weighs the same in the reconstruction and against the KL.
 
-Shapes: images ``[B, 3, S, S]`` float in [-1, 1] (:func:`preprocess_images` converts uint8 ``[B, H, W, 3]``),
+Shapes: images ``[B, 3, S, S]`` float in [-1, 1] or uint8 ``[B, H, W, 3]`` (converted by :func:`preprocess_images`),
 ``input_ids``/``attention_mask`` ``[B, L]``, ``motion`` increments ``[B, H, 38]``, ``has_images [B]`` bool.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,6 +55,9 @@ class IntentCVAEConfig:
     lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
     text_scale: float = 1.0  # text-conditioning scale of the motion decoder (0 = ablation "text scale 0")
     image_size: int = 224
+    vision_pool: int = 1  # average-pool the patch grid by this factor before fusion (fewer fusion tokens)
+    goal_dim: int = 2  # the goal head's output (a point in the robot's heading frame)
+    motion_std_floor: float = 1e-4  # smallest standard deviation used to standardise an increment feature
     vision_config: dict = field(default_factory=dict)  # SiglipVisionConfig kwargs (tiny configs for tests)
     text_config: dict = field(default_factory=dict)
 
@@ -122,13 +131,50 @@ class IntentCVAE(nn.Module):
         self.text_latent = nn.Linear(d, c.latent_dim)  # text embedding in latent space for InfoNCE
         self.discriminator = _mlp(c.latent_dim, 1, d)
         self.classifier = nn.Linear(c.latent_dim, c.num_tasks)
+        self.goal_head = nn.Linear(c.latent_dim, c.goal_dim)
+        self.register_buffer("motion_mean", torch.zeros(c.motion_dim))
+        self.register_buffer("motion_std", torch.ones(c.motion_dim))
+
+    # ----------------------------------------------------------------- motion statistics
+    @torch.no_grad()
+    def fit_motion_statistics(self, motion: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Per-feature mean and standard deviation of the increments ``motion [N, H, 38]`` over the frames where
+        ``mask [N, H]`` is true (all by default); the deviation is floored at ``motion_std_floor``."""
+        if motion.dim() != 3 or motion.shape[-1] != self.config.motion_dim:
+            raise ValueError(f"motion: expected [N, H, {self.config.motion_dim}], got {tuple(motion.shape)}")
+        frames = motion[mask] if mask is not None else motion.reshape(-1, motion.shape[-1])
+        if frames.shape[0] < 2:
+            raise ValueError(f"motion: need at least 2 valid frames to fit statistics, got {frames.shape[0]}")
+        self.motion_mean.copy_(frames.mean(0))
+        self.motion_std.copy_(frames.std(0).clamp_min(self.config.motion_std_floor))
+
+    def standardize(self, motion: torch.Tensor) -> torch.Tensor:
+        """Raw increments ``[..., 38]`` -> standardised (what the posterior reads and the decoder writes)."""
+        return (motion - self.motion_mean) / self.motion_std
+
+    def destandardize(self, motion: torch.Tensor) -> torch.Tensor:
+        """Standardised increments ``[..., 38]`` (e.g. :meth:`decode`'s output) -> raw."""
+        return motion * self.motion_std + self.motion_mean
 
     # ----------------------------------------------------------------- encoders
     def _view_tokens(self, images: torch.Tensor | None, has_images: torch.Tensor, view: int, batch: int):
         if images is None:
             return self.no_image.expand(batch, 1, -1)
-        tokens = self.vision_proj(self.vision(pixel_values=images).last_hidden_state) + self.view_embed[view]
+        if images.dtype == torch.uint8:
+            images = preprocess_images(images, size=self.config.image_size, key=("ego", "exo")[view])
+        tokens = self.vision_proj(self._pool(self.vision(pixel_values=images).last_hidden_state)) + self.view_embed[view]
         return torch.where(has_images[:, None, None], tokens, self.no_image.expand_as(tokens))
+
+    def _pool(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Average ``vision_pool`` x ``vision_pool`` neighbourhoods of the square patch grid ``[B, P, C]``."""
+        k = self.config.vision_pool
+        if k == 1:
+            return tokens
+        side = math.isqrt(tokens.shape[1])
+        if side * side != tokens.shape[1] or side % k:
+            raise ValueError(f"vision_pool={k} needs a square patch grid divisible by it, got {tokens.shape[1]} patches")
+        grid = tokens.transpose(1, 2).reshape(tokens.shape[0], -1, side, side)
+        return F.avg_pool2d(grid, k).flatten(2).transpose(1, 2)
 
     def encode(self, ego, exo, input_ids, attention_mask, has_images=None) -> tuple[torch.Tensor, torch.Tensor]:
         """Fused vision-language feature ``[B, D]`` and the text feature ``[B, D]``."""
@@ -155,12 +201,13 @@ class IntentCVAE(nn.Module):
         return self._gaussian(self.prior_head(feature))
 
     def posterior(self, feature, motion, mu_prior) -> tuple[torch.Tensor, torch.Tensor]:
-        """Residual posterior: ``mu_post = mu_rho + mu_E``, ``sigma_post = sigma_E``."""
+        """Residual posterior: ``mu_post = mu_rho + mu_E``, ``sigma_post = sigma_E``; ``motion``: standardised
+        increments ``[B, H, 38]``."""
         mu_e, sigma_e = self._gaussian(self.posterior_head(torch.cat([feature, motion.flatten(1)], -1)))
         return mu_prior + mu_e, sigma_e
 
     def decode(self, z: torch.Tensor, text_feature: torch.Tensor) -> torch.Tensor:
-        """Motion increments ``[B, H, 38]`` from ``z`` and the text feature scaled by ``text_scale``."""
+        """Standardised motion increments ``[B, H, 38]`` from ``z`` and the text feature scaled by ``text_scale``."""
         out = self.decoder(torch.cat([z, self.config.text_scale * text_feature], dim=-1))
         return out.view(-1, self.config.horizon, self.config.motion_dim)
 
@@ -181,15 +228,18 @@ class IntentCVAE(nn.Module):
         return TensorDictModule(IntentPrior(self, tokenizer=tokenizer), in_keys=list(in_keys), out_keys=list(out_keys))
 
     def forward(self, ego, exo, input_ids, attention_mask, motion, has_images=None) -> dict[str, torch.Tensor]:
-        """The training path: every quantity the curriculum loss needs."""
+        """The training path: every quantity the curriculum loss needs (``motion``: raw increments; ``target``:
+        the same standardised, what ``recon*`` reconstruct)."""
         feature, text_feature = self.encode(ego, exo, input_ids, attention_mask, has_images)
         mu_prior, sigma_prior = self.prior(feature)
-        mu_post, sigma_post = self.posterior(feature, motion, mu_prior)
+        target = self.standardize(motion)
+        mu_post, sigma_post = self.posterior(feature, target, mu_prior)
         z = mu_post + sigma_post * torch.randn_like(mu_post)
         return {"mu_prior": mu_prior, "sigma_prior": sigma_prior, "mu_post": mu_post, "sigma_post": sigma_post,
                 "z": z, "recon": self.decode(z, text_feature), "recon_prior": self.decode(mu_prior, text_feature),
                 "recon_post_mean": self.decode(mu_post, text_feature), "text_latent": self.text_latent(text_feature),
-                "task_logits": self.classifier(mu_prior), "text_feature": text_feature}
+                "task_logits": self.classifier(mu_prior), "goal": self.goal_head(mu_prior), "target": target,
+                "text_feature": text_feature}
 
     # ----------------------------------------------------------------- checkpoints
     def save(self, path: str | Path) -> Path:

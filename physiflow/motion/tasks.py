@@ -138,6 +138,38 @@ SUCCESS: Mapping[str, Callable[[MotionClip, Mapping[str, Any]], dict[str, float]
 }
 
 
+GOAL_TURN_RADIUS_M = 1.0
+"""A turn's goal point lies this far from the start along the heading the turn ends at."""
+
+
+def task_goal(task: str, metadata: Mapping[str, Any]) -> np.ndarray | None:
+    """Where ``task`` leads, as a world point ``[2]`` (the motions start at the origin facing +x):
+
+    the target position for navigation and walking, the seat for sitting and standing up, the item for
+    circling, and for a turn the point :data:`GOAL_TURN_RADIUS_M` along the final heading. ``None`` for a task
+    with no goal in the plane (``raise_arm``).
+    """
+    check_task(task)
+    if task in ("navigation_long", "navigation_short", "locomotion"):
+        return np.asarray(metadata["target_position"], dtype=float)
+    if task in SEATED_TASKS:
+        return np.asarray(metadata["seat_position"], dtype=float)
+    if task == "navigate_circle":
+        return np.asarray(metadata["item_position"], dtype=float)
+    if task in ("turn_around", "turn_left"):
+        angle = float(metadata["turn_angle"])
+        return GOAL_TURN_RADIUS_M * np.array([math.cos(angle), math.sin(angle)])
+    return None
+
+
+def goal_in_heading_frame(goal: np.ndarray, root_pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """The world point ``goal [2]`` seen from each frame's robot: ``[T, 2]`` in its heading frame (x forward,
+    y left), from root positions ``[T, >=2]`` and headings ``[T]`` (rad)."""
+    rel = np.asarray(goal, dtype=float)[None, :] - root_pos[:, :2]
+    c, s = np.cos(heading), np.sin(heading)
+    return np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=1)
+
+
 def evaluate_task(task: str, trajectory: MotionClip, metadata: Mapping[str, Any]) -> dict[str, float]:
     """Task-specific errors and a ``success`` flag for ``trajectory`` (see :data:`TOLERANCES`)."""
     check_task(task)

@@ -3,27 +3,42 @@
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
+from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
 from physiflow.collectors.vla_dataset import VLADataset
 from physiflow.losses.intent import CurriculumWeights, CVAECurriculumLoss
-from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig, preprocess_images
+from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
 
 TINY_TOWERS = {"vision_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
-                                 "num_attention_heads": 2, "patch_size": 16},
+                                 "num_attention_heads": 2},
                "text_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
                                "num_attention_heads": 2, "vocab_size": 128, "max_position_embeddings": 16}}
+TINY_PATCH_GRID = 8  # tiny vision towers cut each view into an 8 x 8 grid of patches, whatever the image size
 
 
-def prepare_samples(dataset: VLADataset, tokenizer, image_size: int) -> dict[str, torch.Tensor]:
-    """Model inputs of every sample: images in [-1, 1], tokens, motion increments ``[N, H, 38]``."""
+def tiny_towers(image_size: int) -> dict:
+    """Tower configs for tests and CPU-scale runs (no download): :data:`TINY_TOWERS` with the patch size that
+    cuts an ``image_size`` view into :data:`TINY_PATCH_GRID` x :data:`TINY_PATCH_GRID` patches."""
+    if image_size % TINY_PATCH_GRID:
+        raise ValueError(f"image_size must be a multiple of {TINY_PATCH_GRID} for the tiny towers, got {image_size}")
+    vision = {**TINY_TOWERS["vision_config"], "patch_size": image_size // TINY_PATCH_GRID}
+    return {"vision_config": vision, "text_config": dict(TINY_TOWERS["text_config"])}
+
+
+def prepare_samples(dataset: VLADataset, tokenizer) -> dict[str, torch.Tensor]:
+    """Model inputs of every sample: uint8 views ``[N, S, S, 3]`` (the model converts each batch), tokens,
+    raw motion increments ``[N, H, 38]`` with their mask, task, episode, modality and the goal."""
     data = dataset.data
     tokens = tokenizer(dataset.instructions)
     states = torch.cat([data["state_heading"][:, None], data["motion"]], dim=1)
-    return {"ego": preprocess_images(data["pixels", "ego"].clone(), size=image_size, key="('pixels', 'ego')"),
-            "exo": preprocess_images(data["pixels", "exo"].clone(), size=image_size, key="('pixels', 'exo')"),
-            **tokens, "motion": states.diff(dim=1) * data["motion_mask"][..., None], "task_id": data["task_id"],
-            "episode": data["episode"], "has_images": data["has_images"]}
+    out = {"ego": data["pixels", "ego"].contiguous(), "exo": data["pixels", "exo"].contiguous(), **tokens,
+           "motion": states.diff(dim=1) * data["motion_mask"][..., None], "motion_mask": data["motion_mask"],
+           "task_id": data["task_id"], "episode": data["episode"], "has_images": data["has_images"]}
+    if "goal" in data.keys():
+        out.update(goal=data["goal"], goal_valid=data["goal_valid"])
+    return out
 
 
 def split_by_episode(samples: dict, val_episodes: set[int]) -> tuple[dict, dict]:
@@ -34,32 +49,39 @@ def split_by_episode(samples: dict, val_episodes: set[int]) -> tuple[dict, dict]
 
 def train_intent(samples: dict, *, steps: int, batch_size: int = 32, image_size: int = 64, siglip=None,
                  model_kw: dict | None = None, loss_kw: dict | None = None, seed: int = 0, lr: float = 3e-4,
-                 progress: bool = True) -> IntentCVAE:
+                 progress: bool = True, logger: Logger | None = None, log_every: int = 50) -> IntentCVAE:
     """An :class:`IntentCVAE` (tiny towers unless ``siglip`` names real weights) trained ``steps`` AdamW steps;
-    the curriculum's phase 1 and warm-up take a third of the steps each."""
+    the motion statistics are fitted on ``samples`` first, and the curriculum's phase 1 and warm-up take a
+    third of the steps each. ``logger`` (a torchrl logger) gets every ``loss_*``/``raw_*`` entry."""
     torch.manual_seed(seed)
-    config = IntentCVAEConfig(image_size=image_size, **({} if siglip else TINY_TOWERS), **(model_kw or {}))
+    config = IntentCVAEConfig(image_size=image_size, **({} if siglip else tiny_towers(image_size)), **(model_kw or {}))
     model = IntentCVAE(config, pretrained=siglip)
-    weights = CurriculumWeights(phase1_steps=steps // 3, warmup_steps=steps // 3, **(loss_kw or {}))
+    model.fit_motion_statistics(samples["motion"], samples.get("motion_mask"))
+    weights = CurriculumWeights(**{"phase1_steps": steps // 3, "warmup_steps": steps // 3, **(loss_kw or {})})
     loss = CVAECurriculumLoss(model, weights)
     loss.set_keys(ego="ego", exo="exo", motion="motion")
     optimizer = torch.optim.AdamW([p for p in loss.parameters() if p.requires_grad], lr=lr)
     n = len(samples["task_id"])
     generator = torch.Generator().manual_seed(seed)
-    for _ in tqdm(range(steps), desc="intent CVAE", disable=not progress):
+    for step in tqdm(range(steps), desc="intent CVAE", disable=not progress):
         idx = torch.randint(0, n, (batch_size,), generator=generator)
-        out = loss({k: v[idx] for k, v in samples.items()})
+        out = loss(TensorDict({k: v[idx] for k, v in samples.items()}, batch_size=[batch_size]))
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         optimizer.zero_grad()
         total.backward()
         optimizer.step()
         loss.step_schedule()
+        if logger is not None and step % log_every == 0:
+            for key, value in out.items():
+                if key.startswith(("loss_", "raw_")):
+                    logger.log_scalar(f"intent/{key}", float(value), step=step)
     return model.eval()
 
 
 @torch.no_grad()
 def prior_latents(model: IntentCVAE, samples: dict, *, batch_size: int = 256) -> torch.Tensor:
     """The prior mean ``z_vl [N, D]`` of every sample (what the flow model is conditioned on at inference)."""
+    model.eval()
     out = []
     for start in range(0, len(samples["task_id"]), batch_size):
         part = {k: v[start : start + batch_size] for k, v in samples.items()}

@@ -139,7 +139,7 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
     dataset = generate_vla_dataset(out / "dataset", VLADatasetConfig(episodes=config.episodes, seed=config.seed,
                                                                       image_size=config.image_size),
                                    workers=config.dataset_workers)
-    samples = prepare_samples(dataset, load_tokenizer(config.siglip), config.image_size)
+    samples = prepare_samples(dataset, load_tokenizer(config.siglip))
     lap("stage2_dataset")
     intent, flow, flow_no_stage4 = train_stages_2_to_4(samples, dataset, tracker, config, logger, report, lap)
     ablation = {}
