@@ -202,7 +202,8 @@ def test_free_bits_floor_each_latent_dimension():
     torch.manual_seed(0)
     floored = CVAECurriculumLoss(model, CurriculumWeights(beta=1.0, free_bits=100.0))(td)
     torch.testing.assert_close(floored["raw_kl"], plain["raw_kl"])  # the metric is the true KL
-    assert float(floored["loss_kl"].detach()) == pytest.approx(100.0 * model.config.latent_dim)  # every dimension floored
+    # every dimension below the floor: the cost is the floor times the latent size
+    assert float(floored["loss_kl"].detach()) == pytest.approx(100.0 * model.config.latent_dim)
 
 
 def test_goal_regression_uses_samples_with_images_and_a_goal():

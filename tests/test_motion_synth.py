@@ -64,7 +64,7 @@ def test_checks_catch_implausible_motion():
     slid[:, 0] += np.linspace(0, 0.5, good.num_frames)  # the whole body drifts: stance feet slide
     drifting = MotionClip(good.fps, slid, good.root_quat, good.joint_pos)
     assert any("sliding" in f for f in check_motion(drifting).failures)
-    meta = dict(synthesize("turn_left", seed=0).metadata, turn_angle=3.0)
+    meta = dict(synthesize("turn_around", seed=0).metadata)
     assert any("not achieved" in f for f in check_motion(synthesize("turn_left", seed=0).clip, meta).failures)
     assert QualityLimits().penetration_m == 0.01
 
@@ -83,3 +83,22 @@ def test_task_goals_in_the_world_and_seen_from_the_robot():
     # a robot at (1, 1) facing +y sees the point (1, 3) 2 m straight ahead
     np.testing.assert_allclose(goal_in_heading_frame(np.array([1.0, 3.0]), np.array([[1.0, 1.0, 0.7]]),
                                                      np.array([np.pi / 2])), [[2.0, 0.0]], atol=1e-12)
+
+
+def test_predicates_judge_what_the_instruction_names():
+    """"turn left" and "walk forward" name no angle or distance: any turn or walk in the task's range succeeds;
+    "turn around" succeeds either way round."""
+    from physiflow.motion.tasks import TURN_LEFT_RANGE_DEG
+
+    for degrees, ok in ((TURN_LEFT_RANGE_DEG[0], True), (TURN_LEFT_RANGE_DEG[1] + 9, True), (135.0, False),
+                        (40.0, False)):
+        motion = synthesize("turn_left", seed=0, turn_angle=np.radians(degrees))
+        other = synthesize("turn_left", seed=1, turn_angle=np.radians(90.0))  # judged against another draw
+        assert evaluate_task("turn_left", motion.clip, other.metadata)["success"] == ok
+    right_way = synthesize("turn_around", seed=0, turn_angle=-np.pi)
+    assert evaluate_task("turn_around", right_way.clip, {"turn_angle": np.pi})["success"]
+    short = synthesize("locomotion", seed=0, distance=1.6)
+    result = evaluate_task("locomotion", short.clip, synthesize("locomotion", seed=2, distance=3.9).metadata)
+    assert result["success"] and result["travelled_m"] == pytest.approx(1.6, abs=0.3)
+    stay = synthesize("turn_left", seed=0, turn_angle=0.0)
+    assert not evaluate_task("locomotion", stay.clip, short.metadata)["success"]

@@ -117,7 +117,7 @@ def test_task_evaluation_writes_table_ii(system, tmp_path):
 
 
 def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
-    """`eval tasks` without --system: the ground-truth motion through a tracker, no rendering, each episode's
+    """`eval tasks --tracker`: the ground-truth motion through a tracker alone, no rendering, each episode's
     predicate figures in the JSON; usage errors before any work."""
     import json
 
@@ -135,7 +135,8 @@ def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
     (episode,) = result["episode_records"]
     assert "hand_above_head_m" in episode["outcome"] and isinstance(episode["outcome"]["success"], bool)
     for bad, message in ((["--episodes", "0"], "must be > 0"), (["--json", str(tmp_path)], "is a folder"),
-                         (["--variants", "physiflow"], "need --system"), (["--pushes", "-1"], "--pushes must be")):
+                         (["--variants", "physiflow"], "need a system"), (["--pushes", "-1"], "--pushes must be"),
+                         (["--system", str(tmp_path)], "not both")):
         args = ["tasks", "--tracker", str(path), "--json", str(out), *bad]
         with pytest.raises(SystemExit) as exit_info:
             main(args)

@@ -2,5 +2,8 @@
 
 from pathlib import Path
 
-SHIPPED_STUDENT = Path(__file__).resolve().parents[1] / "checkpoints" / "tracker_student.safetensors"
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+SHIPPED_STUDENT = CHECKPOINTS / "tracker_student.safetensors"
 """The shipped student tracker (the default of every evaluation that needs a tracker)."""
+SHIPPED_SYSTEM = CHECKPOINTS / "system"
+"""The shipped system folder (``PhysiFlowSystem.load()`` without an argument; the default of ``eval tasks``)."""

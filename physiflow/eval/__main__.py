@@ -1,4 +1,4 @@
-"""``python -m physiflow.eval NAME ...``: evaluations (``tracking``, ``tasks``)."""
+"""``python -m physiflow.eval NAME ...``: evaluations (``tracking``, ``tasks``, ``intent``)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from physiflow.bench import positive_float, positive_int
-from physiflow.eval import SHIPPED_STUDENT
+from physiflow.eval import SHIPPED_STUDENT, SHIPPED_SYSTEM
 
 # Heavy modules (torch, MuJoCo, transformers) are imported only once the arguments are parsed and checked, so
 # that --help and usage errors answer at once.
@@ -54,7 +54,7 @@ def _tasks(args: argparse.Namespace) -> dict:
     from physiflow.modules.system import GroundTruthSystem, PhysiFlowSystem
     from physiflow.modules.tracker import MotionTracker
 
-    if args.system is None:
+    if args.system is None:  # a tracker alone, on the ground-truth motion
         system = GroundTruthSystem(MotionTracker.load(args.tracker))
     else:
         system = PhysiFlowSystem.load(args.system)
@@ -62,7 +62,8 @@ def _tasks(args: argparse.Namespace) -> dict:
                           episodes=args.episodes, seed=args.seed, pushes=args.pushes)
     print((args.out / "table2.md").read_text())
     episodes = json.loads((args.out / "episodes.json").read_text())
-    return {"system": str(args.system) if args.system else None, "tracker": str(args.tracker),
+    return {"system": str(args.system) if args.system else None,
+            "tracker": str(args.tracker) if args.tracker else None,
             "episodes": args.episodes, "seed": args.seed, "pushes": args.pushes, "rows": rows,
             "episode_records": episodes}
 
@@ -70,10 +71,11 @@ def _tasks(args: argparse.Namespace) -> dict:
 def _add_tasks_parser(sub) -> None:
     tasks = sub.add_parser("tasks", help="the nine-task evaluation (Table II) of a trained system")
     tasks.add_argument("--system", type=Path, default=None,
-                       help="folder written by PhysiFlowSystem.save (without it: the ground_truth_motion variant "
-                            "with --tracker)")
-    tasks.add_argument("--tracker", type=Path, default=SHIPPED_STUDENT,
-                       help="tracker checkpoint of the ground_truth_motion variant when --system is not given")
+                       help="folder written by PhysiFlowSystem.save (default: the shipped system, unless --tracker "
+                            "is given)")
+    tasks.add_argument("--tracker", type=Path, default=None,
+                       help="evaluate this tracker checkpoint alone on the ground-truth motion (the "
+                            "ground_truth_motion variant, no system)")
     tasks.add_argument("--episodes", type=positive_int, default=5, help="seeded episodes per task")
     tasks.add_argument("--seed", type=int, default=0)
     tasks.add_argument("--pushes", type=float, default=0.0,
@@ -99,11 +101,42 @@ def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Names
         setattr(args, name, list(given) if given else list(known))
     if not args.pushes >= 0:
         parser.error(f"--pushes must be >= 0 m/s, got {args.pushes}")
-    if args.system is None:
+    if args.system is not None and args.tracker is not None:
+        parser.error("give --system DIR or --tracker CHECKPOINT, not both")
+    if args.tracker is not None:
         others = [v for v in args.variants if v != "ground_truth_motion"]
         if others and "--variants" in (sys.argv if args.argv is None else args.argv):
-            parser.error(f"variants {others} need --system DIR (without it only ground_truth_motion runs)")
+            parser.error(f"variants {others} need a system (with --tracker only ground_truth_motion runs)")
         args.variants = ["ground_truth_motion"]
+    elif args.system is None:
+        args.system = SHIPPED_SYSTEM
+
+
+def _intent(args: argparse.Namespace) -> dict:
+    from physiflow.eval.intent import evaluate_intent
+    from physiflow.modules.system import PhysiFlowSystem
+
+    system = PhysiFlowSystem.load(args.system)
+    result = evaluate_intent(system.intent, args.out, episodes=args.episodes, probe_episodes=args.probe_episodes,
+                             siglip=system.siglip, workers=args.workers)
+    result["system"] = str(args.system)
+    for name, value in result["metrics"].items():
+        print(f"{name:26s} {value: .4f}")
+    for task, value in result["goal_probe_r2_per_task"].items():
+        print(f"goal_probe_r2[{task}]".ljust(26) + f" {value: .4f}")
+    return result
+
+
+def _add_intent_parser(sub) -> None:
+    intent = sub.add_parser("intent", help="Table I metrics, z_use_gap and goal_probe_r2 of a system's intent CVAE "
+                                           "on freshly generated held-out episodes")
+    intent.add_argument("--system", type=Path, default=SHIPPED_SYSTEM, help="system folder (default: the shipped one)")
+    intent.add_argument("--episodes", type=positive_int, default=45, help="test episodes (the nine tasks in turn)")
+    intent.add_argument("--probe-episodes", type=positive_int, default=90,
+                        help="other held-out episodes the goal probe is fitted on")
+    intent.add_argument("--workers", type=positive_int, default=2, help="processes generating the episodes")
+    intent.add_argument("--out", type=Path, default=Path("outputs/eval_intent"), help="where the datasets are cached")
+    intent.add_argument("--json", type=Path, required=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     tracking.add_argument("--synthesized", type=int, default=0, help="also evaluate N synthesized motions per task")
     tracking.add_argument("--json", type=Path, required=True)
     _add_tasks_parser(sub)
+    _add_intent_parser(sub)
     args = parser.parse_args(argv)
     args.argv = argv
     if args.json.is_dir():
@@ -129,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         _check_tasks_arguments(parser, args)
     if args.name == "tasks":
         result = _tasks(args)
+    elif args.name == "intent":
+        result = _intent(args)
     else:
         if args.synthesized < 0:
             parser.error(f"--synthesized must be >= 0, got {args.synthesized}")

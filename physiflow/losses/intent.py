@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from torch.distributions import Normal, kl_divergence
 from tensordict import TensorDict, TensorDictBase
+from torch.distributions import Normal, kl_divergence
 from torchrl.objectives import LossModule
 
 

@@ -162,7 +162,8 @@ class IntentCVAE(nn.Module):
             return self.no_image.expand(batch, 1, -1)
         if images.dtype == torch.uint8:
             images = preprocess_images(images, size=self.config.image_size, key=("ego", "exo")[view])
-        tokens = self.vision_proj(self._pool(self.vision(pixel_values=images).last_hidden_state)) + self.view_embed[view]
+        patches = self._pool(self.vision(pixel_values=images).last_hidden_state)
+        tokens = self.vision_proj(patches) + self.view_embed[view]
         return torch.where(has_images[:, None, None], tokens, self.no_image.expand_as(tokens))
 
     def _pool(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -172,7 +173,8 @@ class IntentCVAE(nn.Module):
             return tokens
         side = math.isqrt(tokens.shape[1])
         if side * side != tokens.shape[1] or side % k:
-            raise ValueError(f"vision_pool={k} needs a square patch grid divisible by it, got {tokens.shape[1]} patches")
+            raise ValueError(f"vision_pool={k} needs a square patch grid divisible by it, got {tokens.shape[1]} "
+                             "patches")
         grid = tokens.transpose(1, 2).reshape(tokens.shape[0], -1, side, side)
         return F.avg_pool2d(grid, k).flatten(2).transpose(1, 2)
 

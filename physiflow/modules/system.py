@@ -154,9 +154,11 @@ class PhysiFlowSystem:
         return root
 
     @classmethod
-    def load(cls, root: str | Path) -> PhysiFlowSystem:
-        """A system saved by :meth:`save`."""
-        root = Path(root)
+    def load(cls, root: str | Path | None = None) -> PhysiFlowSystem:
+        """A system saved by :meth:`save`; without ``root``, the shipped one (:data:`physiflow.eval.SHIPPED_SYSTEM`)."""
+        from physiflow.eval import SHIPPED_SYSTEM
+
+        root = Path(root) if root is not None else SHIPPED_SYSTEM
         if not (root / SYSTEM_FILE).is_file():
             raise FileNotFoundError(f"no trained system at {root} (missing {SYSTEM_FILE}); run "
                                     "examples/quickstart.py or examples/train_system.py first")

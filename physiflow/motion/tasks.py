@@ -62,6 +62,11 @@ PHRASINGS: Mapping[str, tuple[str, ...]] = {
 }
 
 TOLERANCES = {"position_m": 0.3, "angle_deg": 10.0, "seat_height_m": 0.04, "seat_xy_m": 0.15, "circle_deg": 330.0}
+TURN_LEFT_RANGE_DEG = (60.0, 120.0)
+"""How far "turn left" turns: the synthesizer draws the angle in this range, and any turn in it (within the
+angle tolerance) succeeds; the instruction names no angle, so no policy can be held to the drawn one."""
+WALK_FORWARD_RANGE_M = (1.5, 4.0)
+"""How far "walk forward" walks, in the same sense (drawn by the synthesizer, accepted by the predicate)."""
 
 
 def instruction_for(task: str, rng: np.random.Generator, **words: str) -> str:
@@ -85,8 +90,18 @@ def _final_distance(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, floa
     return {"final_distance_m": distance, "success": distance <= TOLERANCES["position_m"]}
 
 
-def _turn(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, float]:
-    error = math.degrees(abs(_yaw_change(clip) - meta["turn_angle"]))
+def _outside(value: float, low: float, high: float) -> float:
+    """How far ``value`` lies outside ``[low, high]`` (0 inside)."""
+    return max(low - value, 0.0, value - high)
+
+
+def _turned_around(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, float]:
+    error = math.degrees(abs(abs(_yaw_change(clip)) - math.pi))  # either way round
+    return {"turn_error_deg": error, "success": error <= TOLERANCES["angle_deg"]}
+
+
+def _turned_left(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, float]:
+    error = _outside(math.degrees(_yaw_change(clip)), *TURN_LEFT_RANGE_DEG)
     return {"turn_error_deg": error, "success": error <= TOLERANCES["angle_deg"]}
 
 
@@ -114,8 +129,8 @@ def _stood_up(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, float]:
 def _walked(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, float]:
     direction = np.array([math.cos(meta["direction"]), math.sin(meta["direction"])])
     travelled = float((clip.root_pos[-1, :2] - clip.root_pos[0, :2]) @ direction)
-    error = abs(travelled - meta["distance"])
-    return {"distance_error_m": error, "success": error <= TOLERANCES["position_m"]}
+    error = _outside(travelled, *WALK_FORWARD_RANGE_M)
+    return {"travelled_m": travelled, "distance_error_m": error, "success": error <= TOLERANCES["position_m"]}
 
 
 def _arm_raised(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, float]:
@@ -132,8 +147,8 @@ SUCCESS: Mapping[str, Callable[[MotionClip, Mapping[str, Any]], dict[str, float]
     "navigate_circle": _circled,
     "stand_up": _stood_up,
     "locomotion": _walked,
-    "turn_around": _turn,
-    "turn_left": _turn,
+    "turn_around": _turned_around,
+    "turn_left": _turned_left,
     "raise_arm": _arm_raised,
 }
 

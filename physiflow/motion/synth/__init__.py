@@ -19,7 +19,14 @@ import numpy as np
 from physiflow.motion.clip import MotionClip, Seat
 from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET
 from physiflow.motion.synth.builder import GaitParams, MotionBuilder, seat_back_offset
-from physiflow.motion.tasks import SEATED_TASKS, TASKS, check_task, instruction_for
+from physiflow.motion.tasks import (
+    SEATED_TASKS,
+    TASKS,
+    TURN_LEFT_RANGE_DEG,
+    WALK_FORWARD_RANGE_M,
+    check_task,
+    instruction_for,
+)
 
 ITEMS = ("box", "ball", "bottle", "cone", "plant", "lamp", "bucket", "backpack")
 COLORS = ("red", "green", "blue", "yellow", "orange", "purple", "white", "black")
@@ -137,7 +144,7 @@ def _stand_up(rng, p):
 
 
 def _locomotion(rng, p):
-    distance = float(p.pop("distance", rng.uniform(1.5, 4.0)))
+    distance = float(p.pop("distance", rng.uniform(*WALK_FORWARD_RANGE_M)))
     direction = float(p.pop("direction", math.radians(rng.uniform(-10, 10))))
     end = distance * np.array([math.cos(direction), math.sin(direction)])
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
@@ -159,7 +166,7 @@ def _turn_around(rng, p):
 
 
 def _turn_left(rng, p):
-    return _turn(rng, p, math.radians(rng.uniform(60, 120)))
+    return _turn(rng, p, math.radians(rng.uniform(*TURN_LEFT_RANGE_DEG)))
 
 
 def _raise_arm(rng, p):

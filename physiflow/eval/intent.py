@@ -1,0 +1,56 @@
+"""The intent CVAE judged on episodes it was not trained on: Table I metrics, ``z_use_gap`` and the goal probe.
+
+Two fresh VLA datasets are generated with seeds of their own (kinematic replay in randomised scenes, at the
+model's image size): the *probe* episodes, on which the goal probe's ridge regression is fitted and in which
+retrieval searches, and the *test* episodes, on which every metric is scored
+(:func:`~physiflow.eval.intent_metrics.intent_metrics`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from physiflow.collectors.vla_dataset import VLADatasetConfig, generate_vla_dataset
+from physiflow.eval.intent_metrics import goal_probe_r2, intent_metrics
+from physiflow.modules.intent import IntentCVAE
+from physiflow.modules.tokenizer import load_tokenizer
+from physiflow.motion.tasks import TASKS
+from physiflow.trainers.intent import prepare_samples, prior_latents
+
+PROBE_SEED, TEST_SEED = 7_001, 7_002  # dataset seeds no training run of ours uses
+
+
+def held_out_samples(root: str | Path, *, episodes: int, seed: int, image_size: int, tokenizer, workers: int = 2):
+    """Model inputs of ``episodes`` freshly generated episodes (cached in ``root``; the tasks in turn)."""
+    config = VLADatasetConfig(episodes=episodes, seed=seed, image_size=image_size)
+    return prepare_samples(generate_vla_dataset(root, config, workers=workers), tokenizer)
+
+
+def evaluate_intent(model: IntentCVAE, out: str | Path, *, episodes: int = 45, probe_episodes: int = 90,
+                    siglip: str | None = None, workers: int = 2) -> dict:
+    """Metrics of ``model`` on ``episodes`` test episodes, the probe fitted on ``probe_episodes`` others;
+    per-task goal-probe R^2 too. Datasets are cached under ``out``."""
+    out, tokenizer, size = Path(out), load_tokenizer(siglip), model.config.image_size
+    probe = held_out_samples(out / f"probe_{size}px", episodes=probe_episodes, seed=PROBE_SEED, image_size=size,
+                             tokenizer=tokenizer, workers=workers)
+    test = held_out_samples(out / f"test_{size}px", episodes=episodes, seed=TEST_SEED, image_size=size,
+                            tokenizer=tokenizer, workers=workers)
+    metrics = intent_metrics(model, test, gallery=probe)
+    return {"metrics": metrics, "goal_probe_r2_per_task": _per_task_probe(model, probe, test),
+            "samples": {"test": len(test["task_id"]), "probe": len(probe["task_id"])},
+            "episodes": {"test": episodes, "probe": probe_episodes},
+            "seeds": {"test": TEST_SEED, "probe": PROBE_SEED}, "image_size": size,
+            "targets": {"goal_probe_r2": 0.8, "z_use_gap": 0.01}}
+
+
+def _per_task_probe(model: IntentCVAE, probe: dict, test: dict) -> dict[str, float]:
+    """The goal probe (fitted on every probe sample) scored on each task's test samples alone."""
+    z_probe, z_test = prior_latents(model, probe), prior_latents(model, test)
+    fit = probe["goal_valid"] & probe["has_images"]
+    scored = test["goal_valid"] & test["has_images"]
+    out = {}
+    for index, task in enumerate(TASKS):
+        rows = scored & (test["task_id"] == index)
+        if rows.sum() >= 2:
+            out[task] = goal_probe_r2(z_probe[fit], probe["goal"][fit], z_test[rows], test["goal"][rows])
+    return out
