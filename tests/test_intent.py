@@ -78,7 +78,7 @@ def test_curriculum_phases_and_ablation_switches():
     loss = CVAECurriculumLoss(model, weights)
     out = loss(_batch())
     assert int(out["phase"]) == 1 and float(out["weight_pc"]) == 0 and float(out["weight_vl"]) == 0
-    assert {"loss_recon", "loss_kl", "loss_pc", "loss_vl", "loss_aux", "loss_disc"} <= set(out.keys())
+    assert {"loss_recon", "loss_kl", "loss_pc", "loss_vl", "loss_aux", "loss_disc", "loss_goal"} <= set(out.keys())
     sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     for _ in range(3):
         loss.step_schedule()

@@ -1,6 +1,6 @@
 """``CVAECurriculumLoss``: the intent CVAE's losses with the paper's two-phase curriculum.
 
-``L = L_recon + beta KL(post || prior) + L_PC + L_VL + L_aux + lambda_disc L_disc`` where
+``L = L_recon + beta KL(post || prior) + L_PC + L_VL + L_aux + lambda_disc L_disc + lambda_goal L_goal`` where
 
 * ``L_recon`` — time-weighted MSE of the reconstructed motion increments, standardised by the model's fitted
   statistics (``w_t = decay^(t-1)``, normalised);
@@ -11,10 +11,11 @@
   side detached, so the prior learns to imitate the posterior);
 * ``L_VL`` — InfoNCE between ``mu_rho`` and the text embeddings of the batch (cosine / ``tau``);
 * ``L_aux`` — instruction (task) classification from ``mu_rho`` + a z-use margin (decoding with z must beat
-  decoding with z = 0 by ``zuse_margin``) + a ``sigma_rho`` regulariser (``mean(log(sigma_rho)^2)``) + goal
-  regression from ``mu_rho`` (MSE to the task's goal point in the robot's heading frame, in metres, on the
-  samples with images and a goal; skipped when the batch has no ``goal``);
-* ``L_disc`` — the modality discriminator (vision-language vs language-only) behind gradient reversal.
+  decoding with z = 0 by ``zuse_margin``) + a ``sigma_rho`` regulariser (``mean(log(sigma_rho)^2)``);
+* ``L_disc`` — the modality discriminator (vision-language vs language-only) behind gradient reversal;
+* ``L_goal`` (ours, not the paper's; off unless ``goal > 0``) — goal regression from ``mu_rho``: squared error to
+  the task's goal point in the robot's heading frame (metres), on the samples with images and a goal; 0 when
+  the batch has no ``goal``. It is on from the first step, like the reconstruction.
 
 Phase 1 (``step < phase1_steps``) optimises recon + KL only; phase 2 warms PC, VL, aux and disc in linearly over
 ``warmup_steps``. Each Table I ablation is a switch: ``use_pc``, ``use_disc``, ``use_vl``, ``curriculum``
@@ -94,7 +95,7 @@ class CVAECurriculumLoss(LossModule):
         else:
             ramp = 1.0
         return {"recon": 1.0, "kl": w.beta, "pc": ramp * w.pc * w.use_pc, "vl": ramp * w.vl * w.use_vl,
-                "aux": ramp, "disc": ramp * w.disc * w.use_disc}
+                "aux": ramp, "disc": ramp * w.disc * w.use_disc, "goal": w.goal}
 
     def time_weights(self, horizon: int, device) -> torch.Tensor:
         decay = self.weights.time_decay if self.weights.curriculum else 1.0
@@ -123,7 +124,8 @@ class CVAECurriculumLoss(LossModule):
         modality = has_images if has_images is not None else torch.ones(motion.shape[0], dtype=torch.bool,
                                                                         device=motion.device)
         disc = F.binary_cross_entropy_with_logits(self.model.discriminate(out["z"]), modality.float())
-        terms = {"recon": recon, "kl": kl, "pc": pc, "vl": vl, "aux": aux, "disc": disc}
+        goal = self._goal(tensordict, out["goal"], has_images)
+        terms = {"recon": recon, "kl": kl, "pc": pc, "vl": vl, "aux": aux, "disc": disc, "goal": goal}
         result = {f"loss_{name}": weights[name] * (kl_cost if name == "kl" else value)
                   for name, value in terms.items()}
         result.update({f"raw_{name}": value.detach() for name, value in terms.items()})
@@ -139,8 +141,7 @@ class CVAECurriculumLoss(LossModule):
         without_z = (self.model.decode(torch.zeros_like(out["z"]), out["text_feature"]) - target).square().mean()
         zuse = F.relu(w.zuse_margin - (without_z - with_z))
         sigma = torch.log(out["sigma_prior"]).square().mean()
-        return w.classification * classification + w.zuse * zuse + w.sigma * sigma + w.goal * self._goal(
-            tensordict, out["goal"], has_images)
+        return w.classification * classification + w.zuse * zuse + w.sigma * sigma
 
     def _goal(self, tensordict: TensorDictBase, predicted: torch.Tensor, has_images: torch.Tensor | None):
         """MSE of the goal head on the samples with images and a goal (0 when there are none)."""

@@ -46,8 +46,14 @@ class SystemTrainingConfig:
     episodes: int = 27  # VLA episodes (3 per task)
     image_size: int = 64
     dataset_workers: int = 2  # processes generating VLA episodes
+    dataset: str | None = None  # an existing VLA dataset folder to train on (None: generate one under the output)
     siglip: str | None = None  # SigLIP id or directory; None = tiny towers built from configs
     intent_steps: int = 300
+    intent_batch_size: int = 32
+    intent_fusion_dim: int = 256
+    intent_vision_pool: int = 1  # pool the patch grid before fusion (IntentCVAEConfig.vision_pool)
+    free_bits: float = 0.0  # CurriculumWeights.free_bits
+    goal_weight: float = 0.0  # CurriculumWeights.goal
     flow_steps: int = 600
     finetune_steps: int = 40
     leverb_iterations: int = 3
@@ -101,9 +107,11 @@ def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple
 def train_stages_2_to_4(samples: dict, dataset: VLADataset, tracker: MotionTracker, config: SystemTrainingConfig,
                         logger, report: dict, lap, *, suffix: str = "", curriculum: bool = True):
     """Stages 2-4 on prepared samples: ``(intent, flow after stage 4, flow before stage 4)``."""
-    intent = train_intent(samples, steps=config.intent_steps, batch_size=config.batch_size,
-                          image_size=config.image_size, siglip=config.siglip, seed=config.seed,
-                          loss_kw=None if curriculum else {"curriculum": False})
+    loss_kw = {"free_bits": config.free_bits, "goal": config.goal_weight, **({} if curriculum else {"curriculum": False})}
+    intent = train_intent(samples, steps=config.intent_steps, batch_size=config.intent_batch_size,
+                          image_size=config.image_size, siglip=config.siglip, seed=config.seed, loss_kw=loss_kw,
+                          model_kw={"fusion_dim": config.intent_fusion_dim, "vision_pool": config.intent_vision_pool},
+                          logger=logger)
     lap(f"stage2_intent{suffix}")
     z = prior_latents(intent, samples)
     data = flow_dataset(dataset, z)
@@ -136,9 +144,12 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
 
     tracker = MotionTracker.load(config.tracker or SHIPPED_STUDENT)
     lap("stage1_tracker_load")
-    dataset = generate_vla_dataset(out / "dataset", VLADatasetConfig(episodes=config.episodes, seed=config.seed,
-                                                                      image_size=config.image_size),
-                                   workers=config.dataset_workers)
+    dataset = VLADataset(config.dataset) if config.dataset else generate_vla_dataset(
+        out / "dataset", VLADatasetConfig(episodes=config.episodes, seed=config.seed, image_size=config.image_size),
+        workers=config.dataset_workers)
+    if dataset.meta["config"]["image_size"] != config.image_size:
+        raise ValueError(f"dataset {dataset.root} has {dataset.meta['config']['image_size']} px views, the config "
+                         f"asks for image_size={config.image_size}")
     samples = prepare_samples(dataset, load_tokenizer(config.siglip))
     lap("stage2_dataset")
     intent, flow, flow_no_stage4 = train_stages_2_to_4(samples, dataset, tracker, config, logger, report, lap)
