@@ -326,3 +326,23 @@ def test_low_rank_noise_prior_keeps_flow_and_samples_in_the_top_frame_components
         MotionGeneratorConfig(noise_prior="white", noise_prior_rank=3)
     with pytest.raises(ValueError, match="noise_prior_rank must be in"):
         MotionGeneratorConfig(horizon=3, noise_prior_rank=4)
+
+
+@pytest.mark.parametrize("loss_class, model_class", [(FlowMatchingLoss, MotionFlowMatcher), (DDPMLoss, MotionDDPM),
+                                                     (AutoregressiveLoss, MotionAutoregressive)])
+def test_losses_read_only_the_keys_set_with_set_keys(data, loss_class, model_class):
+    """TorchRL's test of ``set_keys``: every accepted key renamed, a tensordict holding only the renamed keys."""
+    model = model_class(TINY)
+    fit_normalizer(model, data)
+    loss = loss_class(model)
+    fields = list(vars(loss.default_keys()))
+    loss.set_keys(**{name: f"renamed_{name}" for name in fields})
+    batch = data[:4]
+    renamed = TensorDict({f"renamed_{name}": batch[name] for name in fields}, batch_size=[4])
+    torch.manual_seed(0)
+    out = loss(renamed)
+    torch.manual_seed(0)
+    expected = loss_class(model)(batch.select(*fields))
+    for key in out.keys():
+        if key.startswith("loss_"):
+            torch.testing.assert_close(out[key], expected[key])

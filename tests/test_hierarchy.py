@@ -35,6 +35,16 @@ def test_plans_at_10hz_and_keeps_its_state_in_the_tensordict():
     torch.testing.assert_close(td["next", "observation", "state"], td["next", "reference", "state"], atol=1e-5, rtol=0)
 
 
+def test_torchrl_finds_the_recurrent_state_primer():
+    from torchrl.envs import TensorDictPrimer
+    from torchrl.modules.utils import get_primers_from_module
+
+    policy = _playback()
+    primer = get_primers_from_module(policy)
+    assert isinstance(primer, TensorDictPrimer)
+    assert set(primer.primers.keys(True, True)) == set(policy.state_spec().keys(True, True))
+
+
 def test_partial_resets_restart_only_the_finished_env_and_playback_succeeds():
     policy = _playback()
     env = hierarchical_scene_env(num_envs=2, mode="kinematic", scene_task="raise_arm", extra_time=0.0, seed=3)

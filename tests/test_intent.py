@@ -243,3 +243,24 @@ def test_goal_probe_r2_is_one_for_a_linear_goal_and_near_zero_for_noise():
     assert noise < 0.05
     with pytest.raises(ValueError, match="goal probe: need at least 2"):
         goal_probe_r2(z_train[:1], z_train[:1, :2], z_test, z_test[:, :2])
+
+
+def test_curriculum_loss_reads_only_the_keys_set_with_set_keys():
+    """TorchRL's test of ``set_keys``: every accepted key renamed, a tensordict holding only the renamed keys."""
+    model = IntentCVAE(_config())
+    td = _batch()
+    td["goal"], td["goal_valid"] = torch.randn(4, 2), torch.ones(4, dtype=torch.bool)
+    td["task_id"] = torch.arange(4)
+    default = CVAECurriculumLoss.default_keys()
+    fields = {name: getattr(default, name) for name in vars(default)}
+    loss = CVAECurriculumLoss(model, CurriculumWeights(goal=1.0))
+    loss.set_keys(**{name: f"renamed_{name}" for name in fields})
+    renamed = TensorDict({f"renamed_{name}": td[key] for name, key in fields.items()}, batch_size=[4])
+    torch.manual_seed(0)
+    out = loss(renamed)
+    torch.manual_seed(0)
+    expected = CVAECurriculumLoss(model, CurriculumWeights(goal=1.0))(td)
+    for key in out.keys():
+        if key.startswith("loss_"):
+            torch.testing.assert_close(out[key], expected[key])
+    assert float(out["loss_goal"].detach()) > 0

@@ -33,7 +33,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from physiflow.losses.intent import gaussian_kl
+from physiflow.losses.common import gaussian_kl
 
 PROBE_RIDGE = 1.0  # ridge penalty of the goal probe (on latents centred by the training mean)
 

@@ -29,8 +29,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
-from torch.distributions import Normal, kl_divergence
 from torchrl.objectives import LossModule
+
+from physiflow.losses.common import gaussian_kl
 
 
 @dataclass
@@ -155,8 +156,3 @@ class CVAECurriculumLoss(LossModule):
         if not use.any():
             return predicted.sum() * 0.0
         return (predicted[use] - goal[use]).square().sum(-1).mean()
-
-
-def gaussian_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
-    """``KL(N(mu_q, sigma_q^2) || N(mu_p, sigma_p^2))`` per dimension, ``[..., D]`` (torch.distributions')."""
-    return kl_divergence(Normal(mu_q, sigma_q), Normal(mu_p, sigma_p))

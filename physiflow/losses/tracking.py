@@ -9,6 +9,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from physiflow.losses.common import gaussian_kl
+
 
 @dataclass(frozen=True)
 class LinearSchedule:
@@ -101,8 +103,7 @@ class TrackingPPOBCLoss(ClipPPOLoss):
         s_loc, s_scale = self._student(tensordict)
         if self.bc_type == "mse":
             return ((s_loc - t_loc) ** 2).mean()
-        kl = torch.log(s_scale / t_scale) + (t_scale**2 + (t_loc - s_loc) ** 2) / (2 * s_scale**2) - 0.5
-        return kl.sum(-1).mean()
+        return gaussian_kl(t_loc, t_scale, s_loc, s_scale).sum(-1).mean()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = super().forward(tensordict) if self.ppo_coeff > 0 else TensorDict({})

@@ -2,7 +2,7 @@
 
 Every 50 Hz control step the policy reads the environment's observation and its own recurrent state (under
 ``"hierarchy"``) and writes the action and the next recurrent state (under ``("next", "hierarchy")``, the
-torchrl recurrent idiom; :meth:`HierarchicalPolicy.make_primer` gives the ``TensorDictPrimer`` that creates
+torchrl recurrent idiom; :meth:`HierarchicalPolicy.make_tensordict_primer` gives the ``TensorDictPrimer`` that creates
 and resets it, :func:`hierarchical_env` wraps an environment with it and ``InitTracker``). Per env, whenever
 the current chunk's ``execute`` frames are used up (and at every episode start, ``is_init``):
 
@@ -244,8 +244,9 @@ class HierarchicalPolicy(TensorDictModuleBase):
         """Per-env shapes of the recurrent state (no batch dimensions)."""
         return recurrent_state_spec(self.config)
 
-    def make_primer(self) -> TensorDictPrimer:
-        """Creates the recurrent state at reset (zeros; the policy initialises it where ``is_init``)."""
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Creates the recurrent state at reset (zeros; the policy initialises it where ``is_init``); the name
+        torchrl's ``get_primers_from_module`` looks for."""
         return state_primer(self.config)
 
     def _timed(self, name: str, fn, *args):

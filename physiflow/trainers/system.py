@@ -107,7 +107,7 @@ def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple
 def train_stages_2_to_4(samples: dict, dataset: VLADataset, tracker: MotionTracker, config: SystemTrainingConfig,
                         logger, report: dict, lap, *, suffix: str = "", curriculum: bool = True):
     """Stages 2-4 on prepared samples: ``(intent, flow after stage 4, flow before stage 4)``."""
-    loss_kw = {"free_bits": config.free_bits, "goal": config.goal_weight, **({} if curriculum else {"curriculum": False})}
+    loss_kw = {"free_bits": config.free_bits, "goal": config.goal_weight, "curriculum": curriculum}
     intent = train_intent(samples, steps=config.intent_steps, batch_size=config.intent_batch_size,
                           image_size=config.image_size, siglip=config.siglip, seed=config.seed, loss_kw=loss_kw,
                           model_kw={"fusion_dim": config.intent_fusion_dim, "vision_pool": config.intent_vision_pool},
