@@ -1,18 +1,21 @@
 # %% [markdown]
 # # physiflow quickstart
 #
-# The main job of the README's first command, on built-in defaults (about 7 minutes on a 2-core CPU):
+# The main job of the README's first command, on built-in defaults:
 #
 # 1. physiflow's own Unitree G1 stands under the default PD servos (physics and PD at 1 kHz);
 # 2. a task motion is synthesized ("walk to the chair and sit down"), laid out in a randomised VLA scene and
 #    replayed kinematically with the ego and exo cameras;
-# 3. the four stages at a small scale (`physiflow.trainers.system.train_system`): the shipped tracker
-#    (stage 1), a generated VLA dataset and the intent CVAE with tiny SigLIP towers (stage 2), the compact
-#    flow model (stage 3), physics-aware fine-tuning through the tracker (stage 4), and the LeVERB-style
-#    baseline by DAgger;
-# 4. the nine-task evaluation of the hierarchical policy and the baselines (one seeded episode per task);
-# 5. a report folder: `table2.md`/`.csv`/`.json`, `table2.png`, `learning_curves.png`, rollout videos,
-#    pictures and `summary.json`.
+# 3. the shipped system (`PhysiFlowSystem.load()`: intent CVAE, flow model, tracker and the LeVERB-style
+#    baseline, trained as `physiflow/checkpoints/system/README.md` records) does the nine tasks in seeded
+#    scenes: PhysiFlow in physics and kinematically, the tracker on the ground-truth motion, and the baseline;
+# 4. a report folder: `table2.md`/`.csv`/`.json`, `table2.png`, ego | exo | tracking videos, pictures and
+#    `summary.json`.
+#
+# `--train` runs the four stages at a small scale first (`physiflow.trainers.system.train_system`: the shipped
+# tracker, a generated VLA dataset and the intent CVAE with tiny SigLIP towers, the compact flow model,
+# stage-4 fine-tuning through the tracker, the LeVERB-style baseline by DAgger) and evaluates that system
+# instead, with its learning curves.
 
 # %%
 from __future__ import annotations
@@ -30,6 +33,7 @@ from tqdm import tqdm
 
 from physiflow.envs import make_dm_env
 from physiflow.eval.tasks import evaluate_tasks
+from physiflow.modules.system import PhysiFlowSystem
 from physiflow.render import fast_renderer, render_view, write_image, write_video
 from physiflow.robot import EGO_CAMERA, TRACK_CAMERA, add_ground_plane, attach_pd_servos, g1_spec
 from physiflow.trainers.system import SystemTrainingConfig, plot_training, train_system
@@ -79,21 +83,33 @@ def scene_replay(out_dir: Path, *, task: str = "navigate_sit", seed: int = 3, im
 
 
 # %%
+def small_scale_system(out_dir: Path):
+    """The four stages and the baseline at a small scale (the ``--train`` path); writes the learning curves."""
+    config = SystemTrainingConfig(episodes=18, intent_steps=240, flow_steps=500, finetune_steps=20,
+                                  leverb_iterations=2, leverb_frames=400)
+    system, report = train_system(out_dir / "training", config)
+    plot_training(report, out_dir / "learning_curves.png")
+    return system, report["seconds"]
+
+
+# %%
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("outputs/quickstart"), help="report folder")
     parser.add_argument("--seconds", type=float, default=4.0)
     parser.add_argument("--episodes", type=int, default=1, help="evaluation episodes per task")
+    parser.add_argument("--train", action="store_true",
+                        help="train a small-scale system first and evaluate it instead of the shipped one")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     summary = {"stand": stand_demo(args.out, seconds=args.seconds), "scene": scene_replay(args.out)}
-    config = SystemTrainingConfig(episodes=18, intent_steps=240, flow_steps=500, finetune_steps=20,
-                                  leverb_iterations=2, leverb_frames=400)
-    system, report = train_system(args.out / "training", config)
-    plot_training(report, args.out / "learning_curves.png")
-    summary["training_seconds"] = report["seconds"]
+    if args.train:
+        system, summary["training_seconds"] = small_scale_system(args.out)
+    else:
+        system = PhysiFlowSystem.load()
     rows = evaluate_tasks(system, args.out, variants=("physiflow", "ground_truth_motion", "leverb"),
-                          modes=("kinematic", "physics"), episodes=args.episodes, videos=("raise_arm",))
+                          modes=("kinematic", "physics"), episodes=args.episodes,
+                          videos=("navigation_short", "navigate_sit", "raise_arm"))
     summary["table2_average"] = {r["method"]: r["average"] for r in rows}
     print((args.out / "table2.md").read_text())
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))

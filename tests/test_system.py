@@ -141,3 +141,34 @@ def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
         with pytest.raises(SystemExit) as exit_info:
             main(args)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_intent_evaluation_scores_held_out_episodes_with_the_goal_probe(system, tmp_path, capsys):
+    """`eval intent`: Table I, z_use_gap and goal_probe_r2 (pooled and per task) on fresh episodes."""
+    import json
+
+    from physiflow.eval.__main__ import main
+
+    folder = system.save(tmp_path / "system")
+    out = tmp_path / "intent.json"
+    assert main(["intent", "--system", str(folder), "--episodes", "9", "--probe-episodes", "9", "--workers", "1",
+                 "--out", str(tmp_path / "data"), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    metrics = result["metrics"]
+    assert {"z_use_gap", "goal_probe_r2", "recon_post", "recon_prior", "kl"} <= set(metrics)
+    assert metrics["goal_probe_r2"] <= 1.0 and result["samples"]["test"] > 0
+    assert set(result["goal_probe_r2_per_task"]) <= {"navigation_long", "navigation_short", "navigate_sit",
+                                                     "navigate_circle", "stand_up", "locomotion", "turn_around",
+                                                     "turn_left"}  # raise_arm has no goal
+    assert result["seeds"]["test"] != result["seeds"]["probe"]
+    assert "goal_probe_r2" in capsys.readouterr().out
+
+
+def test_the_shipped_system_loads_without_a_folder():
+    from physiflow.eval import SHIPPED_SYSTEM
+
+    if not (SHIPPED_SYSTEM / "system.json").is_file():
+        pytest.skip("no shipped system folder in this checkout")
+    system = PhysiFlowSystem.load()
+    assert system.flow is not None and system.leverb is not None and not system.intent.training
+    assert float(system.intent.motion_std.min()) > 0  # the CVAE's fitted statistics travel with it

@@ -61,3 +61,10 @@ def test_parallel_generation_matches_the_serial_dataset(tmp_path, config):
     assert [e["episode"] for e in parallel.episodes] == [e["episode"] for e in serial.episodes]
     torch.testing.assert_close(parallel.data["state"], serial.data["state"])  # same seeds, same episodes
     assert parallel.instructions == serial.instructions
+
+
+def test_seeds_that_overflow_the_scene_seed_are_refused():
+    with pytest.raises(ValueError, match="seed 5000: the scene seeds"):
+        VLADatasetConfig(seed=5000)
+    with pytest.raises(ValueError, match="episodes must be >= 0"):
+        VLADatasetConfig(episodes=-1)

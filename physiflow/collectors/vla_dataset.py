@@ -53,6 +53,21 @@ class VLADatasetConfig:
     scene: str | None = None
     extra_time: float = 0.5
 
+    def __post_init__(self):
+        if self.episodes < 0:
+            raise ValueError(f"episodes must be >= 0, got {self.episodes}")
+        if not 0 <= scene_seed(self.seed, self.episodes) < 2**32:
+            raise ValueError(f"seed {self.seed}: the scene seeds seed * {SEED_STRIDE} + episode must stay below "
+                             f"2**32 (seed at most {(2**32 - 1 - self.episodes) // SEED_STRIDE})")
+
+
+SEED_STRIDE = 1_000_003
+
+
+def scene_seed(seed: int, episode: int) -> int:
+    """The scene seed of ``episode`` in a dataset of ``seed``."""
+    return seed * SEED_STRIDE + episode
+
 
 def _write_json(path: Path, payload: dict) -> None:
     tmp = path.with_suffix(".tmp")
@@ -72,10 +87,10 @@ def _versions() -> dict[str, str | None]:
 
 def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[TensorDict, dict]:
     task = config.tasks[index % len(config.tasks)]
-    scene_seed = config.seed * 1_000_003 + index
-    rng = np.random.RandomState(scene_seed)
+    seed = scene_seed(config.seed, index)
+    rng = np.random.RandomState(seed)
     with_images = rng.rand() >= config.language_only_fraction
-    env = make_dm_env("scene", seed=scene_seed, scene_task=task, from_pixels=with_images, extra_time=config.extra_time,
+    env = make_dm_env("scene", seed=seed, scene_task=task, from_pixels=with_images, extra_time=config.extra_time,
                       mode="physics" if tracker is not None else "kinematic", image_size=config.image_size)
     timestep = env.reset()
     images, samples = [], []
@@ -107,7 +122,7 @@ def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[Tensor
         "has_images": torch.full((n,), with_images), "frame": torch.as_tensor(frames),
         "goal": torch.as_tensor(goal_heading, dtype=torch.float32), "goal_valid": torch.full((n,), goal is not None),
     }, batch_size=[n])  # fmt: skip
-    meta = {"episode": index, "task": task, "instruction": env.task.motion.instruction, "scene_seed": scene_seed,
+    meta = {"episode": index, "task": task, "instruction": env.task.motion.instruction, "scene_seed": seed,
             "scene": env.task.layout.scene, "has_images": bool(with_images), "samples": n,
             "success": bool(env.task.evaluate()["success"]), "metadata": env.task.motion.metadata}
     return data, meta

@@ -17,7 +17,7 @@ from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.motion.tasks import TASKS
 from physiflow.trainers.intent import prepare_samples, prior_latents
 
-PROBE_SEED, TEST_SEED = 7_001, 7_002  # dataset seeds no training run of ours uses
+PROBE_SEED, TEST_SEED = 3_001, 3_002  # dataset seeds no training run of ours uses
 
 
 def held_out_samples(root: str | Path, *, episodes: int, seed: int, image_size: int, tokenizer, workers: int = 2):
