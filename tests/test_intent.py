@@ -264,3 +264,21 @@ def test_curriculum_loss_reads_only_the_keys_set_with_set_keys():
         if key.startswith("loss_"):
             torch.testing.assert_close(out[key], expected[key])
     assert float(out["loss_goal"].detach()) > 0
+
+
+def test_view_augmentation_shifts_and_brightens_without_changing_colours():
+    from physiflow.trainers.intent import ViewAugmentation
+
+    images = torch.zeros(64, 16, 16, 3, dtype=torch.uint8)
+    images[:, 8, 8] = torch.tensor([200, 20, 20], dtype=torch.uint8)  # one red pixel
+    out = ViewAugmentation(shift_px=2)(images, torch.Generator().manual_seed(0))
+    assert out.dtype == torch.uint8 and out.shape == images.shape
+    where = [torch.nonzero(o[..., 0]).tolist() for o in out]
+    assert all(len(w) == 1 and abs(w[0][0] - 8) <= 2 and abs(w[0][1] - 8) <= 2 for w in where)
+    assert len({tuple(w[0]) for w in where}) > 5  # shifts differ per image
+    bright = ViewAugmentation(brightness=0.2)(images, torch.Generator().manual_seed(0))
+    red = bright[:, 8, 8].float()
+    assert red[:, 0].min() >= 159 and red[:, 0].max() <= 241 and (red[:, 1] / red[:, 0]).std() < 0.01
+    assert torch.equal(ViewAugmentation()(images, torch.Generator()), images)
+    with pytest.raises(ValueError, match="ViewAugmentation: shift_px must be"):
+        ViewAugmentation(shift_px=-1)

@@ -4,6 +4,7 @@ The policy is the PhysiFlow variant in physics mode: the intent CVAE prior at 10
 rendered by the scene, the compact flow model (Euler, its configured steps) at 10 Hz, the student tracker
 at 50 Hz and the PD servos at 1 kHz. Two intent configs: ``compact`` (tiny SigLIP towers, 64 px) and
 ``siglip_b16`` (SigLIP ViT-B/16 sizes, 224 px; random weights, the cost does not depend on them). The
+``shipped`` is the shipped system itself (``PhysiFlowSystem.load()``), when the checkout has it. The
 real-time factor is simulated seconds per wall-clock second of the control loop (policy + env step; >= 1:
 faster than real time); episode resets after a fall (motion synthesis, scene layout) are not counted.
 """
@@ -18,7 +19,7 @@ from torchrl.envs.utils import step_mdp
 
 from physiflow.bench import BenchResult, positive_int, register
 from physiflow.bench.cvae import TINY, VIT_B16
-from physiflow.eval import SHIPPED_STUDENT
+from physiflow.eval import SHIPPED_STUDENT, SHIPPED_SYSTEM
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.modules.hierarchy import hierarchical_env
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
@@ -31,12 +32,19 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", default="navigation_short")
 
 
-def _realtime_factor(intent_config: dict, args: argparse.Namespace) -> tuple[float, dict[str, float]]:
+def _system(intent_config: dict | None) -> PhysiFlowSystem:
+    """The shipped system (``None``), or the shipped tracker and a compact flow model under an intent of these
+    sizes (random weights)."""
+    if intent_config is None:
+        return PhysiFlowSystem.load()
+    return PhysiFlowSystem(intent=IntentCVAE(IntentCVAEConfig(**intent_config)).eval(),
+                           tracker=MotionTracker.load(SHIPPED_STUDENT),
+                           flow=MotionFlowMatcher(MotionGeneratorConfig.compact()).eval())
+
+
+def _realtime_factor(system: PhysiFlowSystem, args: argparse.Namespace) -> tuple[float, dict[str, float]]:
     from physiflow.envs import make_env
 
-    system = PhysiFlowSystem(intent=IntentCVAE(IntentCVAEConfig(**intent_config)).eval(),
-                             tracker=MotionTracker.load(SHIPPED_STUDENT),
-                             flow=MotionFlowMatcher(MotionGeneratorConfig.compact()).eval())
     policy = system.policy("physiflow", "physics", profile=True)
     env = hierarchical_env(make_env("scene", scene_task=args.task, from_pixels=True, image_size=system.image_size,
                                     mode="physics", extra_time=60.0), policy)
@@ -63,8 +71,11 @@ def run(args: argparse.Namespace) -> BenchResult:
     """Real-time factor of the closed loop (compact and SigLIP-B/16 intents) with a per-brain breakdown."""
     torch.set_num_threads(1)
     figures, rows = {}, []
-    for name, config in (("compact", {**TINY, "latent_dim": 256}), ("siglip_b16", {**VIT_B16, "latent_dim": 256})):
-        rtf, latency = _realtime_factor(config, args)
+    configs = {"compact": {**TINY, "latent_dim": 256}, "siglip_b16": {**VIT_B16, "latent_dim": 256}}
+    if (SHIPPED_SYSTEM / "system.json").is_file():
+        configs["shipped"] = None
+    for name, config in configs.items():
+        rtf, latency = _realtime_factor(_system(config), args)
         figures[f"realtime_factor_{name}"] = rtf
         rows.append({"config": name, "what": "real-time factor", "value": rtf, "unit": "x"})
         figures[f"episode_resets_{name}"] = latency.pop("resets")

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
@@ -41,6 +44,41 @@ def prepare_samples(dataset: VLADataset, tokenizer) -> dict[str, torch.Tensor]:
     return out
 
 
+@dataclass(frozen=True)
+class ViewAugmentation:
+    """Per-batch augmentation of the uint8 views in stage 2: a random translation of up to ``shift_px`` pixels
+    (edge pixels repeated) and a random brightness factor in ``1 ± brightness``, drawn per image. Hue is left
+    alone: the instructions name colours."""
+
+    shift_px: int = 0
+    brightness: float = 0.0
+
+    def __post_init__(self):
+        if self.shift_px < 0 or not 0.0 <= self.brightness < 1.0:
+            raise ValueError(f"ViewAugmentation: shift_px must be >= 0 and brightness in [0, 1), got {self}")
+
+    @property
+    def active(self) -> bool:
+        return self.shift_px > 0 or self.brightness > 0
+
+    def __call__(self, images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """uint8 ``[B, H, W, 3]`` -> augmented uint8 ``[B, H, W, 3]``."""
+        batch, height, width, _ = images.shape
+        out = images
+        if self.shift_px > 0:
+            k = self.shift_px
+            padded = F.pad(images.permute(0, 3, 1, 2).float(), (k, k, k, k), mode="replicate")
+            dy, dx = (torch.randint(0, 2 * k + 1, (2, batch), generator=generator))
+            rows = (dy[:, None] + torch.arange(height)[None, :])[:, None, :, None].expand(-1, 3, -1, width + 2 * k)
+            shifted = padded.gather(2, rows)
+            cols = (dx[:, None] + torch.arange(width)[None, :])[:, None, None, :].expand(-1, 3, height, -1)
+            out = shifted.gather(3, cols).permute(0, 2, 3, 1)
+        if self.brightness > 0:
+            factor = 1.0 + self.brightness * (2 * torch.rand(batch, 1, 1, 1, generator=generator) - 1)
+            out = out.float() * factor
+        return out.round().clamp(0, 255).to(torch.uint8)
+
+
 def split_by_episode(samples: dict, val_episodes: set[int]) -> tuple[dict, dict]:
     """(training, validation) samples; validation = the samples of ``val_episodes``."""
     val = torch.tensor([int(e) in val_episodes for e in samples["episode"]])
@@ -49,10 +87,12 @@ def split_by_episode(samples: dict, val_episodes: set[int]) -> tuple[dict, dict]
 
 def train_intent(samples: dict, *, steps: int, batch_size: int = 32, image_size: int = 64, siglip=None,
                  model_kw: dict | None = None, loss_kw: dict | None = None, seed: int = 0, lr: float = 3e-4,
-                 progress: bool = True, logger: Logger | None = None, log_every: int = 50) -> IntentCVAE:
+                 progress: bool = True, logger: Logger | None = None, log_every: int = 50,
+                 augmentation: ViewAugmentation | None = None) -> IntentCVAE:
     """An :class:`IntentCVAE` (tiny towers unless ``siglip`` names real weights) trained ``steps`` AdamW steps;
     the motion statistics are fitted on ``samples`` first, and the curriculum's phase 1 and warm-up take a
-    third of the steps each. ``logger`` (a torchrl logger) gets every ``loss_*``/``raw_*`` entry."""
+    third of the steps each. ``logger`` (a torchrl logger) gets every ``loss_*``/``raw_*`` entry;
+    ``augmentation`` is applied to the views of each batch."""
     torch.manual_seed(seed)
     config = IntentCVAEConfig(image_size=image_size, **({} if siglip else tiny_towers(image_size)), **(model_kw or {}))
     model = IntentCVAE(config, pretrained=siglip)
@@ -65,7 +105,11 @@ def train_intent(samples: dict, *, steps: int, batch_size: int = 32, image_size:
     generator = torch.Generator().manual_seed(seed)
     for step in tqdm(range(steps), desc="intent CVAE", disable=not progress):
         idx = torch.randint(0, n, (batch_size,), generator=generator)
-        out = loss(TensorDict({k: v[idx] for k, v in samples.items()}, batch_size=[batch_size]))
+        batch = TensorDict({k: v[idx] for k, v in samples.items()}, batch_size=[batch_size])
+        if augmentation is not None and augmentation.active:
+            for view in ("ego", "exo"):
+                batch[view] = augmentation(batch[view], generator)
+        out = loss(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         optimizer.zero_grad()
         total.backward()

@@ -29,13 +29,14 @@ from physiflow.losses.flow import FlowMatchingLoss
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.modules.hierarchy import HierarchyConfig, hierarchical_env
+from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, synthesize
 from physiflow.trainers.generator import fit_normalizer, train_generator
-from physiflow.trainers.intent import prepare_samples, prior_latents, train_intent
+from physiflow.trainers.intent import ViewAugmentation, prepare_samples, prior_latents, train_intent
 from physiflow.trainers.leverb import train_latent_verb_dagger
 
 
@@ -54,6 +55,8 @@ class SystemTrainingConfig:
     intent_vision_pool: int = 1  # pool the patch grid before fusion (IntentCVAEConfig.vision_pool)
     free_bits: float = 0.0  # CurriculumWeights.free_bits
     goal_weight: float = 0.0  # CurriculumWeights.goal
+    augment_shift_px: int = 0  # ViewAugmentation of the CVAE's training views (0 and 0.0: off)
+    augment_brightness: float = 0.0
     flow_steps: int = 600
     finetune_steps: int = 40
     leverb_iterations: int = 3
@@ -61,6 +64,8 @@ class SystemTrainingConfig:
     batch_size: int = 32
     paper_scale_flow: bool = False
     tracker: str | None = None  # tracker checkpoint; None = the shipped student
+    intent: str | None = None  # a trained IntentCVAE checkpoint to reuse (stage 2's training is skipped)
+    leverb: str | None = None  # a trained LatentVerbPolicy checkpoint to reuse (its DAgger is skipped)
     no_curriculum_ablation: bool = False  # also train stages 2-4 with the CVAE curriculum off (Table II ablation)
     seed: int = 0
 
@@ -107,11 +112,15 @@ def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple
 def train_stages_2_to_4(samples: dict, dataset: VLADataset, tracker: MotionTracker, config: SystemTrainingConfig,
                         logger, report: dict, lap, *, suffix: str = "", curriculum: bool = True):
     """Stages 2-4 on prepared samples: ``(intent, flow after stage 4, flow before stage 4)``."""
-    loss_kw = {"free_bits": config.free_bits, "goal": config.goal_weight, "curriculum": curriculum}
-    intent = train_intent(samples, steps=config.intent_steps, batch_size=config.intent_batch_size,
-                          image_size=config.image_size, siglip=config.siglip, seed=config.seed, loss_kw=loss_kw,
-                          model_kw={"fusion_dim": config.intent_fusion_dim, "vision_pool": config.intent_vision_pool},
-                          logger=logger)
+    if config.intent is not None and curriculum:
+        intent = IntentCVAE.load(config.intent)
+    else:
+        loss_kw = {"free_bits": config.free_bits, "goal": config.goal_weight, "curriculum": curriculum}
+        intent = train_intent(samples, steps=config.intent_steps, batch_size=config.intent_batch_size,
+                              image_size=config.image_size, siglip=config.siglip, seed=config.seed, loss_kw=loss_kw,
+                              model_kw={"fusion_dim": config.intent_fusion_dim,
+                                        "vision_pool": config.intent_vision_pool}, logger=logger,
+                              augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness))
     lap(f"stage2_intent{suffix}")
     z = prior_latents(intent, samples)
     data = flow_dataset(dataset, z)
@@ -160,7 +169,9 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
         ablation = {"intent_no_curriculum": intent_nc, "flow_no_curriculum": flow_nc}
     system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow_no_stage4,
                              siglip=config.siglip, **ablation)
-    if config.leverb_iterations > 0:
+    if config.leverb is not None:
+        system.leverb = LatentVerbPolicy.load(config.leverb)
+    elif config.leverb_iterations > 0:
         _, report["leverb_dagger"] = train_leverb(system, config)
         lap("leverb_dagger")
     system.save(out / "system")
