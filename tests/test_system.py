@@ -172,3 +172,25 @@ def test_the_shipped_system_loads_without_a_folder():
     system = PhysiFlowSystem.load()
     assert system.flow is not None and system.leverb is not None and not system.intent.training
     assert float(system.intent.motion_std.min()) > 0  # the CVAE's fitted statistics travel with it
+
+
+def test_configs_come_back_from_json_with_their_tuples_and_unknown_fields_named():
+    import json
+
+    from physiflow.modules.checkpoint import config_from_dict
+
+    hierarchy = HierarchyConfig(state_key=("observation", "state"))
+    raw = json.loads(json.dumps(__import__("dataclasses").asdict(hierarchy)))
+    assert config_from_dict(HierarchyConfig, raw) == hierarchy  # the list became a tuple again
+    tracker = config_from_dict(TrackerConfig, {"hidden": [64, 32], "student_dim": 506, "teacher_dim": 755})
+    assert tracker.hidden == (64, 32) and tracker.future_steps == TrackerConfig(506, 755).future_steps
+    with pytest.raises(ValueError, match=r"file.json: unknown HierarchyConfig fields \['wings'\]"):
+        config_from_dict(HierarchyConfig, {"wings": 2}, source="file.json")
+
+
+def test_every_brain_loads_in_eval_mode_on_the_device_asked(system, tmp_path):
+    folder = system.save(tmp_path / "system")
+    for cls, name in ((MotionTracker, "tracker"), (MotionFlowMatcher, "flow"), (LatentVerbPolicy, "leverb"),
+                      (IntentCVAE, "intent_cvae")):
+        brain = cls.load(folder / f"{name}.safetensors", device="cpu")
+        assert not brain.training and next(brain.parameters()).device.type == "cpu"

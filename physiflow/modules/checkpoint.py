@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import types
+import typing
 from pathlib import Path
 
 import torch
@@ -55,3 +58,25 @@ def load_weights(module: nn.Module, path: str | Path, *, device: str = "cpu") ->
         raise ValueError(f"{path}: non-finite values in {bad[:5]}{' ...' if len(bad) > 5 else ''}: the file is "
                          "damaged or came from a diverged run")
     return module
+
+
+def _holds_tuple(hint) -> bool:
+    """Whether a field of type ``hint`` holds a tuple (``tuple[...]``, or a union with one)."""
+    if typing.get_origin(hint) is tuple or hint is tuple:
+        return True
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_holds_tuple(arg) for arg in typing.get_args(hint))
+    return False
+
+
+def config_from_dict(config_class: type, raw: dict, *, source: str | Path = "checkpoint"):
+    """``config_class(**raw)`` for a dataclass, with JSON lists turned back into tuples where the field's type
+    says tuple; fields ``raw`` lacks keep their defaults, and an unknown field raises a ``ValueError`` naming
+    ``source``."""
+    hints = typing.get_type_hints(config_class)
+    known = {f.name for f in dataclasses.fields(config_class)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ValueError(f"{source}: unknown {config_class.__name__} fields {unknown}")
+    return config_class(**{k: tuple(v) if isinstance(v, list) and _holds_tuple(hints[k]) else v
+                           for k, v in raw.items()})

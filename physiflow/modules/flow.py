@@ -28,7 +28,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from transformers import DynamicCache, GemmaConfig, GemmaModel
 
-from physiflow.modules.checkpoint import load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 
 STATE_DIM = 38
 
@@ -236,13 +236,13 @@ class _GemmaMotionBackbone(nn.Module):
         return save_checkpoint(self, path, kind=type(self).__name__, config=asdict(self.config))
 
     @classmethod
-    def load(cls, path: str | Path):
-        """A generator saved by :meth:`save` (the class must match the file's)."""
+    def load(cls, path: str | Path, *, device: str | torch.device = "cpu"):
+        """A generator saved by :meth:`save` (the class must match the file's), in eval mode on ``device``."""
         raw, _ = read_checkpoint_config(path, kind=cls.__name__)
         raw.setdefault("motion_relative_to_state", False)  # files from before the field held absolute frames
         raw.setdefault("noise_prior", "white")  # and those from before the noise prior, white noise
         raw.setdefault("noise_prior_rank", None)
-        return load_weights(cls(MotionGeneratorConfig(**raw)), path)
+        return load_weights(cls(config_from_dict(MotionGeneratorConfig, raw, source=path)), path).to(device).eval()
 
     def as_module(self, *, in_keys=("z_vl", "state"), out_keys=("motion_chunk",)) -> TensorDictModule:
         """This generator as a ``TensorDictModule`` (``forward(z_vl, state) -> chunk``)."""

@@ -33,7 +33,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from transformers import SiglipTextConfig, SiglipTextModel, SiglipVisionConfig, SiglipVisionModel
 
-from physiflow.modules.checkpoint import load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 
 DEFAULT_SIGLIP = "google/siglip-base-patch16-224"
 
@@ -255,8 +255,7 @@ class IntentCVAE(nn.Module):
     def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> IntentCVAE:
         """A model saved by :meth:`save` (no download: the towers are rebuilt from the stored configs)."""
         config, _ = read_checkpoint_config(path, kind="IntentCVAE")
-        config["lora_targets"] = tuple(config["lora_targets"])
-        return load_weights(cls(IntentCVAEConfig(**config)), path).to(device).eval()
+        return load_weights(cls(config_from_dict(IntentCVAEConfig, config, source=path)), path).to(device).eval()
 
 
 def _tower_config(tower: nn.Module) -> dict:

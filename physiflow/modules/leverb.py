@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from physiflow.modules.checkpoint import load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.normalization import RunningNorm
 from physiflow.modules.tracker import mlp
 
@@ -51,7 +51,7 @@ class LatentVerbPolicy(nn.Module):
         return save_checkpoint(self, path, kind="LatentVerbPolicy", config=asdict(self.config))
 
     @classmethod
-    def load(cls, path: str | Path) -> LatentVerbPolicy:
+    def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> LatentVerbPolicy:
+        """A policy saved by :meth:`save`, in eval mode on ``device``."""
         raw, _ = read_checkpoint_config(path, kind="LatentVerbPolicy")
-        raw["hidden"] = tuple(raw["hidden"])
-        return load_weights(cls(LatentVerbConfig(**raw)), path).eval()
+        return load_weights(cls(config_from_dict(LatentVerbConfig, raw, source=path)), path).to(device).eval()

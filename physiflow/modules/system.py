@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from physiflow.modules.checkpoint import config_from_dict
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import (
     CVAEIntent,
@@ -168,6 +169,5 @@ class PhysiFlowSystem:
                    "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load,
                    "intent_no_curriculum": IntentCVAE.load, "flow_no_curriculum": MotionFlowMatcher.load}
         brains = {name: loaders[name](root / filename) for name, filename in files.items()}
-        raw = payload["hierarchy"]
-        raw["state_key"] = tuple(raw["state_key"])
-        return cls(**brains, hierarchy=HierarchyConfig(**raw), siglip=payload.get("siglip"))
+        hierarchy = config_from_dict(HierarchyConfig, payload["hierarchy"], source=root / SYSTEM_FILE)
+        return cls(**brains, hierarchy=hierarchy, siglip=payload.get("siglip"))

@@ -19,7 +19,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-from physiflow.modules.checkpoint import load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.normalization import RunningNorm
 
 TEACHER_KEY = ("observation", "teacher")
@@ -152,11 +152,9 @@ class MotionTracker(nn.Module):
 
     @classmethod
     def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> MotionTracker:
-        """A tracker from :meth:`save`'s file (config from the metadata)."""
+        """A tracker from :meth:`save`'s file (config from the metadata), in eval mode on ``device``."""
         raw, _ = read_checkpoint_config(path, kind="MotionTracker")
-        raw["hidden"] = tuple(raw["hidden"])
-        raw["future_steps"] = tuple(raw.get("future_steps", TrackerConfig.future_steps))
-        return load_weights(cls(TrackerConfig(**raw)), path).to(device)
+        return load_weights(cls(config_from_dict(TrackerConfig, raw, source=path)), path).to(device).eval()
 
     def with_inputs_inserted(self, *, student_at: int, teacher_at: int, count: int,
                              config: TrackerConfig) -> MotionTracker:
