@@ -282,3 +282,27 @@ def test_view_augmentation_shifts_and_brightens_without_changing_colours():
     assert torch.equal(ViewAugmentation()(images, torch.Generator()), images)
     with pytest.raises(ValueError, match="ViewAugmentation: shift_px must be"):
         ViewAugmentation(shift_px=-1)
+
+
+def test_train_intent_fits_statistics_augments_and_logs(tmp_path):
+    from torchrl.record.loggers.csv import CSVLogger
+
+    from physiflow.trainers.intent import ViewAugmentation, train_intent
+
+    gen = torch.Generator().manual_seed(0)
+    n = 12
+    samples = {"ego": torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=gen),
+               "exo": torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=gen),
+               "input_ids": torch.randint(1, 64, (n, 8), generator=gen), "attention_mask": torch.ones(n, 8).long(),
+               "motion": 0.01 * torch.randn(n, 10, 38, generator=gen), "motion_mask": torch.ones(n, 10).bool(),
+               "task_id": torch.arange(n) % 9, "episode": torch.arange(n), "has_images": torch.ones(n).bool(),
+               "goal": torch.randn(n, 2, generator=gen), "goal_valid": torch.ones(n).bool()}
+    logger = CSVLogger(exp_name="intent", log_dir=str(tmp_path))
+    model = train_intent(samples, steps=3, batch_size=4, image_size=32, progress=False, logger=logger, log_every=1,
+                         model_kw={"latent_dim": 16, "fusion_dim": 32, "fusion_layers": 1, "fusion_heads": 2,
+                                   "text_config": TINY_TEXT, "vision_pool": 2},
+                         loss_kw={"goal": 1.0}, augmentation=ViewAugmentation(shift_px=2, brightness=0.1))
+    assert not model.training
+    torch.testing.assert_close(model.motion_std, samples["motion"].reshape(-1, 38).std(0), rtol=1e-4, atol=1e-7)
+    logged = {p.stem for p in tmp_path.rglob("*.csv")}
+    assert {"loss_recon", "loss_goal", "raw_kl"} <= logged

@@ -14,6 +14,7 @@ from tensordict import TensorDict
 from physiflow.bench import BenchResult, positive_int, register
 from physiflow.losses.intent import CVAECurriculumLoss
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
+from physiflow.trainers.intent import curriculum_step
 
 TINY = {"vision_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
                           "num_attention_heads": 2, "patch_size": 16},
@@ -56,12 +57,7 @@ def _train_steps_per_s(model: IntentCVAE, steps: int, batch: int = 16) -> float:
     optimizer = torch.optim.AdamW([p for p in loss.parameters() if p.requires_grad], lr=1e-4)
     start = time.perf_counter()
     for _ in range(steps):
-        out = loss(data)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        optimizer.zero_grad()
-        total.backward()
-        optimizer.step()
-        loss.step_schedule()
+        curriculum_step(loss, optimizer, data)
     return steps / (time.perf_counter() - start)
 
 

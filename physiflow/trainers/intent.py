@@ -94,7 +94,8 @@ def train_intent(samples: dict, *, steps: int, batch_size: int = 32, image_size:
     third of the steps each. ``logger`` (a torchrl logger) gets every ``loss_*``/``raw_*`` entry;
     ``augmentation`` is applied to the views of each batch."""
     torch.manual_seed(seed)
-    config = IntentCVAEConfig(image_size=image_size, **({} if siglip else tiny_towers(image_size)), **(model_kw or {}))
+    towers = {} if siglip else tiny_towers(image_size)
+    config = IntentCVAEConfig(image_size=image_size, **{**towers, **(model_kw or {})})
     model = IntentCVAE(config, pretrained=siglip)
     model.fit_motion_statistics(samples["motion"], samples.get("motion_mask"))
     weights = CurriculumWeights(**{"phase1_steps": steps // 3, "warmup_steps": steps // 3, **(loss_kw or {})})
@@ -109,17 +110,24 @@ def train_intent(samples: dict, *, steps: int, batch_size: int = 32, image_size:
         if augmentation is not None and augmentation.active:
             for view in ("ego", "exo"):
                 batch[view] = augmentation(batch[view], generator)
-        out = loss(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        optimizer.zero_grad()
-        total.backward()
-        optimizer.step()
-        loss.step_schedule()
+        out = curriculum_step(loss, optimizer, batch)
         if logger is not None and step % log_every == 0:
             for key, value in out.items():
                 if key.startswith(("loss_", "raw_")):
                     logger.log_scalar(f"intent/{key}", float(value), step=step)
     return model.eval()
+
+
+def curriculum_step(loss: CVAECurriculumLoss, optimizer: torch.optim.Optimizer, batch) -> TensorDict:
+    """One optimisation step on the sum of the loss's ``loss_*`` entries, then one step of its schedule;
+    returns the loss's output."""
+    out = loss(batch)
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    optimizer.zero_grad()
+    total.backward()
+    optimizer.step()
+    loss.step_schedule()
+    return out
 
 
 @torch.no_grad()
