@@ -11,11 +11,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from physiflow.collectors.vla_dataset import VLADatasetConfig, generate_vla_dataset
-from physiflow.eval.intent_metrics import goal_probe_r2, intent_metrics
+from physiflow.eval.intent_metrics import intent_metrics
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.tokenizer import load_tokenizer
-from physiflow.motion.tasks import TASKS
-from physiflow.trainers.intent import prepare_samples, prior_latents
+from physiflow.trainers.intent import prepare_samples
 
 PROBE_SEED, TEST_SEED = 3_001, 3_002  # dataset seeds no training run of ours uses
 
@@ -35,22 +34,10 @@ def evaluate_intent(model: IntentCVAE, out: str | Path, *, episodes: int = 45, p
                              tokenizer=tokenizer, workers=workers)
     test = held_out_samples(out / f"test_{size}px", episodes=episodes, seed=TEST_SEED, image_size=size,
                             tokenizer=tokenizer, workers=workers)
-    metrics = intent_metrics(model, test, gallery=probe)
-    return {"metrics": metrics, "goal_probe_r2_per_task": _per_task_probe(model, probe, test),
+    metrics = intent_metrics(model, test, gallery=probe, probe_per_task=True)
+    per_task = {key[len("goal_probe_r2["):-1]: metrics.pop(key) for key in list(metrics) if key.endswith("]")}
+    return {"metrics": metrics, "goal_probe_r2_per_task": per_task,
             "samples": {"test": len(test["task_id"]), "probe": len(probe["task_id"])},
             "episodes": {"test": episodes, "probe": probe_episodes},
             "seeds": {"test": TEST_SEED, "probe": PROBE_SEED}, "image_size": size,
             "targets": {"goal_probe_r2": 0.8, "z_use_gap": 0.01}}
-
-
-def _per_task_probe(model: IntentCVAE, probe: dict, test: dict) -> dict[str, float]:
-    """The goal probe (fitted on every probe sample) scored on each task's test samples alone."""
-    z_probe, z_test = prior_latents(model, probe), prior_latents(model, test)
-    fit = probe["goal_valid"] & probe["has_images"]
-    scored = test["goal_valid"] & test["has_images"]
-    out = {}
-    for index, task in enumerate(TASKS):
-        rows = scored & (test["task_id"] == index)
-        if rows.sum() >= 2:
-            out[task] = goal_probe_r2(z_probe[fit], probe["goal"][fit], z_test[rows], test["goal"][rows])
-    return out

@@ -34,6 +34,8 @@ import torch
 import torch.nn.functional as F
 
 from physiflow.losses.common import gaussian_kl
+from physiflow.motion.tasks import TASKS
+from physiflow.trainers.intent import prior_latents
 
 PROBE_RIDGE = 1.0  # ridge penalty of the goal probe (on latents centred by the training mean)
 
@@ -46,15 +48,6 @@ def _chunks(batch: dict[str, torch.Tensor], size: int):
 
 def _per_sample_mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).square().flatten(1).mean(1)
-
-
-def _prior_means(model, batch: dict[str, torch.Tensor], chunk: int) -> torch.Tensor:
-    out = []
-    for part in _chunks(batch, chunk):
-        feature, _ = model.encode(part["ego"], part["exo"], part["input_ids"], part["attention_mask"],
-                                  part.get("has_images"))
-        out.append(model.prior(feature)[0])
-    return torch.cat(out)
 
 
 def _sample_terms(model, part: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -114,17 +107,18 @@ def goal_probe_r2(train_z: torch.Tensor, train_goal: torch.Tensor, test_z: torch
 
 @torch.no_grad()
 def intent_metrics(model, batch: dict[str, torch.Tensor], gallery: dict[str, torch.Tensor] | None = None, *,
-                   chunk: int = 256) -> dict[str, float]:
+                   chunk: int = 256, probe_per_task: bool = False) -> dict[str, float]:
     """Table I metrics and the goal probe on ``batch`` (keys: ego, exo, input_ids, attention_mask, motion,
     task_id, episode; optional has_images, goal, goal_valid); retrieval searches and the goal probe is fitted on
-    ``gallery`` (same keys, default: the batch itself). Evaluated in chunks of ``chunk`` samples."""
+    ``gallery`` (same keys, default: the batch itself). Evaluated in chunks of ``chunk`` samples.
+    ``probe_per_task`` adds ``goal_probe_r2[<task>]``: the same probe scored on each task's samples alone."""
     model.eval()
     parts = [_sample_terms(model, part) for part in _chunks(batch, chunk)]
     terms = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
     mean = {k: float(v.mean()) for k, v in terms.items() if v.dim() == 1}
     task, episode, mu_prior = batch["task_id"], batch["episode"], terms["mu_prior"]
     gallery = batch if gallery is None else gallery
-    g_latent = mu_prior if gallery is batch else _prior_means(model, gallery, chunk)
+    g_latent = mu_prior if gallery is batch else prior_latents(model, gallery, batch_size=chunk)
     cross, same_task = _retrieval(mu_prior, task, episode, g_latent, gallery["task_id"], gallery["episode"])
     text_hits = (F.normalize(terms["text_latent"], dim=-1) @ F.normalize(mu_prior, dim=-1).T).argmax(dim=1)
     metrics = {
@@ -137,6 +131,10 @@ def intent_metrics(model, batch: dict[str, torch.Tensor], gallery: dict[str, tor
     }  # fmt: skip
     if "goal" in batch and "goal" in gallery:
         train_rows, test_rows = _goal_rows(gallery), _goal_rows(batch)
-        metrics["goal_probe_r2"] = goal_probe_r2(g_latent[train_rows], gallery["goal"][train_rows],
-                                                 mu_prior[test_rows], batch["goal"][test_rows])
+        fit = (g_latent[train_rows], gallery["goal"][train_rows])
+        metrics["goal_probe_r2"] = goal_probe_r2(*fit, mu_prior[test_rows], batch["goal"][test_rows])
+        for index, name in enumerate(TASKS if probe_per_task else ()):
+            rows = test_rows & (task == index)
+            if rows.sum() >= 2:
+                metrics[f"goal_probe_r2[{name}]"] = goal_probe_r2(*fit, mu_prior[rows], batch["goal"][rows])
     return metrics

@@ -117,7 +117,7 @@ class CVAECurriculumLoss(LossModule):
         recon = self._weighted_mse(out["recon"], out["target"])
         kl_dims = gaussian_kl(out["mu_post"], out["sigma_post"], out["mu_prior"], out["sigma_prior"]).mean(0)
         kl = kl_dims.sum()
-        kl_cost = kl_dims.clamp_min(w.free_bits).sum() if w.free_bits > 0 else kl
+        kl_cost = kl_dims.clamp_min(w.free_bits).sum()
         pc = self._weighted_mse(out["recon_prior"], out["recon_post_mean"].detach())
         logits = F.normalize(out["mu_prior"], dim=-1) @ F.normalize(out["text_latent"], dim=-1).T / w.tau
         vl = F.cross_entropy(logits, torch.arange(logits.shape[0], device=logits.device))
@@ -147,12 +147,10 @@ class CVAECurriculumLoss(LossModule):
     def _goal(self, tensordict: TensorDictBase, predicted: torch.Tensor, has_images: torch.Tensor | None):
         """MSE of the goal head on the samples with images and a goal (0 when there are none)."""
         k = self.tensor_keys
-        goal = tensordict.get(k.goal, None)
-        if goal is None or self.weights.goal == 0:
-            return predicted.sum() * 0.0
-        use = tensordict.get(k.goal_valid, torch.ones(goal.shape[0], dtype=torch.bool, device=goal.device))
-        if has_images is not None:
-            use = use & has_images
+        goal = tensordict.get(k.goal, None) if self.weights.goal != 0 else None
+        use = torch.zeros(predicted.shape[0], dtype=torch.bool, device=predicted.device)
+        if goal is not None:
+            use = tensordict.get(k.goal_valid, ~use) & (has_images if has_images is not None else ~use)
         if not use.any():
             return predicted.sum() * 0.0
         return (predicted[use] - goal[use]).square().sum(-1).mean()

@@ -138,6 +138,6 @@ def prior_latents(model: IntentCVAE, samples: dict, *, batch_size: int = 256) ->
     for start in range(0, len(samples["task_id"]), batch_size):
         part = {k: v[start : start + batch_size] for k, v in samples.items()}
         feature, _ = model.encode(part["ego"], part["exo"], part["input_ids"], part["attention_mask"],
-                                  part["has_images"])
+                                  part.get("has_images"))
         out.append(model.prior(feature)[0])
     return torch.cat(out)
