@@ -7,10 +7,12 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import step_mdp
 
 from physiflow.collectors.motion_chunks import task_latents
-from physiflow.envs import NO_RANDOMIZATION, make_dm_env
+from physiflow.envs import NO_RANDOMIZATION, make_env
 from physiflow.envs.base import PROPRIO_DIM
+from physiflow.motion.library import MotionLibrary
 from physiflow.motion.synth import SynthesizedMotion
 from physiflow.motion.tasks import TASKS
 
@@ -19,32 +21,44 @@ def collect_tracker_rollouts(tracker, motions: Sequence[SynthesizedMotion], *, h
                              timestep: float = 0.005, latents: torch.Tensor | None = None) -> TensorDict:
     """Samples every ``every`` control steps: ``proprio`` (the student's proprioception history),
     ``state`` (reference state, heading frame), ``motion`` (next ``horizon`` reference frames), ``motion_mask``,
-    ``z_vl`` and ``task_id``; the episode stops where the tracker fails."""
+    ``z_vl`` and ``task_id``; an episode stops where the tracker fails.
+
+    All motions run at once in one :class:`~physiflow.envs.TrackingEnv` (one env per motion, from its first
+    frame, no randomisation) under the tracker's deterministic student actor."""
     latents = task_latents() if latents is None else latents
-    rows: dict[str, list] = {k: [] for k in ("proprio", "state", "motion", "mask", "task")}
-    for motion in motions:
-        clip = motion.clip
-        env = make_dm_env("tracking", motions=[clip], seed=0, randomization=NO_RANDOMIZATION, random_start=False,
-                          adaptive_sampling=False, timestep=timestep, **tracker.config.tracking_contract())
-        windows, valid = clip.future_windows(horizon, frame="heading")
-        history = env.task.config.history * PROPRIO_DIM
-        timestep_ = env.reset()
-        with torch.no_grad():
-            while not timestep_.last():
-                frame = env.task.frame
-                if frame % every == 0 and frame < clip.num_frames:
-                    rows["proprio"].append(timestep_.observation["student"][:history])
-                    rows["state"].append(clip.state_heading[frame])
-                    rows["motion"].append(windows[frame])
-                    rows["mask"].append(valid[frame])
-                    rows["task"].append(TASKS.index(motion.metadata["task"]))
-                obs = torch.as_tensor(timestep_.observation["student"], dtype=torch.float32)
-                timestep_ = env.step(tracker.student_head(obs)[0].numpy().astype(np.float64))
-    task = torch.as_tensor(rows["task"])
+    clips = [m.clip for m in motions]
+    n = len(clips)
+    env = make_env("tracking", num_envs=n, motions=MotionLibrary(clips, with_bodies=False), seed=0,
+                   randomization=NO_RANDOMIZATION, random_start=False, adaptive_sampling=False, timestep=timestep,
+                   **tracker.config.tracking_contract())
+    actor, history = tracker.deterministic_student(), env.config.history * PROPRIO_DIM
+    frames, finished = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.bool)
+    recorded: list[tuple[int, int, torch.Tensor]] = []  # (motion, frame, proprio)
+    td = env.reset(TensorDict({"clip_id": torch.arange(n)[:, None]}, batch_size=[n]))
+    with torch.no_grad():
+        while not finished.all():
+            for i in (~finished & (frames % every == 0)).nonzero().reshape(-1).tolist():
+                if frames[i] < clips[i].num_frames:
+                    recorded.append((i, int(frames[i]), td["observation", "student"][i, :history].clone()))
+            td = env.step(actor(td).set("_step", ~finished[:, None]))
+            frames[~finished] += 1
+            finished |= td["next", "done"].reshape(-1)
+            td = step_mdp(td)
+    env.close()
+    return _chunk_samples(motions, recorded, horizon=horizon, latents=latents)
+
+
+def _chunk_samples(motions: Sequence[SynthesizedMotion], recorded: list[tuple[int, int, torch.Tensor]], *,
+                   horizon: int, latents: torch.Tensor) -> TensorDict:
+    """The recorded proprioception with each motion's state and next ``horizon`` frames at the same frame."""
+    windows = [m.clip.future_windows(horizon, frame="heading") for m in motions]
+    order = sorted(range(len(recorded)), key=lambda r: recorded[r][:2])  # motion by motion, frame by frame
+    rows = [recorded[r] for r in order]
+    task = torch.as_tensor([TASKS.index(motions[i].metadata["task"]) for i, _, _ in rows], dtype=torch.long)
     return TensorDict({
-        "proprio": torch.as_tensor(np.array(rows["proprio"]), dtype=torch.float32),
-        "state": torch.as_tensor(np.array(rows["state"]), dtype=torch.float32),
-        "motion": torch.as_tensor(np.array(rows["motion"]), dtype=torch.float32),
-        "motion_mask": torch.as_tensor(np.array(rows["mask"])),
+        "proprio": torch.stack([p for _, _, p in rows]).float(),
+        "state": torch.as_tensor(np.array([motions[i].clip.state_heading[f] for i, f, _ in rows]), dtype=torch.float32),
+        "motion": torch.as_tensor(np.array([windows[i][0][f] for i, f, _ in rows]), dtype=torch.float32),
+        "motion_mask": torch.as_tensor(np.array([windows[i][1][f] for i, f, _ in rows])),
         "task_id": task, "z_vl": latents[task].float(),
     }, batch_size=[len(task)])  # fmt: skip

@@ -22,7 +22,6 @@ import torch
 from torch import nn
 
 from physiflow.modules.system import PhysiFlowSystem
-from physiflow.modules.tracker import MeanAction
 
 
 class FlowSampler(nn.Module):
@@ -34,6 +33,18 @@ class FlowSampler(nn.Module):
 
     def forward(self, z: torch.Tensor, state: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         return self.flow.sample(z, state, steps=self.steps, noise=noise)
+
+
+class MeanAction(nn.Module):
+    """A Gaussian policy head's mean action, tensor in and tensor out (the traceable form of the
+    deterministic student actor)."""
+
+    def __init__(self, head: nn.Module):
+        super().__init__()
+        self.head = head
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.head(obs)[0]
 
 
 class PriorPath(nn.Module):
@@ -51,7 +62,7 @@ def example_inputs(system: PhysiFlowSystem, *, batch: int = 1, seed: int = 0) ->
     """Random inputs of the right shapes for each exported graph."""
     g = torch.Generator().manual_seed(seed)
     size, latent = system.image_size, system.intent.config.latent_dim
-    tokens = system._prior.tokenizer(["walk to the chair and sit down"] * batch)
+    tokens = system.tokenizer(["walk to the chair and sit down"] * batch)
     images = tuple(2 * torch.rand(batch, 3, size, size, generator=g) - 1 for _ in range(2))
     horizon = system.flow.config.horizon
     obs_dim = system.tracker.student_head.norm.mean.shape[0]

@@ -34,11 +34,12 @@ from collections import defaultdict
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from physiflow.envs.tracking import reference_features, state_anchor_error
 from physiflow.modules.chunking import fuse_chunks, heading_to_world, world_to_frame, world_to_heading_state
@@ -70,132 +71,149 @@ class HierarchyConfig:
             raise ValueError(f"execute must be in [1, horizon - 1] = [1, {self.horizon - 1}], got {self.execute}")
 
 
+# ----------------------------------------------------------------------------------------------- brain keys
+# What the hierarchy writes for its brains beside the environment's observation (one home for the names):
+Z_VL = "z_vl"  # [b, D] the intent's output, the planner's and LeVERB controller's input
+PLAN = "plan"
+ANCHOR = (PLAN, "anchor")  # [b, 38] world state a new chunk starts from
+CHUNK = (PLAN, "chunk")  # [b, H, 38] the planner's output, world frame
+ROBOT = (PLAN, "robot")  # [B, 38] measured state (world)
+PREVIOUS = (PLAN, "previous_reference")  # [B, 38] reference frame of the previous step (world)
+CURRENT = (PLAN, "reference")  # [B, 38] reference frame of this step
+TARGET = (PLAN, "target")  # [B, 38] reference frame of the next step (what the action aims at)
+HISTORY = (PLAN, "action_history")  # [B, history, 29] raw controller outputs, newest first
+RAW_ACTION = (PLAN, "raw_action")  # [B, 29] a controller's raw output (the tracker's residual), if it has one
+ACTION = "action"  # [B, A] a controller's action
+HIERARCHY_KEYS = (Z_VL, ANCHOR, CHUNK, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY)
+
+
 # ----------------------------------------------------------------------------------------------- intents
-class CVAEIntent(nn.Module):
-    """``z_vl`` from an :class:`~physiflow.modules.intent.IntentPrior` on the two views and the instruction."""
-
-    def __init__(self, prior: nn.Module, *, ego_key=("pixels", "ego"), exo_key=("pixels", "exo"),
-                 text_key="instruction"):
-        super().__init__()
-        self.prior, self.keys = prior, (ego_key, exo_key, text_key)
-
-    def forward(self, td: TensorDictBase) -> torch.Tensor:
-        for key in self.keys:
-            if key not in td.keys(True):
-                raise KeyError(f"CVAEIntent needs key {key!r} (an environment with pixels and instructions)")
-        return self.prior(td.get(self.keys[0]), td.get(self.keys[1]), td.get(self.keys[2]))
-
-
-class TaskIntent(nn.Module):
-    """A fixed code per task: ``latents [num_tasks, D]`` indexed by ``td[task_key]`` (an oracle stand-in)."""
+class TaskIntent(TensorDictModuleBase):
+    """A fixed code per task: ``latents [num_tasks, D]`` indexed by ``td[task_key]`` -> ``"z_vl"`` (an oracle
+    stand-in). The CVAE's intent is :meth:`IntentCVAE.inference_module <physiflow.modules.intent.IntentCVAE.\
+inference_module>` (views and instruction -> ``"z_vl"``)."""
 
     def __init__(self, latents: torch.Tensor, *, task_key="task_id"):
         super().__init__()
         self.register_buffer("latents", latents.float())
-        self.task_key = task_key
+        self.in_keys, self.out_keys = [task_key], [Z_VL]
 
-    def forward(self, td: TensorDictBase) -> torch.Tensor:
-        return self.latents[td.get(self.task_key).reshape(-1).long()]
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return td.set(Z_VL, self.latents[td.get(self.in_keys[0]).reshape(-1).long()])
 
 
 # ----------------------------------------------------------------------------------------------- planners
-class GeneratorPlanner(nn.Module):
-    """A motion generator ``generator(z_vl, state_heading) -> chunk [B, H, 38]`` (heading frame), in the world."""
+class GeneratorPlanner(TensorDictSequential):
+    """A motion generator (flow matching, DDPM, AR) as the planner: ``("z_vl", ("plan", "anchor")) ->
+    ("plan", "chunk")``. The generator runs in the anchor's heading frame (its ``as_module``) and the chunk is
+    placed in the world."""
 
     def __init__(self, generator: nn.Module):
-        super().__init__()
+        heading_anchor, heading_chunk = (PLAN, "anchor_heading"), (PLAN, "chunk_heading")
+        super().__init__(
+            TensorDictModule(world_to_heading_state, in_keys=[ANCHOR], out_keys=[heading_anchor]),
+            generator.as_module(in_keys=(Z_VL, heading_anchor), out_keys=(heading_chunk,)),
+            TensorDictModule(heading_to_world, in_keys=[heading_chunk, ANCHOR], out_keys=[CHUNK]),
+        )
         self.generator = generator
 
-    def forward(self, td: TensorDictBase, z: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
-        return heading_to_world(self.generator(z, world_to_heading_state(anchor)), anchor)
 
-
-class ReferencePlanner(nn.Module):
-    """The environment's own motion: ``td[key]`` ``[B, H, 38]`` world frames (``("reference", "future")``)."""
+class ReferencePlanner(TensorDictModuleBase):
+    """The environment's own motion as the plan: ``td[key]`` ``[B, H, 38]`` world frames
+    (``("reference", "future")``) -> ``("plan", "chunk")``."""
 
     def __init__(self, *, key=("reference", "future")):
         super().__init__()
-        self.key = key
+        self.in_keys, self.out_keys = [key], [CHUNK]
 
-    def forward(self, td: TensorDictBase, z: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
-        return td.get(self.key)
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return td.set(CHUNK, td.get(self.in_keys[0]))
 
 
 # ----------------------------------------------------------------------------------------------- controllers
-@dataclass
-class ControlInput:
-    """What a controller sees at one step (``B`` envs)."""
-
-    td: TensorDictBase  # the environment's observation
-    robot: torch.Tensor  # [B, 38] measured state (world)
-    previous: torch.Tensor  # [B, 38] reference frame of the previous step (world)
-    current: torch.Tensor  # [B, 38] reference frame of this step
-    target: torch.Tensor  # [B, 38] reference frame of the next step (what the action aims at)
-    z: torch.Tensor  # [B, D]
-    action_history: torch.Tensor  # [B, history, 29] raw controller outputs, newest first
-
-
-class TrackerController(nn.Module):
-    """The student tracker in closed loop: ``target joints + action_scale * head(observation)``.
+class TrackerController(TensorDictModuleBase):
+    """The student tracker in closed loop: ``action = target joints + action_scale * student(observation)``,
+    the student's mean action (torchrl's deterministic interaction, :meth:`MotionTracker.deterministic_student`).
 
     The observation is the tracking task's student vector: the proprioception history with its last-action
     slots holding the tracker's own residual actions, the 41-d features of the current reference frame
-    (:func:`~physiflow.losses.physics.reference_features`, in the robot's heading frame) and, for a tracker
+    (:func:`~physiflow.envs.tracking.reference_features`, in the robot's heading frame) and, for a tracker
     trained with it, the anchor error (:func:`~physiflow.envs.tracking.anchor_error`: the reference's torso
     relative to the robot's, both from forward kinematics of the 38-d states). ``action_scale``,
     ``control_dt`` and the anchor mode are the tracker's own (:meth:`TrackerConfig.tracking_contract`).
+    Writes ``"action"`` and the residual ``("plan", "raw_action")``.
     """
 
     def __init__(self, tracker, *, proprio_key=("observation", "proprio")):
         super().__init__()
         contract = tracker.config.tracking_contract()
-        self.head, self.proprio_key = tracker.student_head, proprio_key
+        self.student = tracker.deterministic_student()
+        self.student_key, self.proprio_key = tracker.student_key, proprio_key
         self.action_scale, self.dt = contract["action_scale"], contract["control_dt"]
         self.anchor_mode = contract["anchor_observation"]
         self.kinematics = TorchForwardKinematics() if self.anchor_mode != "none" else None
+        self.in_keys = [proprio_key, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY]
+        self.out_keys = [ACTION, RAW_ACTION]
 
-    def observation(self, inp: ControlInput) -> torch.Tensor:
-        proprio = inp.td.get(self.proprio_key)
+    def observation(self, td: TensorDictBase) -> torch.Tensor:
+        """The student observation ``[B, student_dim]`` (see the class docstring)."""
+        proprio, history, robot = td.get(self.proprio_key), td.get(HISTORY), td.get(ROBOT)
         frames = proprio.view(proprio.shape[0], -1, PROPRIO_FRAME).clone()
-        frames[..., -NUM_JOINTS:] = inp.action_history[:, : frames.shape[1]]
-        refs = world_to_frame(torch.stack([inp.previous, inp.current], dim=1), inp.robot)
+        frames[..., -NUM_JOINTS:] = history[:, : frames.shape[1]]
+        refs = world_to_frame(torch.stack([td.get(PREVIOUS), td.get(CURRENT)], dim=1), robot)
         features = reference_features(refs[:, 0], refs[:, 1:], dt=self.dt)[:, 0]
         parts = [frames.flatten(1), features]
         if self.kinematics is not None:
-            anchor = state_anchor_error(inp.robot, inp.current, self.anchor_mode, self.kinematics)
+            anchor = state_anchor_error(robot, td.get(CURRENT), self.anchor_mode, self.kinematics)
             parts.append(anchor.to(features.dtype))
         return torch.cat(parts, dim=-1)
 
-    def forward(self, inp: ControlInput) -> tuple[torch.Tensor, torch.Tensor]:
-        raw = self.head(self.observation(inp))
-        raw = raw[0] if isinstance(raw, tuple) else raw
-        return inp.target[:, 9:] + self.action_scale * raw, raw
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        student = TensorDict({self.student_key: self.observation(td)}, batch_size=td.batch_size)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            raw = self.student(student).get(ACTION)
+        td.set(RAW_ACTION, raw)
+        return td.set(ACTION, td.get(TARGET)[:, 9:] + self.action_scale * raw)
 
 
-class OpenLoopController(nn.Module):
+class OpenLoopController(TensorDictModuleBase):
     """The target frame's joints straight to the PD servos (the paper's open-loop real-robot setting)."""
 
-    def forward(self, inp: ControlInput) -> tuple[torch.Tensor, torch.Tensor]:
-        return inp.target[:, 9:], torch.zeros_like(inp.target[:, 9:])
+    def __init__(self):
+        super().__init__()
+        self.in_keys, self.out_keys = [TARGET], [ACTION]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return td.set(ACTION, td.get(TARGET)[:, 9:])
 
 
-class KinematicController(nn.Module):
+class KinematicController(TensorDictModuleBase):
     """The target frame itself (38-d), for the scene's kinematic mode (playback, no dynamics)."""
 
-    def forward(self, inp: ControlInput) -> tuple[torch.Tensor, torch.Tensor]:
-        return inp.target, torch.zeros_like(inp.target[:, 9:])
+    def __init__(self):
+        super().__init__()
+        self.in_keys, self.out_keys = [TARGET], [ACTION]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return td.set(ACTION, td.get(TARGET))
 
 
-class LatentVerbController(nn.Module):
-    """LeVERB-style low level: ``net(cat(z_vl, proprioception)) -> 29 absolute joint targets``."""
+class LatentVerbController(TensorDictModule):
+    """LeVERB-style low level: ``net(cat(z_vl, proprioception)) -> 29 absolute joint targets`` (``"action"``)."""
 
     def __init__(self, net: nn.Module, *, proprio_key=("observation", "proprio")):
-        super().__init__()
-        self.net, self.proprio_key = net, proprio_key
+        super().__init__(_Concatenated(net), in_keys=[Z_VL, proprio_key], out_keys=[ACTION])
 
-    def forward(self, inp: ControlInput) -> tuple[torch.Tensor, torch.Tensor]:
-        action = self.net(torch.cat([inp.z, inp.td.get(self.proprio_key)], dim=-1))
-        return action, torch.zeros_like(action)
+
+class _Concatenated(nn.Module):
+    """``net(cat(*inputs, dim=-1))``."""
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat(inputs, dim=-1))
 
 
 # ----------------------------------------------------------------------------------------------- the policy
@@ -216,20 +234,30 @@ def recurrent_state_spec(config: HierarchyConfig) -> Composite:
 
 
 class HierarchicalPolicy(TensorDictModuleBase):
-    """The multi-rate policy; see the module docstring.
+    """The multi-rate policy; see the module docstring. Each brain is a ``TensorDictModuleBase`` with declared
+    keys, called on a TensorDict holding the environment entries it declares plus what the hierarchy writes
+    for it (:data:`HIERARCHY_KEYS`: ``"z_vl"`` and the ``("plan", ...)`` entries).
 
     Args (keyword-only):
-        intent: ``intent(td) -> z_vl [b, D]`` on the envs that plan this step.
-        planner: ``planner(td, z_vl, anchor_world) -> chunk_world [b, H, 38]``, or ``None``.
-        controller: ``controller(ControlInput) -> (action [B, A], raw [B, 29])``.
+        intent: ``... -> "z_vl" [b, D]``, on the envs that plan this step (e.g. :class:`TaskIntent`,
+            ``IntentCVAE.inference_module``).
+        planner: ``("z_vl", ("plan", "anchor"), ...) -> ("plan", "chunk") [b, H, 38]`` (world), or ``None``.
+        controller: ``(("plan", "target"), ...) -> "action" [B, A]`` and optionally ``("plan", "raw_action")
+            [B, 29]`` (what its action history records; zeros otherwise), on every env.
         config: :class:`HierarchyConfig`.
         action_key: where the action is written.
         profile: accumulate wall-clock seconds per brain in :attr:`timings` (for benchmarks).
     """
 
-    def __init__(self, *, intent: nn.Module, planner: nn.Module | None, controller: nn.Module,
-                 config: HierarchyConfig | None = None, action_key="action", profile: bool = False):
+    def __init__(self, *, intent: TensorDictModuleBase, planner: TensorDictModuleBase | None,
+                 controller: TensorDictModuleBase, config: HierarchyConfig | None = None, action_key="action",
+                 profile: bool = False):
         super().__init__()
+        for name, brain in (("intent", intent), ("planner", planner), ("controller", controller)):
+            if brain is not None and not (isinstance(brain, TensorDictModuleBase) and brain.in_keys
+                                          and brain.out_keys):
+                raise TypeError(f"{name} must be a TensorDictModuleBase with in_keys and out_keys, got "
+                                f"{type(brain).__name__}")
         self.intent, self.planner, self.controller = intent, planner, controller
         self.config = config or HierarchyConfig()
         self.action_key, self.profile = action_key, profile
@@ -237,8 +265,18 @@ class HierarchicalPolicy(TensorDictModuleBase):
         self.calls: dict[str, int] = defaultdict(int)
         names = ("step", "cursor", "z_vl", "chunk", "previous_reference", "reference", "action_history")
         self.state_keys = [(self.config.state_root, n) for n in names]
-        self.in_keys = [self.config.state_key, "is_init", *self.state_keys]
+        brains = [b for b in (intent, planner, controller) if b is not None]
+        self.in_keys = [self.config.state_key, "is_init", *self.state_keys, *self._environment_keys(*brains)]
         self.out_keys = [action_key, *[("next", *k) for k in self.state_keys]]
+
+    @staticmethod
+    def _environment_keys(*brains: TensorDictModuleBase) -> list:
+        """The brains' input keys that the environment provides (not written by the hierarchy)."""
+        keys = []
+        for brain in brains:
+            keys += [k for k in brain.in_keys if k not in HIERARCHY_KEYS and k not in keys
+                     and not (isinstance(k, tuple) and k[0] == PLAN)]
+        return keys
 
     def state_spec(self) -> Composite:
         """Per-env shapes of the recurrent state (no batch dimensions)."""
@@ -249,11 +287,21 @@ class HierarchicalPolicy(TensorDictModuleBase):
         torchrl's ``get_primers_from_module`` looks for."""
         return state_primer(self.config)
 
-    def _timed(self, name: str, fn, *args):
+    def _inputs(self, flat: TensorDictBase, *brains: TensorDictModuleBase) -> TensorDictBase:
+        """A TensorDict of the environment entries ``brains`` declare (a missing one is named)."""
+        keys = self._environment_keys(*brains)
+        present = flat.keys(True)
+        for key in keys:
+            if key not in present:
+                names = [type(b).__name__ for b in brains if key in b.in_keys]
+                raise KeyError(f"{', '.join(names)} needs key {key!r}, which the environment does not provide")
+        return flat.select(*keys)
+
+    def _run(self, name: str, brain: TensorDictModuleBase, td: TensorDictBase) -> TensorDictBase:
         if not self.profile:
-            return fn(*args)
+            return brain(td)
         start = time.perf_counter()
-        out = fn(*args)
+        out = brain(td)
         self.timings[name] += time.perf_counter() - start
         self.calls[name] += 1
         return out
@@ -281,17 +329,28 @@ class HierarchicalPolicy(TensorDictModuleBase):
         rows = (state["cursor"].reshape(-1) >= self.config.execute).nonzero().reshape(-1)
         if len(rows) == 0:
             return
-        sub = flat[rows]
-        z = self._timed("intent", self.intent, sub)
+        brains = [b for b in (self.intent, self.planner) if b is not None]
+        sub = self._inputs(flat, *brains)[rows]
+        z = self._run("intent", self.intent, sub).get(Z_VL)
         state["z_vl"][rows] = z.to(state["z_vl"].dtype)
         if self.planner is not None:
             anchor = robot[rows] if self.config.condition_on == "robot" else state["reference"][rows]
-            chunk = self._timed("planner", self.planner, sub, z, anchor)
+            chunk = self._run("planner", self.planner, sub.set(ANCHOR, anchor)).get(CHUNK)
             leftover = state["chunk"][rows, self.config.execute :]
             started = state["step"][rows, 0] == 0
             fused = fuse_chunks(leftover, chunk, self.config.fuse)
             state["chunk"][rows] = torch.where(started[:, None, None], chunk, fused)
         state["cursor"][rows] = 0
+
+    def _control(self, flat: TensorDictBase, state: dict[str, torch.Tensor], robot: torch.Tensor,
+                 target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The controller on every env: ``(action [B, A], raw [B, 29])``."""
+        td = self._inputs(flat, self.controller).update({
+            ROBOT: robot, PREVIOUS: state["previous_reference"], CURRENT: state["reference"], TARGET: target,
+            Z_VL: state["z_vl"], HISTORY: state["action_history"]})  # fmt: skip
+        td = self._run("controller", self.controller, td)
+        raw = td.get(RAW_ACTION, None)
+        return td.get(ACTION), torch.zeros_like(target[:, 9:]) if raw is None else raw
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size
@@ -302,10 +361,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
             self._plan(flat, state, robot)
             index = torch.arange(robot.shape[0], device=robot.device)
             target = state["chunk"][index, state["cursor"].reshape(-1)]
-            inp = ControlInput(td=flat, robot=robot, previous=state["previous_reference"],
-                               current=state["reference"], target=target, z=state["z_vl"],
-                               action_history=state["action_history"])
-            action, raw = self._timed("controller", self.controller, inp)
+            action, raw = self._control(flat, state, robot, target)
         nxt = {"step": state["step"] + 1, "cursor": state["cursor"] + 1, "z_vl": state["z_vl"],
                "chunk": state["chunk"], "previous_reference": state["reference"], "reference": target,
                "action_history": torch.cat([raw[:, None], state["action_history"][:, :-1]], dim=1)}

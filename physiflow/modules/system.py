@@ -26,7 +26,6 @@ import torch
 from physiflow.modules.checkpoint import config_from_dict
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import (
-    CVAEIntent,
     GeneratorPlanner,
     HierarchicalPolicy,
     HierarchyConfig,
@@ -37,7 +36,7 @@ from physiflow.modules.hierarchy import (
     TaskIntent,
     TrackerController,
 )
-from physiflow.modules.intent import IntentCVAE, IntentPrior
+from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbPolicy
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
@@ -99,10 +98,7 @@ class PhysiFlowSystem:
         self.intent_no_curriculum, self.flow_no_curriculum = intent_no_curriculum, flow_no_curriculum
         self.hierarchy = hierarchy or HierarchyConfig(latent_dim=intent.config.latent_dim)
         self.siglip = siglip
-        tokenizer = load_tokenizer(siglip)
-        self._prior = IntentPrior(intent, tokenizer=tokenizer)
-        self._prior_no_curriculum = IntentPrior(intent_no_curriculum, tokenizer=tokenizer) if (
-            intent_no_curriculum is not None) else None
+        self.tokenizer = load_tokenizer(siglip)
 
     @property
     def image_size(self) -> int:
@@ -125,7 +121,8 @@ class PhysiFlowSystem:
         if not self.available(variant, mode):
             raise ValueError(f"variant {variant!r} cannot run in mode {mode!r} with this system")
         hierarchy = hierarchy or self.hierarchy
-        intent = CVAEIntent(self._prior_no_curriculum if variant == "no_curriculum" else self._prior)
+        cvae = self.intent_no_curriculum if variant == "no_curriculum" else self.intent
+        intent = cvae.inference_module(tokenizer=self.tokenizer)
         if variant == "leverb":
             return HierarchicalPolicy(intent=intent, planner=None, controller=LatentVerbController(self.leverb),
                                       config=hierarchy, profile=profile, action_key=action_key)

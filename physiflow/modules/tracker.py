@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict.nn import InteractionType, TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
@@ -106,6 +106,14 @@ def gaussian_actor(head: GaussianPolicyHead, obs_key) -> ProbabilisticActor:
                               distribution_class=IndependentNormal, return_log_prob=True)
 
 
+def deterministic_actor(actor: ProbabilisticActor) -> ProbabilisticActor:
+    """``actor``'s network (shared, not copied) as an actor whose default interaction is the distribution's
+    mean (torchrl's ``InteractionType.DETERMINISTIC``); a caller's ``set_exploration_type`` still wins."""
+    return ProbabilisticActor(actor.module[0], in_keys=["loc", "scale"], out_keys=["action"],
+                              distribution_class=IndependentNormal,
+                              default_interaction_type=InteractionType.DETERMINISTIC)
+
+
 class MotionTracker(nn.Module):
     """Teacher and student actors plus critics; see the module docstring.
 
@@ -138,12 +146,10 @@ class MotionTracker(nn.Module):
         if self.student_key in batch.keys(include_nested=True):
             self.student_norm.update(batch.get(self.student_key))
 
-    def deterministic_student(self) -> TensorDictModule:
-        """The deployable policy: the student's mean action (``"action"``), no sampling."""
-        return TensorDictModule(MeanAction(self.student_head), in_keys=[self.student_key], out_keys=["action"])
-
-    def deterministic_teacher(self) -> TensorDictModule:
-        return TensorDictModule(MeanAction(self.teacher_head), in_keys=[self.teacher_key], out_keys=["action"])
+    def deterministic_student(self) -> ProbabilisticActor:
+        """The deployable policy: the student actor with the mean action (``"action"``) as its default
+        interaction (:func:`deterministic_actor`; the weights are the student's own)."""
+        return deterministic_actor(self.student_actor)
 
     # ----------------------------------------------------------------- checkpoints
     def save(self, path: str | Path, *, extra: dict[str, str] | None = None) -> Path:
@@ -189,15 +195,6 @@ class MotionTracker(nn.Module):
 def _neutral(name: str, tensor: torch.Tensor) -> torch.Tensor:
     """What a new input's entries start at: mean 0 and variance 1 in a normaliser, zero weights elsewhere."""
     return torch.ones_like(tensor) if name.endswith(".var") else torch.zeros_like(tensor)
-
-
-class MeanAction(nn.Module):
-    def __init__(self, head: GaussianPolicyHead):
-        super().__init__()
-        self.head = head
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.head(obs)[0]
 
 
 __all__ = ["MotionTracker", "TrackerConfig"]
