@@ -102,3 +102,36 @@ def test_predicates_judge_what_the_instruction_names():
     assert result["success"] and result["travelled_m"] == pytest.approx(1.6, abs=0.3)
     stay = synthesize("turn_left", seed=0, turn_angle=0.0)
     assert not evaluate_task("locomotion", stay.clip, short.metadata)["success"]
+
+
+def test_the_task_registry_is_one_record_per_task_and_a_new_task_is_one_record_plus_its_synthesizer(monkeypatch):
+    from physiflow.envs.scene_layout import SEAT_BODY, sample_layout
+    from physiflow.motion import NUM_TASKS, TASK_SPECS, TaskSpec, task_id
+    from physiflow.motion.synth import SYNTHESIZERS, synthesizer
+    from physiflow.motion.synth.builder import MotionBuilder
+
+    assert set(SYNTHESIZERS) == set(TASK_SPECS) and [task_id(t) for t in TASKS] == list(range(NUM_TASKS))
+    for name, spec in TASK_SPECS.items():  # the props a record names are in its scene
+        motion = synthesize(name, seed=1)
+        layout = sample_layout(np.random.RandomState(0), motion.metadata, motion.clip.root_pos[:, :2])
+        if spec.seated:  # the chair stands at the seat (it may be a distractor elsewhere otherwise)
+            np.testing.assert_allclose(layout.bodies[SEAT_BODY][0][:2], motion.metadata["seat_position"], atol=0.5)
+        if "item" in spec.props:
+            np.testing.assert_allclose(layout.bodies[f"item_{motion.metadata['item']}"][0][:2],
+                                       motion.metadata["item_position"])
+    with pytest.raises(ValueError, match="unknown props"):
+        TaskSpec("wave", 9, "Wave", ("wave",), lambda clip, meta: {"success": True}, props=("flag",))
+
+    def stood_still(clip, meta):
+        moved = float(np.linalg.norm(clip.root_pos[-1, :2] - clip.root_pos[0, :2]))
+        return {"moved_m": moved, "success": moved < 0.05}
+
+    monkeypatch.setitem(TASK_SPECS, "stand_still", TaskSpec("stand_still", 9, "Stand still", ("stay where you are",),
+                                                            stood_still))
+    monkeypatch.setattr("physiflow.motion.synth.SYNTHESIZERS", dict(SYNTHESIZERS))
+    synthesizer("stand_still")(lambda rng, p: (MotionBuilder(rng=rng).idle(1.0), {}))
+    motion = synthesize("stand_still", seed=0)
+    assert motion.instruction == "stay where you are" and evaluate_task("stand_still", motion.clip, motion.metadata)[
+        "success"]
+    with pytest.raises(ValueError, match="already has a synthesizer"):
+        synthesizer("stand_still")(lambda rng, p: None)

@@ -13,12 +13,12 @@ import torch
 from tensordict import TensorDict
 
 from physiflow.motion.synth import SynthesizedMotion
-from physiflow.motion.tasks import TASKS
+from physiflow.motion.tasks import NUM_TASKS, task_id
 
 
 def task_latents(dim: int = 256, *, seed: int = 0) -> torch.Tensor:
-    """``[9, dim]`` fixed unit-variance codes, one per task of :data:`TASKS` (a stand-in for z_vl)."""
-    return torch.randn(len(TASKS), dim, generator=torch.Generator().manual_seed(seed))
+    """``[NUM_TASKS, dim]`` fixed unit-variance codes, one per task id (a stand-in for z_vl)."""
+    return torch.randn(NUM_TASKS, dim, generator=torch.Generator().manual_seed(seed))
 
 
 def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int = 10, stride: int = 5,
@@ -35,7 +35,7 @@ def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int =
         parts["state_world"].append(clip.state[frames])
         parts["motion"].append(windows[frames])
         parts["mask"].append(valid[frames])
-        parts["task"].append(np.full(len(frames), TASKS.index(motion.metadata["task"])))
+        parts["task"].append(np.full(len(frames), task_id(motion.metadata["task"])))
         parts["episode"].append(np.full(len(frames), episode))
     task = torch.as_tensor(np.concatenate(parts["task"]))
     data = {

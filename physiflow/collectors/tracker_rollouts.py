@@ -14,7 +14,7 @@ from physiflow.envs import NO_RANDOMIZATION, make_env
 from physiflow.envs.base import PROPRIO_DIM
 from physiflow.motion.library import MotionLibrary
 from physiflow.motion.synth import SynthesizedMotion
-from physiflow.motion.tasks import TASKS
+from physiflow.motion.tasks import task_id
 
 
 def collect_tracker_rollouts(tracker, motions: Sequence[SynthesizedMotion], *, horizon: int = 10, every: int = 5,
@@ -54,7 +54,7 @@ def _chunk_samples(motions: Sequence[SynthesizedMotion], recorded: list[tuple[in
     windows = [m.clip.future_windows(horizon, frame="heading") for m in motions]
     order = sorted(range(len(recorded)), key=lambda r: recorded[r][:2])  # motion by motion, frame by frame
     rows = [recorded[r] for r in order]
-    task = torch.as_tensor([TASKS.index(motions[i].metadata["task"]) for i, _, _ in rows], dtype=torch.long)
+    task = torch.as_tensor([task_id(motions[i].metadata["task"]) for i, _, _ in rows], dtype=torch.long)
     return TensorDict({
         "proprio": torch.stack([p for _, _, p in rows]).float(),
         "state": torch.as_tensor(np.array([motions[i].clip.state_heading[f] for i, f, _ in rows]), dtype=torch.float32),

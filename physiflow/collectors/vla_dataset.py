@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from physiflow.envs import make_dm_env
 from physiflow.motion.clip import MotionClip
-from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal
+from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
 
 INDEX, META = "index.json", "meta.json"
 
@@ -118,7 +118,7 @@ def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[Tensor
         "state_heading": torch.as_tensor(executed.state_heading[frames], dtype=torch.float32),
         "motion": torch.as_tensor(windows[frames], dtype=torch.float32),
         "motion_mask": torch.as_tensor(valid[frames]),
-        "task_id": torch.full((n,), TASKS.index(task)), "episode": torch.full((n,), index),
+        "task_id": torch.full((n,), task_id(task)), "episode": torch.full((n,), index),
         "has_images": torch.full((n,), with_images), "frame": torch.as_tensor(frames),
         "goal": torch.as_tensor(goal_heading, dtype=torch.float32), "goal_valid": torch.full((n,), goal is not None),
     }, batch_size=[n])  # fmt: skip

@@ -30,7 +30,7 @@ from physiflow.envs.randomization import NO_RANDOMIZATION, DomainRandomization
 from physiflow.envs.scene_layout import apply_layout, sample_layout
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.synth import SynthesisError, SynthesizedMotion, synthesize
-from physiflow.motion.tasks import TASKS, evaluate_task
+from physiflow.motion.tasks import TASKS, evaluate_task, task_id
 from physiflow.render import fast_renderer
 from physiflow.robot.conventions import STATE_DIM, pack_state, unpack_state
 from physiflow.robot.g1 import EGO_CAMERA
@@ -163,7 +163,7 @@ class SceneTask(G1Task):
             "reference/state": ref.state[frame],
             "reference/future": ref.state[future],
             "instruction": np.array(self.motion.instruction, dtype=object),
-            "task_id": np.array([TASKS.index(self.motion.metadata["task"])], dtype=np.int64),
+            "task_id": np.array([task_id(self.motion.metadata["task"])], dtype=np.int64),
             "success": np.array([self.success]),
             "fallen": np.array([self.fallen(physics)]),
             "action_clipped": np.array([self.action_clipped]),

@@ -18,7 +18,7 @@ import numpy as np
 
 from physiflow.motion.clip import Seat
 from physiflow.motion.synth import ITEMS
-from physiflow.motion.tasks import SEATED_TASKS
+from physiflow.motion.tasks import task_spec
 
 SCENES = ("lab", "living_room")
 COLOR_RGBA = {
@@ -200,7 +200,7 @@ def sample_layout(rng: np.random.RandomState, metadata: dict, path: np.ndarray, 
     layout = Layout(scene=scene, floor=FLOORS[rng.randint(len(FLOORS))], wall=WALLS[rng.randint(len(WALLS))])
     keep: list[np.ndarray] = []
     task = metadata["task"]
-    if task in SEATED_TASKS:
+    if task_spec(task).seated:
         layout.bodies[SEAT_BODY] = seat_pose(Seat.of_metadata(metadata))
         keep.append(np.asarray(metadata["seat_position"]))
         layout.colors["chair0_mat"] = COLOR_RGBA[metadata["color"]]

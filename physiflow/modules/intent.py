@@ -34,6 +34,7 @@ from torch import nn
 from transformers import SiglipTextConfig, SiglipTextModel, SiglipVisionConfig, SiglipVisionModel
 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.motion.tasks import NUM_TASKS
 
 DEFAULT_SIGLIP = "google/siglip-base-patch16-224"
 
@@ -48,7 +49,7 @@ class IntentCVAEConfig:
     fusion_heads: int = 4
     horizon: int = 10
     motion_dim: int = 38
-    num_tasks: int = 9
+    num_tasks: int = NUM_TASKS  # the auxiliary task classifier's classes (task ids)
     use_lora: bool = True
     lora_rank: int = 8
     lora_alpha: int = 16

@@ -75,11 +75,11 @@ class GroundTruthSystem:
                action_key: str = "action") -> HierarchicalPolicy:
         if not self.available(variant, mode):
             raise ValueError(f"a GroundTruthSystem runs only 'ground_truth_motion', not {variant!r}")
-        from physiflow.motion.tasks import TASKS
+        from physiflow.motion.tasks import NUM_TASKS
 
         controller = {"kinematic": KinematicController, "open_loop": OpenLoopController,
                       "physics": lambda: TrackerController(self.tracker)}[mode]()
-        intent = TaskIntent(torch.zeros(len(TASKS), self.hierarchy.latent_dim))  # no brain reads z here
+        intent = TaskIntent(torch.zeros(NUM_TASKS, self.hierarchy.latent_dim))  # no brain reads z here
         return HierarchicalPolicy(intent=intent, planner=ReferencePlanner(), controller=controller,
                                   config=self.hierarchy, profile=profile, action_key=action_key)
 

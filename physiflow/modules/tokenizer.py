@@ -18,10 +18,10 @@ PAD, UNK = 0, 1
 def task_vocabulary() -> list[str]:
     """Every word of the synthesizer's instructions, sorted."""
     from physiflow.motion.synth import COLORS, ITEMS
-    from physiflow.motion.tasks import PHRASINGS
+    from physiflow.motion.tasks import TASK_SPECS
 
-    words = {w for phrasings in PHRASINGS.values() for p in phrasings for w in _words(p.replace("{", " ").replace(
-        "}", " "))}
+    words = {w for spec in TASK_SPECS.values() for p in spec.phrasings
+             for w in _words(p.replace("{", " ").replace("}", " "))}
     return sorted(words | set(COLORS) | set(ITEMS) | {"left", "right", "chair"})
 
 

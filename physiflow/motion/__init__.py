@@ -5,16 +5,29 @@ from physiflow.motion.io import read_clips, read_csv, read_npz, read_pkl, write_
 from physiflow.motion.library import MotionLibrary
 from physiflow.motion.quality import QualityLimits, QualityReport, check_motion
 from physiflow.motion.synth import SynthesizedMotion, synthesize
-from physiflow.motion.tasks import TASK_LABELS, TASKS, evaluate_task, instruction_for
+from physiflow.motion.tasks import (
+    NUM_TASKS,
+    TASK_LABELS,
+    TASK_SPECS,
+    TASKS,
+    TaskSpec,
+    evaluate_task,
+    instruction_for,
+    task_id,
+    task_spec,
+)
 
 __all__ = [
+    "NUM_TASKS",
     "TASKS",
     "TASK_LABELS",
+    "TASK_SPECS",
     "MotionClip",
     "MotionLibrary",
     "QualityLimits",
     "QualityReport",
     "SynthesizedMotion",
+    "TaskSpec",
     "check_motion",
     "evaluate_task",
     "instruction_for",
@@ -23,6 +36,8 @@ __all__ = [
     "read_npz",
     "read_pkl",
     "synthesize",
+    "task_id",
+    "task_spec",
     "write_csv",
     "write_npz",
     "write_pkl",

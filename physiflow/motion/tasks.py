@@ -1,4 +1,6 @@
-"""The nine tasks of the paper, their instructions and their success predicates.
+"""The nine tasks of the paper as one registry: a :class:`TaskSpec` per task (id, label, instructions, props,
+goal point, success predicate); the motion synthesizer registers each task's generator beside it
+(:func:`physiflow.motion.synth.synthesizer`), so a tenth task is one record plus its synthesizer.
 
 A predicate judges a *trajectory* (a :class:`~physiflow.motion.MotionClip`: synthesized, played back
 or recorded from simulation) against the task's metadata, so the same code checks the synthesizer's
@@ -9,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -16,50 +19,6 @@ import numpy as np
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET
 from physiflow.robot.g1 import G1_BODY_NAMES
-
-TASKS: tuple[str, ...] = (
-    "navigation_long",
-    "navigation_short",
-    "navigate_sit",
-    "navigate_circle",
-    "stand_up",
-    "locomotion",
-    "turn_around",
-    "turn_left",
-    "raise_arm",
-)
-"""Task names in the order of the paper's Table II."""
-SEATED_TASKS: tuple[str, ...] = ("navigate_sit", "stand_up")
-"""The tasks whose motion sits on or stands up from a chair (their clips carry its :class:`Seat`)."""
-
-TASK_LABELS: Mapping[str, str] = {
-    "navigation_long": "Navigation (long)",
-    "navigation_short": "Navigation (short)",
-    "navigate_sit": "Nav & Sit",
-    "navigate_circle": "Nav & Circle",
-    "stand_up": "Stand up",
-    "locomotion": "Locomotion",
-    "turn_around": "Turn around",
-    "turn_left": "Turn left",
-    "raise_arm": "Raise arm",
-}
-
-PHRASINGS: Mapping[str, tuple[str, ...]] = {
-    "navigation_long": ("walk to the {color} {item}", "go to the {color} {item}", "head over to the {color} {item}",
-                        "make your way to the {color} {item}", "approach the {color} {item}"),
-    "navigation_short": ("walk to the {color} {item}", "go to the {color} {item}", "step over to the {color} {item}",
-                         "move to the {color} {item}", "approach the {color} {item}"),
-    "navigate_sit": ("walk to the {color} chair and sit down", "go and sit on the {color} chair",
-                     "take a seat on the {color} chair", "sit down on the {color} chair"),
-    "navigate_circle": ("walk around the {color} {item}", "circle the {color} {item}",
-                        "go to the {color} {item} and walk around it", "make a loop around the {color} {item}"),
-    "stand_up": ("stand up", "get up from the chair", "rise from your seat", "stand up from the {color} chair"),
-    "locomotion": ("walk forward", "walk straight ahead", "take a few steps forward", "move forward"),
-    "turn_around": ("turn around", "turn to face the other way", "do an about-face", "turn back"),
-    "turn_left": ("turn left", "rotate to your left", "face to the left", "turn to your left"),
-    "raise_arm": ("raise your {side} arm", "lift your {side} hand up", "put your {side} arm up",
-                  "raise your {side} hand"),
-}
 
 TOLERANCES = {"position_m": 0.3, "angle_deg": 10.0, "seat_height_m": 0.04, "seat_xy_m": 0.15, "circle_deg": 330.0}
 TURN_LEFT_RANGE_DEG = (60.0, 120.0)
@@ -71,14 +30,13 @@ WALK_FORWARD_RANGE_M = (1.5, 4.0)
 
 def instruction_for(task: str, rng: np.random.Generator, **words: str) -> str:
     """One phrasing of ``task``'s instruction chosen by ``rng``, filled with ``words`` (color, item, side)."""
-    check_task(task)
-    template = PHRASINGS[task][int(rng.integers(len(PHRASINGS[task])))]
-    return template.format(**words)
+    phrasings = task_spec(task).phrasings
+    return phrasings[int(rng.integers(len(phrasings)))].format(**words)
 
 
 def check_task(task: str) -> None:
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; expected one of {list(TASKS)}")
+    if task not in TASK_SPECS:
+        raise ValueError(f"unknown task {task!r}; expected one of {list(TASK_SPECS)}")
 
 
 def _yaw_change(clip: MotionClip) -> float:
@@ -140,21 +98,108 @@ def _arm_raised(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, float]:
     return {"hand_above_head_m": margin, "success": margin > 0.0}
 
 
-SUCCESS: Mapping[str, Callable[[MotionClip, Mapping[str, Any]], dict[str, float]]] = {
-    "navigation_long": _final_distance,
-    "navigation_short": _final_distance,
-    "navigate_sit": _seated,
-    "navigate_circle": _circled,
-    "stand_up": _stood_up,
-    "locomotion": _walked,
-    "turn_around": _turned_around,
-    "turn_left": _turned_left,
-    "raise_arm": _arm_raised,
-}
-
-
 GOAL_TURN_RADIUS_M = 1.0
 """A turn's goal point lies this far from the start along the heading the turn ends at."""
+
+
+def _target(meta: Mapping[str, Any]) -> np.ndarray:
+    return np.asarray(meta["target_position"], dtype=float)
+
+
+def _seat(meta: Mapping[str, Any]) -> np.ndarray:
+    return np.asarray(meta["seat_position"], dtype=float)
+
+
+def _item(meta: Mapping[str, Any]) -> np.ndarray:
+    return np.asarray(meta["item_position"], dtype=float)
+
+
+def _turn_point(meta: Mapping[str, Any]) -> np.ndarray:
+    angle = float(meta["turn_angle"])
+    return GOAL_TURN_RADIUS_M * np.array([math.cos(angle), math.sin(angle)])
+
+
+Predicate = Callable[[MotionClip, Mapping[str, Any]], dict[str, float]]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task: everything but its motion synthesizer (registered by :mod:`physiflow.motion.synth`).
+
+    Attributes:
+        name: the task's name.
+        task_id: its stable integer id (``"task_id"`` in the envs and datasets, the CVAE's class index).
+        label: the name in tables (the paper's Table II).
+        phrasings: instruction templates (``{color}``, ``{item}``, ``{side}`` filled from the motion).
+        predicate: ``predicate(trajectory, metadata) -> {errors..., "success": bool}``.
+        goal: ``goal(metadata) -> [2]`` world point the task leads to, or ``None`` (no goal in the plane).
+        props: scene objects the task needs: ``"chair"`` (its motion sits on or stands up from the seat,
+            the clip carries its :class:`~physiflow.motion.clip.Seat`) and ``"item"`` (a coloured item at
+            ``metadata["item_position"]``).
+    """
+
+    name: str
+    task_id: int
+    label: str
+    phrasings: tuple[str, ...]
+    predicate: Predicate
+    goal: Callable[[Mapping[str, Any]], np.ndarray] | None = None
+    props: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        unknown = set(self.props) - {"chair", "item"}
+        if unknown:
+            raise ValueError(f"task {self.name!r}: unknown props {sorted(unknown)}; expected 'chair' or 'item'")
+
+    @property
+    def seated(self) -> bool:
+        """Whether the task's motion sits on or stands up from a chair."""
+        return "chair" in self.props
+
+
+_NAVIGATION = ("walk to the {color} {item}", "go to the {color} {item}")
+TASK_SPECS: Mapping[str, TaskSpec] = {spec.name: spec for spec in (
+    TaskSpec("navigation_long", 0, "Navigation (long)", (*_NAVIGATION, "head over to the {color} {item}",
+             "make your way to the {color} {item}", "approach the {color} {item}"), _final_distance, _target,
+             ("item",)),
+    TaskSpec("navigation_short", 1, "Navigation (short)", (*_NAVIGATION, "step over to the {color} {item}",
+             "move to the {color} {item}", "approach the {color} {item}"), _final_distance, _target, ("item",)),
+    TaskSpec("navigate_sit", 2, "Nav & Sit", ("walk to the {color} chair and sit down",
+             "go and sit on the {color} chair", "take a seat on the {color} chair",
+             "sit down on the {color} chair"), _seated, _seat, ("chair",)),
+    TaskSpec("navigate_circle", 3, "Nav & Circle", ("walk around the {color} {item}", "circle the {color} {item}",
+             "go to the {color} {item} and walk around it", "make a loop around the {color} {item}"), _circled,
+             _item, ("item",)),
+    TaskSpec("stand_up", 4, "Stand up", ("stand up", "get up from the chair", "rise from your seat",
+             "stand up from the {color} chair"), _stood_up, _seat, ("chair",)),
+    TaskSpec("locomotion", 5, "Locomotion", ("walk forward", "walk straight ahead", "take a few steps forward",
+             "move forward"), _walked, _target),
+    TaskSpec("turn_around", 6, "Turn around", ("turn around", "turn to face the other way", "do an about-face",
+             "turn back"), _turned_around, _turn_point),
+    TaskSpec("turn_left", 7, "Turn left", ("turn left", "rotate to your left", "face to the left",
+             "turn to your left"), _turned_left, _turn_point),
+    TaskSpec("raise_arm", 8, "Raise arm", ("raise your {side} arm", "lift your {side} hand up",
+             "put your {side} arm up", "raise your {side} hand"), _arm_raised),
+)}  # fmt: skip
+"""The task registry, by name, in the order of the paper's Table II."""
+
+TASKS: tuple[str, ...] = tuple(sorted(TASK_SPECS, key=lambda name: TASK_SPECS[name].task_id))
+"""Task names by id (the order of the paper's Table II)."""
+TASK_LABELS: Mapping[str, str] = {name: spec.label for name, spec in TASK_SPECS.items()}
+NUM_TASKS = len(TASKS)
+if [TASK_SPECS[name].task_id for name in TASKS] != list(range(NUM_TASKS)):
+    raise RuntimeError("task ids must be 0..N-1, one per task")
+
+
+def task_spec(task: str) -> TaskSpec:
+    """The registry record of ``task`` (a ``ValueError`` naming the known tasks otherwise)."""
+    check_task(task)
+    return TASK_SPECS[task]
+
+
+def task_id(task: str) -> int:
+    """``task``'s stable integer id."""
+    return task_spec(task).task_id
 
 
 def task_goal(task: str, metadata: Mapping[str, Any]) -> np.ndarray | None:
@@ -164,17 +209,8 @@ def task_goal(task: str, metadata: Mapping[str, Any]) -> np.ndarray | None:
     circling, and for a turn the point :data:`GOAL_TURN_RADIUS_M` along the final heading. ``None`` for a task
     with no goal in the plane (``raise_arm``).
     """
-    check_task(task)
-    if task in ("navigation_long", "navigation_short", "locomotion"):
-        return np.asarray(metadata["target_position"], dtype=float)
-    if task in SEATED_TASKS:
-        return np.asarray(metadata["seat_position"], dtype=float)
-    if task == "navigate_circle":
-        return np.asarray(metadata["item_position"], dtype=float)
-    if task in ("turn_around", "turn_left"):
-        angle = float(metadata["turn_angle"])
-        return GOAL_TURN_RADIUS_M * np.array([math.cos(angle), math.sin(angle)])
-    return None
+    goal = task_spec(task).goal
+    return None if goal is None else goal(metadata)
 
 
 def goal_in_heading_frame(goal: np.ndarray, root_pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -187,5 +223,4 @@ def goal_in_heading_frame(goal: np.ndarray, root_pos: np.ndarray, heading: np.nd
 
 def evaluate_task(task: str, trajectory: MotionClip, metadata: Mapping[str, Any]) -> dict[str, float]:
     """Task-specific errors and a ``success`` flag for ``trajectory`` (see :data:`TOLERANCES`)."""
-    check_task(task)
-    return SUCCESS[task](trajectory, metadata)
+    return task_spec(task).predicate(trajectory, metadata)

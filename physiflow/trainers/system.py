@@ -35,6 +35,7 @@ from physiflow.modules.system import PhysiFlowSystem
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, synthesize
+from physiflow.motion.tasks import NUM_TASKS
 from physiflow.trainers.generator import fit_normalizer, train_generator
 from physiflow.trainers.intent import ViewAugmentation, prepare_samples, prior_latents, train_intent
 from physiflow.trainers.leverb import train_latent_verb_dagger
@@ -80,7 +81,7 @@ def flow_dataset(dataset: VLADataset, z: torch.Tensor) -> TensorDict:
 
 def task_mean_latents(z: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
     """``[9, D]`` mean prior latent per task (zeros for a task without samples)."""
-    out = torch.zeros(len(TASKS), z.shape[-1])
+    out = torch.zeros(NUM_TASKS, z.shape[-1])
     for t in task_id.unique():
         out[int(t)] = z[task_id == t].mean(0)
     return out

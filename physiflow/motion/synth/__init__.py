@@ -20,12 +20,12 @@ from physiflow.motion.clip import MotionClip, Seat
 from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET
 from physiflow.motion.synth.builder import GaitParams, MotionBuilder, seat_back_offset
 from physiflow.motion.tasks import (
-    SEATED_TASKS,
     TASKS,
     TURN_LEFT_RANGE_DEG,
     WALK_FORWARD_RANGE_M,
     check_task,
     instruction_for,
+    task_spec,
 )
 
 ITEMS = ("box", "ball", "bottle", "cone", "plant", "lamp", "bucket", "backpack")
@@ -40,6 +40,25 @@ class SynthesizedMotion:
     clip: MotionClip
     instruction: str
     metadata: dict[str, Any] = field(default_factory=dict)
+
+
+Generator = Callable[[np.random.Generator, dict[str, Any]], tuple[MotionBuilder, dict[str, Any]]]
+SYNTHESIZERS: dict[str, Generator] = {}
+"""Each task's motion generator ``(rng, params) -> (builder, metadata)``, registered with :func:`synthesizer`."""
+
+
+def synthesizer(task: str) -> Callable[[Generator], Generator]:
+    """Register the decorated function as the motion generator of ``task`` (a record of
+    :data:`~physiflow.motion.tasks.TASK_SPECS`); it pops the parameters it knows from ``params``."""
+    check_task(task)
+
+    def register(fn: Generator) -> Generator:
+        if task in SYNTHESIZERS:
+            raise ValueError(f"task {task!r} already has a synthesizer ({SYNTHESIZERS[task].__name__})")
+        SYNTHESIZERS[task] = fn
+        return fn
+
+    return register
 
 
 def _gait(rng: np.random.Generator, params: dict[str, Any]) -> GaitParams:
@@ -89,14 +108,17 @@ def _navigation(rng, p, distance: tuple[float, float], bearing_deg: float):
     return b, meta
 
 
+@synthesizer("navigation_long")
 def _nav_long(rng, p):
     return _navigation(rng, p, (3.0, 6.0), 45.0)
 
 
+@synthesizer("navigation_short")
 def _nav_short(rng, p):
     return _navigation(rng, p, (1.0, 2.5), 75.0)
 
 
+@synthesizer("navigate_sit")
 def _navigate_sit(rng, p):
     chair_center, _d, bearing = _polar(rng, (1.5, 4.0), 45.0)
     seat = float(p.pop("seat_height", rng.uniform(0.3, 0.4)))
@@ -114,6 +136,7 @@ def _navigate_sit(rng, p):
     return b, meta
 
 
+@synthesizer("navigate_circle")
 def _navigate_circle(rng, p):
     item, _d, _ = _polar(rng, (1.5, 3.5), 45.0)
     item = np.asarray(p.pop("item_position", item), dtype=float)
@@ -133,6 +156,7 @@ def _navigate_circle(rng, p):
     return b, meta
 
 
+@synthesizer("stand_up")
 def _stand_up(rng, p):
     seat = float(p.pop("seat_height", rng.uniform(0.3, 0.4)))
     b = MotionBuilder(seated_height=seat, gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.5, 1.0))
@@ -143,6 +167,7 @@ def _stand_up(rng, p):
     return b, meta
 
 
+@synthesizer("locomotion")
 def _locomotion(rng, p):
     distance = float(p.pop("distance", rng.uniform(*WALK_FORWARD_RANGE_M)))
     direction = float(p.pop("direction", math.radians(rng.uniform(-10, 10))))
@@ -161,14 +186,17 @@ def _turn(rng, p, angle: float):
     return b, {"turn_angle": angle}
 
 
+@synthesizer("turn_around")
 def _turn_around(rng, p):
     return _turn(rng, p, float(rng.choice([-1, 1])) * math.pi)
 
 
+@synthesizer("turn_left")
 def _turn_left(rng, p):
     return _turn(rng, p, math.radians(rng.uniform(*TURN_LEFT_RANGE_DEG)))
 
 
+@synthesizer("raise_arm")
 def _raise_arm(rng, p):
     side = str(p.pop("side", rng.choice(["left", "right"])))
     if side not in ("left", "right"):
@@ -179,19 +207,6 @@ def _raise_arm(rng, p):
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.5, 1.0))
     b.move_arm(side, pose, seconds=rng.uniform(1.0, 1.6)).idle(rng.uniform(1.0, 2.0))
     return b, {"side": side}
-
-
-_GENERATORS: dict[str, Callable] = {
-    "navigation_long": _nav_long,
-    "navigation_short": _nav_short,
-    "navigate_sit": _navigate_sit,
-    "navigate_circle": _navigate_circle,
-    "stand_up": _stand_up,
-    "locomotion": _locomotion,
-    "turn_around": _turn_around,
-    "turn_left": _turn_left,
-    "raise_arm": _raise_arm,
-}
 
 
 class SynthesisError(RuntimeError):
@@ -206,11 +221,13 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     ``seat_height``, ``radius``, ``direction``, ``distance``, ``turn_angle``, ``side``, ``color``, ``item``.
     Unknown parameters raise a ``ValueError``.
     """
-    check_task(task)
-    rng = np.random.default_rng([seed, TASKS.index(task)])
+    spec = task_spec(task)
+    if task not in SYNTHESIZERS:
+        raise ValueError(f"task {task!r} has no registered synthesizer (physiflow.motion.synth.synthesizer)")
+    rng = np.random.default_rng([seed, spec.task_id])
     p = dict(params)
     words = {"color": str(p.pop("color", rng.choice(COLORS))), "item": str(p.pop("item", rng.choice(ITEMS)))}
-    builder, meta = _GENERATORS[task](rng, p)
+    builder, meta = SYNTHESIZERS[task](rng, p)
     if p:
         raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
     clip, residual = builder.build(name=f"{task}_{seed}")
@@ -218,12 +235,12 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
         raise SynthesisError(f"{task} seed {seed}: leg IK residual {residual:.2e} exceeds {MAX_IK_RESIDUAL}")
     words["side"] = meta.get("side", "")
     meta.update(task=task, seed=seed, duration=clip.duration, stand_height=builder.stand_height,
-                color=words["color"], item=words["item"] if task not in SEATED_TASKS else "chair",
+                color=words["color"], item="chair" if spec.seated else words["item"],
                 pelvis_seat_offset=PELVIS_SEAT_OFFSET)
-    if task in SEATED_TASKS:
+    if spec.seated:
         clip = dataclasses.replace(clip, seat=Seat.of_metadata(meta))
     return SynthesizedMotion(clip, instruction_for(task, rng, **words), meta)
 
 
-__all__ = ["COLORS", "ITEMS", "TASKS", "GaitParams", "MotionBuilder", "SynthesisError", "SynthesizedMotion",
-           "synthesize"]
+__all__ = ["COLORS", "ITEMS", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "SynthesisError",
+           "SynthesizedMotion", "synthesize", "synthesizer"]
