@@ -25,7 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import torch
 
-from physiflow.collectors.vla_dataset import VLADatasetConfig, generate_vla_dataset
+from physiflow.data.vla_dataset import VLADatasetConfig, generate_vla_dataset
 from physiflow.eval.intent_metrics import intent_metrics
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.tokenizer import load_tokenizer

@@ -4,7 +4,7 @@
 # Trains the compact `MotionFlowMatcher` (Gemma decoder, bidirectional) on synthesized task motions,
 # samples 10-frame chunks and plays them through the `ChunkExecutor`, then fine-tunes it through the frozen
 # student tracker (`PhysicsAwareFinetuneLoss`). Until the intent CVAE exists, z_vl is a fixed code per
-# task (`physiflow.collectors.motion_chunks.task_latents`). `--baselines` also trains the DDPM and
+# task (`physiflow.data.motion_chunks.task_latents`). `--baselines` also trains the DDPM and
 # autoregressive generators on the same data with the same backbone. The flow model's noise is the rank-4
 # data prior by default; `--white-noise` trains the paper's (white noise).
 #
@@ -29,16 +29,16 @@ import torch
 from torchrl.record.loggers.csv import CSVLogger
 
 from physiflow.bench.flow import smoothness
-from physiflow.collectors.motion_chunks import motion_chunk_dataset
 from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
+from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.eval import SHIPPED_STUDENT
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
-from physiflow.modules.chunking import rollout_chunks
 from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, synthesize
-from physiflow.trainers.generator import fit_normalizer, train_generator
+from physiflow.trainers.flow import fit_normalizer, train_generator
 
 
 # %%

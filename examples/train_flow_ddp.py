@@ -20,11 +20,11 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from physiflow.collectors.motion_chunks import motion_chunk_dataset
+from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.losses.flow import FlowMatchingLoss
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.motion import TASKS, synthesize
-from physiflow.trainers.generator import fit_normalizer, train_generator
+from physiflow.trainers.flow import fit_normalizer, train_generator
 
 TINY = MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, head_dim=16,
                              intermediate_size=64, time_embed_dim=16)

@@ -129,8 +129,8 @@ def test_divergence_terminates_only_the_affected_env(clips):
 def test_physics_rate_is_configurable(clips):
     slow = make_dm_env("tracking", motions=clips, timestep=0.002)
     assert slow.physics.timestep() == pytest.approx(0.002)
-    assert slow._n_sub_steps == 10
-    assert make_dm_env("tracking", motions=clips)._n_sub_steps == 20
+    assert slow.control_timestep() == pytest.approx(0.02)  # 10 physics steps per control step
+    assert make_dm_env("tracking", motions=clips).physics.timestep() == pytest.approx(0.001)
     with pytest.raises(ValueError, match="must be a multiple of timestep"):
         make_dm_env("tracking", motions=clips, timestep=0.003)
     with pytest.raises(ValueError, match="unknown configuration keys \\['gravity'\\]"):

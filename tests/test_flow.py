@@ -8,15 +8,16 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from physiflow.collectors.motion_chunks import motion_chunk_dataset
+from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.envs.tracking import reference_features
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
-from physiflow.modules.chunking import ChunkExecutor, heading_to_world, rollout_chunks, world_to_heading_state
+from physiflow.modules.chunking import heading_to_world, world_to_heading_state
 from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import synthesize
-from physiflow.trainers.generator import fit_normalizer, train_generator
+from physiflow.trainers.flow import fit_normalizer, train_generator
 
 TINY = MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, head_dim=16,
                              intermediate_size=64, time_embed_dim=16)
@@ -152,24 +153,26 @@ def test_ar_kv_cache_matches_uncached_generation():
     torch.testing.assert_close(cached, torch.cat(frames, dim=1), atol=1e-5, rtol=1e-4)
 
 
-def test_chunk_executor_runs_first_frames_and_fuses_overlap():
-    first, second = torch.zeros(1, 10, 38), torch.ones(1, 10, 38)
-    executor = ChunkExecutor(execute=5)
-    executor.push(first)
-    frames = [executor.step() for _ in range(5)]
-    assert executor.needs_chunk and all(f.abs().sum() == 0 for f in frames)
-    executor.push(second)
-    torch.testing.assert_close(executor.step(), torch.ones(1, 38))
-    fused = ChunkExecutor(execute=5, fuse=0.5)
-    fused.push(first)
-    for _ in range(5):
-        fused.step()
-    fused.push(second)
-    assert float(fused.step()[0, 0]) == pytest.approx(0.5)  # half old, half new on the first overlap frame
-    values = [float(fused.step()[0, 0]) for _ in range(4)]
-    assert values == sorted(values) and values[-1] < 1.0
-    with pytest.raises(ValueError):
-        ChunkExecutor(fuse=1.0)
+def test_rollouts_execute_the_first_frames_of_each_chunk_from_the_last_executed_frame_and_fuse_the_overlap():
+    def walk_then_stop(calls):
+        def generate(z, state_heading):  # first chunk: 0.1 m per frame along x; later chunks: stand still
+            chunk = state_heading[:, None].repeat(1, 10, 1)
+            if not calls:
+                chunk[..., 0] = 0.1 * torch.arange(1, 11, dtype=chunk.dtype)
+            calls.append(state_heading)
+            return chunk
+        return generate
+
+    start, z = torch.zeros(1, 38), torch.zeros(1, 4)
+    start[:, 2], start[:, 3], start[:, 7] = 0.75, 1.0, 1.0  # standing, identity 6D rotation
+    calls = []
+    x = rollout_chunks(walk_then_stop(calls), start, z, chunks=2)[0, :, 0]
+    assert len(calls) == 2
+    torch.testing.assert_close(x, torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5] + [0.5] * 5))  # planned from x = 0.5
+    fused = rollout_chunks(walk_then_stop([]), start, z, chunks=2, fuse=0.5)[0, 5:, 0]
+    old = torch.tensor([0.6, 0.7, 0.8, 0.9, 1.0])  # the first chunk's frames not executed
+    weight = 0.5 * torch.tensor([1.0, 0.8, 0.6, 0.4, 0.2])  # falling linearly from `fuse` over the overlap
+    torch.testing.assert_close(fused, weight * old + (1 - weight) * 0.5)
 
 
 def test_heading_frames_round_trip_and_rollout_shapes(data):

@@ -6,8 +6,7 @@ import pytest
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 
-from physiflow.collectors.hierarchy import hierarchical_scene_env
-from physiflow.collectors.motion_chunks import task_latents
+from physiflow.data.motion_chunks import task_latents
 from physiflow.modules.hierarchy import (
     HierarchicalPolicy,
     HierarchyConfig,
@@ -15,6 +14,7 @@ from physiflow.modules.hierarchy import (
     ReferencePlanner,
     TaskIntent,
     TrackerController,
+    hierarchical_scene_env,
 )
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 

@@ -38,9 +38,14 @@ def test_ray_collector_with_two_local_workers():
     ray = pytest.importorskip("ray", reason="ray is physiflow's optional 'ray' extra")
     from torchrl.collectors.distributed import RayCollector
 
-    from physiflow.collectors.hierarchy import hierarchical_scene_env
-    from physiflow.collectors.motion_chunks import task_latents
-    from physiflow.modules.hierarchy import HierarchicalPolicy, KinematicController, ReferencePlanner, TaskIntent
+    from physiflow.data.motion_chunks import task_latents
+    from physiflow.modules.hierarchy import (
+        HierarchicalPolicy,
+        KinematicController,
+        ReferencePlanner,
+        TaskIntent,
+        hierarchical_scene_env,
+    )
 
     policy = HierarchicalPolicy(intent=TaskIntent(task_latents()), planner=ReferencePlanner(),
                                 controller=KinematicController())

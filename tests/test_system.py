@@ -3,8 +3,7 @@
 import pytest
 import torch
 
-from physiflow.collectors.hierarchy import hierarchical_scene_env
-from physiflow.collectors.motion_chunks import task_latents
+from physiflow.data.motion_chunks import task_latents
 from physiflow.eval.tasks import run_episodes, summarize, wilson_interval, write_table
 from physiflow.export import example_inputs, export_inference_path
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
@@ -16,6 +15,7 @@ from physiflow.modules.hierarchy import (
     TaskIntent,
     TrackerController,
     hierarchical_env,
+    hierarchical_scene_env,
 )
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
 from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy

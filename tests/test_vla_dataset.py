@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from physiflow.collectors.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
+from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,12 @@ package versions) to the JSON file.
 from __future__ import annotations
 
 import argparse
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+
+import numpy as np
+import torch
 
 
 def positive_int(text: str) -> int:
@@ -32,6 +36,20 @@ def positive_float(text: str) -> float:
     if not 0 < value < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value}")
     return value
+
+
+def latency_ms(fn: Callable[[], object], repeats: int, *, warmup: int = 3) -> dict[str, float]:
+    """Wall-clock milliseconds of ``fn()`` without gradients, after ``warmup`` untimed calls: ``mean``, ``p50``
+    (the median) and ``p99`` over ``repeats`` calls (the one timer of the benchmarks)."""
+    with torch.no_grad():
+        for _ in range(warmup):
+            fn()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(1e3 * (time.perf_counter() - start))
+    return {"mean": float(np.mean(times)), "p50": float(np.median(times)), "p99": float(np.percentile(times, 99))}
 
 
 RunFn = Callable[[argparse.Namespace], "BenchResult"]

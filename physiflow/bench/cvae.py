@@ -7,11 +7,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 
-from physiflow.bench import BenchResult, positive_int, register
+from physiflow.bench import BenchResult, latency_ms, positive_int, register
 from physiflow.losses.intent import CVAECurriculumLoss
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
 from physiflow.trainers.intent import curriculum_step
@@ -37,14 +36,7 @@ def _prior_ms(model: IntentCVAE, repeats: int, text_len: int = 16) -> float:
     size = model.config.image_size
     ego, exo = torch.randn(1, 3, size, size), torch.randn(1, 3, size, size)
     ids, mask = torch.randint(1, 100, (1, text_len)), torch.ones(1, text_len, dtype=torch.long)
-    times = []
-    with torch.no_grad():
-        model.infer(ego, exo, ids, mask)
-        for _ in range(repeats):
-            start = time.perf_counter()
-            model.infer(ego, exo, ids, mask)
-            times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+    return latency_ms(lambda: model.infer(ego, exo, ids, mask), repeats, warmup=1)["p50"]
 
 
 def _train_steps_per_s(model: IntentCVAE, steps: int, batch: int = 16) -> float:

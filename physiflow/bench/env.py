@@ -81,7 +81,7 @@ def _raw_rate(env, steps: int) -> float:
     model = env.physics.model.ptr
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("stand").id)
-    substeps = env._n_sub_steps
+    substeps = round(env.control_timestep() / env.physics.timestep())
     start = time.perf_counter()
     for _ in range(steps):
         mujoco.mj_step(model, data, nstep=substeps)

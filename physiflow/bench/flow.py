@@ -23,14 +23,14 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from physiflow.bench import BenchResult, positive_float, positive_int, register
-from physiflow.collectors.motion_chunks import motion_chunk_dataset
+from physiflow.bench import BenchResult, latency_ms, positive_float, positive_int, register
+from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
-from physiflow.modules.chunking import rollout_chunks
 from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.motion import TASKS, synthesize
 from physiflow.motion.synth import SynthesisError
-from physiflow.trainers.generator import fit_normalizer, train_generator
+from physiflow.trainers.flow import fit_normalizer, train_generator
 
 FPS = 50.0
 EXECUTED = 5  # frames executed per chunk
@@ -52,18 +52,6 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--temperature", type=positive_float, default=0.5, help="FM sampling temperature of fm_cool")
     parser.add_argument("--checkpoint-dir", type=Path, default=None,
                         help="save the trained generators here; reuse those already there (same steps and seeds)")
-
-
-def _latency_ms(fn, repeats: int) -> dict[str, float]:
-    with torch.no_grad():
-        for _ in range(3):
-            fn()
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            times.append(1e3 * (time.perf_counter() - start))
-    return {"mean": float(np.mean(times)), "p50": float(np.median(times)), "p99": float(np.percentile(times, 99))}
 
 
 def smoothness(joints: np.ndarray) -> dict[str, float]:
@@ -125,7 +113,7 @@ def _latency(settings: dict, train, repeats: int) -> tuple[list[dict], dict[str,
     for name, fn in settings.items():
         for batch in (1, 8):
             z, s = train["z_vl"][:batch], train["state"][:batch]
-            lat = _latency_ms(lambda fn=fn, z=z, s=s: fn(z, s), repeats)
+            lat = latency_ms(lambda fn=fn, z=z, s=s: fn(z, s), repeats)
             rows.append({"generator": name, "batch": batch, "mean_ms": lat["mean"], "p50_ms": lat["p50"],
                          "p99_ms": lat["p99"], "per_sample_ms": lat["mean"] / batch})
             figures[f"{name}_b{batch}_ms"] = lat["mean"]
@@ -201,7 +189,7 @@ def _smoothness_rows(figures: dict) -> list[dict]:
 def _compute_figures(models: dict, train, repeats: int) -> dict[str, float]:
     fm, z, s = models["fm"], train["z_vl"][:1], train["state"][:1]
     flops = _velocity_flops(fm, z, s)
-    forward_ms = _latency_ms(lambda: fm.velocity(torch.randn(1, 10, 38), torch.ones(1), z, s), repeats)["mean"]
+    forward_ms = latency_ms(lambda: fm.velocity(torch.randn(1, 10, 38), torch.ones(1), z, s), repeats)["mean"]
     return {"fm_forward_gflops_per_s": flops / (forward_ms / 1e3) / 1e9, "fm_forward_mflop": flops / 1e6,
             "matmul_peak_gflops_per_s": _matmul_peak_gflops(), "parameters": sum(p.numel() for p in fm.parameters())}
 

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import torch
 
-from physiflow.bench import BenchResult, positive_int, register
+from physiflow.bench import BenchResult, latency_ms, positive_int, register
 from physiflow.motion import MotionLibrary, synthesize
 from physiflow.motion.kinematics import shared_model
 from physiflow.robot.kinematics import TorchForwardKinematics, mujoco_forward_kinematics
@@ -19,16 +19,6 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=positive_int, default=20000, help="frames for the FK throughput")
     parser.add_argument("--repeats", type=positive_int, default=20, help="timed lookups (median reported)")
     parser.add_argument("--device", default="cpu")
-
-
-def _median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
 
 
 @register("motion", _add_arguments)
@@ -44,14 +34,14 @@ def run(args: argparse.Namespace) -> BenchResult:
     mujoco_fps = args.frames / (time.perf_counter() - start)
     fk = TorchForwardKinematics(model).to(args.device)
     q = torch.as_tensor(qpos, dtype=torch.float32, device=args.device)
-    torch_ms = _median_ms(lambda: fk(q[:, :3], q[:, 3:7], q[:, 7:]), max(3, args.repeats // 4))
+    torch_ms = latency_ms(lambda: fk(q[:, :3], q[:, 3:7], q[:, 7:]), max(3, args.repeats // 4), warmup=1)["p50"]
     library = MotionLibrary(clips, device=args.device)
     gen = torch.Generator().manual_seed(0)
     ids, times = library.sample(args.envs, generator=gen)
-    lookup_ms = _median_ms(lambda: library.lookup(ids, times), args.repeats)
+    lookup_ms = latency_ms(lambda: library.lookup(ids, times), args.repeats, warmup=1)["p50"]
     future = times[:, None] + torch.arange(1, 11, device=times.device) * 0.02
-    future_ms = _median_ms(lambda: library.lookup(ids, future, keys=("state",)), args.repeats)
-    sample_ms = _median_ms(lambda: library.sample(args.envs, generator=gen), args.repeats)
+    future_ms = latency_ms(lambda: library.lookup(ids, future, keys=("state",)), args.repeats, warmup=1)["p50"]
+    sample_ms = latency_ms(lambda: library.sample(args.envs, generator=gen), args.repeats, warmup=1)["p50"]
     figures = {
         "fk_mujoco_frames_per_s": mujoco_fps,
         "fk_torch_frames_per_s": args.frames / (torch_ms / 1e3),

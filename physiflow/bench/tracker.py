@@ -6,10 +6,10 @@ import argparse
 import tempfile
 import time
 
-import numpy as np
 import torch
+from tensordict import TensorDict
 
-from physiflow.bench import BenchResult, positive_int, register
+from physiflow.bench import BenchResult, latency_ms, positive_int, register
 from physiflow.envs import DomainRandomization
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import MotionLibrary, synthesize
@@ -34,16 +34,11 @@ def _env_fps(env, steps: int) -> float:
 
 
 def student_step_ms(tracker: MotionTracker, steps: int) -> float:
-    """Median latency (ms) of one deterministic student action from a single observation (1 thread)."""
-    obs = torch.randn(1, tracker.config.student_dim)
-    head = tracker.student_head
-    times = []
-    with torch.no_grad():
-        for _ in range(steps):
-            start = time.perf_counter()
-            head(obs)
-            times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+    """Median latency (ms) of one action of the deployed student (the deterministic actor on a TensorDict)
+    from a single observation."""
+    td = TensorDict({tracker.student_key: torch.randn(1, tracker.config.student_dim)}, batch_size=[1])
+    student = tracker.deterministic_student()
+    return latency_ms(lambda: student(td), steps, warmup=0)["p50"]
 
 
 @register("tracker", _add_arguments)

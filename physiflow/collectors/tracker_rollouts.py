@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
-from physiflow.collectors.motion_chunks import task_latents
+from physiflow.data.motion_chunks import task_latents
 from physiflow.envs import NO_RANDOMIZATION, make_env
 from physiflow.envs.base import PROPRIO_DIM
 from physiflow.motion.library import MotionLibrary

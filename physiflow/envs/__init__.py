@@ -7,7 +7,7 @@ from physiflow.envs.base import ControlConfig, G1Environment, G1Task
 from physiflow.envs.physics import G1Physics, build_physics
 from physiflow.envs.randomization import NO_RANDOMIZATION, DomainRandomization
 from physiflow.envs.suite import make_dm_env, make_env, tracking_env
-from physiflow.envs.torchrl_env import G1Env
+from physiflow.envs.torchrl_env import DMControlBatchEnv
 from physiflow.envs.tracking import KEY_BODIES, REWARD_TERMS, TrackingConfig, TrackingRewards, TrackingTask
 from physiflow.envs.tracking_env import TrackingEnv
 
@@ -16,8 +16,8 @@ __all__ = [
     "NO_RANDOMIZATION",
     "REWARD_TERMS",
     "ControlConfig",
+    "DMControlBatchEnv",
     "DomainRandomization",
-    "G1Env",
     "G1Environment",
     "G1Physics",
     "G1Task",

@@ -74,6 +74,9 @@ class G1Task(base.Task):
         self._step_state = None
         targets = self.control.start(self._ROW, self.state(physics))
         physics.set_joint_targets(targets[0].numpy())
+        # base.Task.initialize_episode runs after_step for the reward colours; ours would also record a second
+        # proprioception frame of the start state, which control.start has just written
+        base.Task.after_step(self, physics)
 
     @abc.abstractmethod
     def _set_initial_state(self, physics: G1Physics) -> None:
@@ -113,7 +116,12 @@ class G1Task(base.Task):
             physics.data.qvel[0:2] += kicks[0]
 
     def after_step(self, physics: G1Physics) -> None:
+        """A ``PhysicsError`` when the physics diverged (see :class:`G1Environment`); else the step's
+        proprioception is recorded and ``base.Task`` runs (reward colours)."""
+        if physics.is_diverged(self.config.max_speed):
+            raise PhysicsError(f"the G1 diverged (NaN, or a speed above max_speed={self.config.max_speed})")
         self.control.record(self.state(physics))
+        super().after_step(physics)
 
     # ----------------------------------------------------------------- observations
     def proprio_history(self) -> np.ndarray:
@@ -140,41 +148,36 @@ def check_action(action) -> np.ndarray:
 class G1Environment(control.Environment):
     """``control.Environment`` that ends an episode on a physics divergence instead of raising.
 
-    A divergence (MuJoCo's instability warning, NaN, or speeds above the task's ``max_speed``) ends the
-    episode with discount 0 and the task's ``diverged`` flag set; the returned observation is the last
-    valid one, so no NaN leaves the environment.
+    A divergence (MuJoCo's instability warning, NaN, or speeds above the task's ``max_speed``: the task's
+    ``after_step`` raises ``PhysicsError`` before any reward or observation is computed) ends the episode
+    with discount 0 and the task's ``diverged`` flag set; the returned observation is the last valid one, so
+    no NaN leaves the environment, and the next step starts a new episode. An episode that ends otherwise
+    calls the task's ``end_episode(discount)``. A task that does not simulate dynamics (kinematic playback)
+    gets a physics whose ``step`` only recomputes the derived quantities (:attr:`G1Physics.kinematic`).
     """
 
+    def __init__(self, physics: G1Physics, task: G1Task, **kwargs):
+        super().__init__(physics, task, **kwargs)
+        physics.kinematic = not task.simulates_dynamics
+        self._last_observation = None
+        self._diverged = False
+
     def step(self, action):
-        if self._reset_next_step:
+        if self._diverged:
             return self.reset()
-        task, physics = self._task, self._physics
-        task.before_step(action, physics)
         try:
-            if task.simulates_dynamics:
-                physics.step(self._n_sub_steps)
-            else:
-                physics.forward()  # the task set the state itself (kinematic playback)
-            diverged = physics.is_diverged(task.config.max_speed)
+            timestep = super().step(action)
         except PhysicsError:
-            diverged = True
-        if diverged:
-            task.diverged = True
-            self._reset_next_step = True
+            self.task.diverged = self._diverged = True
             return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self._last_observation)
-        task.after_step(physics)
-        self._step_count += 1
-        reward, discount = task.get_reward(physics), task.get_termination(physics)
-        observation = self._last_observation = task.get_observation(physics)
-        if self._step_count >= self._step_limit:
-            discount = 1.0
-        if discount is not None:
-            task.end_episode(discount)
-            self._reset_next_step = True
-            return dm_env.TimeStep(dm_env.StepType.LAST, reward, discount, observation)
-        return dm_env.TimeStep(dm_env.StepType.MID, reward, 1.0, observation)
+        if not timestep.first():
+            self._last_observation = timestep.observation
+            if timestep.last():
+                self.task.end_episode(timestep.discount)
+        return timestep
 
     def reset(self):
+        self._diverged = False
         timestep = super().reset()
         self._last_observation = timestep.observation
         return timestep

@@ -42,7 +42,18 @@ class G1Indices:
 
 
 class G1Physics(dm_mujoco.Physics):
-    """Physics with G1 accessors. Body/joint indices are resolved once per model (:meth:`indices`)."""
+    """Physics with G1 accessors. Body/joint indices are resolved once per model (:meth:`indices`).
+
+    With :attr:`kinematic` set (kinematic playback: the task sets the state itself), :meth:`step` only
+    recomputes the derived quantities (``mj_forward``)."""
+
+    kinematic = False
+
+    def step(self, nstep: int = 1) -> None:
+        if self.kinematic:
+            self.forward()
+        else:
+            super().step(nstep)
 
     def indices(self) -> G1Indices:
         cache = getattr(self, "_g1_indices", None)

@@ -101,7 +101,7 @@ class SceneTask(G1Task):
         self.step_index = 0
         self.limit = clip.num_frames - 1 + round(cfg.extra_time / cfg.control_dt)
         physics.set_state(clip.qpos[0], np.zeros(physics.model.nv))
-        self._trajectory = [physics.data.qpos[:36].copy()]
+        self._qpos = [physics.data.qpos[:36].copy()]
         self.success = False
         self._images = None
 
@@ -123,7 +123,7 @@ class SceneTask(G1Task):
 
     def after_step(self, physics: G1Physics) -> None:
         super().after_step(physics)
-        self._trajectory.append(physics.data.qpos[:36].copy())
+        self._qpos.append(physics.data.qpos[:36].copy())
         if self.config.mode == "kinematic":
             physics.data.time += self.config.control_dt
         if self.step_index >= self.limit:
@@ -189,6 +189,12 @@ class SceneTask(G1Task):
             self._renderer.close()
             self._renderer = None
 
+    @property
+    def trajectory(self) -> np.ndarray:
+        """``[T, 36]`` qpos of the robot (root position, root wxyz quaternion, joints) at each control step of
+        the episode so far, from its start."""
+        return np.array(self._qpos)
+
     def get_reward(self, physics: G1Physics) -> float:
         return float(self.success)
 
@@ -201,7 +207,7 @@ class SceneTask(G1Task):
 
     def evaluate(self) -> dict:
         """The task's success predicate on the trajectory so far (plus: the robot must not have fallen)."""
-        qpos = np.array(self._trajectory)
+        qpos = self.trajectory
         clip = MotionClip(1 / self.config.control_dt, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:])
         result = evaluate_task(self.motion.metadata["task"], clip, self.motion.metadata)
         fell = bool(np.any(qpos[:, 2] < self.config.fall_height))

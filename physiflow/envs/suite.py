@@ -16,7 +16,7 @@ from physiflow.envs.base import G1Environment
 from physiflow.envs.physics import build_physics
 from physiflow.envs.scene import SceneConfig, SceneTask
 from physiflow.envs.scene_layout import add_scene, add_seat
-from physiflow.envs.torchrl_env import G1Env
+from physiflow.envs.torchrl_env import DMControlBatchEnv
 from physiflow.envs.tracking import TrackingConfig, TrackingTask, default_tracking_clips
 from physiflow.envs.tracking_env import TrackingEnv
 from physiflow.motion.clip import MotionClip
@@ -100,7 +100,7 @@ def make_dm_env(task: str, *, seed: int = 0, **cfg) -> dm_env.Environment:
 
 
 def make_env(task: str, *, num_envs: int = 1, from_pixels: bool = False, device: str | torch.device = "cpu",
-             seed: int = 0, **cfg) -> G1Env | TrackingEnv:
+             seed: int = 0, **cfg) -> DMControlBatchEnv | TrackingEnv:
     """A TorchRL environment of ``num_envs`` G1s on ``task`` (``"tracking"`` or ``"scene"``).
 
     Keys (tracking, a :class:`TrackingEnv`): ``("observation", "student")``, ``("observation", "teacher")``,
@@ -119,6 +119,6 @@ def make_env(task: str, *, num_envs: int = 1, from_pixels: bool = False, device:
     if task == "tracking":
         return batched_tracking_env(num_envs=num_envs, seed=seed, device=device, **cfg)
     if task == "scene":
-        return G1Env(lambda s: scene_env(seed=s, from_pixels=from_pixels, **cfg), num_envs=num_envs, seed=seed,
-                     device=device)
+        return DMControlBatchEnv(lambda s: scene_env(seed=s, from_pixels=from_pixels, **cfg), num_envs=num_envs,
+                                 seed=seed, device=device)
     raise ValueError(f"unknown task {task!r}; expected one of {list(TASK_NAMES)}")

@@ -1,5 +1,5 @@
-"""``G1Env``: a batch of dm_control G1 environments as one TorchRL ``EnvBase`` (the scenes; the tracking task
-has its own batched env, :class:`~physiflow.envs.TrackingEnv`).
+"""``DMControlBatchEnv``: a batch of dm_control G1 environments as one TorchRL ``EnvBase`` (the scenes; the
+tracking task has its own batched env, :class:`~physiflow.envs.TrackingEnv`).
 
 The N environments step in-process on worker threads (each one's physics steps run in C inside ``mj_step``,
 which releases the GIL). The observations are packed into one buffer and handed to TorchRL as one TensorDict
@@ -35,11 +35,12 @@ def _insert(tree: dict, key: tuple[str, ...], value) -> None:
     tree[key[-1]] = value
 
 
-class G1Env(EnvBase):
+class DMControlBatchEnv(EnvBase):
     """TorchRL view of ``num_envs`` dm_control environments made by ``factory(seed)``.
 
     Args:
-        factory: builds one ``dm_env.Environment`` from an integer seed.
+        factory: builds one ``dm_env.Environment`` from an integer seed, which seeds its task's ``random``
+            (re-seeding sets that alone).
         num_envs: batch size.
         seed: env ``i`` is built with seed ``seed + i``.
         device: device of the output tensors.
@@ -52,7 +53,6 @@ class G1Env(EnvBase):
     def __init__(self, factory: Callable[[int], dm_env.Environment], *, num_envs: int = 1, seed: int = 0,
                  device: str | torch.device = "cpu", num_threads: int | None = None):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self._factory = factory
         threads = min(num_envs, os.cpu_count() or 1) if num_threads is None else num_threads
         self._workers = [ThreadPoolExecutor(1) for _ in range(threads)] if threads > 1 else []
         self.envs = [factory(seed + i) for i in range(num_envs)]
@@ -200,7 +200,10 @@ class G1Env(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
     def _set_seed(self, seed: int | None) -> None:
+        """Re-seed env ``i``'s task with ``seed + i`` (``task.random``, as torchrl's ``DMControlWrapper`` does;
+        the same draws as a factory-built env of that seed) and start new episodes."""
         seed = 0 if seed is None else int(seed)
-        self.envs = [self._factory(seed + i) for i in range(len(self.envs))]
+        for i, env in enumerate(self.envs):
+            env.task.random.seed(seed + i)
         self._last = [t.observation for t in self._on_workers(lambda env, _: env.reset())]
         self._flags[:] = False

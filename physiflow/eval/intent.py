@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from physiflow.collectors.vla_dataset import VLADatasetConfig, generate_vla_dataset
+from physiflow.data.vla_dataset import VLADatasetConfig, generate_vla_dataset
 from physiflow.eval.intent_metrics import intent_metrics
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.tokenizer import load_tokenizer

@@ -9,3 +9,8 @@ from torch.distributions import Normal, kl_divergence
 def gaussian_kl(mu_q: torch.Tensor, sigma_q: torch.Tensor, mu_p: torch.Tensor, sigma_p: torch.Tensor) -> torch.Tensor:
     """``KL(N(mu_q, sigma_q^2) || N(mu_p, sigma_p^2))`` per dimension, ``[..., D]`` (torch.distributions')."""
     return kl_divergence(Normal(mu_q, sigma_q), Normal(mu_p, sigma_p))
+
+
+def total_loss(out) -> torch.Tensor:
+    """The sum of a loss module's ``loss_*`` entries (TorchRL's convention: every other entry is a metric)."""
+    return sum(v for k, v in out.items() if k.startswith("loss_"))

@@ -1,9 +1,10 @@
 """From 10 Hz motion chunks to a 50 Hz reference stream.
 
 A generator produces, at 10 Hz, a chunk of ``H = 10`` frames at 50 Hz in the heading frame of the state it
-was conditioned on. :func:`heading_to_world` places a chunk in the world; :class:`ChunkExecutor` executes
-the first ``execute = 5`` frames of each chunk (the next chunk arrives after 5 frames), optionally
-fusing the overlapping frames of the previous chunk into the new one with linearly decaying weights.
+was conditioned on. :func:`heading_to_world` places a chunk in the world; the hierarchy
+(:class:`~physiflow.modules.hierarchy.HierarchicalPolicy`) executes the first ``execute = 5`` frames of each
+chunk (the next chunk arrives after 5 frames), optionally fusing the overlapping frames of the previous chunk
+into the new one with linearly decaying weights (:func:`fuse_chunks`).
 """
 
 from __future__ import annotations
@@ -66,62 +67,3 @@ def heading_to_world(chunk: torch.Tensor, anchor_world: torch.Tensor) -> torch.T
     position = torch.cat([xy[..., :2] + anchor_world[:, None, :2], chunk[..., 2:3]], dim=-1)
     rotation = yaw_to_matrix(yaw)[:, None] @ rot6d_to_matrix(chunk[..., 3:9])
     return torch.cat([position, matrix_to_rot6d(rotation), chunk[..., 9:]], dim=-1)
-
-
-class ChunkExecutor:
-    """Turn world-frame chunks ``[B, H, 38]`` (pushed every ``execute`` frames) into one frame per step.
-
-    Args:
-        execute: frames of each chunk that are executed before the next chunk replaces it.
-        fuse: blend the previous chunk's not-yet-executed frames into the new chunk's first frames, with
-            the old chunk's weight falling linearly from ``fuse`` to 0 over the overlap (``0`` = off).
-    """
-
-    def __init__(self, *, execute: int = 5, fuse: float = 0.0):
-        if execute < 1:
-            raise ValueError(f"execute must be >= 1, got {execute}")
-        if not 0.0 <= fuse < 1.0:
-            raise ValueError(f"fuse must be in [0, 1), got {fuse}")
-        self.execute, self.fuse = execute, fuse
-        self.chunk: torch.Tensor | None = None
-        self.cursor = 0
-
-    def push(self, chunk: torch.Tensor) -> None:
-        """Start executing ``chunk`` (world frame), fused with what is left of the previous one."""
-        if chunk.shape[1] < self.execute:
-            raise ValueError(f"chunk has {chunk.shape[1]} frames, fewer than execute={self.execute}")
-        if self.chunk is not None:
-            chunk = fuse_chunks(self.chunk[:, self.cursor :], chunk, self.fuse)
-        self.chunk, self.cursor = chunk, 0
-
-    @property
-    def needs_chunk(self) -> bool:
-        return self.chunk is None or self.cursor >= self.execute
-
-    def step(self) -> torch.Tensor:
-        """The next 50 Hz reference frame ``[B, 38]``."""
-        if self.chunk is None:
-            raise RuntimeError("push a chunk before stepping the executor")
-        if self.cursor >= self.chunk.shape[1]:
-            raise RuntimeError("the chunk is exhausted: push the next chunk every `execute` steps")
-        frame = self.chunk[:, self.cursor]
-        self.cursor += 1
-        return frame
-
-
-def rollout_chunks(generate, start_world: torch.Tensor, z: torch.Tensor, *, chunks: int, execute: int = 5,
-                   fuse: float = 0.0) -> torch.Tensor:
-    """Autonomous generation: ``generate(z, state_heading) -> chunk_heading``, executed ``chunks`` times.
-
-    Each chunk is conditioned on the last executed frame; returns the executed world states
-    ``[B, chunks * execute, 38]``.
-    """
-    executor = ChunkExecutor(execute=execute, fuse=fuse)
-    state = start_world
-    frames = []
-    for _ in range(chunks):
-        executor.push(heading_to_world(generate(z, world_to_heading_state(state)), state))
-        for _ in range(execute):
-            state = executor.step()
-            frames.append(state)
-    return torch.stack(frames, dim=1)

@@ -104,18 +104,20 @@ inference_module>` (views and instruction -> ``"z_vl"``)."""
 
 # ----------------------------------------------------------------------------------------------- planners
 class GeneratorPlanner(TensorDictSequential):
-    """A motion generator (flow matching, DDPM, AR) as the planner: ``("z_vl", ("plan", "anchor")) ->
-    ("plan", "chunk")``. The generator runs in the anchor's heading frame (its ``as_module``) and the chunk is
-    placed in the world."""
+    """A motion generator (flow matching, DDPM, AR; or any ``generate(z_vl, state_heading) -> chunk_heading``)
+    as the planner: ``("z_vl", ("plan", "anchor")) -> ("plan", "chunk")``. The generator runs in the anchor's
+    heading frame (its ``as_module``) and the chunk is placed in the world."""
 
-    def __init__(self, generator: nn.Module):
+    def __init__(self, generator):
         heading_anchor, heading_chunk = (PLAN, "anchor_heading"), (PLAN, "chunk_heading")
+        keys = {"in_keys": (Z_VL, heading_anchor), "out_keys": (heading_chunk,)}
+        generate = generator.as_module(**keys) if hasattr(generator, "as_module") else TensorDictModule(
+            generator, in_keys=list(keys["in_keys"]), out_keys=list(keys["out_keys"]))
         super().__init__(
             TensorDictModule(world_to_heading_state, in_keys=[ANCHOR], out_keys=[heading_anchor]),
-            generator.as_module(in_keys=(Z_VL, heading_anchor), out_keys=(heading_chunk,)),
+            generate,
             TensorDictModule(heading_to_world, in_keys=[heading_chunk, ANCHOR], out_keys=[CHUNK]),
         )
-        self.generator = generator
 
 
 class ReferencePlanner(TensorDictModuleBase):
@@ -382,3 +384,35 @@ def hierarchical_env(env, *configs: HierarchyConfig | HierarchicalPolicy) -> Tra
     configs = [c.config if isinstance(c, HierarchicalPolicy) else c for c in configs] or [HierarchyConfig()]
     primers = [state_primer(c) for c in configs]
     return TransformedEnv(env, Compose(InitTracker(), *primers))
+
+
+def hierarchical_scene_env(*, config: HierarchyConfig | None = None, num_envs: int = 1, seed: int = 0,
+                           **scene_kwargs) -> TransformedEnv:
+    """A scene env (``make_env("scene", ...)``) with ``InitTracker`` and the hierarchy's state primer.
+
+    Picklable as ``functools.partial(hierarchical_scene_env, config=..., **scene_kwargs)``, the form
+    ``MultiSyncCollector``/``MultiAsyncCollector`` (and torchrl's distributed collectors) build each worker's
+    environment from."""
+    from physiflow.envs import make_env
+
+    env = make_env("scene", num_envs=num_envs, seed=seed, **scene_kwargs)
+    return hierarchical_env(env, config or HierarchyConfig())
+
+
+def rollout_chunks(generate, start_world: torch.Tensor, z: torch.Tensor, *, chunks: int, execute: int = 5,
+                   fuse: float = 0.0, horizon: int = 10) -> torch.Tensor:
+    """Autonomous generation through the hierarchy the policy runs: ``generate(z, state_heading) ->
+    chunk_heading [B, horizon, 38]`` as the planner, each chunk conditioned on the last executed frame, the
+    frames played back kinematically (:class:`KinematicController`). ``start_world [B, 38]``, ``z [B, D]``;
+    returns the executed world states ``[B, chunks * execute, 38]``."""
+    batch, rows = start_world.shape[0], torch.arange(start_world.shape[0], device=start_world.device)
+    config = HierarchyConfig(execute=execute, horizon=horizon, latent_dim=z.shape[-1], fuse=fuse,
+                             condition_on="reference")
+    policy = HierarchicalPolicy(intent=TaskIntent(z, task_key="row"), planner=GeneratorPlanner(generate),
+                                controller=KinematicController(), config=config)
+    td = TensorDict({config.state_key: start_world, "row": rows}, batch_size=[batch])
+    frames = []
+    for _ in range(chunks * execute):
+        frames.append(policy(td).get(ACTION))
+        td = td.get("next").update({config.state_key: frames[-1], "row": rows})
+    return torch.stack(frames, dim=1)

@@ -10,9 +10,11 @@ from tensordict import TensorDict
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
-from physiflow.collectors.vla_dataset import VLADataset
+from physiflow.data.vla_dataset import VLADataset
+from physiflow.losses.common import total_loss
 from physiflow.losses.intent import CurriculumWeights, CVAECurriculumLoss
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
+from physiflow.trainers import optimisation_step
 
 TINY_TOWERS = {"vision_config": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
                                  "num_attention_heads": 2},
@@ -122,10 +124,7 @@ def curriculum_step(loss: CVAECurriculumLoss, optimizer: torch.optim.Optimizer, 
     """One optimisation step on the sum of the loss's ``loss_*`` entries, then one step of its schedule;
     returns the loss's output."""
     out = loss(batch)
-    total = sum(v for k, v in out.items() if k.startswith("loss_"))
-    optimizer.zero_grad()
-    total.backward()
-    optimizer.step()
+    optimisation_step(total_loss(out), optimizer)
     loss.step_schedule()
     return out
 

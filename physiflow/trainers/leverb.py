@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from physiflow.modules.hierarchy import HierarchicalPolicy
 from physiflow.modules.leverb import LatentVerbPolicy
+from physiflow.trainers import optimisation_step
 
 
 class DAggerMixture(TensorDictModuleBase):
@@ -60,9 +61,7 @@ def fit_latent_verb(net: LatentVerbPolicy, data: TensorDict, *, steps: int, batc
     for _ in range(steps):
         idx = torch.randint(0, data.shape[0], (batch_size,), generator=generator)
         loss = (net(data["input"][idx]) - data["target"][idx]).square().mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+        optimisation_step(loss, optimizer)
     return float(loss.detach())
 
 

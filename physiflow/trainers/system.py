@@ -22,7 +22,7 @@ from tensordict import TensorDict
 from torchrl.record.loggers.csv import CSVLogger
 
 from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
-from physiflow.collectors.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
+from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
 from physiflow.envs import make_env
 from physiflow.eval import SHIPPED_STUDENT
 from physiflow.losses.flow import FlowMatchingLoss
@@ -36,7 +36,7 @@ from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, synthesize
 from physiflow.motion.tasks import NUM_TASKS
-from physiflow.trainers.generator import fit_normalizer, train_generator
+from physiflow.trainers.flow import fit_normalizer, train_generator
 from physiflow.trainers.intent import ViewAugmentation, prepare_samples, prior_latents, train_intent
 from physiflow.trainers.leverb import train_latent_verb_dagger
 

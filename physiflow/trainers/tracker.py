@@ -31,9 +31,11 @@ from tqdm import tqdm
 
 from physiflow.envs import DomainRandomization, TrackingConfig, make_env
 from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE, StartNoise
+from physiflow.losses.common import total_loss
 from physiflow.losses.tracking import LinearSchedule, TrackingPPOBCLoss, teacher_ppo_loss
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion.library import MotionLibrary
+from physiflow.trainers import optimisation_step
 
 
 @dataclass
@@ -168,7 +170,7 @@ class TrackerTrainer:
             self._use_proximal_log_probs(batch)
         self.loss.value_estimator(batch)
         if self.config.phase == "student":
-            labels = self.tracker.teacher_actor.module[0](batch.select(*self.tracker.teacher_actor.in_keys).clone())
+            labels = self.tracker.teacher_actor.get_dist_params(batch.select(*self.tracker.teacher_actor.in_keys))
             batch["teacher_loc"], batch["teacher_scale"] = labels["loc"], labels["scale"]
         return batch.select(*self._update_keys(), strict=False).reshape(-1)
 
@@ -201,11 +203,8 @@ class TrackerTrainer:
             kls = []
             for idx in torch.randperm(flat.shape[0]).split(size):
                 out = self.loss(flat[idx])
-                total = sum(v for k, v in out.items() if k.startswith("loss_"))
-                self.optimizer.zero_grad()
-                total.backward()
-                torch.nn.utils.clip_grad_norm_(self.loss.parameters(), c.max_grad_norm)
-                self.optimizer.step()
+                optimisation_step(total_loss(out), self.optimizer, clip_parameters=self.loss.parameters(),
+                                  max_grad_norm=c.max_grad_norm)
                 kls.append(float(out["kl_approx"]) if "kl_approx" in out.keys() else 0.0)
                 for k, v in out.items():
                     if v.numel() == 1:

@@ -101,7 +101,7 @@ def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[Tensor
                 images.append((timestep.observation["pixels/ego"], timestep.observation["pixels/exo"]))
         action = timestep.observation["reference/future"][0] if tracker is None else tracker(timestep.observation)
         timestep = env.step(action)
-    qpos = np.array(env.task._trajectory)  # what the robot did, 50 Hz
+    qpos = env.task.trajectory  # what the robot did, 50 Hz
     executed = MotionClip(1 / env.task.config.control_dt, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:])
     windows, valid = executed.future_windows(config.horizon, frame="heading")
     frames = np.array(samples)

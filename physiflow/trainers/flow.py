@@ -12,6 +12,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
+from physiflow.losses.common import total_loss
+from physiflow.trainers import optimisation_step
+
 
 class TotalLoss(nn.Module):
     """``loss_module(td)``'s ``loss_*`` entries summed (a tensor output, what ``DistributedDataParallel`` wraps);
@@ -24,13 +27,14 @@ class TotalLoss(nn.Module):
 
     def forward(self, td: TensorDictBase) -> torch.Tensor:
         self.last = self.loss_module(td)
-        return sum(v for k, v in self.last.items() if k.startswith("loss_"))
+        return total_loss(self.last)
 
 
 def train_generator(loss_module, data: TensorDictBase, *, steps: int, batch_size: int = 64, lr: float = 3e-4,
                     seed: int = 0, logger: Logger | None = None, parameters=None, progress: bool = True,
-                    desc: str = "generator") -> list[float]:
-    """Adam on the sum of ``loss_*`` entries over random minibatches of ``data``; returns the loss curve.
+                    desc: str = "generator", weight_decay: float = 1e-4, max_grad_norm: float = 1.0) -> list[float]:
+    """AdamW (cosine learning-rate decay, gradient norm clipped at ``max_grad_norm``) on the sum of ``loss_*``
+    entries over random minibatches of ``data``; returns the loss curve.
 
     ``parameters`` defaults to the loss module's trainable parameters (a frozen tracker inside a
     stage-4 loss has ``requires_grad=False`` and is skipped). Inside an initialised ``torch.distributed``
@@ -45,7 +49,7 @@ def train_generator(loss_module, data: TensorDictBase, *, steps: int, batch_size
     logger = logger if rank == 0 else None
     progress = progress and rank == 0
     params = [p for p in (parameters or loss_module.parameters()) if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(steps, 1))
     curve = []
     start = time.perf_counter()
@@ -53,10 +57,7 @@ def train_generator(loss_module, data: TensorDictBase, *, steps: int, batch_size
         idx = torch.randint(0, data.shape[0], (batch_size,), generator=generator)
         total = model(data[idx])
         out = total_loss.last
-        optimizer.zero_grad()
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        optimizer.step()
+        optimisation_step(total, optimizer, clip_parameters=params, max_grad_norm=max_grad_norm)
         scheduler.step()
         curve.append(float(total.detach()))
         if logger is not None and step % 20 == 0:
