@@ -16,15 +16,14 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import time
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-import torch
 
+from physiflow.bench import latency_ms
 from physiflow.data.vla_dataset import VLADatasetConfig, generate_vla_dataset
 from physiflow.eval.intent_metrics import intent_metrics
 from physiflow.modules.intent import IntentCVAE
@@ -54,14 +53,11 @@ def write_table(rows: list[dict], path: Path) -> None:
     path.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
 
-def prior_latency_ms(model: IntentCVAE, sample: dict) -> float:
-    args = (sample["ego"][:1], sample["exo"][:1], sample["input_ids"][:1], sample["attention_mask"][:1])
-    with torch.no_grad():
-        model.infer(*args)
-        start = time.perf_counter()
-        for _ in range(5):
-            model.infer(*args)
-    return 1e3 * (time.perf_counter() - start) / 5
+def prior_latency_ms(model: IntentCVAE, samples) -> float:
+    """Mean milliseconds of one prior pass on the first sample (:func:`physiflow.bench.latency_ms`)."""
+    one = samples[:1]
+    return latency_ms(lambda: model.infer(one["pixels", "ego"], one["pixels", "exo"], one["input_ids"],
+                                          one["attention_mask"]), 5, warmup=1)["mean"]
 
 
 # %%

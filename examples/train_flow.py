@@ -38,7 +38,7 @@ from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowM
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, synthesize
-from physiflow.trainers.flow import fit_normalizer, train_generator
+from physiflow.trainers.flow import train_generator
 
 
 # %%
@@ -48,13 +48,13 @@ def stage3(args, logger):
     config = MotionGeneratorConfig.paper_scale() if args.paper_scale else MotionGeneratorConfig.compact()
     config = dataclasses.replace(config, noise_prior_rank=args.noise_prior_rank)
     flow = MotionFlowMatcher(config.with_white_noise() if args.white_noise else config)
-    fit_normalizer(flow, data)
+    flow.fit_normalizer(data)
     curves = {"flow matching": train_generator(FlowMatchingLoss(flow), data, steps=args.steps, batch_size=args.batch,
                                                logger=logger, desc="flow")}
     if args.baselines:
         for name, model, loss in (("ddpm", MotionDDPM(config), DDPMLoss), ("ar", MotionAutoregressive(config),
                                                                             AutoregressiveLoss)):
-            fit_normalizer(model, data)
+            model.fit_normalizer(data)
             curves[name] = train_generator(loss(model), data, steps=args.steps, batch_size=args.batch,
                                            logger=logger, desc=name)
     return flow, data, curves

@@ -24,7 +24,7 @@ from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.losses.flow import FlowMatchingLoss
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.motion import TASKS, synthesize
-from physiflow.trainers.flow import fit_normalizer, train_generator
+from physiflow.trainers.flow import train_generator
 
 TINY = MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, head_dim=16,
                              intermediate_size=64, time_embed_dim=16)
@@ -47,7 +47,7 @@ if __name__ == "__main__":
                                      else MotionGeneratorConfig.compact())
     data = motion_chunk_dataset([synthesize(task, seed=s) for task in TASKS for s in range(args.seeds)], stride=2)
     flow = MotionFlowMatcher(config)
-    fit_normalizer(flow, data)
+    flow.fit_normalizer(data)
     flow, data = flow.to(device), data.to(device)
     curve = train_generator(FlowMatchingLoss(flow), data, steps=args.steps, batch_size=args.batch, desc="flow ddp")
     args.out.mkdir(parents=True, exist_ok=True)

@@ -14,7 +14,7 @@ import numpy as np
 
 
 def fast_renderer(model: mujoco.MjModel, *, height: int = 224, width: int = 224) -> mujoco.Renderer:
-    """A :class:`mujoco.Renderer` with shadows, reflections and multi-sampling off (~8x faster on CPU GL).
+    """A :class:`mujoco.Renderer` with shadows, reflections and multi-sampling off (faster on CPU GL).
 
     Note: sets ``model.vis.quality.offsamples = 0`` (no MSAA) on the given model.
     """

@@ -17,7 +17,7 @@ from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowM
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import synthesize
-from physiflow.trainers.flow import fit_normalizer, train_generator
+from physiflow.trainers.flow import train_generator
 
 TINY = MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1, head_dim=16,
                              intermediate_size=64, time_embed_dim=16)
@@ -48,7 +48,7 @@ def test_flow_attention_is_bidirectional_and_ar_is_causal():
 def test_flow_matching_loss_masks_padding_and_samples_beta_times(data):
     torch.manual_seed(0)
     flow = MotionFlowMatcher(TINY)
-    fit_normalizer(flow, data)
+    flow.fit_normalizer(data)
     loss = FlowMatchingLoss(flow)
     batch = _batch(data).clone()
     batch["motion_mask"][:, 5:] = False
@@ -95,7 +95,7 @@ def test_temperature_scales_the_initial_noise():
 def test_training_reduces_each_loss(data):
     for model, loss_cls in ((MotionFlowMatcher(TINY), FlowMatchingLoss), (MotionDDPM(TINY), DDPMLoss),
                             (MotionAutoregressive(TINY), AutoregressiveLoss)):
-        fit_normalizer(model, data)
+        model.fit_normalizer(data)
         curve = train_generator(loss_cls(model), data, steps=120, batch_size=32, lr=2e-3, progress=False)
         assert np.mean(curve[-20:]) < 0.7 * np.mean(curve[:20]), type(model).__name__
 
@@ -211,7 +211,7 @@ def test_reference_features_match_the_tracking_environment():
 def test_stage4_updates_the_flow_model_and_never_the_tracker(data, anchor):
     """Stage 4 through a tracker with or without the anchor error in its input."""
     flow = MotionFlowMatcher(TINY)
-    fit_normalizer(flow, data)
+    flow.fit_normalizer(data)
     extra = {"none": 0, "pose": 9}[anchor]
     tracker = MotionTracker(TrackerConfig(student_dim=465 + 41 + extra, teacher_dim=8, hidden=(16,),
                                           anchor_observation=anchor))
@@ -220,7 +220,7 @@ def test_stage4_updates_the_flow_model_and_never_the_tracker(data, anchor):
     loss = PhysicsAwareFinetuneLoss(flow, tracker, sample_steps=2)
     before = {k: v.clone() for k, v in tracker.student_head.state_dict().items()}
     out = loss(batch)
-    assert {"loss_flow", "loss_tracking", "action_rmse"} <= set(out.keys())
+    assert set(out.keys()) == set(loss.out_keys) and set(loss.in_keys) <= set(batch.keys())
     (out["loss_flow"] + out["loss_tracking"]).backward()
     assert all(p.grad is None for p in tracker.student_head.parameters())
     assert flow.head.weight.grad.abs().sum() > 0 and flow.motion_proj.weight.grad.abs().sum() > 0
@@ -232,7 +232,7 @@ def test_stage4_updates_the_flow_model_and_never_the_tracker(data, anchor):
 def test_generators_save_load_and_run_as_tensordict_modules(tmp_path, data):
     for cls in (MotionFlowMatcher, MotionDDPM, MotionAutoregressive):
         model = cls(TINY)
-        fit_normalizer(model, data)
+        model.fit_normalizer(data)
         loaded = cls.load(model.save(tmp_path / f"{cls.__name__}.safetensors"))
         for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items(), strict=True):
             torch.testing.assert_close(a, b, msg=name)
@@ -284,7 +284,7 @@ def test_generator_checkpoints_from_before_relative_motion_and_noise_prior_load_
 def test_data_noise_prior_is_correlated_across_frames_and_drives_the_sampler(data, tmp_path):
     config = MotionGeneratorConfig(**{**TINY.__dict__, "noise_prior": "data", "noise_prior_rank": None})
     flow = MotionFlowMatcher(config).eval()
-    fit_normalizer(flow, data)
+    flow.fit_normalizer(data)
     factor = flow.normalizer.frame_noise_factor
     correlation = factor @ factor.T
     torch.testing.assert_close(correlation.diagonal(), torch.ones(10), atol=1e-5, rtol=0)
@@ -314,7 +314,7 @@ def test_data_noise_prior_is_correlated_across_frames_and_drives_the_sampler(dat
 def test_low_rank_noise_prior_keeps_flow_and_samples_in_the_top_frame_components(data):
     config = MotionGeneratorConfig(**{**TINY.__dict__, "noise_prior": "data", "noise_prior_rank": 3})
     flow = MotionFlowMatcher(config).eval()
-    fit_normalizer(flow, data)
+    flow.fit_normalizer(data)
     projection = flow.normalizer.frame_projection
     torch.testing.assert_close(projection @ projection, projection, atol=1e-5, rtol=0)
     assert abs(float(projection.trace()) - 3) < 1e-4
@@ -336,14 +336,16 @@ def test_low_rank_noise_prior_keeps_flow_and_samples_in_the_top_frame_components
 def test_losses_read_only_the_keys_set_with_set_keys(data, loss_class, model_class):
     """TorchRL's test of ``set_keys``: every accepted key renamed, a tensordict holding only the renamed keys."""
     model = model_class(TINY)
-    fit_normalizer(model, data)
+    model.fit_normalizer(data)
     loss = loss_class(model)
     fields = list(vars(loss.default_keys()))
     loss.set_keys(**{name: f"renamed_{name}" for name in fields})
     batch = data[:4]
     renamed = TensorDict({f"renamed_{name}": batch[name] for name in fields}, batch_size=[4])
+    assert set(loss.in_keys) == set(renamed.keys())
     torch.manual_seed(0)
     out = loss(renamed)
+    assert set(out.keys()) == set(loss.out_keys)
     torch.manual_seed(0)
     expected = loss_class(model)(batch.select(*fields))
     for key in out.keys():

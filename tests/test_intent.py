@@ -115,9 +115,8 @@ def test_table1_metrics_are_defined_and_bounded():
 
     model = IntentCVAE(_config())
     td = _batch(n=4)
-    batch = {"ego": td["pixels", "ego"], "exo": td["pixels", "exo"], "input_ids": td["input_ids"],
-             "attention_mask": td["attention_mask"], "motion": td["motion_increments"],
-             "task_id": torch.tensor([0, 1, 0, 1]), "episode": torch.tensor([0, 1, 2, 3])}
+    batch = td.select(("pixels", "ego"), ("pixels", "exo"), "input_ids", "attention_mask", "motion_increments").update(
+        {"task_id": torch.tensor([0, 1, 0, 1]), "episode": torch.tensor([0, 1, 2, 3])})
     metrics = intent_metrics(model, batch)
     assert set(metrics) == {"recon_post", "recon_prior", "future_shuffle_gap", "kl", "retrieval_cross_episode",
                             "retrieval_same_task", "retrieval_top1", "text_use_gap_zero", "z_use_gap"}
@@ -256,8 +255,10 @@ def test_curriculum_loss_reads_only_the_keys_set_with_set_keys():
     loss = CVAECurriculumLoss(model, CurriculumWeights(goal=1.0))
     loss.set_keys(**{name: f"renamed_{name}" for name in fields})
     renamed = TensorDict({f"renamed_{name}": td[key] for name, key in fields.items()}, batch_size=[4])
+    assert set(loss.in_keys) == set(renamed.keys())
     torch.manual_seed(0)
     out = loss(renamed)
+    assert set(out.keys()) == set(loss.out_keys)
     torch.manual_seed(0)
     expected = CVAECurriculumLoss(model, CurriculumWeights(goal=1.0))(td)
     for key in out.keys():
@@ -291,18 +292,20 @@ def test_train_intent_fits_statistics_augments_and_logs(tmp_path):
 
     gen = torch.Generator().manual_seed(0)
     n = 12
-    samples = {"ego": torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=gen),
-               "exo": torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=gen),
-               "input_ids": torch.randint(1, 64, (n, 8), generator=gen), "attention_mask": torch.ones(n, 8).long(),
-               "motion": 0.01 * torch.randn(n, 10, 38, generator=gen), "motion_mask": torch.ones(n, 10).bool(),
-               "task_id": torch.arange(n) % 9, "episode": torch.arange(n), "has_images": torch.ones(n).bool(),
-               "goal": torch.randn(n, 2, generator=gen), "goal_valid": torch.ones(n).bool()}
+    samples = TensorDict({
+        ("pixels", "ego"): torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=gen),
+        ("pixels", "exo"): torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=gen),
+        "input_ids": torch.randint(1, 64, (n, 8), generator=gen), "attention_mask": torch.ones(n, 8).long(),
+        "motion_increments": 0.01 * torch.randn(n, 10, 38, generator=gen), "motion_mask": torch.ones(n, 10).bool(),
+        "task_id": torch.arange(n) % 9, "episode": torch.arange(n), "has_images": torch.ones(n).bool(),
+        "goal": torch.randn(n, 2, generator=gen), "goal_valid": torch.ones(n).bool()}, batch_size=[n])
     logger = CSVLogger(exp_name="intent", log_dir=str(tmp_path))
     model = train_intent(samples, steps=3, batch_size=4, image_size=32, progress=False, logger=logger, log_every=1,
                          model_kw={"latent_dim": 16, "fusion_dim": 32, "fusion_layers": 1, "fusion_heads": 2,
                                    "text_config": TINY_TEXT, "vision_pool": 2},
                          loss_kw={"goal": 1.0}, augmentation=ViewAugmentation(shift_px=2, brightness=0.1))
     assert not model.training
-    torch.testing.assert_close(model.motion_std, samples["motion"].reshape(-1, 38).std(0), rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(model.motion_std, samples["motion_increments"].reshape(-1, 38).std(0), rtol=1e-4,
+                               atol=1e-7)
     logged = {p.stem for p in tmp_path.rglob("*.csv")}
     assert {"loss_recon", "loss_goal", "raw_kl"} <= logged

@@ -30,7 +30,7 @@ from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowM
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.motion import TASKS, synthesize
 from physiflow.motion.synth import SynthesisError
-from physiflow.trainers.flow import fit_normalizer, train_generator
+from physiflow.trainers.flow import train_generator
 
 FPS = 50.0
 EXECUTED = 5  # frames executed per chunk
@@ -89,7 +89,7 @@ def _generators(train, args) -> dict:
             continue
         torch.manual_seed(0)
         model = model_class(config)
-        fit_normalizer(model, train)
+        model.fit_normalizer(train)
         train_generator(loss_class(model), train, steps=args.train_steps, desc=label)
         if path is not None:
             model.save(path)

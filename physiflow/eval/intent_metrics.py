@@ -32,29 +32,24 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from tensordict import TensorDictBase
 
 from physiflow.losses.common import gaussian_kl
+from physiflow.losses.intent import CVAECurriculumLoss
 from physiflow.motion.tasks import TASKS
-from physiflow.trainers.intent import prior_latents
+from physiflow.trainers.intent import encode_samples, prior_latents
 
 PROBE_RIDGE = 1.0  # ridge penalty of the goal probe (on latents centred by the training mean)
-
-
-def _chunks(batch: dict[str, torch.Tensor], size: int):
-    n = len(batch["task_id"])
-    for start in range(0, n, size):
-        yield {k: v[start : start + size] for k, v in batch.items()}
 
 
 def _per_sample_mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a - b).square().flatten(1).mean(1)
 
 
-def _sample_terms(model, part: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def _sample_terms(model, part: TensorDictBase) -> dict[str, torch.Tensor]:
     """Per-sample errors and latents of one chunk (``shuffled``: the future of the chunk's previous sample)."""
-    feature, text = model.encode(part["ego"], part["exo"], part["input_ids"], part["attention_mask"],
-                                 part.get("has_images"))
-    target = model.standardize(part["motion"])
+    feature, text = encode_samples(model, part)
+    target = model.standardize(part[CVAECurriculumLoss.default_keys().motion])
     mu_prior, sigma_prior = model.prior(feature)
     mu_post, sigma_post = model.posterior(feature, target, mu_prior)
     shuffled, _ = model.posterior(feature, target.roll(1, dims=0), mu_prior)
@@ -84,10 +79,9 @@ def _retrieval(query: torch.Tensor, q_task, q_episode, gallery: torch.Tensor, g_
     return float(nearest), sum(hits) / len(hits)
 
 
-def _goal_rows(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    n = len(batch["task_id"])
-    use = batch.get("goal_valid", torch.ones(n, dtype=torch.bool))
-    return use & batch.get("has_images", torch.ones(n, dtype=torch.bool))
+def _goal_rows(batch: TensorDictBase) -> torch.Tensor:
+    k, ones = CVAECurriculumLoss.default_keys(), torch.ones(batch.shape[0], dtype=torch.bool)
+    return batch.get(k.goal_valid, ones) & batch.get(k.has_images, ones)
 
 
 def goal_probe_r2(train_z: torch.Tensor, train_goal: torch.Tensor, test_z: torch.Tensor, test_goal: torch.Tensor,
@@ -106,14 +100,15 @@ def goal_probe_r2(train_z: torch.Tensor, train_goal: torch.Tensor, test_z: torch
 
 
 @torch.no_grad()
-def intent_metrics(model, batch: dict[str, torch.Tensor], gallery: dict[str, torch.Tensor] | None = None, *,
+def intent_metrics(model, batch: TensorDictBase, gallery: TensorDictBase | None = None, *,
                    chunk: int = 256, probe_per_task: bool = False) -> dict[str, float]:
-    """Table I metrics and the goal probe on ``batch`` (keys: ego, exo, input_ids, attention_mask, motion,
-    task_id, episode; optional has_images, goal, goal_valid); retrieval searches and the goal probe is fitted on
-    ``gallery`` (same keys, default: the batch itself). Evaluated in chunks of ``chunk`` samples.
+    """Table I metrics and the goal probe on ``batch`` (a TensorDict under :class:`CVAECurriculumLoss`'s default
+    keys, as :func:`~physiflow.trainers.intent.prepare_samples` writes it, plus ``"episode"``; the goal keys are
+    optional); retrieval searches and the goal probe is fitted on ``gallery`` (same keys, default: the batch
+    itself). Evaluated in chunks of ``chunk`` samples.
     ``probe_per_task`` adds ``goal_probe_r2[<task>]``: the same probe scored on each task's samples alone."""
     model.eval()
-    parts = [_sample_terms(model, part) for part in _chunks(batch, chunk)]
+    parts = [_sample_terms(model, part) for part in batch.split(chunk)]
     terms = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
     mean = {k: float(v.mean()) for k, v in terms.items() if v.dim() == 1}
     task, episode, mu_prior = batch["task_id"], batch["episode"], terms["mu_prior"]
@@ -129,12 +124,13 @@ def intent_metrics(model, batch: dict[str, torch.Tensor], gallery: dict[str, tor
         "text_use_gap_zero": mean["text_zero"] - mean["recon_prior"],
         "z_use_gap": mean["z_zero"] - mean["recon_post"],
     }  # fmt: skip
-    if "goal" in batch and "goal" in gallery:
+    goal = CVAECurriculumLoss.default_keys().goal
+    if goal in batch.keys() and goal in gallery.keys():
         train_rows, test_rows = _goal_rows(gallery), _goal_rows(batch)
-        fit = (g_latent[train_rows], gallery["goal"][train_rows])
-        metrics["goal_probe_r2"] = goal_probe_r2(*fit, mu_prior[test_rows], batch["goal"][test_rows])
+        fit = (g_latent[train_rows], gallery[goal][train_rows])
+        metrics["goal_probe_r2"] = goal_probe_r2(*fit, mu_prior[test_rows], batch[goal][test_rows])
         for index, name in enumerate(TASKS if probe_per_task else ()):
             rows = test_rows & (task == index)
             if rows.sum() >= 2:
-                metrics[f"goal_probe_r2[{name}]"] = goal_probe_r2(*fit, mu_prior[rows], batch["goal"][rows])
+                metrics[f"goal_probe_r2[{name}]"] = goal_probe_r2(*fit, mu_prior[rows], batch[goal][rows])
     return metrics

@@ -24,6 +24,7 @@ Phase 1 (``step < phase1_steps``) optimises recon + KL only; phase 2 warms PC, V
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -77,6 +78,17 @@ class CVAECurriculumLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
+    TERMS = ("recon", "kl", "pc", "vl", "aux", "disc", "goal")
+
+    @property
+    def in_keys(self) -> list:
+        """Every accepted key (after ``set_keys``); the views, ``has_images`` and the goal keys are optional."""
+        return list(dataclasses.asdict(self.tensor_keys).values())
+
+    @property
+    def out_keys(self) -> list[str]:
+        """``loss_<term>``, the detached ``raw_<term>`` and ``weight_<term>`` of each of :attr:`TERMS`, ``phase``."""
+        return [f"{kind}_{term}" for kind in ("loss", "raw", "weight") for term in self.TERMS] + ["phase"]
 
     def __init__(self, model, weights: CurriculumWeights | None = None):
         super().__init__()

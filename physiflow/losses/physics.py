@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 
 from physiflow.envs.tracking import reference_features, state_anchor_error
+from physiflow.losses.common import masked_mean_square
 from physiflow.losses.flow import FlowMatchingLoss, _MotionLoss
+from physiflow.modules.tracker import MotionTracker
 from physiflow.robot.kinematics import TorchForwardKinematics
 
 
@@ -21,9 +25,12 @@ class PhysicsAwareFinetuneLoss(LossModule):
     with the robot taken to be at the conditioning state); the frozen student tracker maps them, with the
     recorded proprioception (key ``proprio``, ``[B, history * 93]``), to actions. The error against the
     tracker's actions on the ground-truth reference is back-propagated through the tracker into the flow
-    model. The tracker's parameters are frozen (``requires_grad=False``) and never updated.
+    model. The loss holds a frozen copy of the tracker's deterministic student (no gradient reaches its
+    parameters, and the caller's tracker is left as it is).
     Returns ``loss_flow``, ``loss_tracking`` and the detached ``action_rmse``.
     """
+
+    out_keys = ("loss_flow", "loss_tracking", "action_rmse")
 
     @dataclass
     class _AcceptedKeys(_MotionLoss._AcceptedKeys):
@@ -34,20 +41,22 @@ class PhysicsAwareFinetuneLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    def __init__(self, flow, tracker, *, flow_weight: float = 1.0, tracking_weight: float = 1.0,
+    def __init__(self, flow, tracker: MotionTracker, *, flow_weight: float = 1.0, tracking_weight: float = 1.0,
                  sample_steps: int = 4, frames: int = 5):
         super().__init__()
         self.flow = flow
-        self.tracker_head = getattr(tracker, "student_head", tracker)  # a MotionTracker, or a bare student head
-        config = getattr(tracker, "config", None)
-        self.anchor_mode = config.anchor_observation if config is not None else "none"
+        self.student = copy.deepcopy(tracker).requires_grad_(False).eval().deterministic_student()
+        self.student_key = tracker.student_key
+        self.anchor_mode = tracker.config.anchor_observation
         self.kinematics = TorchForwardKinematics() if self.anchor_mode != "none" else None
-        for p in self.tracker_head.parameters():
-            p.requires_grad_(False)
-        self.tracker_head.eval()
         self.flow_loss = FlowMatchingLoss(flow)
         self.flow_weight, self.tracking_weight = flow_weight, tracking_weight
         self.sample_steps, self.frames = sample_steps, frames
+
+    @property
+    def in_keys(self) -> list:
+        """The flow-matching keys and ``proprio`` (after ``set_keys``)."""
+        return [*self.flow_loss.in_keys, self.tensor_keys.proprio]
 
     def set_keys(self, **kwargs):
         super().set_keys(**kwargs)
@@ -62,18 +71,23 @@ class PhysicsAwareFinetuneLoss(LossModule):
             robot = state[:, None].expand(b, k, -1).reshape(b * k, -1)
             anchor = state_anchor_error(robot, frames.reshape(b * k, -1), self.anchor_mode, self.kinematics)
             parts.append(anchor.reshape(b, k, -1).to(features.dtype))
-        return self.tracker_head(torch.cat(parts, dim=-1))[0]
+        observation = torch.cat(parts, dim=-1)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return self.student(TensorDict({self.student_key: observation}, batch_size=observation.shape[:-1]))[
+                "action"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
         z, state, motion = tensordict.get(k.z_vl), tensordict.get(k.state), tensordict.get(k.motion)
         proprio = tensordict.get(k.proprio)
-        mask = tensordict.get(k.motion_mask, torch.ones(motion.shape[:-1], dtype=torch.bool))[:, : self.frames]
+        mask = tensordict.get(k.motion_mask, None)
+        mask = torch.ones(motion.shape[:-1], dtype=torch.bool, device=motion.device) if mask is None else mask
+        mask = mask[:, : self.frames]
         generated = self.flow.sample(z, state, steps=self.sample_steps)[:, : self.frames]
         with torch.no_grad():
             target = self._actions(proprio, state, motion[:, : self.frames])
         error = self._actions(proprio, state, generated) - target
-        tracking = _MotionLoss.masked_mse(error, mask)
+        tracking = masked_mean_square(error, mask)
         flow = self.flow_loss(tensordict)["loss_flow"]
         return TensorDict({"loss_flow": self.flow_weight * flow, "loss_tracking": self.tracking_weight * tracking,
                            "action_rmse": tracking.detach().sqrt()})

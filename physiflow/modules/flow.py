@@ -53,7 +53,7 @@ class MotionGeneratorConfig:
     motion_relative_to_state: bool = True  # frames as offsets from s_t, per-frame standardised (FeatureNormalizer)
     # flow matching's noise (DDPM and AR sample white noise whatever this says): "white" N(0, I) as in the
     # paper, or "data": correlated across frames like the normalised data (a data-dependent prior as in
-    # PriorGrad; fit_normalizer estimates it). The default, rank 4, measured the smoothest (bench "flow").
+    # PriorGrad; fit_normalizer estimates it). `python -m physiflow.bench flow` compares the choices.
     noise_prior: str = "data"
     noise_prior_rank: int | None = 4  # "data" only: keep the top-k frame components exactly, flow inside them
 
@@ -197,6 +197,32 @@ class FeatureNormalizer(nn.Module):
         return x * self.motion_std + self.motion_mean
 
 
+class FlowPath:
+    """Flow matching's probability path, the one home of its time convention: ``t = 0`` is the data ``m``,
+    ``t = 1`` the noise ``eps``, ``x_t = t eps + (1 - t) m``, so ``dx/dt = eps - m``; sampling integrates it
+    from ``t = 1`` back to ``t = 0`` (:meth:`euler_step`). Shapes: ``m, eps, x [B, H, F]``, ``t [B]``."""
+
+    @staticmethod
+    def interpolate(m: torch.Tensor, eps: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``x_t``: the point of the path at time ``t``."""
+        return t[:, None, None] * eps + (1 - t[:, None, None]) * m
+
+    @staticmethod
+    def velocity_target(m: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        """``dx/dt`` along the path (what the velocity field regresses)."""
+        return eps - m
+
+    @staticmethod
+    def sample_times(steps: int, batch: int, *, device=None, dtype=None) -> list[torch.Tensor]:
+        """The ``steps`` times ``[B]`` of a uniform integration from ``t = 1`` towards 0 (step ``1 / steps``)."""
+        return [torch.full((batch,), 1.0 - i / steps, device=device, dtype=dtype) for i in range(steps)]
+
+    @staticmethod
+    def euler_step(x: torch.Tensor, velocity: torch.Tensor, dt: float) -> torch.Tensor:
+        """One step of ``dt`` from ``x_t`` towards the data: ``x_{t - dt}``."""
+        return x - dt * velocity
+
+
 class _GemmaMotionBackbone(nn.Module):
     """Token projections around a GemmaModel; ``tokens -> hidden [B, L, D]``."""
 
@@ -219,6 +245,21 @@ class _GemmaMotionBackbone(nn.Module):
         self.decoder = GemmaModel(config.gemma(bidirectional=bidirectional))
         self.decoder.embed_tokens.requires_grad_(False)  # unused: the decoder gets inputs_embeds
         self.head = nn.Linear(d, config.state_dim)
+
+    @torch.no_grad()
+    def fit_normalizer(self, data) -> None:
+        """Standardisation statistics of the states and motion frames of ``data`` (a TensorDict with
+        ``"state" [N, 38]``, ``"motion" [N, H, 38]`` and optionally ``"motion_mask" [N, H]``), and for the data
+        noise prior its frame correlation."""
+        mask = data.get("motion_mask", None)
+        self.normalizer.fit(data["state"], data["motion"], mask)
+        if self.config.noise_prior == "data":
+            self.normalizer.fit_frame_noise(data["state"], data["motion"], mask, rank=self.config.noise_prior_rank)
+
+    def normalize_motion(self, motion: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Physical chunks ``[B, H, 38]`` (heading frame of ``state [B, 38]``) -> the normalised frames the
+        model works in (the inverse of what sampling returns)."""
+        return self.normalizer.motion(motion, state)
 
     def prefix(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """``[B, 2, D]`` tokens of the latent and the (normalised) state."""
@@ -282,6 +323,7 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
     """
 
     uses_noise_prior = True
+    path = FlowPath
 
     def __init__(self, config: MotionGeneratorConfig | None = None):
         super().__init__(config or MotionGeneratorConfig(), bidirectional=True, timed=True)
@@ -320,13 +362,12 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
             noise = temperature * torch.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
         x = self.prior_noise(noise)
         dt = 1.0 / steps
-        for i in range(steps):
-            t = torch.full((z.shape[0],), 1.0 - i * dt, device=z.device, dtype=z.dtype)
+        for t in self.path.sample_times(steps, z.shape[0], device=z.device, dtype=z.dtype):
             v = self.velocity(x, t, z, state)
             if method == "heun":
-                v_next = self.velocity(x - dt * v, t - dt, z, state)
+                v_next = self.velocity(self.path.euler_step(x, v, dt), t - dt, z, state)
                 v = 0.5 * (v + v_next)
-            x = x - dt * v
+            x = self.path.euler_step(x, v, dt)
         return self.normalizer.motion_inverse(x, state)
 
     def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:

@@ -47,6 +47,11 @@ class LatentVerbPolicy(nn.Module):
                              f"got {tuple(x.shape)}")
         return self.action_offset + self.net(self.norm(x))
 
+    @torch.no_grad()
+    def update_normalizer(self, inputs: torch.Tensor) -> None:
+        """Fold a batch of inputs ``[N, latent_dim + proprio_dim]`` into the running input statistics."""
+        self.norm.update(inputs)
+
     def save(self, path: str | Path) -> Path:
         return save_checkpoint(self, path, kind="LatentVerbPolicy", config=asdict(self.config))
 

@@ -66,11 +66,3 @@ def train_generator(loss_module, data: TensorDictBase, *, steps: int, batch_size
                     logger.log_scalar(f"{desc}/{key}", float(value.detach()), step=step)
             logger.log_scalar(f"{desc}/steps_per_s", (step + 1) / (time.perf_counter() - start), step=step)
     return curve
-
-
-def fit_normalizer(model, data: TensorDictBase) -> None:
-    """Standardisation statistics of the model's states and motion frames from ``data``."""
-    model.normalizer.fit(data["state"], data["motion"], data.get("motion_mask", None))
-    if getattr(model.config, "noise_prior", "white") == "data":
-        model.normalizer.fit_frame_noise(data["state"], data["motion"], data.get("motion_mask", None),
-                                         rank=model.config.noise_prior_rank)

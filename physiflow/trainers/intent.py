@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
@@ -32,18 +32,28 @@ def tiny_towers(image_size: int) -> dict:
     return {"vision_config": vision, "text_config": dict(TINY_TOWERS["text_config"])}
 
 
-def prepare_samples(dataset: VLADataset, tokenizer) -> dict[str, torch.Tensor]:
-    """Model inputs of every sample: uint8 views ``[N, S, S, 3]`` (the model converts each batch), tokens,
-    raw motion increments ``[N, H, 38]`` with their mask, task, episode, modality and the goal."""
-    data = dataset.data
+def prepare_samples(dataset: VLADataset, tokenizer) -> TensorDict:
+    """Model inputs of every sample, a TensorDict ``[N]`` under :class:`CVAECurriculumLoss`'s default keys:
+    uint8 views ``[N, S, S, 3]`` (the model converts each batch), tokens, raw motion increments ``[N, H, 38]``
+    with their mask (``"motion_mask"``), task, episode (``"episode"``), modality and the goal."""
+    data, k = dataset.data, CVAECurriculumLoss.default_keys()
     tokens = tokenizer(dataset.instructions)
     states = torch.cat([data["state_heading"][:, None], data["motion"]], dim=1)
-    out = {"ego": data["pixels", "ego"].contiguous(), "exo": data["pixels", "exo"].contiguous(), **tokens,
-           "motion": states.diff(dim=1) * data["motion_mask"][..., None], "motion_mask": data["motion_mask"],
-           "task_id": data["task_id"], "episode": data["episode"], "has_images": data["has_images"]}
+    out = {k.ego: data["pixels", "ego"].contiguous(), k.exo: data["pixels", "exo"].contiguous(),
+           k.input_ids: tokens["input_ids"], k.attention_mask: tokens["attention_mask"],
+           k.motion: states.diff(dim=1) * data["motion_mask"][..., None], "motion_mask": data["motion_mask"],
+           k.task_id: data["task_id"], "episode": data["episode"], k.has_images: data["has_images"]}
     if "goal" in data.keys():
-        out.update(goal=data["goal"], goal_valid=data["goal_valid"])
-    return out
+        out.update({k.goal: data["goal"], k.goal_valid: data["goal_valid"]})
+    return TensorDict(out, batch_size=[len(data["task_id"])])
+
+
+def encode_samples(model: IntentCVAE, samples: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """``model.encode`` on samples under :class:`CVAECurriculumLoss`'s default keys: (fused ``[B, D]``,
+    text ``[B, D]``)."""
+    k = CVAECurriculumLoss.default_keys()
+    return model.encode(samples[k.ego], samples[k.exo], samples[k.input_ids], samples[k.attention_mask],
+                        samples.get(k.has_images, None))
 
 
 @dataclass(frozen=True)
@@ -81,36 +91,34 @@ class ViewAugmentation:
         return out.round().clamp(0, 255).to(torch.uint8)
 
 
-def split_by_episode(samples: dict, val_episodes: set[int]) -> tuple[dict, dict]:
+def split_by_episode(samples: TensorDictBase, val_episodes: set[int]) -> tuple[TensorDictBase, TensorDictBase]:
     """(training, validation) samples; validation = the samples of ``val_episodes``."""
     val = torch.tensor([int(e) in val_episodes for e in samples["episode"]])
-    return ({k: v[~val] for k, v in samples.items()}, {k: v[val] for k, v in samples.items()})
+    return samples[~val], samples[val]
 
 
-def train_intent(samples: dict, *, steps: int, batch_size: int = 32, image_size: int = 64, siglip=None,
+def train_intent(samples: TensorDictBase, *, steps: int, batch_size: int = 32, image_size: int = 64, siglip=None,
                  model_kw: dict | None = None, loss_kw: dict | None = None, seed: int = 0, lr: float = 3e-4,
                  progress: bool = True, logger: Logger | None = None, log_every: int = 50,
                  augmentation: ViewAugmentation | None = None) -> IntentCVAE:
     """An :class:`IntentCVAE` (tiny towers unless ``siglip`` names real weights) trained ``steps`` AdamW steps;
     the motion statistics are fitted on ``samples`` first, and the curriculum's phase 1 and warm-up take a
-    third of the steps each. ``logger`` (a torchrl logger) gets every ``loss_*``/``raw_*`` entry;
-    ``augmentation`` is applied to the views of each batch."""
+    third of the steps each. ``samples``: :func:`prepare_samples`' TensorDict. ``logger`` (a torchrl logger)
+    gets every ``loss_*``/``raw_*`` entry; ``augmentation`` is applied to the views of each batch."""
     torch.manual_seed(seed)
     towers = {} if siglip else tiny_towers(image_size)
     config = IntentCVAEConfig(image_size=image_size, **{**towers, **(model_kw or {})})
     model = IntentCVAE(config, pretrained=siglip)
-    model.fit_motion_statistics(samples["motion"], samples.get("motion_mask"))
     weights = CurriculumWeights(**{"phase1_steps": steps // 3, "warmup_steps": steps // 3, **(loss_kw or {})})
     loss = CVAECurriculumLoss(model, weights)
-    loss.set_keys(ego="ego", exo="exo", motion="motion")
+    keys = loss.tensor_keys
+    model.fit_motion_statistics(samples[keys.motion], samples.get("motion_mask", None))
     optimizer = torch.optim.AdamW([p for p in loss.parameters() if p.requires_grad], lr=lr)
-    n = len(samples["task_id"])
     generator = torch.Generator().manual_seed(seed)
     for step in tqdm(range(steps), desc="intent CVAE", disable=not progress):
-        idx = torch.randint(0, n, (batch_size,), generator=generator)
-        batch = TensorDict({k: v[idx] for k, v in samples.items()}, batch_size=[batch_size])
+        batch = samples[torch.randint(0, samples.shape[0], (batch_size,), generator=generator)]
         if augmentation is not None and augmentation.active:
-            for view in ("ego", "exo"):
+            for view in (keys.ego, keys.exo):
                 batch[view] = augmentation(batch[view], generator)
         out = curriculum_step(loss, optimizer, batch)
         if logger is not None and step % log_every == 0:
@@ -130,13 +138,7 @@ def curriculum_step(loss: CVAECurriculumLoss, optimizer: torch.optim.Optimizer, 
 
 
 @torch.no_grad()
-def prior_latents(model: IntentCVAE, samples: dict, *, batch_size: int = 256) -> torch.Tensor:
+def prior_latents(model: IntentCVAE, samples: TensorDictBase, *, batch_size: int = 256) -> torch.Tensor:
     """The prior mean ``z_vl [N, D]`` of every sample (what the flow model is conditioned on at inference)."""
     model.eval()
-    out = []
-    for start in range(0, len(samples["task_id"]), batch_size):
-        part = {k: v[start : start + batch_size] for k, v in samples.items()}
-        feature, _ = model.encode(part["ego"], part["exo"], part["input_ids"], part["attention_mask"],
-                                  part.get("has_images"))
-        out.append(model.prior(feature)[0])
-    return torch.cat(out)
+    return torch.cat([model.prior(encode_samples(model, part)[0])[0] for part in samples.split(batch_size)])

@@ -76,7 +76,7 @@ def train_latent_verb_dagger(env, expert: HierarchicalPolicy, learner: Hierarchi
     dataset, history = None, []
     for it, batch in enumerate(tqdm(collector, total=iterations, desc="LeVERB DAgger", disable=not progress)):
         labelled = _labelled(batch, learner)
-        net.norm.update(labelled["input"])  # statistics from each new batch once
+        net.update_normalizer(labelled["input"])  # statistics from each new batch once
         if dataset is None:
             net.action_offset.copy_(labelled["target"].mean(0))
         dataset = labelled if dataset is None else torch.cat([dataset, labelled])

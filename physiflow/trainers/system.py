@@ -36,7 +36,7 @@ from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, synthesize
 from physiflow.motion.tasks import NUM_TASKS
-from physiflow.trainers.flow import fit_normalizer, train_generator
+from physiflow.trainers.flow import train_generator
 from physiflow.trainers.intent import ViewAugmentation, prepare_samples, prior_latents, train_intent
 from physiflow.trainers.leverb import train_latent_verb_dagger
 
@@ -127,7 +127,7 @@ def train_stages_2_to_4(samples: dict, dataset: VLADataset, tracker: MotionTrack
     data = flow_dataset(dataset, z)
     flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
                              else MotionGeneratorConfig.compact())
-    fit_normalizer(flow, data)
+    flow.fit_normalizer(data)
     report[f"flow_curve{suffix}"] = train_generator(FlowMatchingLoss(flow), data, steps=config.flow_steps,
                                                     batch_size=config.batch_size, seed=config.seed, logger=logger,
                                                     desc=f"flow{suffix}")

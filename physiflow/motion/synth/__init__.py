@@ -210,7 +210,7 @@ def _raise_arm(rng, p):
 
 
 class SynthesisError(RuntimeError):
-    """A seed whose motion the synthesizer cannot build within tolerance (about 1 in 1000 seeds)."""
+    """A seed whose motion the synthesizer cannot build within tolerance (rare; the caller skips the seed)."""
 
 
 def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
