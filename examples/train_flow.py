@@ -2,7 +2,7 @@
 # # Stages 3 and 4: latent-conditioned flow matching, then physics-aware fine-tuning
 #
 # Trains the compact `MotionFlowMatcher` (Gemma decoder, bidirectional) on synthesized task motions,
-# samples 10-frame chunks and plays them through the `ChunkExecutor`, then fine-tunes it through the frozen
+# samples 10-frame chunks and plays them through the hierarchy (`rollout_chunks`), then fine-tunes it through the frozen
 # student tracker (`PhysicsAwareFinetuneLoss`). Until the intent CVAE exists, z_vl is a fixed code per
 # task (`physiflow.data.motion_chunks.task_latents`). `--baselines` also trains the DDPM and
 # autoregressive generators on the same data with the same backbone. The flow model's noise is the rank-4
