@@ -8,9 +8,13 @@
 # Each phase logs CSV under `OUT/logs`, checkpoints under `OUT/checkpoints` and resumes with `--resume`.
 #
 # CPU default (this script's defaults): 64 envs x 16 steps per iteration, 200 Hz physics in training,
-# wall-clock budgets per phase. GPU-scale configuration: `--envs 4096 --steps 24` with a larger
-# `--teacher-minutes`, i.e. ~1e5 frames per iteration and ~1e9 frames in total as in BeyondMimic/TWIST;
-# the environment batch then runs through `MultiSyncCollector` workers.
+# wall-clock budgets per phase. GPU-scale configuration (BeyondMimic's scale, 4096 x 24 frames per iteration),
+# on MuJoCo Warp with `pip install 'physiflow[warp]'`:
+#
+#     python examples/train_tracker.py --backend warp --device cuda --envs 4096 --steps 24 --collector sync \
+#         --teacher-minutes 120 --student-minutes 60 --finetune-minutes 30 --out outputs/tracker_gpu
+#
+# Memory and time per iteration at that scale are still to be measured on a GPU (see the README).
 #
 #     python examples/train_tracker.py --out outputs/tracker --teacher-minutes 40 --student-minutes 15 \
 #         --finetune-minutes 10 --ship
@@ -67,7 +71,8 @@ def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker
     config = TrackerTrainConfig(phase="student" if phase != "teacher" else "teacher", num_envs=args.envs,
                                 steps_per_env=args.steps, total_frames=args.max_frames, seed=args.seed,
                                 collector=args.collector, anchor_observation=args.anchor_observation,
-                                bc_start=args.bc_start, bc_end=args.bc_end)
+                                bc_start=args.bc_start, bc_end=args.bc_end, backend=args.backend,
+                                device=args.device)
     trainer = TrackerTrainer(library, config, out / phase, tracker=tracker, eval_library=val)
     if args.resume and (out / phase / "checkpoints" / f"{config.phase}_state.safetensors").is_file():
         trainer.load_checkpoint(out / phase / "checkpoints")
@@ -97,6 +102,9 @@ if __name__ == "__main__":
     parser.add_argument("--collector", choices=("async", "sync"), default="async",
                         help="async: envs step in a second process during the update; sync: on-policy, in-process")
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--backend", choices=("mujoco", "warp"), default="mujoco",
+                        help="the physics: C MuJoCo on threads, or one MuJoCo Warp model (the warp extra)")
+    parser.add_argument("--device", default="cpu", help="env, tracker and update device (cuda with --backend warp)")
     parser.add_argument("--from-shipped", action="store_true",
                         help="fine-tune the shipped student (widened for the anchor inputs) instead of training anew")
     parser.add_argument("--anchor-observation", choices=("pose", "orientation", "none"), default="pose",

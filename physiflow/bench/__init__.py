@@ -52,6 +52,20 @@ def latency_ms(fn: Callable[[], object], repeats: int, *, warmup: int = 3) -> di
     return {"mean": float(np.mean(times)), "p50": float(np.median(times)), "p99": float(np.percentile(times, 99))}
 
 
+def zero_actions(td):
+    """A policy writing zero actions ``[*batch, 29]`` (what the env-rate timings step with)."""
+    return td.set("action", torch.zeros(td.batch_size + (29,), device=td.device))
+
+
+def env_steps_per_s(env, steps: int, *, warmup: int = 10) -> float:
+    """Env steps per second of ``env.rollout(steps)`` with :func:`zero_actions` (all envs counted), after a
+    ``warmup``-step rollout."""
+    env.rollout(warmup, policy=zero_actions, break_when_any_done=False)
+    start = time.perf_counter()
+    env.rollout(steps, policy=zero_actions, break_when_any_done=False)
+    return steps * env.batch_size.numel() / (time.perf_counter() - start)
+
+
 RunFn = Callable[[argparse.Namespace], "BenchResult"]
 ArgsFn = Callable[[argparse.ArgumentParser], None]
 BENCHMARKS: dict[str, tuple[RunFn, ArgsFn]] = {}

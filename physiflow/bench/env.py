@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
-from physiflow.bench import BenchResult, positive_int, register
+from physiflow.bench import BenchResult, env_steps_per_s, positive_int, register
 from physiflow.envs import NO_RANDOMIZATION, make_dm_env, make_env
 from physiflow.envs.scene import render_views
 
@@ -32,17 +32,6 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--renders", type=positive_int, default=30, help="ego+exo render pairs timed")
     parser.add_argument("--train-batches", type=positive_int, default=8,
                         help="collector batches timed on the training env (after one warm-up batch)")
-
-
-def _zero_policy(td):
-    return td.set("action", torch.zeros(td.batch_size + (29,)))
-
-
-def _torchrl_rate(env, steps: int) -> float:
-    env.rollout(10, policy=_zero_policy, break_when_any_done=False)
-    start = time.perf_counter()
-    env.rollout(steps, policy=_zero_policy, break_when_any_done=False)
-    return steps * env.batch_size.numel() / (time.perf_counter() - start)
 
 
 class _ReplayEnv(EnvBase):
@@ -192,9 +181,9 @@ def run(args: argparse.Namespace) -> BenchResult:
     raw = _raw_rate(dm_env, args.steps)
     dm = _dm_rate(dm_env, args.steps)
     env = make_env("tracking", num_envs=1, **cfg)
-    single = _torchrl_rate(env, args.steps)
-    floor = _torchrl_rate(_ReplayEnv(env), args.steps)
-    batched = _torchrl_rate(make_env("tracking", num_envs=args.batch, **cfg), max(50, args.steps // args.batch))
+    single = env_steps_per_s(env, args.steps)
+    floor = env_steps_per_s(_ReplayEnv(env), args.steps)
+    batched = env_steps_per_s(make_env("tracking", num_envs=args.batch, **cfg), max(50, args.steps // args.batch))
     scene = make_dm_env("scene", seed=0, from_pixels=True, scene_task="navigate_sit", mode="kinematic")
     scene.reset()
     render_views(scene.task, scene.physics)

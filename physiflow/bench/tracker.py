@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 
 import torch
 from tensordict import TensorDict
 
-from physiflow.bench import BenchResult, latency_ms, positive_int, register
+from physiflow.bench import BenchResult, env_steps_per_s, latency_ms, positive_int, register
 from physiflow.envs import DomainRandomization
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import MotionLibrary, synthesize
@@ -22,15 +21,6 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=positive_int, default=6,
                         help="training iterations timed (after one warm-up)")
     parser.add_argument("--latency-steps", type=positive_int, default=500)
-
-
-def _env_fps(env, steps: int) -> float:
-    """Env-only rollout rate with the same batch, transforms and (sampling) policy cost excluded."""
-    zero = lambda td: td.set("action", torch.zeros(td.batch_size + (29,)))  # noqa: E731
-    env.rollout(4, policy=zero, break_when_any_done=False)
-    start = time.perf_counter()
-    env.rollout(steps, policy=zero, break_when_any_done=False)
-    return steps * env.batch_size.numel() / (time.perf_counter() - start)
 
 
 def student_step_ms(tracker: MotionTracker, steps: int) -> float:
@@ -56,7 +46,7 @@ def run(args: argparse.Namespace) -> BenchResult:
         with tempfile.TemporaryDirectory() as out:
             trainer = TrackerTrainer(library, config, out)
             if name == "async":
-                env_fps = _env_fps(trainer.env, args.steps * 2)
+                env_fps = env_steps_per_s(trainer.env, args.steps * 2, warmup=4)
             fps[name] = frames_per_second(trainer, args.iterations)
     latency = student_step_ms(trainer.tracker, args.latency_steps)
     figures = {"train_fps": fps["async"], "env_fps": env_fps, "ratio": fps["async"] / env_fps,

@@ -22,6 +22,8 @@ import torch
 from physiflow.envs.config import NUM_JOINTS, PROPRIO_DIM, ControlConfig
 from physiflow.envs.physics import G1Indices
 from physiflow.envs.randomization import NominalModel, apply_randomization
+from physiflow.envs.scene_layout import place_seat
+from physiflow.motion.clip import Seat
 from physiflow.robot.g1 import G1_BODY_NAMES
 
 _NOISE_SCALE = np.concatenate([np.full(3, 20.0), np.full(3, 5.0), np.ones(NUM_JOINTS), np.full(NUM_JOINTS, 50.0),
@@ -174,21 +176,35 @@ class PhysicsBatch:
 
     def joint_ranges(self) -> tuple[np.ndarray, np.ndarray]:
         """The 29 joints' ranges ``(low [29], high [29])`` (rad)."""
-        m = self.models[0]
-        joints = np.array([m.dof_jntid[a] for a in np.arange(m.nv)[self.index.qvel]])
-        lo, hi = m.jnt_range[joints].T
-        return lo.copy(), hi.copy()
+        return joint_ranges(self.models[0])
 
     def soft_joint_limits(self, margin: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
         """Joint ranges ``(low [29], high [29])`` shrunk by ``margin`` of their width at each end."""
-        lo, hi = self.joint_ranges()
-        return lo + margin * (hi - lo), hi - margin * (hi - lo)
+        return soft_joint_limits(self.models[0], margin)
+
+    def place_seats(self, rows: np.ndarray, seats: Sequence[Seat | None]) -> None:
+        """Put the chair of each env of ``rows`` at its seat (``None``: hidden)."""
+        for i, seat in zip(rows, seats, strict=True):
+            place_seat(self.models[i], seat)
 
     def close(self) -> None:
         """Stop the worker threads; the batch cannot step afterwards."""
         for worker in self._workers:
             worker.shutdown()
         self._closed = True
+
+
+def joint_ranges(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """The G1's 29 joint ranges in ``model`` ``(low [29], high [29])`` (rad)."""
+    joints = np.array([model.dof_jntid[a] for a in np.arange(model.nv)[G1Indices.of(model).qvel]])
+    lo, hi = model.jnt_range[joints].T
+    return lo.copy(), hi.copy()
+
+
+def soft_joint_limits(model: mujoco.MjModel, margin: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`joint_ranges` shrunk by ``margin`` of their width at each end."""
+    lo, hi = joint_ranges(model)
+    return lo + margin * (hi - lo), hi - margin * (hi - lo)
 
 
 class ControlBatch:

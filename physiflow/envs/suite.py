@@ -65,12 +65,15 @@ def tracking_env(*, seed: int = 0, motions=None, **cfg) -> G1Environment:
 
 
 def batched_tracking_env(*, num_envs: int, seed: int = 0, motions=None, device: str | torch.device = "cpu",
-                         num_threads: int | None = None, **cfg) -> TrackingEnv:
-    """The motion-tracking task for ``num_envs`` G1s as one TorchRL env (:class:`TrackingEnv`)."""
+                         num_threads: int | None = None, backend: str = "mujoco", **cfg) -> TrackingEnv:
+    """The motion-tracking task for ``num_envs`` G1s as one TorchRL env (:class:`TrackingEnv`) on ``backend``
+    (``"mujoco"`` or ``"warp"``)."""
     config = _split_config(TrackingConfig, cfg)
     spec = tracking_spec(config)
-    models = [spec.compile() for _ in range(num_envs)]  # one per env: randomisation writes per-env fields
-    return TrackingEnv(models, _library(motions), config, seed=seed, device=device, num_threads=num_threads)
+    # C MuJoCo: one model per env (randomisation writes per-env fields); Warp: one model, per-world fields
+    models = [spec.compile() for _ in range(num_envs)] if backend == "mujoco" else [spec.compile()] * num_envs
+    return TrackingEnv(models, _library(motions), config, seed=seed, device=device, num_threads=num_threads,
+                       backend=backend)
 
 
 def scene_env(*, seed: int = 0, motion_source=None, **cfg) -> G1Environment:
@@ -106,7 +109,9 @@ def make_env(task: str, *, num_envs: int = 1, from_pixels: bool = False, device:
     Keys (tracking, a :class:`TrackingEnv`): ``("observation", "student")``, ``("observation", "teacher")``,
     ``("observation", "reference_joint_pos")``, ``("metrics", ...)``, ``("reward_terms", ...)``,
     ``"diverged"``; actions are the 29 joint targets (residual on the reference by default, see
-    :class:`TrackingConfig`); ``num_threads`` sets the threads stepping its physics.
+    :class:`TrackingConfig`); ``num_threads`` sets the threads stepping its physics; ``backend="warp"`` runs
+    all envs as one MuJoCo Warp model on ``device`` (the ``warp`` extra; ``backend="mujoco"``, C MuJoCo, by
+    default).
     Keys (scene): ``("observation", "proprio")``, ``("observation", "state")``, ``("reference", "state")``,
     ``("reference", "future")``, ``"instruction"`` (text), ``"task_id"``, ``"success"``, ``"fallen"``,
     ``"diverged"`` and with ``from_pixels`` ``("pixels", "ego")``, ``("pixels", "exo")``; actions are 29

@@ -23,7 +23,6 @@ from torchrl.envs import EnvBase
 from physiflow.envs.batch import ControlBatch, PhysicsBatch
 from physiflow.envs.config import NUM_JOINTS, action_bounds
 from physiflow.envs.physics import G1Indices
-from physiflow.envs.scene_layout import place_seat
 from physiflow.envs.tracking import METRICS, TrackingBatch, TrackingConfig, observation_sizes, tracking_bodies
 from physiflow.motion.library import MotionLibrary
 
@@ -42,22 +41,36 @@ class TrackingEnv(EnvBase):
     Use :func:`physiflow.envs.make_env` to build one.
 
     Args:
-        models: one compiled G1 model per env (with PD servos, at ``config.timestep``).
+        models: one compiled G1 model per env (with PD servos, at ``config.timestep``); the warp backend
+            builds its worlds from the first.
         library: the motions, shared by the batch (adaptive sampling).
         config: the task configuration.
         seed: env ``i`` draws from ``RandomState(seed + i)``.
         device: where the task's tensors and the outputs live.
-        num_threads: threads stepping the physics (default: ``min(N, os.cpu_count())``).
+        num_threads: threads stepping the physics (default: ``min(N, os.cpu_count())``; C MuJoCo only).
+        backend: ``"mujoco"`` (a :class:`~physiflow.envs.batch.PhysicsBatch`: one C MuJoCo model and data per
+            env, stepped on threads) or ``"warp"`` (a :class:`~physiflow.envs.warp_batch.WarpPhysicsBatch`: one
+            MuJoCo Warp model and data with ``nworld = N`` on ``device``; the ``warp`` extra).
     """
 
     def __init__(self, models: Sequence[mujoco.MjModel], library: MotionLibrary, config: TrackingConfig, *,
-                 seed: int = 0, device: str | torch.device = "cpu", num_threads: int | None = None):
+                 seed: int = 0, device: str | torch.device = "cpu", num_threads: int | None = None,
+                 backend: str = "mujoco"):
         super().__init__(device=device, batch_size=torch.Size([len(models)]))
         self.config = config
         self.randoms = [np.random.RandomState(seed + i) for i in range(len(models))]
-        datas = [mujoco.MjData(m) for m in models]
-        self.physics = PhysicsBatch(models, datas, substeps=config.substeps, num_threads=num_threads,
-                                    **tracking_bodies(G1Indices.of(models[0])))
+        bodies = tracking_bodies(G1Indices.of(models[0]))
+        if backend == "mujoco":
+            self.physics = PhysicsBatch(models, [mujoco.MjData(m) for m in models], substeps=config.substeps,
+                                        num_threads=num_threads, **bodies)
+        elif backend == "warp":
+            from physiflow.envs.warp_batch import WarpPhysicsBatch
+
+            self.physics = WarpPhysicsBatch(models[0], len(models), substeps=config.substeps, device=self.device,
+                                            **bodies)
+        else:
+            raise ValueError(f"backend must be 'mujoco' or 'warp', got {backend!r}")
+        self.backend = backend
         self.control = ControlBatch(config, self.randoms, device=self.device)
         self.tracking = TrackingBatch(library, config, self.randoms, soft_limits=self.physics.soft_joint_limits(),
                                       device=self.device)
@@ -98,7 +111,11 @@ class TrackingEnv(EnvBase):
 
     # ----------------------------------------------------------------- helpers
     def _state(self) -> dict[str, torch.Tensor]:
-        return {k: torch.from_numpy(v).to(self.device) for k, v in self.physics.state.items()}
+        return {k: torch.as_tensor(v).to(self.device) for k, v in self.physics.state.items()}
+
+    def _times(self) -> np.ndarray:
+        """Each env's simulation time ``[N]`` (s)."""
+        return np.asarray(torch.as_tensor(self.physics.state["time"]).cpu())
 
     def _outputs(self, rows: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor, object]:
         step = self.last_outputs = self.tracking.outputs(self._state(), self.control, rows)
@@ -126,8 +143,7 @@ class TrackingEnv(EnvBase):
         if tensordict is not None and "clip_id" in tensordict.keys():  # chosen clips, from their first frame
             clip_ids = tensordict["clip_id"].reshape(-1).cpu().numpy()[rows].tolist()
         qpos, qvel = self.tracking.reset(rows, params, clip_ids=clip_ids)
-        for i, seat in zip(rows, self.tracking.seats(rows), strict=True):
-            place_seat(self.physics.models[i], seat)
+        self.physics.place_seats(rows, self.tracking.seats(rows))
         self.physics.reset(rows, qpos, qvel)
         targets = self.control.start(rows, self._state())
         self.physics.set_targets(rows, targets.cpu().numpy())
@@ -154,7 +170,7 @@ class TrackingEnv(EnvBase):
         rows = None if mask is None else torch.nonzero(stepping).reshape(-1)
         rows_np = None if rows is None else rows.cpu().numpy()
         targets = self.tracking.targets(action)
-        applied, pushed, kicks = self.control.act(targets, action, self.physics.state["time"], rows=rows_np)
+        applied, pushed, kicks = self.control.act(targets, action, self._times(), rows=rows_np)
         self.physics.kick(pushed, kicks)
         self.tracking.advance(rows)
         diverged = self.physics.step(applied.cpu().numpy(), rows_np)

@@ -59,8 +59,10 @@ class _VideoRecorder:
 def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode: str, task: str, *, episodes: int,
                  seed: int = 0, video: Path | None = None, pushes: float = 0.0) -> list[dict]:
     """``episodes`` seeded episodes of ``task``; one record per episode (success, fell, steps, the predicate's
-    figures). ``pushes``: the largest horizontal velocity change (m/s) of a push every 2-4 s (0: none)."""
+    figures). ``pushes``: the largest horizontal velocity change (m/s) of a push every 2-4 s (0: none). The
+    planner's noise is seeded with ``seed`` too (torch's global generator), so a run is reproducible."""
     policy = system.policy(variant, mode)
+    torch.manual_seed(seed)
     randomization = dataclasses.replace(NO_RANDOMIZATION, push_velocity=pushes)
     env = hierarchical_env(make_env("scene", num_envs=episodes, scene_task=task, mode=scene_mode(mode),
                                     from_pixels=system.reads_pixels, image_size=system.image_size, seed=seed,

@@ -11,6 +11,7 @@ weights depends on timing.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -48,6 +49,10 @@ class TrackerTrainConfig:
     # recorded log-probs, so that is corrected for); "sync": torchrl's Collector in this process, on-policy
     # and reproducible run to run.
     collector: str = "async"
+    # "mujoco": C MuJoCo, one model per env stepped on threads; "warp": one MuJoCo Warp model on `device`
+    # (the warp extra; GPU scale: num_envs=4096, steps_per_env=24, collector="sync")
+    backend: str = "mujoco"
+    device: str = "cpu"  # where the env's outputs, the tracker and the PPO update live
     num_envs: int = 64  # a wider batch amortises the per-step task and TorchRL cost (python -m physiflow.bench env)
     steps_per_env: int = 16  # rollout length per iteration; frames per batch = num_envs * steps_per_env
     total_frames: int = 1_000_000
@@ -106,11 +111,13 @@ class TrackerTrainer:
             raise ValueError(f"phase must be 'teacher' or 'student', got {config.phase!r}")
         if config.collector not in ("async", "sync"):
             raise ValueError(f"collector must be 'async' or 'sync', got {config.collector!r}")
+        if config.backend == "warp" and config.collector != "sync":
+            raise ValueError("the warp backend steps its worlds in this process: use collector='sync'")
         self.config, self.library, self.eval_library = config, library, eval_library
         self.out_dir = Path(out_dir)
         torch.manual_seed(config.seed)
         self.env = training_env(library, config, config.seed)
-        self.tracker = tracker or MotionTracker(TrackerConfig.for_task(config.task_config()))
+        self.tracker = (tracker or MotionTracker(TrackerConfig.for_task(config.task_config()))).to(config.device)
         if self.tracker.config.tracking_contract() != TrackerConfig.for_task(config.task_config()).tracking_contract():
             raise ValueError(f"the tracker's contract {self.tracker.config.tracking_contract()} differs from the "
                              f"training task's {TrackerConfig.for_task(config.task_config()).tracking_contract()}")
@@ -288,7 +295,8 @@ class TrackerTrainer:
         from physiflow.eval.tracking import evaluate_tracker
 
         clips = self.eval_library.clips[: self.config.eval_clips]
-        return evaluate_tracker(self.tracker, clips, policy=self.config.phase)["summary"]
+        tracker = self.tracker if self.config.device == "cpu" else copy.deepcopy(self.tracker).cpu()
+        return evaluate_tracker(tracker, clips, policy=self.config.phase)["summary"]
 
     # ----------------------------------------------------------------- checkpoints
     def save_checkpoint(self) -> Path:
@@ -362,7 +370,8 @@ def training_env(library: MotionLibrary, config: TrackerTrainConfig, seed: int) 
     """The batched tracking env of stage 1 (``config.num_envs`` envs, training physics, domain randomisation),
     with the episode return (``"episode_reward"``) and ``"step_count"``. A module-level function, so that a
     collector process can build it."""
-    env = make_env("tracking", num_envs=config.num_envs, seed=seed, motions=library, **config.task_kwargs())
+    env = make_env("tracking", num_envs=config.num_envs, seed=seed, motions=library, backend=config.backend,
+                   device=config.device, **config.task_kwargs())
     return TransformedEnv(env, RewardSum(in_keys=["reward"], out_keys=["episode_reward"])).append_transform(
         StepCounter())
 
