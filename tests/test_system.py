@@ -194,3 +194,15 @@ def test_every_brain_loads_in_eval_mode_on_the_device_asked(system, tmp_path):
                       (IntentCVAE, "intent_cvae")):
         brain = cls.load(folder / f"{name}.safetensors", device="cpu")
         assert not brain.training and next(brain.parameters()).device.type == "cpu"
+
+
+def test_the_packages_export_every_brain_and_loss_by_name():
+    import physiflow.losses
+    import physiflow.modules
+
+    for package in (physiflow.modules, physiflow.losses):
+        for name in package.__all__:
+            value = getattr(package, name)
+            assert value.__name__ == name and value.__module__.startswith(package.__name__ + ".")
+    with pytest.raises(AttributeError, match="has no attribute 'ChunkExecutor'"):
+        physiflow.modules.ChunkExecutor  # noqa: B018

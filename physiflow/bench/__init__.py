@@ -12,9 +12,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
-import torch
-
 
 def positive_int(text: str) -> int:
     """argparse type: an integer > 0 (a usage error, exit 2, otherwise)."""
@@ -41,6 +38,9 @@ def positive_float(text: str) -> float:
 def latency_ms(fn: Callable[[], object], repeats: int, *, warmup: int = 3) -> dict[str, float]:
     """Wall-clock milliseconds of ``fn()`` without gradients, after ``warmup`` untimed calls: ``mean``, ``p50``
     (the median) and ``p99`` over ``repeats`` calls (the one timer of the benchmarks)."""
+    import numpy as np
+    import torch  # here, not at the top: ``python -m physiflow.bench --help`` imports no heavy library
+
     with torch.no_grad():
         for _ in range(warmup):
             fn()
@@ -54,6 +54,8 @@ def latency_ms(fn: Callable[[], object], repeats: int, *, warmup: int = 3) -> di
 
 def zero_actions(td):
     """A policy writing zero actions ``[*batch, 29]`` (what the env-rate timings step with)."""
+    import torch
+
     return td.set("action", torch.zeros(td.batch_size + (29,), device=td.device))
 
 

@@ -1,5 +1,11 @@
-"""TorchRL ``LossModule``s of the three brains."""
+"""TorchRL ``LossModule``s of the three brains (imported from their modules when first used)."""
 
-from physiflow.losses.tracking import LinearSchedule, TrackingPPOBCLoss, teacher_ppo_loss
+from physiflow.exports import lazy_exports
 
-__all__ = ["LinearSchedule", "TrackingPPOBCLoss", "teacher_ppo_loss"]
+_HOMES = {
+    "LinearSchedule": "tracking", "TrackingPPOBCLoss": "tracking", "teacher_ppo_loss": "tracking",
+    "CVAECurriculumLoss": "intent", "CurriculumWeights": "intent",
+    "MotionChunkLoss": "flow", "FlowMatchingLoss": "flow", "DDPMLoss": "flow", "AutoregressiveLoss": "flow",
+    "PhysicsAwareFinetuneLoss": "physics",
+}  # fmt: skip
+__getattr__, __all__ = lazy_exports("physiflow.losses", _HOMES)

@@ -11,7 +11,7 @@ from torchrl.objectives import LossModule
 from physiflow.losses.common import masked_mean_square
 
 
-class _MotionLoss(LossModule):
+class MotionChunkLoss(LossModule):
     """Shared keys: ``z_vl [B, 256]``, ``state [B, 38]``, ``motion [B, H, 38]``, ``motion_mask [B, H]``."""
 
     @dataclass
@@ -47,7 +47,7 @@ class _MotionLoss(LossModule):
         return td.get(k.z_vl), td.get(k.state), motion, mask
 
 
-class FlowMatchingLoss(_MotionLoss):
+class FlowMatchingLoss(MotionChunkLoss):
     """Conditional flow matching: ``t ~ Beta(1.5, 1)``, ``x_t = t eps + (1 - t) m``, target ``eps - m``.
 
     Masked MSE between the model's velocity and the target: padding frames of short windows are zeroed
@@ -73,7 +73,7 @@ class FlowMatchingLoss(_MotionLoss):
                            "target_rms": target.detach().square().mean().sqrt()})
 
 
-class DDPMLoss(_MotionLoss):
+class DDPMLoss(MotionChunkLoss):
     """Epsilon-prediction loss of :class:`~physiflow.modules.flow.MotionDDPM` (uniform step ``k``)."""
 
     out_keys = ("loss_ddpm",)
@@ -89,7 +89,7 @@ class DDPMLoss(_MotionLoss):
         return TensorDict({"loss_ddpm": masked_mean_square(error, mask)})
 
 
-class AutoregressiveLoss(_MotionLoss):
+class AutoregressiveLoss(MotionChunkLoss):
     """Teacher-forced next-frame regression of :class:`~physiflow.modules.flow.MotionAutoregressive`."""
 
     out_keys = ("loss_ar",)

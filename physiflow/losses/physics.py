@@ -12,7 +12,7 @@ from torchrl.objectives import LossModule
 
 from physiflow.envs.tracking import reference_features, state_anchor_error
 from physiflow.losses.common import masked_mean_square
-from physiflow.losses.flow import FlowMatchingLoss, _MotionLoss
+from physiflow.losses.flow import FlowMatchingLoss, MotionChunkLoss
 from physiflow.modules.tracker import MotionTracker
 from physiflow.robot.kinematics import TorchForwardKinematics
 
@@ -33,7 +33,7 @@ class PhysicsAwareFinetuneLoss(LossModule):
     out_keys = ("loss_flow", "loss_tracking", "action_rmse")
 
     @dataclass
-    class _AcceptedKeys(_MotionLoss._AcceptedKeys):
+    class _AcceptedKeys(MotionChunkLoss._AcceptedKeys):
         """Adds ``proprio``: the tracker's proprioception history recorded with the sample."""
 
         proprio: str = "proprio"

@@ -1,6 +1,18 @@
-"""The brains as ``TensorDictModule``s."""
+"""The brains as ``TensorDictModule``s, and their composition.
 
-from physiflow.modules.normalization import RunningNorm
-from physiflow.modules.tracker import MotionTracker, TrackerConfig
+Each name is imported from its module when first used (``from physiflow.modules import MotionFlowMatcher``),
+so that importing one brain does not import the others' libraries (transformers for the CVAE and the flow
+model)."""
 
-__all__ = ["MotionTracker", "RunningNorm", "TrackerConfig"]
+from physiflow.exports import lazy_exports
+
+_HOMES = {
+    "MotionTracker": "tracker", "TrackerConfig": "tracker", "RunningNorm": "normalization",
+    "IntentCVAE": "intent", "IntentCVAEConfig": "intent", "IntentPrior": "intent",
+    "MotionFlowMatcher": "flow", "MotionDDPM": "flow", "MotionAutoregressive": "flow",
+    "MotionGeneratorConfig": "flow", "FlowPath": "flow",
+    "LatentVerbPolicy": "leverb",
+    "HierarchicalPolicy": "hierarchy", "HierarchyConfig": "hierarchy", "hierarchical_env": "hierarchy",
+    "PhysiFlowSystem": "system", "GroundTruthSystem": "system",
+}  # fmt: skip
+__getattr__, __all__ = lazy_exports("physiflow.modules", _HOMES)
