@@ -81,3 +81,26 @@ def test_tracker_controller_closes_the_loop_in_physics():
     assert not td["next", "fallen"].any()
     with pytest.raises(ValueError, match="condition_on"):
         HierarchyConfig(condition_on="nowhere")
+
+
+def test_the_brains_are_tensordict_modules_with_declared_keys_and_bad_ones_are_named():
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModuleBase
+    from torch import nn
+
+    from physiflow.modules.hierarchy import ACTION, CHUNK, Z_VL, LatentVerbController
+
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+    policy = HierarchicalPolicy(intent=TaskIntent(task_latents()), planner=ReferencePlanner(),
+                                controller=TrackerController(tracker))
+    for brain, out in ((policy.intent, Z_VL), (policy.planner, CHUNK), (policy.controller, ACTION)):
+        assert isinstance(brain, TensorDictModuleBase) and brain.in_keys and out in brain.out_keys
+    assert {"task_id", ("reference", "future"), ("observation", "proprio")} <= set(policy.in_keys)
+    with pytest.raises(TypeError, match="controller must be a TensorDictModuleBase"):
+        HierarchicalPolicy(intent=TaskIntent(task_latents()), planner=None, controller=nn.Linear(2, 2))
+    leverb = HierarchicalPolicy(intent=TaskIntent(task_latents()), planner=None,
+                                controller=LatentVerbController(nn.Linear(256 + 465, 29)))
+    td = TensorDict({("observation", "state"): torch.zeros(2, 38), "task_id": torch.zeros(2, 1, dtype=torch.long)},
+                    batch_size=[2])
+    with pytest.raises(KeyError, match=r"LatentVerbController needs key \('observation', 'proprio'\)"):
+        leverb(td)
