@@ -14,9 +14,11 @@ same torch task code on either (``make_env("tracking", backend="warp", ...)``):
   :func:`~physiflow.envs.randomization.apply_randomization` and the fields are copied into that world's row;
 * a reset is MuJoCo Warp's masked ``reset_data`` followed by the rows' states and one ``forward``.
 
-Differences from the C backend: float32 state; the first step of an episode starts from ``forward`` with the
-servos on (the C backend solves it with actuation disabled, as dm_control's ``reset_context`` does); a world
-whose state or speed blows up is reported diverged (MuJoCo Warp does not reset it as C MuJoCo does). Install
+Differences from the C backend: float32 state; a world whose state or speed blows up is reported diverged
+(MuJoCo Warp does not reset it as C MuJoCo does); and the first step of an episode that starts moving: C
+MuJoCo's first step after the actuation-free forward depends on that forward (from a moving state, one
+control step with and one without actuation in it differ by a few tenths of a rad/s in joint velocity),
+MuJoCo Warp's does not (``python -m physiflow.bench backends --random-start`` measures the effect). Install
 with ``pip install physiflow[warp]`` (``mujoco-warp`` matches its ``mujoco`` version exactly).
 """
 
@@ -128,6 +130,8 @@ class WarpPhysicsBatch:
             self.wp.capture_launch(self._graphs[name])
 
     def _advance(self) -> None:
+        """One control step as dm_control's ``Physics.step`` runs it: ``step2``, the remaining substeps, then
+        ``step1`` (positions and velocities up to date for the read)."""
         self.mjw.step2(self.m, self.d)
         for _ in range(self.substeps - 1):
             self.mjw.step(self.m, self.d)
@@ -184,12 +188,19 @@ class WarpPhysicsBatch:
             qvel[self._rows(rows), 0:2] += torch.as_tensor(velocity, device=self.device, dtype=qvel.dtype)
 
     def set_targets(self, rows: np.ndarray, targets: np.ndarray) -> None:
-        """PD targets ``[len(rows), 29]`` of the worlds ``rows`` at the start of an episode, then ``forward``."""
+        """PD targets ``[len(rows), 29]`` of the worlds ``rows`` at the start of an episode; then, as the C
+        backend (and dm_control's ``reset_context``) does, the forward dynamics without actuation, which the
+        first step starts from."""
         ctrl = self.data["ctrl"]
         index = self._rows(rows)
         ctrl[index[:, None], self._actuators[None, :]] = torch.as_tensor(targets, device=self.device,
                                                                          dtype=ctrl.dtype)
-        self._forward()
+        actuation = int(self.mjw.DisableBit.ACTUATION)
+        self.m.opt.disableflags |= actuation
+        try:
+            self._launch("forward_unactuated", lambda: self.mjw.forward(self.m, self.d))
+        finally:
+            self.m.opt.disableflags &= ~actuation
         self._read()
 
     def randomize(self, rows: np.ndarray, params: Sequence[dict[str, np.ndarray]]) -> None:
