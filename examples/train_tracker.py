@@ -14,7 +14,9 @@
 #     python examples/train_tracker.py --backend warp --device cuda --envs 4096 --steps 24 --collector sync \
 #         --teacher-minutes 120 --student-minutes 60 --finetune-minutes 30 --out outputs/tracker_gpu
 #
-# Memory and time per iteration at that scale are still to be measured on a GPU (see the README).
+# Expected memory at that scale: MuJoCo Warp's model and data take about 0.11 MB per world (1.7 MB at 16
+# worlds, 6.9 MB at 64, measured on CPU), so about 0.45 GB at 4096; one batch of 4096 x 24 frames (student,
+# teacher and next observations, float32) about 1 GB. The time per iteration is still to be measured on a GPU.
 #
 #     python examples/train_tracker.py --out outputs/tracker --teacher-minutes 40 --student-minutes 15 \
 #         --finetune-minutes 10 --ship
