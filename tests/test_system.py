@@ -206,3 +206,19 @@ def test_the_packages_export_every_brain_and_loss_by_name():
             assert value.__name__ == name and value.__module__.startswith(package.__name__ + ".")
     with pytest.raises(AttributeError, match="has no attribute 'ChunkExecutor'"):
         physiflow.modules.ChunkExecutor  # noqa: B018
+
+
+def test_latent_verb_loss_reads_only_the_keys_set_with_set_keys():
+    from tensordict import TensorDict
+
+    from physiflow.losses import LatentVerbBCLoss
+
+    net = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(8,)))
+    batch = TensorDict({"input": torch.randn(4, LATENT + 465), "target": torch.randn(4, 29)}, batch_size=[4])
+    loss = LatentVerbBCLoss(net)
+    loss.set_keys(input="obs", target="expert_action")
+    renamed = TensorDict({"obs": batch["input"], "expert_action": batch["target"]}, batch_size=[4])
+    assert set(loss.in_keys) == set(renamed.keys())
+    out = loss(renamed)
+    assert set(out.keys()) == set(loss.out_keys)
+    torch.testing.assert_close(out["loss_bc"], (net(batch["input"]) - batch["target"]).square().mean())

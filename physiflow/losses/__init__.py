@@ -6,6 +6,6 @@ _HOMES = {
     "LinearSchedule": "tracking", "TrackingPPOBCLoss": "tracking", "teacher_ppo_loss": "tracking",
     "CVAECurriculumLoss": "intent", "CurriculumWeights": "intent",
     "MotionChunkLoss": "flow", "FlowMatchingLoss": "flow", "DDPMLoss": "flow", "AutoregressiveLoss": "flow",
-    "PhysicsAwareFinetuneLoss": "physics",
+    "PhysicsAwareFinetuneLoss": "physics", "LatentVerbBCLoss": "leverb",
 }  # fmt: skip
 __getattr__, __all__ = lazy_exports("physiflow.losses", _HOMES)

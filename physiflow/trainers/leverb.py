@@ -16,6 +16,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from tqdm import tqdm
 
+from physiflow.losses.common import total_loss
+from physiflow.losses.leverb import LatentVerbBCLoss
 from physiflow.modules.hierarchy import HierarchicalPolicy
 from physiflow.modules.leverb import LatentVerbPolicy
 from physiflow.trainers import optimisation_step
@@ -54,13 +56,14 @@ def _labelled(batch: TensorDictBase, learner: HierarchicalPolicy) -> TensorDict:
 
 def fit_latent_verb(net: LatentVerbPolicy, data: TensorDict, *, steps: int, batch_size: int = 256,
                     lr: float = 1e-3, seed: int = 0) -> float:
-    """Regress the expert's actions on ``data`` (keys ``input``, ``target``); returns the last minibatch MSE."""
+    """Regress the expert's actions on ``data`` (keys ``input``, ``target``) with :class:`LatentVerbBCLoss`;
+    returns the last minibatch MSE."""
+    loss_module = LatentVerbBCLoss(net)
     optimizer = torch.optim.Adam(net.net.parameters(), lr=lr)
     generator = torch.Generator().manual_seed(seed)
     loss = torch.zeros(())
     for _ in range(steps):
-        idx = torch.randint(0, data.shape[0], (batch_size,), generator=generator)
-        loss = (net(data["input"][idx]) - data["target"][idx]).square().mean()
+        loss = total_loss(loss_module(data[torch.randint(0, data.shape[0], (batch_size,), generator=generator)]))
         optimisation_step(loss, optimizer)
     return float(loss.detach())
 
