@@ -10,7 +10,7 @@ the current chunk's ``execute`` frames are used up (and at every episode start, 
 2. the **planner** ("Basal ganglionic brain", 10 Hz in) maps ``z_vl`` and the state to a chunk of ``H``
    50 Hz frames, placed in the world at the anchor state (the robot's measured state by default);
 
-and every step the chunk executor hands out the next frame, and the **controller** ("Cerebellar brain",
+and every step the policy hands out the chunk's next frame, and the **controller** ("Cerebellar brain",
 50 Hz; the environment's PD servos run at 1 kHz) turns it into the action. Each brain can be swapped:
 
 * intents: :class:`CVAEIntent` (an ``IntentCVAE`` prior), :class:`TaskIntent` (one fixed code per task id);

@@ -2,7 +2,7 @@
 
 Variants (what the nine-task evaluation compares):
 
-* ``"physiflow"`` — CVAE prior -> flow model (after stage 4) -> chunk executor -> controller;
+* ``"physiflow"`` — CVAE prior -> flow model (after stage 4) -> chunk execution -> controller;
 * ``"no_stage4"`` — the same with the flow model before physics-aware fine-tuning;
 * ``"no_curriculum"`` — CVAE and flow model of the same stages with the CVAE trained without its
   two-phase curriculum (uniform weights from the start);
