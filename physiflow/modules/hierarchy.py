@@ -11,9 +11,11 @@ the current chunk's ``execute`` frames are used up (and at every episode start, 
    50 Hz frames, placed in the world at the anchor state (the robot's measured state by default);
 
 and every step the policy hands out the chunk's next frame, and the **controller** ("Cerebellar brain",
-50 Hz; the environment's PD servos run at 1 kHz) turns it into the action. Each brain can be swapped:
+50 Hz; the environment's PD servos run at 1 kHz) turns it into the action. Each brain is a
+``TensorDictModuleBase`` with declared keys (see :class:`HierarchicalPolicy`) and can be swapped:
 
-* intents: :class:`CVAEIntent` (an ``IntentCVAE`` prior), :class:`TaskIntent` (one fixed code per task id);
+* intents (``-> "z_vl"``): ``IntentCVAE.inference_module`` (the CVAE prior on the views and the instruction),
+  :class:`TaskIntent` (one fixed code per task id);
 * planners: :class:`GeneratorPlanner` (flow matching, DDPM, AR), :class:`ReferencePlanner` (the
   environment's ground-truth motion), or ``None`` (no motion plan: the LeVERB-style baseline);
 * controllers: :class:`TrackerController` (the student tracker, closed loop), :class:`OpenLoopController`
