@@ -222,3 +222,18 @@ def test_latent_verb_loss_reads_only_the_keys_set_with_set_keys():
     out = loss(renamed)
     assert set(out.keys()) == set(loss.out_keys)
     torch.testing.assert_close(out["loss_bc"], (net(batch["input"]) - batch["target"]).square().mean())
+
+
+def test_train_system_runs_every_stage_and_the_baseline_at_a_tiny_scale(tmp_path):
+    from physiflow.trainers.system import SystemTrainingConfig, train_system
+
+    config = SystemTrainingConfig(episodes=9, intent_steps=4, flow_steps=4, finetune_steps=2, leverb_iterations=1,
+                                  leverb_frames=50)
+    system, report = train_system(tmp_path, config)
+    assert list(report["seconds"]) == ["stage1_tracker_load", "stage2_dataset", "stage2_intent", "stage3_flow",
+                                       "stage4_finetune", "leverb_dagger"]
+    assert len(report["flow_curve"]) == 4 and len(report["stage4_curve"]) == 2 and report["samples"] > 0
+    loaded = PhysiFlowSystem.load(tmp_path / "system")
+    assert all(loaded.available(v, "physics") for v in ("physiflow", "no_stage4", "leverb"))
+    for name, value in system.leverb.state_dict().items():  # the trained baseline is the one saved
+        torch.testing.assert_close(loaded.leverb.state_dict()[name], value, msg=name)

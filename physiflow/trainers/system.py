@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers.csv import CSVLogger
 
 from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
@@ -97,12 +97,14 @@ def train_stage4(flow: MotionFlowMatcher, tracker: MotionTracker, latents: torch
 
 
 def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple[LatentVerbPolicy, list[dict]]:
-    """The LeVERB-style baseline by DAgger from the ground-truth-motion tracker in the scenes."""
+    """The LeVERB-style baseline by DAgger from the ground-truth-motion tracker in the scenes: ``(the trained
+    policy, the DAgger history)``; ``system`` is left as it is."""
     expert_cfg = HierarchyConfig(latent_dim=system.hierarchy.latent_dim, state_root="expert")
     expert = system.policy("ground_truth_motion", "physics", hierarchy=expert_cfg, action_key="expert_action")
     net = LatentVerbPolicy(LatentVerbConfig(latent_dim=system.hierarchy.latent_dim))
-    system.leverb = net
-    learner = system.policy("leverb", "physics")
+    with_learner = copy.copy(system)  # the same brains plus the learner, to build its policy
+    with_learner.leverb = net
+    learner = with_learner.policy("leverb", "physics")
     env = hierarchical_env(make_env("scene", num_envs=2, from_pixels=True, image_size=config.image_size,
                                     mode="physics", seed=config.seed + 500), expert, learner)
     history = train_latent_verb_dagger(env, expert, learner, net, iterations=config.leverb_iterations,
@@ -110,9 +112,25 @@ def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple
     return net.eval(), history
 
 
-def train_stages_2_to_4(samples: dict, dataset: VLADataset, tracker: MotionTracker, config: SystemTrainingConfig,
-                        logger, report: dict, lap, *, suffix: str = "", curriculum: bool = True):
-    """Stages 2-4 on prepared samples: ``(intent, flow after stage 4, flow before stage 4)``."""
+class StageClock:
+    """Wall-clock seconds of each stage (:attr:`seconds`, in the order the stages end)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._start = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        """Record the seconds since the last lap (or the start) as stage ``name``."""
+        now = time.perf_counter()
+        self.seconds[name] = round(now - self._start, 1)
+        self._start = now
+
+
+def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: MotionTracker,
+                        config: SystemTrainingConfig, logger, clock: StageClock, *, suffix: str = "",
+                        curriculum: bool = True):
+    """Stages 2-4 on prepared samples: ``(intent, flow after stage 4, flow before stage 4, curves)``, where
+    ``curves`` holds the loss curves of stages 3 and 4 (``flow_curve<suffix>``, ``stage4_curve<suffix>``)."""
     if config.intent is not None and curriculum:
         intent = IntentCVAE.load(config.intent)
     else:
@@ -122,21 +140,21 @@ def train_stages_2_to_4(samples: dict, dataset: VLADataset, tracker: MotionTrack
                               model_kw={"fusion_dim": config.intent_fusion_dim,
                                         "vision_pool": config.intent_vision_pool}, logger=logger,
                               augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness))
-    lap(f"stage2_intent{suffix}")
+    clock.lap(f"stage2_intent{suffix}")
     z = prior_latents(intent, samples)
     data = flow_dataset(dataset, z)
     flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
                              else MotionGeneratorConfig.compact())
     flow.fit_normalizer(data)
-    report[f"flow_curve{suffix}"] = train_generator(FlowMatchingLoss(flow), data, steps=config.flow_steps,
-                                                    batch_size=config.batch_size, seed=config.seed, logger=logger,
-                                                    desc=f"flow{suffix}")
-    lap(f"stage3_flow{suffix}")
+    curves = {f"flow_curve{suffix}": train_generator(FlowMatchingLoss(flow), data, steps=config.flow_steps,
+                                                     batch_size=config.batch_size, seed=config.seed, logger=logger,
+                                                     desc=f"flow{suffix}")}
+    clock.lap(f"stage3_flow{suffix}")
     flow_no_stage4 = copy.deepcopy(flow)
-    report[f"stage4_curve{suffix}"] = train_stage4(flow, tracker, task_mean_latents(z, data["task_id"]), config,
+    curves[f"stage4_curve{suffix}"] = train_stage4(flow, tracker, task_mean_latents(z, data["task_id"]), config,
                                                    logger)
-    lap(f"stage4_finetune{suffix}")
-    return intent, flow.eval(), flow_no_stage4.eval()
+    clock.lap(f"stage4_finetune{suffix}")
+    return intent, flow.eval(), flow_no_stage4.eval(), curves
 
 
 def train_system(out: str | Path, config: SystemTrainingConfig | None = None) -> tuple[PhysiFlowSystem, dict]:
@@ -144,16 +162,10 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
     config = config or SystemTrainingConfig()
     out = Path(out)
     logger = CSVLogger(exp_name="system", log_dir=str(out / "logs"))
-    report: dict = {"seconds": {}}
-    clock = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal clock
-        report["seconds"][name] = round(time.perf_counter() - clock, 1)
-        clock = time.perf_counter()
-
+    clock = StageClock()
+    report: dict = {"seconds": clock.seconds}
     tracker = MotionTracker.load(config.tracker or SHIPPED_STUDENT)
-    lap("stage1_tracker_load")
+    clock.lap("stage1_tracker_load")
     dataset = VLADataset(config.dataset) if config.dataset else generate_vla_dataset(
         out / "dataset", VLADatasetConfig(episodes=config.episodes, seed=config.seed, image_size=config.image_size),
         workers=config.dataset_workers)
@@ -161,20 +173,22 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
         raise ValueError(f"dataset {dataset.root} has {dataset.meta['config']['image_size']} px views, the config "
                          f"asks for image_size={config.image_size}")
     samples = prepare_samples(dataset, load_tokenizer(config.siglip))
-    lap("stage2_dataset")
-    intent, flow, flow_no_stage4 = train_stages_2_to_4(samples, dataset, tracker, config, logger, report, lap)
+    clock.lap("stage2_dataset")
+    intent, flow, flow_no_stage4, curves = train_stages_2_to_4(samples, dataset, tracker, config, logger, clock)
+    report.update(curves)
     ablation = {}
     if config.no_curriculum_ablation:
-        intent_nc, flow_nc, _ = train_stages_2_to_4(samples, dataset, tracker, config, logger, report, lap,
-                                                    suffix="_no_curriculum", curriculum=False)
+        intent_nc, flow_nc, _, curves = train_stages_2_to_4(samples, dataset, tracker, config, logger, clock,
+                                                            suffix="_no_curriculum", curriculum=False)
+        report.update(curves)
         ablation = {"intent_no_curriculum": intent_nc, "flow_no_curriculum": flow_nc}
     system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow_no_stage4,
                              siglip=config.siglip, **ablation)
     if config.leverb is not None:
         system.leverb = LatentVerbPolicy.load(config.leverb)
     elif config.leverb_iterations > 0:
-        _, report["leverb_dagger"] = train_leverb(system, config)
-        lap("leverb_dagger")
+        system.leverb, report["leverb_dagger"] = train_leverb(system, config)
+        clock.lap("leverb_dagger")
     system.save(out / "system")
     report["samples"] = len(dataset)
     return system, report
