@@ -7,9 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from physiflow.envs.randomization import DomainRandomization
-from physiflow.robot.g1 import G1_JOINT_NAMES
+from physiflow.robot.conventions import NUM_JOINTS
 
-NUM_JOINTS = len(G1_JOINT_NAMES)
 PROPRIO_DIM = 3 + 3 + 3 * NUM_JOINTS
 """One proprioception frame: gyro (3), gravity in the pelvis frame (3), joint pos, joint vel, last action (29 each)."""
 

@@ -29,8 +29,7 @@ from torch import nn
 from transformers import DynamicCache, GemmaConfig, GemmaModel
 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
-
-STATE_DIM = 38
+from physiflow.robot.conventions import STATE_DIM
 
 
 @dataclass

@@ -43,14 +43,13 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from physiflow.envs.config import PROPRIO_DIM
 from physiflow.envs.tracking import reference_features, state_anchor_error
 from physiflow.modules.chunking import fuse_chunks, heading_to_world, world_to_frame, world_to_heading_state
-from physiflow.robot.conventions import STATE_DIM
+from physiflow.robot.conventions import NUM_JOINTS, STATE_DIM
 from physiflow.robot.kinematics import TorchForwardKinematics
 
 STATE = "hierarchy"
-NUM_JOINTS = 29
-PROPRIO_FRAME = 93  # gyro 3, gravity 3, joint positions 29, joint velocities 29, last action 29
 
 
 @dataclass(frozen=True)
@@ -162,7 +161,7 @@ class TrackerController(TensorDictModuleBase):
     def observation(self, td: TensorDictBase) -> torch.Tensor:
         """The student observation ``[B, student_dim]`` (see the class docstring)."""
         proprio, history, robot = td.get(self.proprio_key), td.get(HISTORY), td.get(ROBOT)
-        frames = proprio.view(proprio.shape[0], -1, PROPRIO_FRAME).clone()
+        frames = proprio.view(proprio.shape[0], -1, PROPRIO_DIM).clone()
         frames[..., -NUM_JOINTS:] = history[:, : frames.shape[1]]
         refs = world_to_frame(torch.stack([td.get(PREVIOUS), td.get(CURRENT)], dim=1), robot)
         features = reference_features(refs[:, 0], refs[:, 1:], dt=self.dt)[:, 0]
