@@ -15,9 +15,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from physiflow.envs.config import PROPRIO_DIM, ControlConfig
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.normalization import RunningNorm
 from physiflow.modules.tracker import mlp
+from physiflow.robot.conventions import NUM_JOINTS
 
 
 @dataclass
@@ -25,9 +27,9 @@ class LatentVerbConfig:
     """Sizes of the baseline policy."""
 
     latent_dim: int = 256
-    proprio_dim: int = 5 * 93
+    proprio_dim: int = ControlConfig.history * PROPRIO_DIM  # the scene's proprioception history
     hidden: tuple[int, ...] = (512, 256, 128)
-    action_dim: int = 29
+    action_dim: int = NUM_JOINTS
 
 
 class LatentVerbPolicy(nn.Module):
