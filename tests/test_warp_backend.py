@@ -19,8 +19,8 @@ HAS_WARP = importlib.util.find_spec("mujoco_warp") is not None
 needs_warp = pytest.mark.skipif(not HAS_WARP, reason="the warp extra is not installed (pip install 'physiflow[warp]')")
 
 
-def _pair(randomization, **kw):
-    clips = [synthesize(task, seed=0).clip for task in ("stand_up", "navigate_sit", "locomotion")]
+def _pair(randomization, tasks=("stand_up", "navigate_sit", "locomotion"), **kw):
+    clips = [synthesize(task, seed=0).clip for task in tasks]
     make = lambda backend: make_env("tracking", num_envs=3, backend=backend, randomization=randomization,  # noqa: E731
                                     motions=MotionLibrary(clips, with_bodies=False), seed=3, **kw)
     return make("mujoco"), make("warp")
@@ -39,11 +39,20 @@ def test_the_warp_backend_without_the_extra_says_how_to_install_it():
 
 @needs_warp
 @pytest.mark.slow
-def test_warp_steps_as_c_mujoco_with_randomisation_pushes_the_chair_and_partial_steps():
-    """Per-world model fields (randomisation), kicks (pushes), the chair of the seated clips and TorchRL's
-    partial steps: the student observation stays within float32 noise of the C backend's."""
-    randomization = dataclasses.replace(DomainRandomization(), push_interval_s=(0.1, 0.2))
-    c_env, w_env = _pair(randomization, random_start=False)
+@pytest.mark.parametrize(("randomization", "tasks", "random_start"), [
+    # per-world model fields, pushes and the chair of the seated clips, from their first frame
+    (dataclasses.replace(DomainRandomization(), push_interval_s=(0.1, 0.2)),
+     ("stand_up", "navigate_sit", "locomotion"), False),
+    # a moving start at a random phase: C MuJoCo's first substep after its actuation-free reset forward has no
+    # servo damping, and Warp reproduces it. (A start with a foot exactly at the floor, distance 0, can be a
+    # contact in float32 and not in float64: then the first step differs by a few hundredths, which is why
+    # this case is one clip at a phase without such a foot.)
+    (NO_RANDOMIZATION, ("locomotion", "locomotion", "locomotion"), True),
+])
+def test_warp_steps_as_c_mujoco_with_randomisation_pushes_the_chair_and_partial_steps(randomization, tasks,
+                                                                                       random_start):
+    """The student observation stays within float32 noise of the C backend's, through TorchRL's partial steps."""
+    c_env, w_env = _pair(randomization, tasks, random_start=random_start)
     c_td, w_td = c_env.reset(), w_env.reset()
     for k in range(15):
         stepping = torch.tensor([[True], [k % 2 == 0], [True]])

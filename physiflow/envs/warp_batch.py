@@ -14,11 +14,9 @@ same torch task code on either (``make_env("tracking", backend="warp", ...)``):
   :func:`~physiflow.envs.randomization.apply_randomization` and the fields are copied into that world's row;
 * a reset is MuJoCo Warp's masked ``reset_data`` followed by the rows' states and one ``forward``.
 
-Differences from the C backend: float32 state; a world whose state or speed blows up is reported diverged
-(MuJoCo Warp does not reset it as C MuJoCo does); and the first step of an episode that starts moving: C
-MuJoCo's first step after the actuation-free forward depends on that forward (from a moving state, one
-control step with and one without actuation in it differ by a few tenths of a rad/s in joint velocity),
-MuJoCo Warp's does not (``python -m physiflow.bench backends --random-start`` measures the effect). Install
+Differences from the C backend: float32 state (a body that starts exactly at a surface, distance 0, may be in
+contact in one and not the other, so such a first step can differ by a few hundredths); a world whose state
+or speed blows up is reported diverged (MuJoCo Warp does not reset it as C MuJoCo does). Install
 with ``pip install physiflow[warp]`` (``mujoco-warp`` matches its ``mujoco`` version exactly).
 """
 
@@ -98,7 +96,7 @@ class WarpPhysicsBatch:
             self.d = self.mjw.put_data(model, mujoco.MjData(model), nworld=num_envs, nconmax=nconmax, njmax=njmax)
             self._reset_mask = self.wp.zeros(num_envs, dtype=bool)
         self.data = {name: self.wp.to_torch(getattr(self.d, name)) for name in (
-            *_RESTORED, "xpos", "xmat", "cvel")}  # fmt: skip
+            *_RESTORED, "xpos", "xmat", "cvel", "actuator_velocity")}  # fmt: skip
         self.fields = {name: self.wp.to_torch(getattr(self.m, name)) for name in RANDOMIZED_FIELDS}
         self._joint_qpos = torch.as_tensor(np.concatenate([np.arange(7), np.arange(model.nq)[self.index.qpos]]),
                                            device=self.device)
@@ -106,6 +104,7 @@ class WarpPhysicsBatch:
                                            device=self.device)
         self._actuators = torch.as_tensor(np.arange(model.nu)[self.index.actuators], device=self.device)
         self._graphs: dict[str, object] = {}
+        self._fresh = torch.zeros(num_envs, dtype=torch.bool, device=self.device)  # started, not stepped yet
         self.state: dict[str, torch.Tensor] = {}
         self._forward()
         self._read()
@@ -164,6 +163,9 @@ class WarpPhysicsBatch:
             still[self._rows(rows)] = False
             held = {name: self.data[name][still].clone() for name in _RESTORED}
         self.data["ctrl"][:, self._actuators] = targets
+        stepping = torch.ones(self.num_envs, dtype=torch.bool, device=self.device) if rows is None else ~still
+        self.data["actuator_velocity"][self._fresh & stepping] = 0.0  # as C MuJoCo's first step, see set_targets
+        self._fresh &= ~stepping
         self._launch("advance", self._advance)
         if held is not None:
             for name, value in held.items():
@@ -190,7 +192,8 @@ class WarpPhysicsBatch:
     def set_targets(self, rows: np.ndarray, targets: np.ndarray) -> None:
         """PD targets ``[len(rows), 29]`` of the worlds ``rows`` at the start of an episode; then, as the C
         backend (and dm_control's ``reset_context``) does, the forward dynamics without actuation, which the
-        first step starts from."""
+        first step starts from. C MuJoCo's actuation-free forward leaves the actuator velocities at zero, so the
+        first substep of an episode has no servo damping there; the worlds' first step reproduces that."""
         ctrl = self.data["ctrl"]
         index = self._rows(rows)
         ctrl[index[:, None], self._actuators[None, :]] = torch.as_tensor(targets, device=self.device,
@@ -201,6 +204,7 @@ class WarpPhysicsBatch:
             self._launch("forward_unactuated", lambda: self.mjw.forward(self.m, self.d))
         finally:
             self.m.opt.disableflags &= ~actuation
+        self._fresh[index] = True
         self._read()
 
     def randomize(self, rows: np.ndarray, params: Sequence[dict[str, np.ndarray]]) -> None:
