@@ -120,13 +120,13 @@ class PhysicsBatch:
             future.result()
 
     # ----------------------------------------------------------------- batch
-    def step(self, targets: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-        """Hold the PD targets ``[N, 29]`` for one control step of the envs ``rows`` (default: all); returns
-        which envs diverged (``[N]`` bool: a MuJoCo instability warning, non-finite state or, see
-        :meth:`too_fast`, speeds above a limit)."""
+    def step(self, targets, rows: np.ndarray | None = None) -> np.ndarray:
+        """Hold the PD targets ``[N, 29]`` (a tensor or an array) for one control step of the envs ``rows``
+        (default: all); returns which envs diverged (``[N]`` bool: a MuJoCo instability warning, non-finite
+        state or, see :meth:`too_fast`, speeds above a limit)."""
         stepping = np.ones(len(self), dtype=bool) if rows is None else np.isin(np.arange(len(self)), rows)
         rows = np.arange(len(self)) if rows is None else np.asarray(rows)
-        self._targets[rows] = targets[rows]
+        self._targets[rows] = np.asarray(torch.as_tensor(targets).cpu())[rows]
         s = self.state
         expected = s["time"] + self.substeps * self._timestep
         self._on_threads(self._step_one, rows)

@@ -173,7 +173,7 @@ class TrackingEnv(EnvBase):
         applied, pushed, kicks = self.control.act(targets, action, self._times(), rows=rows_np)
         self.physics.kick(pushed, kicks)
         self.tracking.advance(rows)
-        diverged = self.physics.step(applied.cpu().numpy(), rows_np)
+        diverged = self.physics.step(applied, rows_np)
         diverged &= stepping.cpu().numpy()
         diverged |= self.physics.too_fast(self.config.max_speed) & stepping.cpu().numpy()
         self.control.record(self._state(), rows_np)

@@ -153,17 +153,19 @@ class WarpPhysicsBatch:
         return torch.as_tensor(np.asarray(rows), dtype=torch.long, device=self.device)
 
     # ----------------------------------------------------------------- batch
-    def step(self, targets: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-        """Hold the PD targets ``[N, 29]`` for one control step of the worlds ``rows`` (default: all; the others
-        are put back as they were); returns which worlds diverged (``[N]`` bool: a non-finite state)."""
+    def step(self, targets, rows: np.ndarray | None = None) -> np.ndarray:
+        """Hold the PD targets ``[N, 29]`` (a tensor or an array) for one control step of the worlds ``rows``
+        (default: all; the others are put back as they were); returns which worlds diverged (``[N]`` bool: a
+        non-finite state)."""
         targets = torch.as_tensor(targets, device=self.device, dtype=self.data["ctrl"].dtype)
+        stepping = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         held = None
         if rows is not None:
-            still = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-            still[self._rows(rows)] = False
+            stepping[:] = False
+            stepping[self._rows(rows)] = True
+            still = ~stepping
             held = {name: self.data[name][still].clone() for name in _RESTORED}
         self.data["ctrl"][:, self._actuators] = targets
-        stepping = torch.ones(self.num_envs, dtype=torch.bool, device=self.device) if rows is None else ~still
         self.data["actuator_velocity"][self._fresh & stepping] = 0.0  # as C MuJoCo's first step, see set_targets
         self._fresh &= ~stepping
         self._launch("advance", self._advance)
@@ -209,30 +211,40 @@ class WarpPhysicsBatch:
 
     def randomize(self, rows: np.ndarray, params: Sequence[dict[str, np.ndarray]]) -> None:
         """Write one episode's domain randomisation into the model fields of each world of ``rows``."""
-        fields = ("geom_friction", "body_mass", "body_inertia", "body_ipos", "actuator_gainprm",
-                  "actuator_biasprm", "actuator_forcerange")
-        for i, p in zip(rows, params, strict=True):
+        values = {name: [] for name in ("geom_friction", "body_mass", "body_inertia", "body_ipos",
+                                         "actuator_gainprm", "actuator_biasprm", "actuator_forcerange")}
+        for p in params:
             apply_randomization(self._scratch, self._nominal, p)
-            self._copy_fields(int(i), fields)
+            for name, rows_of in values.items():
+                rows_of.append(getattr(self._scratch, name).copy())
+        self._write_rows(rows, values)
 
     def place_seats(self, rows: np.ndarray, seats: Sequence[Seat | None]) -> None:
         """Put the chair of each world of ``rows`` at its seat (``None``: hidden). MuJoCo Warp computes the
         world poses of geoms fixed to the world only when the data is made, so they are written here too."""
-        xpos, xmat = self.wp.to_torch(self.d.geom_xpos), self.wp.to_torch(self.d.geom_xmat)
-        for i, seat in zip(rows, seats, strict=True):
+        values = {"body_pos": [], "body_quat": [], "geom_xpos": [], "geom_xmat": []}
+        for seat in seats:
             place_seat(self._scratch, seat)
-            self._copy_fields(int(i), ("body_pos", "body_quat"))
             mujoco.mj_kinematics(self._scratch, self._scratch_data)
-            xpos[int(i), self._static_geoms] = torch.as_tensor(self._scratch_data.geom_xpos[self._static_geoms],
-                                                              device=self.device, dtype=xpos.dtype)
-            xmat[int(i), self._static_geoms] = torch.as_tensor(
-                self._scratch_data.geom_xmat[self._static_geoms].reshape(-1, 3, 3), device=self.device,
-                dtype=xmat.dtype)
+            values["body_pos"].append(self._scratch.body_pos.copy())
+            values["body_quat"].append(self._scratch.body_quat.copy())
+            values["geom_xpos"].append(self._scratch_data.geom_xpos[self._static_geoms])
+            values["geom_xmat"].append(self._scratch_data.geom_xmat[self._static_geoms].reshape(-1, 3, 3))
+        self._write_rows(rows, values)
 
-    def _copy_fields(self, row: int, names: Sequence[str]) -> None:
-        for name in names:
-            target = self.fields[name]
-            target[row] = torch.as_tensor(getattr(self._scratch, name), device=self.device).to(target.dtype)
+    def _write_rows(self, rows: np.ndarray, values: dict[str, list[np.ndarray]]) -> None:
+        """Write each named array's per-row values (model fields, or the static geoms' world poses) in one copy."""
+        if not len(rows):
+            return
+        index = self._rows(rows)
+        for name, per_row in values.items():
+            stacked = torch.as_tensor(np.stack(per_row), device=self.device)
+            if name in self.fields:
+                self.fields[name][index] = stacked.to(self.fields[name].dtype)
+            else:  # the world poses of the geoms fixed to the world
+                target = self.wp.to_torch(getattr(self.d, name))
+                target[index[:, None], torch.as_tensor(self._static_geoms, device=self.device)] = stacked.to(
+                    target.dtype)
 
     def reset(self, rows: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Start the worlds ``rows`` at the robot states ``qpos [k, 36]``, ``qvel [k, 35]`` (time 0)."""

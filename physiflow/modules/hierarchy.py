@@ -88,6 +88,12 @@ ACTION = "action"  # [B, A] a controller's action
 HIERARCHY_KEYS = (Z_VL, ANCHOR, CHUNK, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY)
 
 
+def _environment_keys(*brains: TensorDictModuleBase) -> list:
+    """The brains' input keys that the environment provides (not written by the hierarchy), in order."""
+    return list(dict.fromkeys(k for brain in brains for k in brain.in_keys
+                              if k != Z_VL and not (isinstance(k, tuple) and k[0] == PLAN)))
+
+
 # ----------------------------------------------------------------------------------------------- intents
 class TaskIntent(TensorDictModuleBase):
     """A fixed code per task: ``latents [num_tasks, D]`` indexed by ``td[task_key]`` -> ``"z_vl"`` (an oracle
@@ -268,18 +274,11 @@ class HierarchicalPolicy(TensorDictModuleBase):
         self.calls: dict[str, int] = defaultdict(int)
         names = ("step", "cursor", "z_vl", "chunk", "previous_reference", "reference", "action_history")
         self.state_keys = [(self.config.state_root, n) for n in names]
-        brains = [b for b in (intent, planner, controller) if b is not None]
-        self.in_keys = [self.config.state_key, "is_init", *self.state_keys, *self._environment_keys(*brains)]
+        planning = [b for b in (intent, planner) if b is not None]
+        self._plan_keys, self._control_keys = _environment_keys(*planning), _environment_keys(controller)
+        env_keys = list(dict.fromkeys(self._plan_keys + self._control_keys))
+        self.in_keys = [self.config.state_key, "is_init", *self.state_keys, *env_keys]
         self.out_keys = [action_key, *[("next", *k) for k in self.state_keys]]
-
-    @staticmethod
-    def _environment_keys(*brains: TensorDictModuleBase) -> list:
-        """The brains' input keys that the environment provides (not written by the hierarchy)."""
-        keys = []
-        for brain in brains:
-            keys += [k for k in brain.in_keys if k not in HIERARCHY_KEYS and k not in keys
-                     and not (isinstance(k, tuple) and k[0] == PLAN)]
-        return keys
 
     def state_spec(self) -> Composite:
         """Per-env shapes of the recurrent state (no batch dimensions)."""
@@ -290,9 +289,9 @@ class HierarchicalPolicy(TensorDictModuleBase):
         torchrl's ``get_primers_from_module`` looks for."""
         return state_primer(self.config)
 
-    def _inputs(self, flat: TensorDictBase, *brains: TensorDictModuleBase) -> TensorDictBase:
-        """A TensorDict of the environment entries ``brains`` declare (a missing one is named)."""
-        keys = self._environment_keys(*brains)
+    @staticmethod
+    def _inputs(flat: TensorDictBase, keys: list, *brains: TensorDictModuleBase) -> TensorDictBase:
+        """A TensorDict of the environment entries ``keys`` that ``brains`` declare (a missing one is named)."""
         present = flat.keys(True)
         for key in keys:
             if key not in present:
@@ -333,7 +332,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         if len(rows) == 0:
             return
         brains = [b for b in (self.intent, self.planner) if b is not None]
-        sub = self._inputs(flat, *brains)[rows]
+        sub = self._inputs(flat, self._plan_keys, *brains)[rows]
         z = self._run("intent", self.intent, sub).get(Z_VL)
         state["z_vl"][rows] = z.to(state["z_vl"].dtype)
         if self.planner is not None:
@@ -348,7 +347,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
     def _control(self, flat: TensorDictBase, state: dict[str, torch.Tensor], robot: torch.Tensor,
                  target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The controller on every env: ``(action [B, A], raw [B, 29])``."""
-        td = self._inputs(flat, self.controller).update({
+        td = self._inputs(flat, self._control_keys, self.controller).update({
             ROBOT: robot, PREVIOUS: state["previous_reference"], CURRENT: state["reference"], TARGET: target,
             Z_VL: state["z_vl"], HISTORY: state["action_history"]})  # fmt: skip
         td = self._run("controller", self.controller, td)
