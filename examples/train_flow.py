@@ -29,9 +29,9 @@ import torch
 from torchrl.record.loggers.csv import CSVLogger
 
 from physiflow.bench.flow import smoothness
+from physiflow.checkpoints import SHIPPED_STUDENT
 from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
 from physiflow.data.motion_chunks import motion_chunk_dataset
-from physiflow.eval import SHIPPED_STUDENT
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
 from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig

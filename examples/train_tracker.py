@@ -29,7 +29,7 @@ import json
 import shutil
 from pathlib import Path
 
-from physiflow.eval import SHIPPED_STUDENT
+from physiflow.checkpoints import SHIPPED_STUDENT
 from physiflow.eval.tracking import evaluate_tracker
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import TASKS, MotionLibrary, read_clips, synthesize
@@ -69,12 +69,17 @@ def task_motions(synth_seeds: int, offset: int = 100):
 
 
 # %%
+def train_config(phase: str, args) -> TrackerTrainConfig:
+    """The phase's configuration under the chosen recipe (the peers' defaults, or the paper's)."""
+    make = TrackerTrainConfig if args.recipe == "peers" else TrackerTrainConfig.paper
+    return make(phase={"finetune": "student"}.get(phase, phase), num_envs=args.envs, steps_per_env=args.steps,
+                total_frames=args.max_frames, seed=args.seed, collector=args.collector,
+                anchor_observation=args.anchor_observation, bc_start=args.bc_start, bc_end=args.bc_end,
+                backend=args.backend, device=args.device, world_every_minutes=args.world_every)
+
+
 def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker=None) -> MotionTracker:
-    config = TrackerTrainConfig(phase="student" if phase != "teacher" else "teacher", num_envs=args.envs,
-                                steps_per_env=args.steps, total_frames=args.max_frames, seed=args.seed,
-                                collector=args.collector, anchor_observation=args.anchor_observation,
-                                bc_start=args.bc_start, bc_end=args.bc_end, backend=args.backend,
-                                device=args.device)
+    config = train_config(phase, args)
     trainer = TrackerTrainer(library, config, out / phase, tracker=tracker, eval_library=val)
     if args.resume and (out / phase / "checkpoints" / f"{config.phase}_state.safetensors").is_file():
         trainer.load_checkpoint(out / phase / "checkpoints")
@@ -82,7 +87,35 @@ def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker
     if minutes > 0:  # 0 minutes: use the (resumed) checkpoint as it is
         row = trainer.train(max_minutes=minutes)
         print(f"{phase}: {json.dumps(row)}")
+        plot_world_success(out / phase / "logs" / config.phase, out / phase / "world_success.png")
     return trainer.tracker
+
+
+def plot_world_success(log_dir: Path, path: Path) -> None:
+    """Nine-task success in physics (and the share of falls) against training frames, from the CSV logs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {name: _csv_curve(log_dir / "scalars" / f"{name}.csv") for name in ("world_success", "world_falls")}
+    if not len(curves["world_success"][0]):
+        return
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, (frames, values) in curves.items():
+        ax.plot(frames, values, marker="o", label=name)
+    ax.set(xlabel="training frames", ylabel="share of episodes", ylim=(0, 1), title="ground-truth task motion, physics")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _csv_curve(path: Path) -> tuple[list[float], list[float]]:
+    if not path.is_file():
+        return [], []
+    rows = [line.split(",") for line in path.read_text().splitlines() if line.strip()]
+    return [float(r[0]) for r in rows], [float(r[1]) for r in rows]
 
 
 # %%
@@ -114,9 +147,19 @@ if __name__ == "__main__":
     parser.add_argument("--bc-start", type=float, default=TrackerTrainConfig.bc_start)
     parser.add_argument("--bc-end", type=float, default=TrackerTrainConfig.bc_end)
     parser.add_argument("--ship", action="store_true", help="copy the final checkpoints into the package")
+    parser.add_argument("--recipe", choices=("peers", "paper"), default="peers",
+                        help="peers: one asymmetric PPO stage (armature gains, per-joint action scales); "
+                             "paper: teacher -> student -> fine-tune with the shipped student's settings")
+    parser.add_argument("--minutes", type=float, default=30.0, help="the peers' recipe: minutes of training")
+    parser.add_argument("--world-every", type=float, default=10.0,
+                        help="minutes between nine-task ground-truth-motion evaluations in physics (0: off)")
     args = parser.parse_args()
 
     library, val = general_motions(args.clips, args.synth_seeds, args.val_real, args.seed)
+    if args.recipe == "peers":  # one asymmetric PPO stage on general and task motions together
+        both = MotionLibrary(library.clips + task_motions(args.synth_seeds).clips, with_bodies=False)
+        run_phase("ppo", both, val, args.out, args.minutes, args)
+        raise SystemExit(0)
     if args.from_shipped:
         teacher = student = shipped_tracker(TrackerTrainConfig(anchor_observation=args.anchor_observation))
     else:

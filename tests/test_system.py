@@ -165,7 +165,7 @@ def test_intent_evaluation_scores_held_out_episodes_with_the_goal_probe(system, 
 
 
 def test_the_shipped_system_loads_without_a_folder():
-    from physiflow.eval import SHIPPED_SYSTEM
+    from physiflow.checkpoints import SHIPPED_SYSTEM
 
     if not (SHIPPED_SYSTEM / "system.json").is_file():
         pytest.skip("no shipped system folder in this checkout")

@@ -18,8 +18,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from physiflow.bench import BenchResult, env_steps_per_s, positive_int, register
+from physiflow.checkpoints import SHIPPED_STUDENT
 from physiflow.envs import NO_RANDOMIZATION, make_env
-from physiflow.eval import SHIPPED_STUDENT
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, MotionLibrary, synthesize
 

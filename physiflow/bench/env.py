@@ -114,7 +114,7 @@ def _record_trajectory(env, steps: int) -> tuple[np.ndarray, np.ndarray]:
 
     def recording_step(held, rows=None):
         states.append(np.stack([_full_state(m, d) for m, d in zip(physics.models, physics.datas, strict=True)]))
-        targets.append(held.copy())
+        targets.append(np.array(held.cpu() if torch.is_tensor(held) else held))  # a copy either way
         return step(held, rows)
 
     physics.step = recording_step  # a benchmark-only wrapper around the public step

@@ -19,7 +19,7 @@ from torchrl.envs.utils import step_mdp
 
 from physiflow.bench import BenchResult, positive_int, register
 from physiflow.bench.cvae import TINY, VIT_B16
-from physiflow.eval import SHIPPED_STUDENT, SHIPPED_SYSTEM
+from physiflow.checkpoints import SHIPPED_STUDENT, SHIPPED_SYSTEM
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.modules.hierarchy import hierarchical_env
 from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
@@ -47,7 +47,7 @@ def _realtime_factor(system: PhysiFlowSystem, args: argparse.Namespace) -> tuple
 
     policy = system.policy("physiflow", "physics", profile=True)
     env = hierarchical_env(make_env("scene", scene_task=args.task, from_pixels=True, image_size=system.image_size,
-                                    mode="physics", extra_time=60.0), policy)
+                                    mode="physics", extra_time=60.0, pd_gains=system.tracker.config.pd_gains), policy)
     td = env.step_and_maybe_reset(policy(env.reset()))[1]  # warm-up (first renders, lazy init)
     policy.timings.clear()
     policy.calls.clear()

@@ -31,35 +31,45 @@ def student_step_ms(tracker: MotionTracker, steps: int) -> float:
     return latency_ms(lambda: student(td), steps, warmup=0)["p50"]
 
 
+def _training_fps(library, config: TrackerTrainConfig, iterations: int, *, env_rate: bool = False) -> dict:
+    with tempfile.TemporaryDirectory() as out:
+        trainer = TrackerTrainer(library, config, out)
+        rates = {"env_fps": env_steps_per_s(trainer.env, config.steps_per_env * 2, warmup=4)} if env_rate else {}
+        rates["train_fps"] = frames_per_second(trainer, iterations)
+    return {**rates, "tracker": trainer.tracker}
+
+
 @register("tracker", _add_arguments)
 def run(args: argparse.Namespace) -> BenchResult:
-    """Tracker training frames/s vs env-only frames/s (same run) and student inference latency."""
+    """Tracker training frames/s before (the paper's recipe on the full physics) and after (the defaults: the
+    peers' recipe on the cheaper training physics), env-only frames/s of the defaults, student latency."""
     torch.set_num_threads(1)
     clips = [synthesize(task, seed=0).clip for task in ("locomotion", "turn_left", "raise_arm")]
     library = MotionLibrary(clips, with_bodies=False)
-    fps = {}
-    default_timestep = TrackerTrainConfig().timestep
-    for name, collector, timestep in (("async", "async", default_timestep), ("sync", "sync", default_timestep),
-                                      ("500hz", "async", 0.002)):
-        config = TrackerTrainConfig(num_envs=args.envs, steps_per_env=args.steps, randomization=DomainRandomization(),
-                                    collector=collector, timestep=timestep)
-        with tempfile.TemporaryDirectory() as out:
-            trainer = TrackerTrainer(library, config, out)
-            if name == "async":
-                env_fps = env_steps_per_s(trainer.env, args.steps * 2, warmup=4)
-            fps[name] = frames_per_second(trainer, args.iterations)
-    latency = student_step_ms(trainer.tracker, args.latency_steps)
-    figures = {"train_fps": fps["async"], "env_fps": env_fps, "ratio": fps["async"] / env_fps,
-               "train_fps_sync": fps["sync"], "ratio_sync": fps["sync"] / env_fps,
-               "train_fps_200hz": fps["async"], "train_fps_500hz": fps["500hz"], "training_timestep": default_timestep,
-               "student_step_ms": latency, "num_envs": args.envs, "frames_per_batch": config.frames_per_batch}
-    rows = [{"what": "env-only rollout (TorchRL, zero actions)", "figure": env_fps, "unit": "frames/s"},
-            {"what": "training (default): AsyncCollector + PPO", "figure": fps["async"], "unit": "frames/s"},
-            {"what": "training: Collector (in-process, on-policy) + PPO", "figure": fps["sync"], "unit": "frames/s"},
-            {"what": "training (default collector) at 500 Hz physics", "figure": fps["500hz"], "unit": "frames/s"},
+    sizes = {"num_envs": args.envs, "steps_per_env": args.steps, "randomization": DomainRandomization(),
+             "world_every_minutes": 0.0}
+    before = _training_fps(library, TrackerTrainConfig.paper(**sizes), args.iterations)
+    after = _training_fps(library, TrackerTrainConfig(**sizes), args.iterations, env_rate=True)
+    sync = _training_fps(library, TrackerTrainConfig(**sizes, collector="sync"), args.iterations)
+    latency = student_step_ms(after["tracker"], args.latency_steps)
+    defaults = TrackerTrainConfig(**sizes)
+    figures = {"train_fps_before": before["train_fps"], "train_fps": after["train_fps"],
+               "train_speedup": after["train_fps"] / before["train_fps"], "env_fps": after["env_fps"],
+               "ratio": after["train_fps"] / after["env_fps"], "train_fps_sync": sync["train_fps"],
+               "ratio_sync": sync["train_fps"] / after["env_fps"], "training_timestep": defaults.timestep,
+               "student_step_ms": latency, "num_envs": args.envs, "frames_per_batch": defaults.frames_per_batch}
+    rows = [{"what": "training before: the paper's recipe, full physics (AsyncCollector + PPO)",
+             "figure": before["train_fps"], "unit": "frames/s"},
+            {"what": f"training now: the defaults ({defaults.phase}, {defaults.pd_gains} gains, contacts "
+                     f"{defaults.contacts}, solver {defaults.solver})", "figure": after["train_fps"],
+             "unit": "frames/s"},
+            {"what": "env-only rollout of the defaults (TorchRL, zero actions)", "figure": after["env_fps"],
+             "unit": "frames/s"},
+            {"what": "training now, Collector (in-process, on-policy)", "figure": sync["train_fps"],
+             "unit": "frames/s"},
             {"what": "student inference, one 50 Hz step", "figure": latency, "unit": "ms"}]
-    notes = [f"{args.envs} envs x {args.steps} steps per iteration, {1 / default_timestep:.0f} Hz training physics "
-             "(and 500 Hz for train_fps_500hz), domain randomisation on",
+    notes = [f"{args.envs} envs x {args.steps} steps per iteration, {1 / defaults.timestep:.0f} Hz training physics, "
+             "domain randomisation on, one run: compare the figures with each other, not across runs",
              "PPO: 5 epochs x 4 minibatches (fewer when the KL early stop fires); AsyncCollector: the envs step in a "
              "second process while the update runs"]
     return BenchResult(figures=figures, rows=rows, notes=notes)

@@ -33,6 +33,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from physiflow.envs import make_dm_env
+from physiflow.modules.checkpoint import read_json
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
 
@@ -162,7 +163,7 @@ def generate_vla_dataset(root: str | Path, config: VLADatasetConfig | None = Non
     config = config or VLADatasetConfig()
     root = Path(root)
     (root / "episodes").mkdir(parents=True, exist_ok=True)
-    index = json.loads((root / INDEX).read_text()) if (root / INDEX).is_file() else {"episodes": []}
+    index = _read_index(root) if (root / INDEX).is_file() else {"episodes": []}
     done = {e["episode"] for e in index["episodes"]}
     todo = [i for i in range(config.episodes) if i not in done]
     start, frames = time.perf_counter(), 0
@@ -183,6 +184,14 @@ def generate_vla_dataset(root: str | Path, config: VLADatasetConfig | None = Non
     return VLADataset(root)
 
 
+def _read_index(root: Path) -> dict:
+    """The dataset's episode index; a broken one raises a ``ValueError`` naming the file."""
+    index = read_json(root / INDEX, what="the dataset's episode index")
+    if not isinstance(index, dict) or not isinstance(index.get("episodes"), list):
+        raise ValueError(f"{root / INDEX}: the dataset's episode index needs an 'episodes' list")
+    return index
+
+
 class VLADataset:
     """Reader of a generated dataset: complete episodes only, memory-mapped."""
 
@@ -190,7 +199,7 @@ class VLADataset:
         self.root = Path(root)
         if not (self.root / INDEX).is_file():
             raise FileNotFoundError(f"no VLA dataset at {self.root} (missing {INDEX})")
-        self.episodes = json.loads((self.root / INDEX).read_text())["episodes"]
+        self.episodes = _read_index(self.root)["episodes"]
         parts = [TensorDict.load_memmap(self.root / "episodes" / f"{e['episode']:06d}") for e in self.episodes]
         self.data = torch.cat(parts) if parts else TensorDict({}, [0])
         by_episode = {e["episode"]: e["instruction"] for e in self.episodes}
@@ -201,4 +210,4 @@ class VLADataset:
 
     @property
     def meta(self) -> dict:
-        return json.loads((self.root / META).read_text())
+        return read_json(self.root / META, what="the dataset's summary")

@@ -8,6 +8,7 @@ import numpy as np
 
 from physiflow.envs.randomization import DomainRandomization
 from physiflow.robot.conventions import NUM_JOINTS
+from physiflow.robot.g1 import pd_gain_arrays, servo_scheme, torque_limits
 
 PROPRIO_DIM = 3 + 3 + 3 * NUM_JOINTS
 """One proprioception frame: gyro (3), gravity in the pelvis frame (3), joint pos, joint vel, last action (29 each)."""
@@ -28,6 +29,7 @@ class ControlConfig:
     fall_height: float = 0.3  # pelvis height (m) under which the robot has fallen
     max_speed: float = 100.0  # any |qvel| above this (m/s, rad/s) counts as a physics divergence
     target_margin: float = 0.1  # absolute joint targets may lie this far (rad) outside the joint ranges
+    pd_gains: str = "stiff"  # the PD servo scheme (physiflow.robot.SERVO_SCHEMES): "stiff" or "armature"
 
     def __post_init__(self):
         for name in ("control_dt", "timestep", "history"):
@@ -37,6 +39,7 @@ class ControlConfig:
         if not isinstance(self.history, int):
             raise ValueError(f"history must be an integer, got {self.history!r}")
         self.substeps  # noqa: B018  (validates control_dt against timestep)
+        servo_scheme(self.pd_gains)  # an unknown scheme is named with the known ones
 
     @property
     def substeps(self) -> int:
@@ -47,13 +50,31 @@ class ControlConfig:
         return round(steps)
 
 
+ACTION_SCALINGS = ("uniform", "torque")
+"""How residual actions are scaled per joint (see :func:`joint_action_scale`)."""
+
+
+def joint_action_scale(*, action_scaling: str, action_scale: float, pd_gains: str) -> np.ndarray:
+    """The residual per unit of action ``[29]`` (rad), in joint order: ``"uniform"``: ``action_scale`` for every
+    joint; ``"torque"``: ``torque limit / kp`` of each joint's servo in the ``pd_gains`` scheme, the residual that
+    asks for the joint's full torque (actions then lie in [-1, 1], dm_control's convention; BeyondMimic's unit,
+    0.25 torque limit / kp, is an action of 0.25). An unknown scaling raises a ``ValueError`` naming the known."""
+    if action_scaling == "uniform":
+        return np.full(NUM_JOINTS, float(action_scale))
+    if action_scaling == "torque":
+        return torque_limits() / pd_gain_arrays(servo_scheme(pd_gains).gains)[0]
+    raise ValueError(f"unknown action_scaling {action_scaling!r}; known: {list(ACTION_SCALINGS)}")
+
+
 def action_bounds(config: ControlConfig, joint_low: np.ndarray,
                   joint_high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The range ``(low [29], high [29])`` of a task's actions. Absolute joint targets: the joint ranges widened
-    by ``target_margin``; residual ones (a config with ``action_mode="residual"``): the actions that move a target
-    at most ``max_residual`` rad from the reference. Actions outside are clipped into it and flagged
+    by ``target_margin``; residual ones (a config with ``action_mode="residual"``): [-1, 1] with
+    ``action_scaling="torque"``, else the actions that move a target at most ``max_residual`` rad from the
+    reference. Actions outside are clipped into it and flagged
     (``action_clipped``)."""
     if getattr(config, "action_mode", "absolute") == "residual":
-        bound = np.full(NUM_JOINTS, config.max_residual / config.action_scale)
+        limit = 1.0 if config.action_scaling == "torque" else config.max_residual / config.action_scale
+        bound = np.full(NUM_JOINTS, limit)
         return -bound, bound
     return joint_low - config.target_margin, joint_high + config.target_margin

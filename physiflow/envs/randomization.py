@@ -59,6 +59,8 @@ class NominalModel:
     gainprm: np.ndarray
     biasprm: np.ndarray
     forcerange: np.ndarray
+    pair_friction: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
+    floor_pairs: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # explicit pairs with the floor
     robot_bodies: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     actuators: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     torso: int = 0
@@ -68,15 +70,19 @@ class NominalModel:
         index = G1Indices.of(model)
         m = model
         actuators = np.arange(m.nu)[index.actuators]
+        floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        floor_pairs = np.flatnonzero((m.pair_geom1 == floor) | (m.pair_geom2 == floor)) if floor >= 0 else []
         return cls(m.geom_friction.copy(), m.body_mass.copy(), m.body_inertia.copy(), m.body_ipos.copy(),
                    m.actuator_gainprm.copy(), m.actuator_biasprm.copy(), m.actuator_forcerange.copy(),
-                   index.bodies, actuators, index.torso)
+                   m.pair_friction.copy(), np.asarray(floor_pairs, dtype=int), index.bodies, actuators, index.torso)
 
 
 def apply_randomization(m: mujoco.MjModel, nominal: NominalModel, params: dict[str, np.ndarray]) -> None:
     """Write one episode's parameters into the model ``m`` (from the nominal values)."""
     m.geom_friction[:] = nominal.geom_friction
     m.geom_friction[:, 0] *= params["friction"][0]
+    m.pair_friction[:] = nominal.pair_friction  # explicit floor pairs (a contact preset) carry their own friction
+    m.pair_friction[nominal.floor_pairs, :2] *= params["friction"][0]
     bodies, acts = nominal.robot_bodies, nominal.actuators
     m.body_mass[:] = nominal.body_mass
     m.body_inertia[:] = nominal.body_inertia

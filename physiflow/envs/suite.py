@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from physiflow.envs.base import G1Environment
+from physiflow.envs.contacts import apply_physics_presets
 from physiflow.envs.physics import build_physics
 from physiflow.envs.scene import SceneConfig, SceneTask
 from physiflow.envs.scene_layout import add_scene, add_seat
@@ -51,7 +52,8 @@ def tracking_spec(config: TrackingConfig) -> mujoco.MjSpec:
     spec = g1_spec()
     add_ground_plane(spec)
     add_seat(spec)  # where the seated tasks' motions sit (hidden for the others)
-    attach_pd_servos(spec)
+    attach_pd_servos(spec, config.pd_gains)
+    apply_physics_presets(spec, contacts=config.contacts, solver=config.solver)
     spec.option.timestep = config.timestep
     return spec
 
@@ -69,6 +71,9 @@ def batched_tracking_env(*, num_envs: int, seed: int = 0, motions=None, device: 
     """The motion-tracking task for ``num_envs`` G1s as one TorchRL env (:class:`TrackingEnv`) on ``backend``
     (``"mujoco"`` or ``"warp"``)."""
     config = _split_config(TrackingConfig, cfg)
+    if backend == "warp" and config.contacts != "full":
+        raise ValueError(f"contacts={config.contacts!r}: the warp backend randomises geom friction only, not the "
+                         "explicit pairs' friction; use contacts='full' with backend='warp'")
     spec = tracking_spec(config)
     # C MuJoCo: one model per env (randomisation writes per-env fields); Warp: one model, per-world fields
     models = [spec.compile() for _ in range(num_envs)] if backend == "mujoco" else [spec.compile()] * num_envs
@@ -82,7 +87,7 @@ def scene_env(*, seed: int = 0, motion_source=None, **cfg) -> G1Environment:
     config = _split_config(SceneConfig, cfg)
     spec = g1_spec()
     add_scene(spec, num_exo=config.num_exo, image_size=config.image_size)
-    attach_pd_servos(spec)
+    attach_pd_servos(spec, config.pd_gains)
     spec.option.timestep = config.timestep
     physics = build_physics(spec)
     task = SceneTask(config, random=np.random.RandomState(seed), motion_source=motion_source)

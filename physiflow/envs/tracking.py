@@ -49,7 +49,8 @@ from dm_env import specs
 
 from physiflow.envs.base import G1Task
 from physiflow.envs.batch import ControlBatch
-from physiflow.envs.config import NUM_JOINTS, PROPRIO_DIM, ControlConfig
+from physiflow.envs.config import NUM_JOINTS, PROPRIO_DIM, ControlConfig, joint_action_scale
+from physiflow.envs.contacts import check_physics_presets
 from physiflow.envs.physics import G1Physics
 from physiflow.envs.randomization import privileged_vector
 from physiflow.envs.scene_layout import place_seat
@@ -122,14 +123,18 @@ class TrackingConfig(ControlConfig):
     """Tracking task configuration (see the module docstring for observations)."""
 
     action_mode: str = "residual"  # "residual": target = reference + scale * action; "absolute": target = action
-    action_scale: float = 0.25
-    max_residual: float = 1.0  # the largest target offset from the reference (rad) an action may ask for
+    action_scale: float = 0.25  # the residual per unit of action (rad) with action_scaling="uniform"
+    action_scaling: str = "uniform"  # "uniform" (action_scale) or "torque" (per joint, see joint_action_scale)
+    max_residual: float = 1.0  # the largest target offset from the reference (rad) a "uniform" action may ask for
     future_steps: tuple[int, ...] = (1, 2, 5, 10, 25)  # reference frames ahead (control steps) for the teacher
     random_start: bool = True  # reference-state initialisation at a random phase (else at the clip start)
     adaptive_sampling: bool = True
     max_height_error: float = 0.25  # terminate when |root height - reference| exceeds this (m)
     max_tilt_error: float = 1.0  # ... or the pelvis tilts this far (rad) from the reference's
     max_end_effector_height_error: float = 0.25  # ... or an ankle or wrist is this far (m) above/below its target
+    max_anchor_drift: float = math.inf  # ... or the anchor (torso) is this far (m, horizontal) from the reference's
+    contacts: str = "full"  # which geoms collide (physiflow.envs.contacts.CONTACT_PRESETS): "full" or "pairs"
+    solver: str = "exact"  # the constraint solver's effort (physiflow.envs.contacts.SOLVER_PRESETS): "exact", "fast"
     anchor_observation: str = "pose"  # anchor error in the student input: "pose", "orientation" (no state
     # estimation: no anchor position) or "none" (the layout before anchors)
     hold_seconds: float = 0.0  # the episode runs this long past the clip's end, on its last frame held still
@@ -140,6 +145,9 @@ class TrackingConfig(ControlConfig):
         super().__post_init__()
         if self.action_mode not in ("residual", "absolute"):
             raise ValueError(f"action_mode must be 'residual' or 'absolute', got {self.action_mode!r}")
+        joint_action_scale(action_scaling=self.action_scaling, action_scale=self.action_scale,
+                           pd_gains=self.pd_gains)  # validates the scaling
+        check_physics_presets(contacts=self.contacts, solver=self.solver)
         if self.anchor_observation not in ANCHOR_DIMS:
             raise ValueError(f"anchor_observation must be one of {list(ANCHOR_DIMS)}, got {self.anchor_observation!r}")
         if not self.hold_seconds >= 0:
@@ -371,6 +379,9 @@ class TrackingBatch:
         self._anchor_noise = torch.as_tensor(noise[-ANCHOR_DIMS[config.anchor_observation]:] if
                                              ANCHOR_DIMS[config.anchor_observation] else noise[:0], device=self.device)
         self._future_offsets = torch.as_tensor(config.future_steps, device=self.device)
+        self.action_scale = torch.as_tensor(joint_action_scale(
+            action_scaling=config.action_scaling, action_scale=config.action_scale, pd_gains=config.pd_gains),
+            device=self.device)  # [29]
 
     def __len__(self) -> int:
         return len(self.randoms)
@@ -436,7 +447,7 @@ class TrackingBatch:
             return action
         next_frame = torch.minimum(self.frame + 1, self.table.length[self.clip_id] - 1)  # held at the end
         next_frame = self.table.offset[self.clip_id] + next_frame
-        return self.table.qpos[next_frame, 7:] + self.config.action_scale * action
+        return self.table.qpos[next_frame, 7:] + self.action_scale.to(action.dtype) * action
 
     def advance(self, rows: torch.Tensor | None = None) -> None:
         """Move the envs ``rows`` (default: all) to their next reference frame."""
@@ -484,7 +495,8 @@ class TrackingBatch:
         c = self.config
         failed = ((root[:, 2] < c.fall_height) | (q["height_error"].abs() > c.max_height_error)
                   | (q["tilt"] > c.max_tilt_error)
-                  | (q["end_effector_height_error"].abs() > c.max_end_effector_height_error).any(dim=1))
+                  | (q["end_effector_height_error"].abs() > c.max_end_effector_height_error).any(dim=1)
+                  | ((q["ref_anchor_pos"] - q["anchor_pos"])[:, :2].norm(dim=1) > c.max_anchor_drift))
         return TrackingStep(sum(terms.values()), terms, observation, metrics, failed, frame >= length - 1)
 
     @staticmethod

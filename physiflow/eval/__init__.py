@@ -1,9 +1,6 @@
-"""Evaluations: ``python -m physiflow.eval NAME ...``."""
+"""Evaluations: ``python -m physiflow.eval NAME ...``. The shipped paths are re-exported from their home,
+:mod:`physiflow.checkpoints`."""
 
-from pathlib import Path
+from physiflow.checkpoints import CHECKPOINTS, SHIPPED_STUDENT, SHIPPED_SYSTEM
 
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-SHIPPED_STUDENT = CHECKPOINTS / "tracker_student.safetensors"
-"""The shipped student tracker (the default of every evaluation that needs a tracker)."""
-SHIPPED_SYSTEM = CHECKPOINTS / "system"
-"""The shipped system folder (``PhysiFlowSystem.load()`` without an argument; the default of ``eval tasks``)."""
+__all__ = ["CHECKPOINTS", "SHIPPED_STUDENT", "SHIPPED_SYSTEM"]

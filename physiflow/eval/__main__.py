@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from physiflow.bench import positive_float, positive_int
-from physiflow.eval import SHIPPED_STUDENT, SHIPPED_SYSTEM
+from physiflow.checkpoints import SHIPPED_STUDENT, SHIPPED_SYSTEM
 
 # Heavy modules (torch, MuJoCo, transformers) are imported only once the arguments are parsed and checked, so
 # that --help and usage errors answer at once.

@@ -66,7 +66,7 @@ def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode
     randomization = dataclasses.replace(NO_RANDOMIZATION, push_velocity=pushes)
     env = hierarchical_env(make_env("scene", num_envs=episodes, scene_task=task, mode=scene_mode(mode),
                                     from_pixels=system.reads_pixels, image_size=system.image_size, seed=seed,
-                                    randomization=randomization), policy)
+                                    randomization=randomization, pd_gains=system.tracker.config.pd_gains), policy)
     dm_envs = env.base_env.envs
     recorder = _VideoRecorder(env) if video is not None else None
     finished = torch.zeros(episodes, dtype=torch.bool)

@@ -4,6 +4,7 @@ from physiflow.exports import lazy_exports
 
 _HOMES = {
     "LinearSchedule": "tracking", "TrackingPPOBCLoss": "tracking", "teacher_ppo_loss": "tracking",
+    "asymmetric_ppo_loss": "tracking",
     "CVAECurriculumLoss": "intent", "CurriculumWeights": "intent",
     "MotionChunkLoss": "flow", "FlowMatchingLoss": "flow", "DDPMLoss": "flow", "AutoregressiveLoss": "flow",
     "PhysicsAwareFinetuneLoss": "physics", "LatentVerbBCLoss": "leverb",

@@ -1,4 +1,5 @@
-"""Tracker losses: PPO for the teacher, PPO + behaviour cloning (DAgger) toward the teacher for the student."""
+"""Tracker losses: one asymmetric PPO stage for the student (the peers' recipe); or the paper's two phases, PPO for
+the teacher, then PPO + behaviour cloning (DAgger) toward the teacher for the student."""
 
 from __future__ import annotations
 
@@ -25,17 +26,29 @@ class LinearSchedule:
         return self.start + (self.end - self.start) * fraction
 
 
-def teacher_ppo_loss(tracker, *, gamma: float = 0.99, lmbda: float = 0.95, clip_epsilon: float = 0.2,
-                     critic_coeff: float = 1.0, entropy_coeff: float = 0.0) -> ClipPPOLoss:
-    """torchrl's ``ClipPPOLoss`` on the tracker's teacher, with a GAE value estimator.
+def teacher_ppo_loss(tracker, **ppo) -> ClipPPOLoss:
+    """torchrl's ``ClipPPOLoss`` on the tracker's privileged teacher (the paper's first phase), with a GAE value
+    estimator. ``ppo``: ``gamma``, ``lmbda``, ``clip_epsilon``, ``critic_coeff``, ``entropy_coeff``.
 
     Non-functional (``functional=False``): the loss uses the modules' own parameters and buffers, so the
     running observation statistics that the trainer updates are the ones the loss sees.
     """
-    loss = ClipPPOLoss(tracker.teacher_actor, tracker.teacher_critic, clip_epsilon=clip_epsilon,
-                       entropy_bonus=entropy_coeff > 0, entropy_coeff=entropy_coeff or None,
-                       critic_coeff=critic_coeff, loss_critic_type="l2", normalize_advantage=True, functional=False)
-    loss.make_value_estimator(GAE, gamma=gamma, lmbda=lmbda, value_network=tracker.teacher_critic)
+    return _clip_ppo(tracker.teacher_actor, tracker.teacher_critic, **ppo)
+
+
+def asymmetric_ppo_loss(tracker, **ppo) -> ClipPPOLoss:
+    """torchrl's ``ClipPPOLoss`` on the deployable student with the critic on the privileged observation
+    (asymmetric actor-critic in one PPO stage, as BeyondMimic, mjlab and Playground train); as
+    :func:`teacher_ppo_loss` otherwise."""
+    return _clip_ppo(tracker.student_actor, tracker.student_critic, **ppo)
+
+
+def _clip_ppo(actor, critic, *, gamma: float = 0.99, lmbda: float = 0.95, clip_epsilon: float = 0.2,
+              critic_coeff: float = 1.0, entropy_coeff: float = 0.0) -> ClipPPOLoss:
+    loss = ClipPPOLoss(actor, critic, clip_epsilon=clip_epsilon, entropy_bonus=entropy_coeff > 0,
+                       entropy_coeff=entropy_coeff or None, critic_coeff=critic_coeff, loss_critic_type="l2",
+                       normalize_advantage=True, functional=False)
+    loss.make_value_estimator(GAE, gamma=gamma, lmbda=lmbda, value_network=critic)
     return loss
 
 

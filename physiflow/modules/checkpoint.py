@@ -37,10 +37,30 @@ def read_checkpoint_config(path: str | Path, *, kind: str) -> tuple[dict, dict[s
         legacy = metadata.get("tracker_config") if kind == "MotionTracker" else (
             metadata.get("config") if metadata.get("generator") == kind else None)
         if legacy is not None:
-            return json.loads(legacy), metadata
+            return json_config(legacy, source=path), metadata
     if metadata.get("kind") != kind:
         raise ValueError(f"{path}: not a {kind} checkpoint (it holds {metadata.get('kind')!r})")
-    return json.loads(metadata["config"]), metadata
+    return json_config(metadata["config"], source=path), metadata
+
+
+def read_json(path: str | Path, *, what: str = "JSON file"):
+    """The JSON in ``path``; a missing, unreadable or broken file raises a ``ValueError`` naming it and what is
+    wrong (``what``: what the file is, for the message)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: {what} missing")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{path}: {what} is not valid JSON ({error})") from error
+
+
+def json_config(raw: str, *, source: str | Path):
+    """JSON text held in a checkpoint's metadata; broken text raises a ``ValueError`` naming ``source``."""
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{source}: its metadata is not valid JSON ({error})") from error
 
 
 def load_weights(module: nn.Module, path: str | Path, *, device: str = "cpu") -> nn.Module:

@@ -144,6 +144,9 @@ class TrackerController(TensorDictModuleBase):
     """The student tracker in closed loop: ``action = target joints + action_scale * student(observation)``,
     the student's mean action (torchrl's deterministic interaction, :meth:`MotionTracker.deterministic_student`).
 
+    ``action_scale`` is per joint (:meth:`TrackerConfig.joint_action_scale`). The env it drives must run the
+    tracker's PD servos (``pd_gains``).
+
     The observation is the tracking task's student vector: the proprioception history with its last-action
     slots holding the tracker's own residual actions, the 41-d features of the current reference frame
     (:func:`~physiflow.envs.tracking.reference_features`, in the robot's heading frame) and, for a tracker
@@ -158,7 +161,8 @@ class TrackerController(TensorDictModuleBase):
         contract = tracker.config.tracking_contract()
         self.student = tracker.deterministic_student()
         self.student_key, self.proprio_key = tracker.student_key, proprio_key
-        self.action_scale, self.dt = contract["action_scale"], contract["control_dt"]
+        self.register_buffer("action_scale", tracker.config.joint_action_scale(), persistent=False)  # [29]
+        self.dt = contract["control_dt"]
         self.anchor_mode = contract["anchor_observation"]
         self.kinematics = TorchForwardKinematics() if self.anchor_mode != "none" else None
         self.in_keys = [proprio_key, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY]
@@ -182,7 +186,7 @@ class TrackerController(TensorDictModuleBase):
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             raw = self.student(student).get(ACTION)
         td.set(RAW_ACTION, raw)
-        return td.set(ACTION, td.get(TARGET)[:, 9:] + self.action_scale * raw)
+        return td.set(ACTION, td.get(TARGET)[:, 9:] + self.action_scale.to(raw) * raw)
 
 
 class OpenLoopController(TensorDictModuleBase):

@@ -34,6 +34,7 @@ from torch import nn
 from transformers import SiglipTextConfig, SiglipTextModel, SiglipVisionConfig, SiglipVisionModel
 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.modules.tokenizer import PAD
 from physiflow.motion.tasks import NUM_TASKS
 
 DEFAULT_SIGLIP = "google/siglip-base-patch16-224"
@@ -86,12 +87,27 @@ def preprocess_images(images: torch.Tensor, *, size: int, key: str = "pixels") -
     return x * 2.0 - 1.0
 
 
+WORD_TOKEN_IDS = {"pad_token_id": PAD, "bos_token_id": None, "eos_token_id": None}
+"""The special ids of the built-in :class:`~physiflow.modules.tokenizer.WordTokenizer` (padding only; no start or
+end token), given to a text tower built from a config so that its ids lie inside its vocabulary."""
+
+
 def load_towers(config: IntentCVAEConfig, pretrained: str | Path | None) -> tuple[nn.Module, nn.Module]:
     """SigLIP vision and text towers from ``pretrained`` (id or directory), or from the config's dicts."""
     if pretrained is not None:
         return SiglipVisionModel.from_pretrained(str(pretrained)), SiglipTextModel.from_pretrained(str(pretrained))
     vision = SiglipVisionModel(SiglipVisionConfig(image_size=config.image_size, **config.vision_config))
-    return vision, SiglipTextModel(SiglipTextConfig(**config.text_config))
+    return vision, SiglipTextModel(SiglipTextConfig(**_special_ids_in_vocabulary(config.text_config)))
+
+
+def _special_ids_in_vocabulary(text_config: dict) -> dict:
+    """``text_config`` with its special token ids inside its vocabulary: an id that lies outside (SigLIP's
+    defaults, 49406 and 49407, in a small built-in vocabulary) takes the built-in tokenizer's
+    (:data:`WORD_TOKEN_IDS`); the token embeddings do not read them."""
+    merged = {**WORD_TOKEN_IDS, **text_config}
+    vocabulary = merged.get("vocab_size", SiglipTextConfig.vocab_size)  # the class default, no instance
+    return {k: WORD_TOKEN_IDS[k] if k in WORD_TOKEN_IDS and v is not None and not 0 <= v < vocabulary else v
+            for k, v in merged.items()}
 
 
 def _freeze_with_lora(tower: nn.Module, config: IntentCVAEConfig) -> nn.Module:

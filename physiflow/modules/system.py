@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from physiflow.modules.checkpoint import config_from_dict
+from physiflow.modules.checkpoint import config_from_dict, read_json
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import (
     GeneratorPlanner,
@@ -153,18 +153,47 @@ class PhysiFlowSystem:
 
     @classmethod
     def load(cls, root: str | Path | None = None) -> PhysiFlowSystem:
-        """A system saved by :meth:`save`; without ``root``, the shipped one (:data:`physiflow.eval.SHIPPED_SYSTEM`)."""
-        from physiflow.eval import SHIPPED_SYSTEM
+        """A system saved by :meth:`save`; without ``root``, the shipped one
+        (:data:`physiflow.checkpoints.SHIPPED_SYSTEM`). A damaged or incomplete folder (broken ``system.json``,
+        a missing brain file, a brain whose sizes disagree with the hierarchy) raises a ``ValueError`` naming
+        the file."""
+        from physiflow.checkpoints import SHIPPED_SYSTEM
 
         root = Path(root) if root is not None else SHIPPED_SYSTEM
         if not (root / SYSTEM_FILE).is_file():
             raise FileNotFoundError(f"no trained system at {root} (missing {SYSTEM_FILE}); run "
                                     "examples/quickstart.py or examples/train_system.py first")
-        payload = json.loads((root / SYSTEM_FILE).read_text())
+        source = root / SYSTEM_FILE
+        payload = read_json(source, what="the system's index")
+        if not isinstance(payload, dict) or not isinstance(payload.get("files"), dict) or "hierarchy" not in payload:
+            raise ValueError(f"{source}: incomplete system index: it needs 'files' (brain -> file) and 'hierarchy'")
         files = payload["files"]
-        loaders = {"intent": IntentCVAE.load, "tracker": MotionTracker.load, "flow": MotionFlowMatcher.load,
-                   "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load,
-                   "intent_no_curriculum": IntentCVAE.load, "flow_no_curriculum": MotionFlowMatcher.load}
-        brains = {name: loaders[name](root / filename) for name, filename in files.items()}
-        hierarchy = config_from_dict(HierarchyConfig, payload["hierarchy"], source=root / SYSTEM_FILE)
+        unknown = sorted(set(files) - set(_LOADERS))
+        if unknown:
+            raise ValueError(f"{source}: unknown brains {unknown}; known: {sorted(_LOADERS)}")
+        absent = sorted(f"{name}: {filename}" for name, filename in files.items() if not (root / filename).is_file())
+        if absent:
+            raise ValueError(f"{source}: brain files missing from {root}: {absent}")
+        brains = {name: _LOADERS[name](root / filename) for name, filename in files.items()}
+        hierarchy = config_from_dict(HierarchyConfig, payload["hierarchy"], source=source)
+        _check_brains_match(brains, hierarchy, source)
         return cls(**brains, hierarchy=hierarchy, siglip=payload.get("siglip"))
+
+
+_LOADERS = {"intent": IntentCVAE.load, "tracker": MotionTracker.load, "flow": MotionFlowMatcher.load,
+            "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load,
+            "intent_no_curriculum": IntentCVAE.load, "flow_no_curriculum": MotionFlowMatcher.load}
+"""How each brain of a system folder loads (by its ``system.json`` name)."""
+
+
+def _check_brains_match(brains: dict, hierarchy: HierarchyConfig, source: Path) -> None:
+    """Refuse brains whose sizes disagree with the hierarchy that ``source`` (``system.json``) declares."""
+    wrong = []
+    for name, brain in brains.items():
+        config = getattr(brain, "config", None)
+        for field in ("latent_dim", "horizon"):
+            value = getattr(config, field, None)
+            if value is not None and value != getattr(hierarchy, field):
+                wrong.append(f"{name}.{field} = {value} (system.json: {getattr(hierarchy, field)})")
+    if wrong:
+        raise ValueError(f"{source}: brains that do not match the system's hierarchy: {wrong}")

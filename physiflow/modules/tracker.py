@@ -39,15 +39,23 @@ class TrackerConfig:
     hidden: tuple[int, ...] = (256, 256, 128)
     init_log_std: float = -1.0  # initial exploration std exp(-1) = 0.37 (x action_scale 0.25 = 0.09 rad)
     anchor_observation: str = "none"  # TrackingConfig.anchor_observation of the observations
-    action_scale: float = 0.25  # residual action scale: target = reference + action_scale * action
+    action_scale: float = 0.25  # residual action scale ("uniform" scaling): target = reference + action_scale * a
     control_dt: float = 0.02
     history: int = 5
     future_steps: tuple[int, ...] = (1, 2, 5, 10, 25)
+    pd_gains: str = "stiff"  # the PD servo scheme trained with (physiflow.robot.SERVO_SCHEMES)
+    action_scaling: str = "uniform"  # TrackingConfig.action_scaling (see physiflow.envs.config.joint_action_scale)
 
     def tracking_contract(self) -> dict:
         """The :class:`~physiflow.envs.TrackingConfig` fields this tracker's observations and actions follow."""
-        return {"anchor_observation": self.anchor_observation, "action_scale": self.action_scale,
-                "control_dt": self.control_dt, "history": self.history, "future_steps": self.future_steps}
+        return {name: getattr(self, name) for name in CONTRACT_FIELDS}
+
+    def joint_action_scale(self) -> torch.Tensor:
+        """The residual per unit of action ``[29]`` (rad) that this tracker's actions are applied with."""
+        from physiflow.envs.config import joint_action_scale
+
+        return torch.as_tensor(joint_action_scale(action_scaling=self.action_scaling, action_scale=self.action_scale,
+                                                  pd_gains=self.pd_gains), dtype=torch.float32)
 
     @classmethod
     def for_task(cls, task_config, **sizes) -> TrackerConfig:
@@ -56,9 +64,14 @@ class TrackerConfig:
         from physiflow.envs.tracking import observation_sizes
 
         dims = observation_sizes(task_config)
-        contract = {k: getattr(task_config, k) for k in ("anchor_observation", "action_scale", "control_dt",
-                                                         "history", "future_steps")}
+        contract = {k: getattr(task_config, k) for k in CONTRACT_FIELDS}
         return cls(student_dim=dims["student"], teacher_dim=dims["teacher"], **contract, **sizes)
+
+
+CONTRACT_FIELDS = ("anchor_observation", "action_scale", "control_dt", "history", "future_steps", "pd_gains",
+                   "action_scaling")
+"""The task fields a tracker is bound to: what its observation holds, how its actions are applied, and the
+servos they drive (a tracker deployed in an env that differs in any of them is refused)."""
 
 
 def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
@@ -74,15 +87,17 @@ def mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
 class GaussianPolicyHead(nn.Module):
     """``obs [..., D] -> (loc [..., A], scale [..., A])``: normalised MLP mean, state-independent std."""
 
-    def __init__(self, norm: RunningNorm, in_dim: int, hidden: tuple[int, ...], action_dim: int, init_log_std: float):
+    def __init__(self, norm: RunningNorm, in_dim: int, hidden: tuple[int, ...], action_dim: int, init_log_std: float,
+                 *, layout: str = ""):
         super().__init__()
-        self.norm = norm
+        self.norm, self.layout = norm, layout  # layout: the observation contract, named when an input disagrees
         self.net = mlp(in_dim, hidden, action_dim)
         self.log_std = nn.Parameter(torch.full((action_dim,), init_log_std))
         nn.init.zeros_(self.net[-1].bias)
         self.net[-1].weight.data.mul_(0.01)  # start near the reference (zero residual)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        _check_width(obs, self.net[0].in_features, self.layout)
         loc = self.net(self.norm(obs))
         return loc, self.log_std.exp().expand_as(loc)
 
@@ -96,7 +111,16 @@ class ValueHead(nn.Module):
         self.net = mlp(in_dim, hidden, 1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        _check_width(obs, self.net[0].in_features, "")
         return self.net(self.norm(obs))
+
+
+def _check_width(obs: torch.Tensor, width: int, layout: str) -> None:
+    """A ``ValueError`` naming both layouts when an observation is not ``width`` wide."""
+    if obs.shape[-1] != width:
+        raise ValueError(f"the tracker takes {width}-d observations{layout} but got {obs.shape[-1]}-d ones: the env "
+                         "follows another tracking contract. Build a matching env with tracker.make_env(...) "
+                         "(make_env('tracking', **tracker.config.tracking_contract(), ...))")
 
 
 def gaussian_actor(head: GaussianPolicyHead, obs_key) -> ProbabilisticActor:
@@ -129,8 +153,11 @@ class MotionTracker(nn.Module):
         c = config
         self.teacher_norm = RunningNorm(c.teacher_dim)
         self.student_norm = RunningNorm(c.student_dim)
-        self.teacher_head = GaussianPolicyHead(self.teacher_norm, c.teacher_dim, c.hidden, c.action_dim, c.init_log_std)
-        self.student_head = GaussianPolicyHead(self.student_norm, c.student_dim, c.hidden, c.action_dim, c.init_log_std)
+        layout = f" (contract {c.tracking_contract()})"
+        self.teacher_head = GaussianPolicyHead(self.teacher_norm, c.teacher_dim, c.hidden, c.action_dim, c.init_log_std,
+                                               layout=layout)
+        self.student_head = GaussianPolicyHead(self.student_norm, c.student_dim, c.hidden, c.action_dim, c.init_log_std,
+                                               layout=layout)
         self.teacher_value = ValueHead(self.teacher_norm, c.teacher_dim, c.hidden)
         self.student_value = ValueHead(self.teacher_norm, c.teacher_dim, c.hidden)
         self.teacher_actor = gaussian_actor(self.teacher_head, teacher_key)
@@ -145,6 +172,28 @@ class MotionTracker(nn.Module):
         self.teacher_norm.update(batch.get(self.teacher_key))
         if self.student_key in batch.keys(include_nested=True):
             self.student_norm.update(batch.get(self.student_key))
+
+    def make_env(self, **kwargs):
+        """The batched tracking env this tracker was trained for: ``make_env("tracking", **kwargs)`` under the
+        tracker's contract (:meth:`TrackerConfig.tracking_contract`); a contract field in ``kwargs`` that
+        disagrees with the tracker's raises a ``ValueError`` naming both."""
+        from physiflow.envs import make_env
+
+        contract = self.config.tracking_contract()
+        clash = {k: (kwargs[k], v) for k, v in contract.items() if k in kwargs and kwargs[k] != v}
+        if clash:
+            raise ValueError(f"env settings {clash} (asked, trained) differ from the tracker's contract")
+        return make_env("tracking", **{**kwargs, **contract})
+
+    def check_task(self, task_config) -> None:
+        """A ``ValueError`` naming both when ``task_config`` (a :class:`~physiflow.envs.TrackingConfig`, or
+        any config with the fields it has) differs from the tracker's contract: gains, action scales, rates
+        or the observation layout it was trained with."""
+        mine = self.config.tracking_contract()
+        theirs = {k: getattr(task_config, k) for k in mine if hasattr(task_config, k)}
+        wrong = {k: (theirs[k], mine[k]) for k in theirs if _canonical(theirs[k]) != _canonical(mine[k])}
+        if wrong:
+            raise ValueError(f"the tracker was trained under another contract than the env's: {wrong} (env, tracker)")
 
     def deterministic_student(self) -> ProbabilisticActor:
         """The deployable policy: the student actor with the mean action (``"action"``) as its default
@@ -190,6 +239,10 @@ class MotionTracker(nn.Module):
             target[tuple(after)] = value[tuple(source_after)]
         grown.load_state_dict(state)
         return grown
+
+
+def _canonical(value):
+    return tuple(value) if isinstance(value, list) else value
 
 
 def _neutral(name: str, tensor: torch.Tensor) -> torch.Tensor:

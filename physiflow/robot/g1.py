@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
@@ -59,6 +60,60 @@ DEFAULT_PD_GAINS: Mapping[str, tuple[float, float]] = MappingProxyType({j: _gain
 ankle roll 40, waist roll/pitch 100, shoulders, elbows and wrist roll 40, wrist pitch/yaw 20; kd = kp / 20.
 Ankle pitch is stiff enough (200) for the robot to stand passively in the ``stand`` keyframe; with
 Unitree's deployment value of 40 it falls within two seconds and only a policy can balance it."""
+
+
+# Reflected rotor inertia (kg m^2) of the G1's motor types, as BeyondMimic and mjlab model them (motor rotor
+# inertia x gear ratio^2); the ankles and waist roll/pitch are driven by two 5020 motors through linkages.
+MOTOR_ARMATURE: Mapping[str, float] = MappingProxyType(
+    {"5020": 0.003609725, "7520_14": 0.010177520, "7520_22": 0.025101925, "4010": 0.00425})
+
+
+def _motor(joint: str) -> tuple[str, float]:
+    """(motor type, how many of it) driving one joint."""
+    rules = (("hip_roll", "7520_22", 1), ("knee", "7520_22", 1), ("hip", "7520_14", 1), ("waist_yaw", "7520_14", 1),
+             ("ankle", "5020", 2), ("waist", "5020", 2), ("wrist_pitch", "4010", 1), ("wrist_yaw", "4010", 1),
+             ("", "5020", 1))  # fmt: skip
+    return next((motor, count) for key, motor, count in rules if key in joint)
+
+
+def motor_armature(joint: str) -> float:
+    """The reflected motor inertia (kg m^2) of one joint (:data:`MOTOR_ARMATURE`)."""
+    motor, count = _motor(joint)
+    return count * MOTOR_ARMATURE[motor]
+
+
+def armature_pd_gains(*, frequency_hz: float = 10.0, damping_ratio: float = 2.0) -> Mapping[str, tuple[float, float]]:
+    """Joint name -> (kp, kd) of a second-order servo on each joint's motor armature ``a``:
+    ``kp = a * w^2``, ``kd = 2 * damping_ratio * a * w`` with ``w = 2 pi frequency_hz`` (BeyondMimic's and
+    mjlab's G1 gains at the defaults: 10 Hz, damping ratio 2)."""
+    w = 2.0 * np.pi * frequency_hz
+    return MappingProxyType({j: (motor_armature(j) * w * w, 2.0 * damping_ratio * motor_armature(j) * w)
+                             for j in G1_JOINT_NAMES})
+
+
+@dataclass(frozen=True)
+class ServoScheme:
+    """The PD servos of a G1 model: ``gains`` (joint -> (kp, kd)) and, where set, the joint ``armature`` that the
+    scheme writes into the model (joint -> kg m^2; ``None`` keeps the file's)."""
+
+    gains: Mapping[str, tuple[float, float]]
+    armature: Mapping[str, float] | None = None
+
+
+SERVO_SCHEMES: Mapping[str, ServoScheme] = MappingProxyType({
+    "stiff": ServoScheme(DEFAULT_PD_GAINS),
+    "armature": ServoScheme(armature_pd_gains(), MappingProxyType({j: motor_armature(j) for j in G1_JOINT_NAMES})),
+})  # fmt: skip
+"""The PD servo schemes by name: ``"stiff"`` (:data:`DEFAULT_PD_GAINS`, the model's armature; the robot stands
+passively) and ``"armature"`` (:func:`armature_pd_gains` on the motors' reflected inertia, which the model then
+carries as its joint armature: the peers' gains; only a policy keeps the robot up)."""
+
+
+def servo_scheme(name: str) -> ServoScheme:
+    """The :data:`SERVO_SCHEMES` entry ``name``; an unknown name raises a ``ValueError`` listing the known ones."""
+    if name not in SERVO_SCHEMES:
+        raise ValueError(f"unknown PD gain scheme {name!r}; known: {sorted(SERVO_SCHEMES)}")
+    return SERVO_SCHEMES[name]
 
 
 def builtin_model_path() -> Path:
@@ -113,6 +168,11 @@ def g1_mjcf(path: str | Path | None = None):
 @functools.cache
 def torque_limits() -> np.ndarray:
     """Per-joint torque limits ``[29]`` (Nm) of the built-in model, in :data:`G1_JOINT_NAMES` order."""
+    return _builtin_torque_limits().copy()
+
+
+@functools.cache
+def _builtin_torque_limits() -> np.ndarray:
     model = load_g1_model()
     return np.array([model.jnt_actfrcrange[model.joint(j).id, 1] for j in G1_JOINT_NAMES])
 
@@ -126,14 +186,22 @@ def pd_gain_arrays(gains: Mapping[str, tuple[float, float]] = DEFAULT_PD_GAINS) 
     return np.asarray(kp, dtype=float), np.asarray(kd, dtype=float)
 
 
-def attach_pd_servos(spec: mujoco.MjSpec, gains: Mapping[str, tuple[float, float]] = DEFAULT_PD_GAINS) -> None:
+def attach_pd_servos(spec: mujoco.MjSpec, gains: Mapping[str, tuple[float, float]] | str = DEFAULT_PD_GAINS) -> None:
     """Replace the G1's actuators by joint-position PD servos, one per joint in joint order (in place).
+
+    ``gains``: a joint -> (kp, kd) mapping, or the name of a :data:`SERVO_SCHEMES` entry (whose joint armature,
+    if it sets one, is written into the model too).
 
     Servo torque ``clip(kp * (ctrl - q) - kd * qdot, -limit, limit)`` with the joint's torque limit
     (``actuatorfrcrange``, or the built-in model's where a file leaves it unset); ``ctrl`` is the
     target joint angle and is not clipped to the joint range. Keyframes get their joint angles as
     ``ctrl`` so that resetting to a keyframe holds its pose.
     """
+    if isinstance(gains, str):
+        scheme = servo_scheme(gains)
+        gains = scheme.gains
+        for joint, armature in (scheme.armature or {}).items():
+            spec.joint(joint).armature = armature
     kp, kd = pd_gain_arrays(gains)
     for actuator in list(spec.actuators):
         spec.delete(actuator)

@@ -21,10 +21,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.record.loggers.csv import CSVLogger
 
+from physiflow.checkpoints import SHIPPED_STUDENT
 from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
 from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
 from physiflow.envs import make_env
-from physiflow.eval import SHIPPED_STUDENT
 from physiflow.losses.flow import FlowMatchingLoss
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
@@ -106,7 +106,8 @@ def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple
     with_learner.leverb = net
     learner = with_learner.policy("leverb", "physics")
     env = hierarchical_env(make_env("scene", num_envs=2, from_pixels=True, image_size=config.image_size,
-                                    mode="physics", seed=config.seed + 500), expert, learner)
+                                    mode="physics", seed=config.seed + 500, pd_gains=system.tracker.config.pd_gains),
+                           expert, learner)
     history = train_latent_verb_dagger(env, expert, learner, net, iterations=config.leverb_iterations,
                                        frames_per_iteration=config.leverb_frames, seed=config.seed)
     return net.eval(), history

@@ -31,19 +31,32 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from physiflow.envs import DomainRandomization, TrackingConfig, make_env
-from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE, StartNoise
+from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE, StartNoise, TrackingRewards
 from physiflow.losses.common import total_loss
-from physiflow.losses.tracking import LinearSchedule, TrackingPPOBCLoss, teacher_ppo_loss
+from physiflow.losses.tracking import LinearSchedule, TrackingPPOBCLoss, asymmetric_ppo_loss, teacher_ppo_loss
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion.library import MotionLibrary
+from physiflow.motion.tasks import TOLERANCES
 from physiflow.trainers import optimisation_step
+
+PEER_REWARDS = TrackingRewards(action_rate=0.01, foot_slip=0.02)
+"""The peers' reward balance for actions in [-1, 1]: the tracking kernels of :class:`TrackingRewards` with small
+penalties beside them, so that staying alive pays even under wide exploration (BeyondMimic's ratio)."""
+
+PHASES = ("ppo", "teacher", "student")
 
 
 @dataclass
 class TrackerTrainConfig:
-    """Stage-1 hyper-parameters (defaults: the CPU configuration; see the README for a GPU-scale one)."""
+    """Stage-1 hyper-parameters. The defaults are the peers' recipe (BeyondMimic, mjlab) at the CPU scale: one
+    asymmetric PPO stage on the student, armature-derived PD gains, per-joint action scales with actions in
+    [-1, 1], small penalties, terminations at the evaluation's position tolerance. :meth:`paper` gives the
+    paper's teacher -> student recipe as it was trained before (stiff gains, one action scale); see the README
+    for a GPU-scale configuration."""
 
-    phase: str = "teacher"  # "teacher" (PPO) or "student" (PPO + BC toward a trained teacher)
+    # "ppo": the student with an asymmetric critic, one stage; "teacher" (PPO) then "student" (PPO + BC toward
+    # a trained teacher): the paper's two phases
+    phase: str = "ppo"
     # "async": torchrl's AsyncCollector steps the envs in a second process while the PPO update runs here
     # (the batch being updated on was collected by the policy one update older; PPO's ratio uses the
     # recorded log-probs, so that is corrected for); "sync": torchrl's Collector in this process, on-policy
@@ -75,10 +88,34 @@ class TrackerTrainConfig:
     anchor_observation: str = "pose"  # the anchor error in the student's input (see TrackingConfig)
     hold_seconds: float = 2.0  # episodes run on past a clip's end, holding its last frame (as the scenes do)
     start_noise: StartNoise = field(default_factory=lambda: BEYONDMIMIC_START_NOISE)
+    pd_gains: str = "armature"  # the PD servo scheme (physiflow.robot.SERVO_SCHEMES); the deployed PD is this one
+    action_scaling: str = "torque"  # per-joint residual scales, actions in [-1, 1] (TrackingConfig.action_scaling)
+    rewards: TrackingRewards = field(default_factory=lambda: PEER_REWARDS)
+    max_anchor_drift: float = TOLERANCES["position_m"]  # terminate where the evaluation's tasks would fail
+    contacts: str = "pairs"  # training physics: explicit contact pairs (physiflow.envs.contacts); evaluation: full
+    solver: str = "fast"  # training physics: few solver iterations; evaluation: the model's
+    init_log_std: float = -2.3  # initial exploration std exp(-2.3) = 0.1 of each joint's action range
+    world_every_minutes: float = 10.0  # a nine-task ground-truth-motion evaluation in physics this often (0: off)
+    world_episodes: int = 1  # episodes per task of that evaluation (fixed seeds)
+    world_seed: int = 1000
     seed: int = 0
     eval_every: int = 100  # iterations
     checkpoint_every: int = 25
     eval_clips: int = 4  # held-out clips evaluated (first ones of the validation split)
+
+    def __post_init__(self):
+        if self.phase not in PHASES:
+            raise ValueError(f"phase must be one of {list(PHASES)}, got {self.phase!r}")
+        self.task_config()  # an unknown gain scheme or action scaling is named here, before any env is built
+
+    @classmethod
+    def paper(cls, **overrides) -> TrackerTrainConfig:
+        """The recipe the shipped student was trained with: teacher -> student phases, stiff gains, one action
+        scale (0.25 rad, actions in +-4), :class:`TrackingRewards`' penalties, no drift termination, the full
+        contact model and solver."""
+        recipe = {"phase": "teacher", "pd_gains": "stiff", "action_scaling": "uniform", "rewards": TrackingRewards(),
+                  "max_anchor_drift": math.inf, "init_log_std": -1.0, "contacts": "full", "solver": "exact"}
+        return cls(**{**recipe, **overrides})
 
     @property
     def frames_per_batch(self) -> int:
@@ -87,7 +124,9 @@ class TrackerTrainConfig:
     def task_kwargs(self) -> dict:
         """The :class:`TrackingConfig` fields of the task trained on (``make_env("tracking", **task_kwargs())``)."""
         return {"timestep": self.timestep, "randomization": self.randomization, "hold_seconds": self.hold_seconds,
-                "anchor_observation": self.anchor_observation, "start_noise": self.start_noise}
+                "anchor_observation": self.anchor_observation, "start_noise": self.start_noise,
+                "pd_gains": self.pd_gains, "action_scaling": self.action_scaling, "rewards": self.rewards,
+                "max_anchor_drift": self.max_anchor_drift, "contacts": self.contacts, "solver": self.solver}
 
     def task_config(self) -> TrackingConfig:
         """The tracking task trained on."""
@@ -107,8 +146,6 @@ class TrackerTrainer:
 
     def __init__(self, library: MotionLibrary, config: TrackerTrainConfig, out_dir: str | Path, *,
                  tracker: MotionTracker | None = None, eval_library: MotionLibrary | None = None):
-        if config.phase not in ("teacher", "student"):
-            raise ValueError(f"phase must be 'teacher' or 'student', got {config.phase!r}")
         if config.collector not in ("async", "sync"):
             raise ValueError(f"collector must be 'async' or 'sync', got {config.collector!r}")
         if config.backend == "warp" and config.collector != "sync":
@@ -117,13 +154,13 @@ class TrackerTrainer:
         self.out_dir = Path(out_dir)
         torch.manual_seed(config.seed)
         self.env = training_env(library, config, config.seed)
-        self.tracker = (tracker or MotionTracker(TrackerConfig.for_task(config.task_config()))).to(config.device)
-        if self.tracker.config.tracking_contract() != TrackerConfig.for_task(config.task_config()).tracking_contract():
-            raise ValueError(f"the tracker's contract {self.tracker.config.tracking_contract()} differs from the "
-                             f"training task's {TrackerConfig.for_task(config.task_config()).tracking_contract()}")
+        fresh = TrackerConfig.for_task(config.task_config(), init_log_std=config.init_log_std)
+        self.tracker = (tracker or MotionTracker(fresh)).to(config.device)
+        self.tracker.check_task(config.task_config())
         self.loss = self._make_loss()
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr, fused=True)
         self.iteration, self.frames = 0, 0
+        self.best_world_success = -1.0  # the best world_success so far (its policy: best_<phase>.safetensors)
         self.iteration_ends: list[float] = []  # perf_counter() at the end of each iteration of the last train()
         self._weight_sync: SharedMemWeightSyncScheme | None = None
         self.logger = CSVLogger(exp_name=config.phase, log_dir=str(self.out_dir / "logs"))
@@ -154,9 +191,10 @@ class TrackerTrainer:
 
     def _make_loss(self):
         c = self.config
-        if c.phase == "teacher":
-            return teacher_ppo_loss(self.tracker, gamma=c.gamma, lmbda=c.lmbda, clip_epsilon=c.clip_epsilon,
-                                    entropy_coeff=c.entropy_coeff)
+        if c.phase in ("teacher", "ppo"):
+            make = teacher_ppo_loss if c.phase == "teacher" else asymmetric_ppo_loss
+            return make(self.tracker, gamma=c.gamma, lmbda=c.lmbda, clip_epsilon=c.clip_epsilon,
+                        entropy_coeff=c.entropy_coeff)
         self.tracker.student_value.load_state_dict(self.tracker.teacher_value.state_dict())
         loss = TrackingPPOBCLoss(
             self.tracker.student_actor, self.tracker.student_critic, self.tracker.teacher_actor, bc_type=c.bc_type,
@@ -237,6 +275,7 @@ class TrackerTrainer:
         remaining = max(c.total_frames - self.frames, c.frames_per_batch)
         collector = self._make_collector(remaining)
         start, self.iteration_ends = time.perf_counter(), []
+        self._last_world = start
         progress = tqdm(total=remaining, desc=f"tracker {c.phase}", unit="frame")
         try:
             row = self._train_loop(collector, progress, start, max_minutes)
@@ -265,6 +304,9 @@ class TrackerTrainer:
             last = now
             if self.eval_library is not None and self.iteration % c.eval_every == 0:
                 row.update({f"eval_{k}": v for k, v in self.evaluate().items() if isinstance(v, float)})
+            if c.world_every_minutes > 0 and now - self._last_world > 60 * c.world_every_minutes:
+                row.update(self._world_checkpoint())
+                self._last_world = time.perf_counter()
             for key, value in row.items():
                 self.logger.log_scalar(key, value, step=self.frames)
             if self.iteration % c.checkpoint_every == 0:
@@ -290,13 +332,47 @@ class TrackerTrainer:
             stats["failure_rate"] = float(batch["next", "terminated"].squeeze(-1)[done].float().mean())
         return stats
 
+    def _cpu_tracker(self) -> MotionTracker:
+        return self.tracker if self.config.device == "cpu" else copy.deepcopy(self.tracker).cpu()
+
     def evaluate(self) -> dict[str, float]:
         """Closed-loop evaluation of the current policy on the first held-out clips (1 kHz, no DR)."""
         from physiflow.eval.tracking import evaluate_tracker
 
         clips = self.eval_library.clips[: self.config.eval_clips]
-        tracker = self.tracker if self.config.device == "cpu" else copy.deepcopy(self.tracker).cpu()
-        return evaluate_tracker(tracker, clips, policy=self.config.phase)["summary"]
+        policy = "teacher" if self.config.phase == "teacher" else "student"
+        return evaluate_tracker(self._cpu_tracker(), clips, policy=policy)["summary"]
+
+    def world_success(self) -> dict[str, float]:
+        """The deployable student on the nine tasks' ground-truth motion in the scenes, in physics at 1 kHz
+        (``world_episodes`` per task, seeds from ``world_seed``): ``world_success`` (mean over tasks),
+        ``world_falls`` (share of episodes that fell) and ``world_success_<task>``. Training's random state is
+        left as it was."""
+        from physiflow.eval.tasks import run_episodes
+        from physiflow.modules.system import GroundTruthSystem
+        from physiflow.motion.tasks import TASKS
+
+        c = self.config
+        system = GroundTruthSystem(self._cpu_tracker())
+        with torch.random.fork_rng(), torch.no_grad():
+            records = {task: run_episodes(system, "ground_truth_motion", "physics", task, episodes=c.world_episodes,
+                                          seed=c.world_seed) for task in TASKS}
+        per_task = {task: float(np.mean([r["success"] for r in rs])) for task, rs in records.items()}
+        falls = [r["fell"] for rs in records.values() for r in rs]
+        return {"world_success": float(np.mean(list(per_task.values()))), "world_falls": float(np.mean(falls)),
+                **{f"world_success_{task}": v for task, v in per_task.items()}}
+
+    def _world_checkpoint(self) -> dict[str, float]:
+        """:meth:`world_success`, keeping the best policy by it (``checkpoints/best_<phase>.safetensors``)."""
+        if self.config.phase == "teacher":
+            return {}
+        result = self.world_success()
+        if result["world_success"] > self.best_world_success:
+            self.best_world_success = result["world_success"]
+            self.tracker.save(self.out_dir / "checkpoints" / f"best_{self.config.phase}.safetensors",
+                              extra={"phase": self.config.phase, "frames": str(self.frames),
+                                     "world_success": str(self.best_world_success)})
+        return result
 
     # ----------------------------------------------------------------- checkpoints
     def save_checkpoint(self) -> Path:
@@ -310,6 +386,7 @@ class TrackerTrainer:
         tensors["loss_schedule_step"] = self.loss.schedule_step.clone() if hasattr(self.loss, "schedule_step") \
             else torch.zeros((), dtype=torch.long)
         meta.update(iteration=str(self.iteration), frames=str(self.frames),
+                    best_world_success=str(self.best_world_success),
                     config=json.dumps(dataclasses.asdict(self.config), default=str))
         save_file(tensors, str(folder / f"{self.config.phase}_state.safetensors"), metadata=meta)
         return path
@@ -333,6 +410,7 @@ class TrackerTrainer:
         if hasattr(self.loss, "schedule_step"):
             self.loss.schedule_step.copy_(tensors["loss_schedule_step"])
         self.iteration, self.frames = int(meta["iteration"]), int(meta["frames"])
+        self.best_world_success = float(meta.get("best_world_success", -1.0))
         self.env.set_seed(self.config.seed + self.iteration)  # fresh episodes, a seed that depends on progress
 
     def _restore_sampling_weights(self, saved: torch.Tensor, path: Path) -> None:
