@@ -237,3 +237,60 @@ def test_train_system_runs_every_stage_and_the_baseline_at_a_tiny_scale(tmp_path
     assert all(loaded.available(v, "physics") for v in ("physiflow", "no_stage4", "leverb"))
     for name, value in system.leverb.state_dict().items():  # the trained baseline is the one saved
         torch.testing.assert_close(loaded.leverb.state_dict()[name], value, msg=name)
+
+
+def test_a_damaged_system_folder_is_refused_naming_the_file(system, tmp_path):
+    import json
+
+    folder = system.save(tmp_path / "system")
+    index = folder / "system.json"
+    good = index.read_text()
+    index.write_text(good[:-20])
+    with pytest.raises(ValueError, match=r"system\.json.*not valid JSON"):
+        PhysiFlowSystem.load(folder)
+    index.write_text(json.dumps({"hierarchy": {}}))
+    with pytest.raises(ValueError, match="incomplete system index"):
+        PhysiFlowSystem.load(folder)
+    index.write_text(good)
+    (folder / "leverb.safetensors").rename(folder / "moved.safetensors")
+    with pytest.raises(ValueError, match=r"brain files missing.*leverb: leverb\.safetensors"):
+        PhysiFlowSystem.load(folder)
+    (folder / "moved.safetensors").rename(folder / "leverb.safetensors")
+    payload = json.loads(good)
+    payload["hierarchy"]["horizon"] = 12
+    payload["hierarchy"]["execute"] = 5
+    index.write_text(json.dumps(payload))
+    with pytest.raises(ValueError, match=r"flow\.horizon = 10 \(system\.json: 12\)"):
+        PhysiFlowSystem.load(folder)
+
+
+def test_a_damaged_dataset_index_is_refused_naming_the_file(tmp_path):
+    from physiflow.data.vla_dataset import VLADataset
+
+    (tmp_path / "index.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"index\.json.*not valid JSON"):
+        VLADataset(tmp_path)
+    (tmp_path / "index.json").write_text("[]")
+    with pytest.raises(ValueError, match="needs an 'episodes' list"):
+        VLADataset(tmp_path)
+
+
+def test_a_config_built_text_tower_loads_without_transformers_warnings(system, tmp_path, caplog):
+    import logging
+
+    path = system.intent.save(tmp_path / "intent.safetensors")
+    with caplog.at_level(logging.WARNING, logger="transformers"):
+        IntentCVAE.load(path)
+    assert not [r for r in caplog.records if "token_id" in r.getMessage()]
+    text = IntentCVAE.load(path).text
+    config = text.get_base_model().config if hasattr(text, "get_base_model") else text.config
+    assert config.bos_token_id is None and config.eos_token_id is None
+
+
+def test_the_scene_runs_the_trackers_own_servos():
+    from physiflow.envs import make_dm_env
+    from physiflow.robot import SERVO_SCHEMES, pd_gain_arrays
+
+    env = make_dm_env("scene", scene_task="raise_arm", mode="physics", pd_gains="armature")
+    kp, _ = pd_gain_arrays(SERVO_SCHEMES["armature"].gains)
+    assert env.physics.model.actuator_gainprm[:, 0] == pytest.approx(kp)

@@ -300,3 +300,104 @@ def test_eval_tracking_usage_errors_exit_2(tmp_path, capsys):
         with pytest.raises(SystemExit) as exit_info:
             main(["tracking", *args, "--json", str(tmp_path / "x.json")])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_armature_gains_follow_the_second_order_rule_and_unknown_schemes_are_named():
+    import math
+
+    import numpy as np
+
+    from physiflow.envs import TrackingConfig
+    from physiflow.robot import SERVO_SCHEMES, pd_gain_arrays, servo_scheme
+    from physiflow.robot.g1 import G1_JOINT_NAMES, motor_armature
+
+    kp, kd = pd_gain_arrays(SERVO_SCHEMES["armature"].gains)
+    armature = np.array([motor_armature(j) for j in G1_JOINT_NAMES])
+    w = 2 * math.pi * 10
+    assert kp == pytest.approx(armature * w * w) and kd == pytest.approx(4 * armature * w)
+    knee, wrist = G1_JOINT_NAMES.index("left_knee_joint"), G1_JOINT_NAMES.index("left_wrist_yaw_joint")
+    assert kp[knee] == pytest.approx(99.1, abs=0.05) and kp[wrist] == pytest.approx(16.8, abs=0.05)  # BeyondMimic's
+    with pytest.raises(ValueError, match=r"unknown PD gain scheme 'soft'.*armature.*stiff"):
+        servo_scheme("soft")
+    with pytest.raises(ValueError, match="unknown PD gain scheme"):
+        TrackingConfig(pd_gains="soft")
+    with pytest.raises(ValueError, match="unknown action_scaling"):
+        TrackingConfig(action_scaling="cubic")
+
+
+def test_torque_scaled_actions_lie_in_unit_box_and_reach_the_torque_limit():
+    import numpy as np
+
+    from physiflow.envs import make_env
+    from physiflow.envs.config import joint_action_scale
+    from physiflow.robot import SERVO_SCHEMES, pd_gain_arrays, torque_limits
+
+    env = make_env("tracking", num_envs=1, pd_gains="armature", action_scaling="torque")
+    assert float(env.action_spec.space.high.max()) == 1.0 and float(env.action_spec.space.low.min()) == -1.0
+    scale = joint_action_scale(action_scaling="torque", action_scale=0.25, pd_gains="armature")
+    kp, _ = pd_gain_arrays(SERVO_SCHEMES["armature"].gains)
+    assert np.allclose(scale * kp, torque_limits())
+
+
+def test_the_pairs_contact_preset_keeps_the_feet_on_the_floor():
+    import mujoco
+    import numpy as np
+
+    from physiflow.envs import TrackingConfig
+    from physiflow.envs.suite import tracking_spec
+    from physiflow.robot import stand_qpos
+
+    with pytest.raises(ValueError, match=r"unknown contact preset 'some'.*full.*pairs"):
+        TrackingConfig(contacts="some")
+    with pytest.raises(ValueError, match="unknown solver preset"):
+        TrackingConfig(solver="slow")
+    model = tracking_spec(TrackingConfig(contacts="pairs", solver="fast")).compile()
+    assert model.opt.iterations == 4 and model.opt.ls_iterations == 6
+    data = mujoco.MjData(model)
+    data.qpos[:] = stand_qpos(model)
+    data.ctrl[:] = data.qpos[7:]
+    for _ in range(1000):  # 1 s standing under the stiff servos
+        mujoco.mj_step(model, data)
+    names = {tuple(sorted((model.geom(c.geom1).name, model.geom(c.geom2).name))) for c in data.contact[:data.ncon]}
+    assert names and names <= {("floor", "left_foot"), ("floor", "right_foot")}
+    assert 0.7 < data.qpos[2] < 0.85 and np.isfinite(data.qpos).all()
+
+
+def test_the_asymmetric_stage_trains_the_student_with_a_privileged_critic_and_resumes(tmp_path):
+    from physiflow.envs.tracking import default_tracking_clips
+    from physiflow.losses import asymmetric_ppo_loss
+    from physiflow.motion.library import MotionLibrary
+    from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
+
+    library = MotionLibrary(list(default_tracking_clips()[:2]), with_bodies=False)
+    config = TrackerTrainConfig(num_envs=2, steps_per_env=4, total_frames=16, collector="sync",
+                                world_every_minutes=0.0, checkpoint_every=1)
+    trainer = TrackerTrainer(library, config, tmp_path)
+    loss = asymmetric_ppo_loss(trainer.tracker)
+    assert loss.actor_network.in_keys[0] == ("observation", "student")
+    assert loss.critic_network.in_keys == [("observation", "teacher")]
+    assert trainer.tracker.config.pd_gains == "armature" and trainer.tracker.config.action_scaling == "torque"
+    trainer.train()
+    assert trainer.frames == 16 and (tmp_path / "checkpoints" / "ppo_state.safetensors").is_file()
+    resumed = TrackerTrainer(library, TrackerTrainConfig(**{**config.__dict__, "total_frames": 32}), tmp_path)
+    resumed.load_checkpoint(tmp_path / "checkpoints")
+    assert resumed.frames == 16 and resumed.iteration == 2
+    for a, b in zip(resumed.tracker.parameters(), trainer.tracker.parameters(), strict=True):
+        assert torch.equal(a, b)
+    resumed.train()
+    assert resumed.frames == 32
+
+
+def test_a_tracker_is_refused_by_an_env_of_another_contract_naming_both():
+    from physiflow.envs import TrackingConfig, make_env
+    from physiflow.modules.tracker import MotionTracker, TrackerConfig
+
+    tracker = MotionTracker(TrackerConfig.for_task(TrackingConfig(anchor_observation="none")))
+    with pytest.raises(ValueError, match=r"pd_gains.*\('armature', 'stiff'\)"):
+        tracker.check_task(TrackingConfig(anchor_observation="none", pd_gains="armature"))
+    with pytest.raises(ValueError, match=r"takes 506-d observations.*got 515-d.*tracker\.make_env"):
+        make_env("tracking", num_envs=1).rollout(1, tracker.deterministic_student())
+    with pytest.raises(ValueError, match="differ from the tracker's contract"):
+        tracker.make_env(num_envs=1, anchor_observation="pose")
+    td = tracker.make_env(num_envs=2).rollout(2, tracker.deterministic_student())
+    assert td.shape == (2, 2)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -58,13 +59,16 @@ def _tasks(args: argparse.Namespace) -> dict:
         system = GroundTruthSystem(MotionTracker.load(args.tracker))
     else:
         system = PhysiFlowSystem.load(args.system)
+    if args.planning_anchor is not None:
+        system.hierarchy = dataclasses.replace(system.hierarchy, condition_on=args.planning_anchor)
     rows = evaluate_tasks(system, args.out, variants=args.variants, modes=args.modes, tasks=args.tasks,
                           episodes=args.episodes, seed=args.seed, pushes=args.pushes)
     print((args.out / "table2.md").read_text())
     episodes = json.loads((args.out / "episodes.json").read_text())
     return {"system": str(args.system) if args.system else None,
             "tracker": str(args.tracker) if args.tracker else None,
-            "episodes": args.episodes, "seed": args.seed, "pushes": args.pushes, "rows": rows,
+            "episodes": args.episodes, "seed": args.seed, "pushes": args.pushes,
+            "planning_anchor": system.hierarchy.condition_on, "rows": rows,
             "episode_records": episodes}
 
 
@@ -84,14 +88,21 @@ def _add_tasks_parser(sub) -> None:
                        help="physiflow, no_stage4, no_curriculum, ground_truth_motion, leverb (default: all)")
     tasks.add_argument("--modes", nargs="+", default=None, help="kinematic, open_loop, physics (default: all)")
     tasks.add_argument("--tasks", nargs="+", default=None, help="names of physiflow.motion.TASKS (default: all nine)")
+    tasks.add_argument("--planning-anchor", default=None,
+                       help="where each chunk is planned from: robot, reference or reanchored "
+                            "(HierarchyConfig.condition_on; default: the system's)")
     tasks.add_argument("--out", type=Path, default=Path("outputs/eval_tasks"))
     tasks.add_argument("--json", type=Path, required=True)
 
 
 def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Names checked against the package's lists (imported only now), defaults filled in; exit 2 on a bad one."""
+    from physiflow.modules.hierarchy import PLANNING_ANCHORS
     from physiflow.modules.system import MODES, VARIANTS
     from physiflow.motion import TASKS
+
+    if args.planning_anchor is not None and args.planning_anchor not in PLANNING_ANCHORS:
+        parser.error(f"--planning-anchor: unknown {args.planning_anchor!r}; expected one of {list(PLANNING_ANCHORS)}")
 
     for name, known in (("variants", VARIANTS), ("modes", MODES), ("tasks", TASKS)):
         given = getattr(args, name)
@@ -127,6 +138,53 @@ def _intent(args: argparse.Namespace) -> dict:
     return result
 
 
+def _planner(args: argparse.Namespace) -> dict:
+    from physiflow.eval.planner import evaluate_planner
+    from physiflow.modules.system import PhysiFlowSystem
+
+    system = PhysiFlowSystem.load(args.system)
+    result = evaluate_planner(system, args.out, episodes=args.episodes, seed=args.seed, tasks=args.tasks,
+                              workers=args.workers)
+    result["system"] = str(args.system)
+    for name in ("ceiling_posterior", "ceiling_prior", "ceiling_posterior_min", "z_sensitivity", "z_follow"):
+        print(f"{name:24s} {result[name]: .4f}")
+    for task, value in result["ceiling_posterior_per_task"].items():
+        prior = result["ceiling_prior_per_task"][task]
+        print(f"ceiling_posterior[{task}]".ljust(24) + f" {value: .4f}  prior {prior:.4f}")
+    return result
+
+
+def _add_planner_parser(sub) -> None:
+    planner = sub.add_parser("planner", help="the planner's ceiling on held-out episodes, scene-free: the flow "
+                                             "model in closed loop on the CVAE's posterior and prior latents")
+    planner.add_argument("--system", type=Path, default=SHIPPED_SYSTEM, help="system folder (default: the shipped one)")
+    planner.add_argument("--episodes", type=positive_int, default=27, help="held-out episodes (the tasks in turn)")
+    planner.add_argument("--seed", type=int, default=None, help="dataset seed (default: the evaluation's own)")
+    planner.add_argument("--tasks", nargs="+", default=None, help="names of physiflow.motion.TASKS (default: all nine)")
+    planner.add_argument("--workers", type=positive_int, default=2, help="processes generating the episodes")
+    planner.add_argument("--out", type=Path, default=Path("outputs/eval_planner"), help="where episodes are cached")
+    planner.add_argument("--json", type=Path, required=True)
+
+
+def _check_planner_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Unknown tasks and a system folder without a flow model are refused before any work (exit 2)."""
+    from physiflow.eval.planner import PLANNER_SEED
+    from physiflow.modules.checkpoint import read_json
+    from physiflow.motion import TASKS
+
+    unknown = [t for t in args.tasks or () if t not in TASKS]
+    if unknown:
+        parser.error(f"--tasks: unknown {unknown}; expected some of {list(TASKS)}")
+    args.tasks = list(args.tasks) if args.tasks else list(TASKS)
+    args.seed = PLANNER_SEED if args.seed is None else args.seed
+    try:
+        files = read_json(args.system / "system.json", what="the system's index").get("files", {})
+    except ValueError as error:
+        parser.error(f"--system: {error}")
+    if "flow" not in files:
+        parser.error(f"--system {args.system}: the system has no flow model (system.json lists {sorted(files)})")
+
+
 def _add_intent_parser(sub) -> None:
     intent = sub.add_parser("intent", help="Table I metrics, z_use_gap and goal_probe_r2 of a system's intent CVAE "
                                            "on freshly generated held-out episodes")
@@ -155,14 +213,19 @@ def main(argv: list[str] | None = None) -> int:
     tracking.add_argument("--json", type=Path, required=True)
     _add_tasks_parser(sub)
     _add_intent_parser(sub)
+    _add_planner_parser(sub)
     args = parser.parse_args(argv)
     args.argv = argv
     if args.json.is_dir():
         parser.error(f"--json {args.json} is a folder; give a file path")
     if args.name == "tasks":
         _check_tasks_arguments(parser, args)
+    if args.name == "planner":
+        _check_planner_arguments(parser, args)
     if args.name == "tasks":
         result = _tasks(args)
+    elif args.name == "planner":
+        result = _planner(args)
     elif args.name == "intent":
         result = _intent(args)
     else:

@@ -46,10 +46,37 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from physiflow.envs.config import PROPRIO_DIM
 from physiflow.envs.tracking import reference_features, state_anchor_error
 from physiflow.modules.chunking import fuse_chunks, heading_to_world, world_to_frame, world_to_heading_state
-from physiflow.robot.conventions import NUM_JOINTS, STATE_DIM
+from physiflow.robot.conventions import NUM_JOINTS, STATE_DIM, matrix_to_rot6d, rot6d_to_matrix
 from physiflow.robot.kinematics import TorchForwardKinematics
 
 STATE = "hierarchy"
+
+
+PLANNING_ANCHORS = ("robot", "reference", "reanchored")
+"""Where a new chunk is planned from (:func:`planning_anchor`)."""
+
+
+def planning_anchor(rule: str, robot: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """The world state ``[B, 38]`` a new chunk starts from, by ``rule``: ``"robot"``: the measured state
+    ``robot [B, 38]``; ``"reference"``: the last reference frame ``reference [B, 38]``; ``"reanchored"``: the
+    reference's own pose (joints, height, tilt) re-placed at the robot's measured xy and yaw, so that drift
+    is corrected while the tracker's joint error is not fed back into the plan."""
+    if rule == "robot":
+        return robot
+    if rule == "reference":
+        return reference
+    if rule != "reanchored":
+        raise ValueError(f"unknown planning anchor {rule!r}; known: {list(PLANNING_ANCHORS)}")
+    rotation = rot6d_to_matrix(reference[:, 3:9])
+    turn = _yaw(rot6d_to_matrix(robot[:, 3:9])) - _yaw(rotation)
+    c, s, zero, one = torch.cos(turn), torch.sin(turn), torch.zeros_like(turn), torch.ones_like(turn)
+    rz = torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=-1).reshape(-1, 3, 3)
+    return torch.cat([robot[:, :2], reference[:, 2:3], matrix_to_rot6d(rz @ rotation), reference[:, 9:]], dim=-1)
+
+
+def _yaw(rotation: torch.Tensor) -> torch.Tensor:
+    """Heading angle ``[B]`` of rotation matrices ``[B, 3, 3]``."""
+    return torch.atan2(rotation[:, 1, 0], rotation[:, 0, 0])
 
 
 @dataclass(frozen=True)
@@ -60,14 +87,15 @@ class HierarchyConfig:
     horizon: int = 10  # frames per chunk
     latent_dim: int = 256
     fuse: float = 0.0  # overlap fusion of consecutive chunks (0 = off), see fuse_chunks
-    condition_on: str = "robot"  # plan from the robot's measured state, or "reference" (the last frame)
+    condition_on: str = "robot"  # the planning anchor, one of PLANNING_ANCHORS (see planning_anchor)
     history: int = 5  # proprioception frames in the observation
     state_key: tuple[str, ...] = ("observation", "state")
     state_root: str = STATE  # where the recurrent state lives (two hierarchies in one TensorDict need two)
 
     def __post_init__(self):
-        if self.condition_on not in ("robot", "reference"):
-            raise ValueError(f"condition_on must be 'robot' or 'reference', got {self.condition_on!r}")
+        if self.condition_on not in PLANNING_ANCHORS:
+            raise ValueError(f"condition_on must be one of {list(PLANNING_ANCHORS)} (the planning anchors), got "
+                             f"{self.condition_on!r}")
         if not 1 <= self.execute <= self.horizon - 1:
             raise ValueError(f"execute must be in [1, horizon - 1] = [1, {self.horizon - 1}], got {self.execute}")
 
@@ -340,7 +368,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         z = self._run("intent", self.intent, sub).get(Z_VL)
         state["z_vl"][rows] = z.to(state["z_vl"].dtype)
         if self.planner is not None:
-            anchor = robot[rows] if self.config.condition_on == "robot" else state["reference"][rows]
+            anchor = planning_anchor(self.config.condition_on, robot[rows], state["reference"][rows])
             chunk = self._run("planner", self.planner, sub.set(ANCHOR, anchor)).get(CHUNK)
             leftover = state["chunk"][rows, self.config.execute :]
             started = state["step"][rows, 0] == 0
@@ -407,16 +435,22 @@ def rollout_chunks(generate, start_world: torch.Tensor, z: torch.Tensor, *, chun
                    fuse: float = 0.0, horizon: int = 10) -> torch.Tensor:
     """Autonomous generation through the hierarchy the policy runs: ``generate(z, state_heading) ->
     chunk_heading [B, horizon, 38]`` as the planner, each chunk conditioned on the last executed frame, the
-    frames played back kinematically (:class:`KinematicController`). ``start_world [B, 38]``, ``z [B, D]``;
-    returns the executed world states ``[B, chunks * execute, 38]``."""
+    frames played back kinematically (:class:`KinematicController`). ``start_world [B, 38]``; ``z [B, D]`` (one
+    latent throughout) or ``[B, chunks, D]`` (a latent per chunk); returns the executed world states
+    ``[B, chunks * execute, 38]``."""
     batch, rows = start_world.shape[0], torch.arange(start_world.shape[0], device=start_world.device)
+    per_chunk = z if z.dim() == 3 else z[:, None].expand(-1, chunks, -1)
+    if per_chunk.shape[:2] != (batch, chunks):
+        raise ValueError(f"z: expected [{batch}, D] or [{batch}, {chunks}, D], got {tuple(z.shape)}")
     config = HierarchyConfig(execute=execute, horizon=horizon, latent_dim=z.shape[-1], fuse=fuse,
                              condition_on="reference")
-    policy = HierarchicalPolicy(intent=TaskIntent(z, task_key="row"), planner=GeneratorPlanner(generate),
-                                controller=KinematicController(), config=config)
-    td = TensorDict({config.state_key: start_world, "row": rows}, batch_size=[batch])
+    intent = TaskIntent(per_chunk.reshape(batch * chunks, -1), task_key="latent_index")
+    policy = HierarchicalPolicy(intent=intent, planner=GeneratorPlanner(generate), controller=KinematicController(),
+                                config=config)
+    td = TensorDict({config.state_key: start_world, "latent_index": rows * chunks}, batch_size=[batch])
     frames = []
-    for _ in range(chunks * execute):
+    for step in range(chunks * execute):
         frames.append(policy(td).get(ACTION))
-        td = td.get("next").update({config.state_key: frames[-1], "row": rows})
+        chunk = min((step + 1) // execute, chunks - 1)
+        td = td.get("next").update({config.state_key: frames[-1], "latent_index": rows * chunks + chunk})
     return torch.stack(frames, dim=1)

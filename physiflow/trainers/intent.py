@@ -142,3 +142,16 @@ def prior_latents(model: IntentCVAE, samples: TensorDictBase, *, batch_size: int
     """The prior mean ``z_vl [N, D]`` of every sample (what the flow model is conditioned on at inference)."""
     model.eval()
     return torch.cat([model.prior(encode_samples(model, part)[0])[0] for part in samples.split(batch_size)])
+
+
+@torch.no_grad()
+def posterior_latents(model: IntentCVAE, samples: TensorDictBase, *, batch_size: int = 256) -> torch.Tensor:
+    """The posterior mean ``[N, D]`` of every sample given its true future motion (what the CVAE's decoder
+    reproduces the future from)."""
+    model.eval()
+    motion_key = CVAECurriculumLoss.default_keys().motion
+    out = []
+    for part in samples.split(batch_size):
+        feature, _ = encode_samples(model, part)
+        out.append(model.posterior(feature, model.standardize(part[motion_key]), model.prior(feature)[0])[0])
+    return torch.cat(out)

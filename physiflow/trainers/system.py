@@ -37,7 +37,13 @@ from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, synthesize
 from physiflow.motion.tasks import NUM_TASKS
 from physiflow.trainers.flow import train_generator
-from physiflow.trainers.intent import ViewAugmentation, prepare_samples, prior_latents, train_intent
+from physiflow.trainers.intent import (
+    ViewAugmentation,
+    posterior_latents,
+    prepare_samples,
+    prior_latents,
+    train_intent,
+)
 from physiflow.trainers.leverb import train_latent_verb_dagger
 
 
@@ -59,6 +65,7 @@ class SystemTrainingConfig:
     augment_shift_px: int = 0  # ViewAugmentation of the CVAE's training views (0 and 0.0: off)
     augment_brightness: float = 0.0
     flow_steps: int = 600
+    flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
     finetune_steps: int = 40
     leverb_iterations: int = 3
     leverb_frames: int = 600  # frames collected per DAgger iteration
@@ -69,6 +76,27 @@ class SystemTrainingConfig:
     leverb: str | None = None  # a trained LatentVerbPolicy checkpoint to reuse (its DAgger is skipped)
     no_curriculum_ablation: bool = False  # also train stages 2-4 with the CVAE curriculum off (Table II ablation)
     seed: int = 0
+
+    def __post_init__(self):
+        if self.flow_latents not in FLOW_LATENTS:
+            raise ValueError(f"flow_latents must be one of {list(FLOW_LATENTS)}, got {self.flow_latents!r}")
+
+
+FLOW_LATENTS = ("prior", "posterior", "mix")
+"""What stage 3 conditions the flow on: the CVAE prior's mean (what inference has), the posterior's mean given the
+true future (a latent that decides the motion), or each sample's one or the other at random."""
+
+
+def stage3_latents(intent: IntentCVAE, samples: TensorDictBase, which: str, *, seed: int = 0) -> torch.Tensor:
+    """``z_vl [N, D]`` of every sample for stage 3 (see :data:`FLOW_LATENTS`)."""
+    prior = prior_latents(intent, samples).detach()
+    if which == "prior":
+        return prior
+    posterior = posterior_latents(intent, samples)
+    if which == "posterior":
+        return posterior
+    pick = torch.rand(len(prior), generator=torch.Generator().manual_seed(seed)) < 0.5
+    return torch.where(pick[:, None], posterior, prior)
 
 
 def flow_dataset(dataset: VLADataset, z: torch.Tensor) -> TensorDict:
@@ -142,7 +170,7 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
                                         "vision_pool": config.intent_vision_pool}, logger=logger,
                               augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness))
     clock.lap(f"stage2_intent{suffix}")
-    z = prior_latents(intent, samples)
+    z = stage3_latents(intent, samples, config.flow_latents, seed=config.seed)
     data = flow_dataset(dataset, z)
     flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
                              else MotionGeneratorConfig.compact())

@@ -1,0 +1,134 @@
+"""The planner's ceiling, scene-free: does the flow model carry a latent's intent into motion?
+
+Fresh held-out episodes are generated (kinematic replay of synthesized task motions in randomised scenes, the
+intent's image size). Along each episode's ground-truth motion the intent CVAE's latents are recorded at every
+planning step (10 Hz): the **posterior** (given the true future, what the CVAE's decoder reproduces it from)
+and the **prior** (from the robot's own views and the instruction, what inference has). The hierarchy then
+runs kinematically in closed loop on each latent sequence from the episode's first state (each chunk planned
+from the last executed frame, ``execute`` frames of each), and the task's predicate judges the executed
+trajectory (:func:`~physiflow.motion.tasks.evaluate_task`).
+
+Figures:
+
+* ``ceiling_posterior`` / ``ceiling_prior`` — success on average over the tasks, and per task;
+  ``ceiling_posterior_min`` — the worst task's.
+* ``z_sensitivity`` — the error of one chunk sampled from the true states with the latents shuffled across
+  samples, divided by the error with each sample's own posterior latent (a planner that ignores its latent: 1).
+* ``z_follow`` — the correlation between the change the flow executes over a chunk (its frame ``execute``
+  minus the state) and the change the CVAE's decoder reads from the same posterior latent.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
+from physiflow.modules.hierarchy import rollout_chunks
+from physiflow.modules.tokenizer import load_tokenizer
+from physiflow.motion.clip import MotionClip
+from physiflow.motion.tasks import TASKS, evaluate_task
+from physiflow.robot.conventions import unpack_state
+from physiflow.trainers.intent import encode_samples, posterior_latents, prepare_samples, prior_latents
+
+PLANNER_SEED = 3_004  # a dataset seed no training run of ours uses
+
+
+def held_out_episodes(root: str | Path, *, episodes: int, seed: int, image_size: int, tasks: Sequence[str],
+                      workers: int = 2) -> VLADataset:
+    """``episodes`` freshly generated episodes of ``tasks`` in turn, every one with views (cached in ``root``)."""
+    config = VLADatasetConfig(episodes=episodes, seed=seed, image_size=image_size, tasks=tuple(tasks),
+                              language_only_fraction=0.0)
+    return generate_vla_dataset(root, config, workers=workers, progress=False)
+
+
+def closed_loop_success(flow, dataset: VLADataset, latents: torch.Tensor, *, execute: int, horizon: int,
+                        fuse: float = 0.0) -> list[dict]:
+    """One record per episode of ``dataset``: the hierarchy run kinematically on the episode's latent sequence
+    (``latents [N, D]``, one per sample of ``dataset.data``), judged by the task's predicate."""
+    data, episodes = dataset.data, dataset.episodes
+    rows = [torch.nonzero(data["episode"] == e["episode"]).reshape(-1) for e in episodes]
+    rows = [r[data["frame"][r].argsort()] for r in rows]
+    chunks = max(len(r) for r in rows)
+    z = torch.stack([latents[torch.cat([r, r[-1:].expand(chunks - len(r))])] for r in rows])  # [E, chunks, D]
+    starts = torch.stack([data["state"][r[0]] for r in rows])
+    with torch.no_grad():
+        frames = rollout_chunks(flow.sample, starts, z, chunks=chunks, execute=execute, fuse=fuse, horizon=horizon)
+    records = []
+    for i, (episode, r) in enumerate(zip(episodes, rows, strict=True)):
+        states = torch.cat([starts[i : i + 1], frames[i, : len(r) * execute]]).double()
+        s = unpack_state(states)
+        clip = MotionClip(50.0, s.root_pos.numpy(), s.root_quat.numpy(), s.joint_pos.numpy())
+        result = evaluate_task(episode["task"], clip, episode["metadata"])
+        records.append({"episode": episode["episode"], "task": episode["task"], "success": bool(result["success"]),
+                        **{k: float(v) for k, v in result.items() if k != "success"}})
+    return records
+
+
+@torch.no_grad()
+def z_sensitivity(flow, states: torch.Tensor, motion: torch.Tensor, mask: torch.Tensor, z: torch.Tensor, *,
+                  seed: int = 0) -> float:
+    """Chunk error (mean absolute, valid frames) from true ``states [N, 38]`` (heading frame) against the true
+    ``motion [N, H, 38]`` with the latents shuffled across samples, divided by the error with ``z [N, D]``
+    itself; the same sampling noise in both."""
+    shuffled = z[torch.randperm(len(z), generator=torch.Generator().manual_seed(seed))]
+
+    def error(latents):
+        torch.manual_seed(seed)
+        chunk = flow.sample(latents, states)
+        return float(((chunk - motion).abs().mean(-1) * mask).sum() / mask.sum().clamp(min=1))
+
+    return error(shuffled) / error(z)
+
+
+@torch.no_grad()
+def z_follow(flow, intent, samples: TensorDict, states: torch.Tensor, z: torch.Tensor, *, execute: int,
+             seed: int = 0) -> float:
+    """Correlation (pooled over the 38 dimensions, each scaled by its spread) between the change the flow
+    executes over a chunk from ``states [N, 38]`` under ``z [N, D]`` and the change the intent's decoder reads
+    from the same ``z`` (the sum of its first ``execute`` increments)."""
+    torch.manual_seed(seed)
+    executed = flow.sample(z, states)[:, execute - 1] - states
+    _, text = encode_samples(intent, samples)
+    decoded = intent.destandardize(intent.decode(z, text))[:, :execute].sum(dim=1)
+    a, b = executed - executed.mean(0), decoded - decoded.mean(0)
+    scale = b.std(0).clamp(min=1e-6)
+    a, b = a / scale, b / scale
+    return float((a * b).sum() / (a.square().sum() * b.square().sum()).sqrt().clamp(min=1e-12))
+
+
+def evaluate_planner(system, out: str | Path, *, episodes: int = 27, seed: int = PLANNER_SEED,
+                     tasks: Sequence[str] = TASKS, workers: int = 2) -> dict:
+    """Every figure of the module docstring for ``system`` (a :class:`~physiflow.modules.system.PhysiFlowSystem`
+    with a flow model) on ``episodes`` held-out episodes of ``tasks`` (cached under ``out``)."""
+    if system.flow is None:
+        raise ValueError("the system has no flow model: the planner evaluation needs one")
+    intent, flow, hierarchy = system.intent, system.flow, system.hierarchy
+    size = intent.config.image_size
+    dataset = held_out_episodes(Path(out) / f"planner_{size}px_seed{seed}", episodes=episodes, seed=seed,
+                                image_size=size, tasks=tasks, workers=workers)
+    samples = prepare_samples(dataset, load_tokenizer(system.siglip))
+    torch.manual_seed(seed)
+    latents = {"posterior": posterior_latents(intent, samples), "prior": prior_latents(intent, samples).detach()}
+    result = {"episodes": episodes, "seed": seed, "samples": len(samples), "planning_anchor": "reference",
+              "execute": hierarchy.execute, "horizon": hierarchy.horizon}
+    for name, z in latents.items():
+        torch.manual_seed(seed)
+        records = closed_loop_success(flow, dataset, z, execute=hierarchy.execute, horizon=hierarchy.horizon,
+                                      fuse=hierarchy.fuse)
+        per_task = {t: float(np.mean([r["success"] for r in records if r["task"] == t])) for t in tasks}
+        result[f"ceiling_{name}"] = float(np.mean(list(per_task.values())))
+        result[f"ceiling_{name}_per_task"] = per_task
+        result[f"episodes_{name}"] = records
+    result["ceiling_posterior_min"] = min(result["ceiling_posterior_per_task"].values())
+    data = dataset.data
+    states, motion, mask = data["state_heading"], data["motion"], data["motion_mask"].float()
+    result["z_sensitivity"] = z_sensitivity(flow, states, motion, mask, latents["posterior"], seed=seed)
+    result["z_follow"] = z_follow(flow, intent, samples, states, latents["posterior"], execute=hierarchy.execute,
+                                  seed=seed)
+    result["targets"] = {"ceiling_posterior": 0.9, "ceiling_posterior_min": 0.75, "z_sensitivity": 3.0}
+    return result

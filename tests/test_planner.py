@@ -1,0 +1,134 @@
+"""The planner: the planning anchor, per-chunk latents in closed loop, the latent-sensitivity metric and
+``eval planner`` on a tiny system."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from physiflow.modules.hierarchy import HierarchyConfig, planning_anchor, rollout_chunks
+from physiflow.robot.conventions import matrix_to_rot6d, rot6d_to_matrix
+
+
+def _rotation(yaw: float, pitch: float) -> torch.Tensor:
+    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    rz = torch.tensor([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = torch.tensor([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    return rz @ ry
+
+
+def _state(xyz, yaw, pitch, joints) -> torch.Tensor:
+    return torch.cat([torch.tensor(xyz), matrix_to_rot6d(_rotation(yaw, pitch)[None])[0], joints])[None]
+
+
+def test_the_reanchored_anchor_keeps_the_references_pose_at_the_robots_place_and_heading():
+    torch.manual_seed(0)
+    reference = _state([1.0, 2.0, 0.74], 0.3, 0.12, torch.rand(29))
+    robot = _state([1.4, 1.7, 0.61], -0.9, -0.3, torch.rand(29))
+    anchor = planning_anchor("reanchored", robot, reference)
+    assert anchor[0, :2].tolist() == pytest.approx([1.4, 1.7])  # the robot's xy
+    assert float(anchor[0, 2]) == pytest.approx(0.74)  # the reference's height
+    assert torch.equal(anchor[0, 9:], reference[0, 9:])  # the reference's joints, not the robot's
+    expected = _rotation(-0.9, 0.12)  # the robot's yaw, the reference's tilt
+    assert torch.allclose(rot6d_to_matrix(anchor[:, 3:9])[0], expected, atol=1e-6)
+    assert torch.equal(planning_anchor("robot", robot, reference), robot)
+    assert torch.equal(planning_anchor("reference", robot, reference), reference)
+    with pytest.raises(ValueError, match=r"unknown planning anchor 'nowhere'.*reanchored"):
+        planning_anchor("nowhere", robot, reference)
+    with pytest.raises(ValueError, match=r"planning anchors.*'nowhere'"):
+        HierarchyConfig(condition_on="nowhere")
+
+
+def test_each_chunk_is_planned_with_its_own_latent():
+    seen = []
+
+    def step_by_latent(z, state):
+        seen.append(z[:, 0].clone())
+        chunk = state[:, None].repeat(1, 10, 1)
+        chunk[..., 0] += z[:, :1] * torch.arange(1, 11)  # x advances by z per frame
+        return chunk
+
+    start = torch.zeros(2, 38)
+    start[:, 3], start[:, 7] = 1.0, 1.0  # identity rotation (6D)
+    z = torch.tensor([[[1.0], [2.0], [3.0]], [[0.0], [0.5], [0.0]]])
+    frames = rollout_chunks(step_by_latent, start, z, chunks=3)
+    assert [s.tolist() for s in seen] == [[1.0, 0.0], [2.0, 0.5], [3.0, 0.0]]
+    assert frames[0, :, 0].tolist() == pytest.approx([1, 2, 3, 4, 5, 7, 9, 11, 13, 15, 18, 21, 24, 27, 30])
+    with pytest.raises(ValueError, match=r"z: expected \[2, D\] or \[2, 3, D\]"):
+        rollout_chunks(step_by_latent, start, z[:, :2], chunks=3)
+
+
+class _Generator:
+    """A one-chunk generator: ``state + gain * z`` on every frame (gain 0 ignores its latent)."""
+
+    def __init__(self, gain: float):
+        self.gain = gain
+
+    def sample(self, z, state):
+        return (state + self.gain * z)[:, None].repeat(1, 10, 1) + 0.01 * torch.randn(len(z), 10, 38)
+
+
+def test_latent_sensitivity_is_one_for_a_planner_that_ignores_its_latent_and_more_for_one_that_copies_it():
+    from physiflow.eval.planner import z_sensitivity
+
+    torch.manual_seed(0)
+    states, z = torch.randn(64, 38), torch.randn(64, 38)
+    motion, mask = (states + z)[:, None].repeat(1, 10, 1), torch.ones(64, 10)
+    assert z_sensitivity(_Generator(0.0), states, motion, mask, z) == pytest.approx(1.0, abs=0.02)
+    assert z_sensitivity(_Generator(1.0), states, motion, mask, z) > 3.0
+
+
+@pytest.fixture(scope="module")
+def tiny_system_folder(tmp_path_factory):
+    from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+    from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
+    from physiflow.modules.system import PhysiFlowSystem
+    from physiflow.modules.tokenizer import WordTokenizer
+    from physiflow.modules.tracker import MotionTracker, TrackerConfig
+
+    torch.manual_seed(0)
+    text = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+            "vocab_size": WordTokenizer().vocab_size, "max_position_embeddings": 16}
+    vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+              "patch_size": 16}
+    intent = IntentCVAE(IntentCVAEConfig(latent_dim=16, fusion_dim=32, fusion_layers=1, fusion_heads=2,
+                                         image_size=32, vision_config=vision, text_config=text))
+    flow = MotionFlowMatcher(MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1,
+                                                   head_dim=16, intermediate_size=64, time_embed_dim=16,
+                                                   latent_dim=16, sample_steps=2))
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+    folder = tmp_path_factory.mktemp("planner") / "system"
+    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow).save(folder)
+
+
+def test_eval_planner_reports_the_ceilings_and_the_latent_figures(tiny_system_folder, tmp_path, capsys):
+    from physiflow.eval.__main__ import main
+
+    out = tmp_path / "planner.json"
+    assert main(["planner", "--system", str(tiny_system_folder), "--episodes", "2", "--tasks", "locomotion",
+                 "raise_arm", "--workers", "1", "--out", str(tmp_path / "data"), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    for key in ("ceiling_posterior", "ceiling_prior", "ceiling_posterior_min", "z_sensitivity", "z_follow"):
+        assert isinstance(result[key], float), key
+    assert set(result["ceiling_posterior_per_task"]) == {"locomotion", "raise_arm"}
+    assert 0.0 <= result["ceiling_posterior_min"] <= result["ceiling_posterior"] <= 1.0
+    assert len(result["episodes_prior"]) == 2 and result["z_sensitivity"] > 0
+    assert "ceiling_posterior" in capsys.readouterr().out
+
+
+def test_eval_planner_refuses_bad_input_before_any_work(tiny_system_folder, tmp_path, capsys):
+    from physiflow.eval.__main__ import main
+
+    no_flow = tmp_path / "no_flow"
+    no_flow.mkdir()
+    payload = json.loads((tiny_system_folder / "system.json").read_text())
+    payload["files"].pop("flow")
+    (no_flow / "system.json").write_text(json.dumps(payload))
+    for args, message in ((["--system", str(no_flow)], "has no flow model"),
+                          (["--episodes", "0"], "--episodes: must be > 0"),
+                          (["--tasks", "dance"], "--tasks: unknown ['dance']")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["planner", *args, "--json", str(tmp_path / "x.json")])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "x.json").exists()
