@@ -151,13 +151,16 @@ if __name__ == "__main__":
                         help="peers: one asymmetric PPO stage (armature gains, per-joint action scales); "
                              "paper: teacher -> student -> fine-tune with the shipped student's settings")
     parser.add_argument("--minutes", type=float, default=30.0, help="the peers' recipe: minutes of training")
+    parser.add_argument("--no-mirror", dest="mirror", action="store_false",
+                        help="the peers' recipe without the motions' mirror images (left and right swapped)")
     parser.add_argument("--world-every", type=float, default=10.0,
                         help="minutes between nine-task ground-truth-motion evaluations in physics (0: off)")
     args = parser.parse_args()
 
     library, val = general_motions(args.clips, args.synth_seeds, args.val_real, args.seed)
-    if args.recipe == "peers":  # one asymmetric PPO stage on general and task motions together
-        both = MotionLibrary(library.clips + task_motions(args.synth_seeds).clips, with_bodies=False)
+    if args.recipe == "peers":  # one asymmetric PPO stage on general and task motions (and their mirror images)
+        clips = library.clips + task_motions(args.synth_seeds).clips
+        both = MotionLibrary(clips + ([c.mirrored() for c in clips] if args.mirror else []), with_bodies=False)
         run_phase("ppo", both, val, args.out, args.minutes, args)
         raise SystemExit(0)
     if args.from_shipped:

@@ -279,3 +279,23 @@ def test_unreadable_files_are_refused_by_name(tmp_path):
         MotionClip.from_npz(tmp_path / "broken.npz")
     with pytest.raises(ValueError, match=r"motions must be MotionClips or a MotionLibrary, got the path 'walk\.csv'"):
         make_dm_env("tracking", motions="walk.csv")
+
+
+def test_a_mirrored_clip_mirrored_again_is_the_same_and_left_turns_become_right_turns():
+    import numpy as np
+
+    from physiflow.motion import synthesize
+    from physiflow.robot.g1 import G1_BODY_NAMES
+
+    clip = synthesize("turn_left", seed=0).clip
+    mirror = clip.mirrored()
+    again = mirror.mirrored()
+    for field in ("root_pos", "root_quat", "joint_pos"):
+        assert np.array_equal(getattr(again, field), getattr(clip, field)), field
+    assert again.name == clip.name and mirror.name == clip.name + "_mirrored"
+    turn = clip.heading[-1] - clip.heading[0]
+    assert turn > 1.0 and mirror.heading[-1] - mirror.heading[0] == pytest.approx(-turn)
+    left, right = G1_BODY_NAMES.index("left_wrist_yaw_link"), G1_BODY_NAMES.index("right_wrist_yaw_link")
+    assert np.allclose(mirror.body_pos[:, left] * [1, -1, 1], clip.body_pos[:, right], atol=1e-4)  # the arms: symmetric within this
+    seated = synthesize("navigate_sit", seed=0).clip
+    assert seated.mirrored().seat.y == pytest.approx(-seated.seat.y)

@@ -87,7 +87,7 @@ class HierarchyConfig:
     horizon: int = 10  # frames per chunk
     latent_dim: int = 256
     fuse: float = 0.0  # overlap fusion of consecutive chunks (0 = off), see fuse_chunks
-    condition_on: str = "robot"  # the planning anchor, one of PLANNING_ANCHORS (see planning_anchor)
+    condition_on: str = "reanchored"  # the planning anchor, one of PLANNING_ANCHORS (see planning_anchor)
     history: int = 5  # proprioception frames in the observation
     state_key: tuple[str, ...] = ("observation", "state")
     state_root: str = STATE  # where the recurrent state lives (two hierarchies in one TensorDict need two)

@@ -26,6 +26,7 @@ from physiflow.robot.conventions import (
     world_to_heading,
     yaw_to_quat,
 )
+from physiflow.robot.g1 import mirror_joint_positions
 
 QUAT_NORM_TOLERANCE = 1e-2
 """Quaternions whose norm is within this of 1 are normalised; others are rejected as corrupt."""
@@ -104,6 +105,10 @@ class Seat:
         """The seat of a synthesized motion's metadata (``seat_position``, ``seat_height``, ``chair_yaw``)."""
         x, y = (float(v) for v in metadata["seat_position"])
         return cls(x, y, float(metadata["seat_height"]), float(metadata["chair_yaw"]))
+
+
+MIRROR_SUFFIX = "_mirrored"
+"""What :meth:`MotionClip.mirrored` appends to a clip's name (and removes from a mirrored one's)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -355,6 +360,17 @@ class MotionClip:
                           np.concatenate([self.root_quat, other.root_quat]),
                           np.concatenate([self.joint_pos, other.joint_pos]), name=f"{self.name}+{other.name}",
                           source=self.source)
+
+    def mirrored(self) -> MotionClip:
+        """The clip's mirror image through the world's x-z plane (``y -> -y``): the robot's left and right swap
+        (:func:`~physiflow.robot.g1.mirror_joint_positions`), a left turn becomes a right turn, and the seat
+        moves with it. Mirroring twice gives the clip back."""
+        pos = self.root_pos * np.array([1.0, -1.0, 1.0])
+        quat = self.root_quat * np.array([1.0, -1.0, 1.0, -1.0])  # S R S with S = diag(1, -1, 1)
+        seat = None if self.seat is None else Seat(self.seat.x, -self.seat.y, self.seat.height, -self.seat.yaw)
+        name = self.name[:-len(MIRROR_SUFFIX)] if self.name.endswith(MIRROR_SUFFIX) else self.name + MIRROR_SUFFIX
+        return MotionClip(self.fps, pos, quat, mirror_joint_positions(self.joint_pos), name=name, source=self.source,
+                          seat=seat)
 
     def aligned_to(self, root_pos: np.ndarray, yaw: float) -> MotionClip:
         """This clip moved rigidly (translation in x, y and a yaw rotation) so that its first frame's

@@ -62,6 +62,24 @@ Ankle pitch is stiff enough (200) for the robot to stand passively in the ``stan
 Unitree's deployment value of 40 it falls within two seconds and only a policy can balance it."""
 
 
+def _mirror_partner(joint: str) -> str:
+    return joint.replace("left_", "@").replace("right_", "left_").replace("@", "right_")
+
+
+MIRROR_JOINT_INDEX: np.ndarray = np.array([G1_JOINT_NAMES.index(_mirror_partner(j)) for j in G1_JOINT_NAMES])
+"""For each joint, its left-right counterpart's index (the waist joints are their own)."""
+MIRROR_JOINT_SIGN: np.ndarray = np.array([1.0 if j.endswith("pitch_joint") or j.endswith("knee_joint")
+                                          or j.endswith("elbow_joint") else -1.0 for j in G1_JOINT_NAMES])
+"""The sign a joint angle takes in the mirror image (through the robot's sagittal x-z plane): pitch axes (y)
+keep it, roll (x) and yaw (z) axes flip it."""
+
+
+def mirror_joint_positions(joints: np.ndarray) -> np.ndarray:
+    """Joint angles ``[..., 29]`` of the robot's mirror image through its sagittal plane (left and right swapped,
+    roll and yaw negated). Mirroring twice gives the angles back."""
+    return np.asarray(joints)[..., MIRROR_JOINT_INDEX] * MIRROR_JOINT_SIGN
+
+
 # Reflected rotor inertia (kg m^2) of the G1's motor types, as BeyondMimic and mjlab model them (motor rotor
 # inertia x gear ratio^2); the ankles and waist roll/pitch are driven by two 5020 motors through linkages.
 MOTOR_ARMATURE: Mapping[str, float] = MappingProxyType(
