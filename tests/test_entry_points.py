@@ -56,7 +56,9 @@ def _documented_names() -> list[tuple[str, str | None]]:
     found = []
     for doc in DOCS:
         text = doc.read_text()
-        for module, names in re.findall(r"from (physiflow[\w.]*) import \(?([\w, \n]+)\)?", text):
+        imports = re.findall(r"from (physiflow[\w.]*) import \(([^)]*)\)", text)  # parenthesised, several lines
+        imports += re.findall(r"^\s*from (physiflow[\w.]*) import ([\w, ]+)", text, flags=re.M)
+        for module, names in imports:
             found += [(module, n.strip()) for n in names.replace("\n", ",").split(",") if n.strip()]
         found += [(path, None) for path in re.findall(r"`(physiflow(?:\.\w+)+)", text)]
     return sorted(set(found), key=str)
