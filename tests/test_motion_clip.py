@@ -296,6 +296,6 @@ def test_a_mirrored_clip_mirrored_again_is_the_same_and_left_turns_become_right_
     turn = clip.heading[-1] - clip.heading[0]
     assert turn > 1.0 and mirror.heading[-1] - mirror.heading[0] == pytest.approx(-turn)
     left, right = G1_BODY_NAMES.index("left_wrist_yaw_link"), G1_BODY_NAMES.index("right_wrist_yaw_link")
-    assert np.allclose(mirror.body_pos[:, left] * [1, -1, 1], clip.body_pos[:, right], atol=1e-4)  # the arms: symmetric within this
+    assert np.allclose(mirror.body_pos[:, left] * [1, -1, 1], clip.body_pos[:, right], atol=1e-4)
     seated = synthesize("navigate_sit", seed=0).clip
     assert seated.mirrored().seat.y == pytest.approx(-seated.seat.y)
