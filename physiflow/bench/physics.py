@@ -23,6 +23,8 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timestep", type=positive_float, default=0.005, help="physics timestep (s)")
     parser.add_argument("--task", default="navigate_sit", help="the synthesized task motion replayed")
     parser.add_argument("--pd-gains", default="stiff", help="PD servo scheme (physiflow.robot.SERVO_SCHEMES)")
+    parser.add_argument("--repeats", type=positive_int, default=5,
+                        help="rounds over all settings, interleaved (the best round of each is reported)")
 
 
 def _model(contacts: str, solver: str, timestep: float, pd_gains: str) -> mujoco.MjModel:
@@ -59,9 +61,14 @@ def run(args: argparse.Namespace) -> BenchResult:
     from physiflow.motion import synthesize
 
     motion = synthesize(args.task, seed=0).clip.resample(1.0 / (4 * args.timestep))
+    settings = list(itertools.product(CONTACT_PRESETS, SOLVER_PRESETS))
+    models = {s: _model(*s, args.timestep, args.pd_gains) for s in settings}
+    best = dict.fromkeys(settings, 0.0)
+    for _ in range(args.repeats):  # interleaved, so that a machine's drift in speed touches every setting alike
+        for setting in settings:
+            best[setting] = max(best[setting], steps_per_s(models[setting], motion.qpos, args.steps))
     figures, rows = {}, []
-    for contacts, solver in itertools.product(CONTACT_PRESETS, SOLVER_PRESETS):
-        rate = steps_per_s(_model(contacts, solver, args.timestep, args.pd_gains), motion.qpos, args.steps)
+    for (contacts, solver), rate in best.items():
         name = contacts + ("" if solver == "exact" else f"_{solver}_solver")
         figures[f"steps_per_s_{name}"] = rate
         rows.append({"contacts": contacts, "solver": solver, "iterations": SOLVER_PRESETS[solver][0],
@@ -70,6 +77,7 @@ def run(args: argparse.Namespace) -> BenchResult:
     for row in rows:
         row["speedup"] = row["steps_per_s"] / figures["steps_per_s_full"]
     figures["speedup_pairs_fast_solver"] = figures["steps_per_s_pairs_fast_solver"] / figures["steps_per_s_full"]
-    notes = [f"{args.steps} physics steps per setting at {args.timestep * 1e3:g} ms, one thread, PD holding the "
+    notes = [f"best of {args.repeats} interleaved rounds of {args.steps} physics steps per setting at "
+             f"{args.timestep * 1e3:g} ms, one thread, PD holding the "
              f"{args.task!r} motion (seed 0) from its start ({args.pd_gains} gains); reset on a fall"]
     return BenchResult(figures=figures, rows=rows, notes=notes)
