@@ -132,3 +132,32 @@ def test_eval_planner_refuses_bad_input_before_any_work(tiny_system_folder, tmp_
             main(["planner", *args, "--json", str(tmp_path / "x.json")])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "x.json").exists()
+
+
+class _StubIntent:
+    """An intent whose decoder reads the latent itself as the chunk's change (five equal increments)."""
+
+    def encode(self, *inputs):
+        return None, None
+
+    def decode(self, z, text):
+        return (z / 5)[:, None].repeat(1, 10, 1)
+
+    def destandardize(self, x):
+        return x
+
+
+def test_latent_following_is_zero_for_a_planner_that_ignores_its_latent_and_one_for_one_that_follows_it():
+    from tensordict import TensorDict
+
+    from physiflow.eval.planner import z_follow
+    from physiflow.losses.intent import CVAECurriculumLoss
+
+    torch.manual_seed(0)
+    keys = CVAECurriculumLoss.default_keys()
+    samples = TensorDict({k: torch.zeros(64, 1) for k in (keys.ego, keys.exo, keys.input_ids, keys.attention_mask)},
+                         batch_size=[64])
+    states, z = torch.randn(64, 38), torch.randn(64, 38)
+    ignoring = z_follow(_Generator(0.0), _StubIntent(), samples, states, z, execute=5)
+    following = z_follow(_Generator(1.0), _StubIntent(), samples, states, z, execute=5)
+    assert abs(ignoring) < 0.1 and following > 0.99

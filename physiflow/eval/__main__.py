@@ -21,16 +21,18 @@ def _tracking(args: argparse.Namespace) -> dict:
     from physiflow.motion import TASKS, read_clips, synthesize
 
     tracker = MotionTracker.load(args.checkpoint)
-    result = {"checkpoint": str(args.checkpoint), "policy": args.policy}
+    result = {"checkpoint": str(args.checkpoint), "policy": args.policy, "timestep": args.timestep,
+              "contacts": args.contacts, "solver": args.solver}
+    physics = {"policy": args.policy, "timestep": args.timestep, "contacts": args.contacts, "solver": args.solver}
     if args.clips is not None:
         clips = read_clips(args.clips, fps=args.fps)
         clips = [c.grounded(window_seconds=0.5) for c in clips] if args.ground else clips
-        result.update(evaluate_tracker(tracker, clips, policy=args.policy, timestep=args.timestep))
+        result.update(evaluate_tracker(tracker, clips, **physics))
     if args.synthesized > 0:
         per_task = {}
         for task in TASKS:
             motions = [synthesize(task, seed=10_000 + s).clip for s in range(args.synthesized)]
-            per_task[task] = evaluate_tracker(tracker, motions, policy=args.policy, timestep=args.timestep)["summary"]
+            per_task[task] = evaluate_tracker(tracker, motions, **physics)["summary"]
         result["synthesized_per_task"] = per_task
     return result
 
@@ -210,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     tracking.add_argument("--timestep", type=positive_float, default=0.001,
                           help="physics/PD period (default 1 kHz); 0.02 s must be a multiple of it")
     tracking.add_argument("--synthesized", type=int, default=0, help="also evaluate N synthesized motions per task")
+    tracking.add_argument("--contacts", default="full", help="contact preset: full (the model) or pairs (training's)")
+    tracking.add_argument("--solver", default="exact", help="solver preset: exact (the model's) or fast (training's)")
     tracking.add_argument("--json", type=Path, required=True)
     _add_tasks_parser(sub)
     _add_intent_parser(sub)
@@ -236,6 +240,12 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--timestep {args.timestep}: the 0.02 s control period must be a multiple of it")
         if args.clips is None and args.synthesized == 0:
             parser.error("tracking needs --clips DIR and/or --synthesized N")
+        from physiflow.envs.contacts import check_physics_presets
+
+        try:
+            check_physics_presets(contacts=args.contacts, solver=args.solver)
+        except ValueError as error:
+            parser.error(str(error))
         result = _tracking(args)
         _print_tracking(result)
     args.json.parent.mkdir(parents=True, exist_ok=True)

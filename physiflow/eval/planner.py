@@ -14,8 +14,9 @@ Figures:
   ``ceiling_posterior_min`` — the worst task's.
 * ``z_sensitivity`` — the error of one chunk sampled from the true states with the latents shuffled across
   samples, divided by the error with each sample's own posterior latent (a planner that ignores its latent: 1).
-* ``z_follow`` — the correlation between the change the flow executes over a chunk (its frame ``execute``
-  minus the state) and the change the CVAE's decoder reads from the same posterior latent.
+* ``z_follow`` — how the flow follows its latent: the change that swapping the posterior latents across samples
+  makes in the flow's motion over a chunk (frame ``execute``), correlated with the change the same swap makes in
+  what the CVAE's decoder reads from the latent (a planner that ignores its latent: 0).
 """
 
 from __future__ import annotations
@@ -88,16 +89,23 @@ def z_sensitivity(flow, states: torch.Tensor, motion: torch.Tensor, mask: torch.
 @torch.no_grad()
 def z_follow(flow, intent, samples: TensorDict, states: torch.Tensor, z: torch.Tensor, *, execute: int,
              seed: int = 0) -> float:
-    """Correlation (pooled over the 38 dimensions, each scaled by its spread) between the change the flow
-    executes over a chunk from ``states [N, 38]`` under ``z [N, D]`` and the change the intent's decoder reads
-    from the same ``z`` (the sum of its first ``execute`` increments)."""
-    torch.manual_seed(seed)
-    executed = flow.sample(z, states)[:, execute - 1] - states
+    """How the flow follows its latent: the change over a chunk's ``execute`` frames that swapping each sample's
+    ``z [N, D]`` for another sample's makes in the flow's motion from ``states [N, 38]``, correlated (pooled over
+    samples and the 38 dimensions) with the change the same swap makes in what the intent's decoder reads from
+    the latent (the sum of its first ``execute`` increments). The same sampling noise in both flow calls; a
+    planner that ignores its latent scores 0."""
+    other = z[torch.randperm(len(z), generator=torch.Generator().manual_seed(seed))]
     _, text = encode_samples(intent, samples)
-    decoded = intent.destandardize(intent.decode(z, text))[:, :execute].sum(dim=1)
-    a, b = executed - executed.mean(0), decoded - decoded.mean(0)
-    scale = b.std(0).clamp(min=1e-6)
-    a, b = a / scale, b / scale
+
+    def executed(latents):
+        torch.manual_seed(seed)
+        return flow.sample(latents, states)[:, execute - 1]
+
+    def decoded(latents):
+        return intent.destandardize(intent.decode(latents, text))[:, :execute].sum(dim=1)
+
+    a, b = executed(z) - executed(other), decoded(z) - decoded(other)
+    a, b = a - a.mean(0), b - b.mean(0)
     return float((a * b).sum() / (a.square().sum() * b.square().sum()).sqrt().clamp(min=1e-12))
 
 

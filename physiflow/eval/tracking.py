@@ -19,7 +19,8 @@ ANCHOR_TOLERANCE_M = TOLERANCES["position_m"]  # the tasks' own tolerances
 HEADING_TOLERANCE_RAD = math.radians(TOLERANCES["angle_deg"])
 
 
-def run_clips(tracker, clips: Sequence[MotionClip], *, policy: str = "student", timestep: float = 0.001) -> list[dict]:
+def run_clips(tracker, clips: Sequence[MotionClip], *, policy: str = "student", timestep: float = 0.001,
+              contacts: str = "full", solver: str = "exact") -> list[dict]:
     """Track each clip from its first frame in closed loop (no randomisation, no pushes) with the policy's mean
     action (torchrl's deterministic interaction), all clips at once in one :class:`~physiflow.envs.TrackingEnv`
     (one env per clip; an env whose clip is over stops stepping). One row per clip.
@@ -31,7 +32,7 @@ def run_clips(tracker, clips: Sequence[MotionClip], *, policy: str = "student", 
     n = len(clips)
     env = make_env("tracking", num_envs=n, motions=MotionLibrary(list(clips), with_bodies=False), seed=0,
                    randomization=NO_RANDOMIZATION, random_start=False, adaptive_sampling=False, timestep=timestep,
-                   **tracker.config.tracking_contract())
+                   contacts=contacts, solver=solver, **tracker.config.tracking_contract())
     actor = tracker.student_actor if policy == "student" else tracker.teacher_actor
     finished, success = torch.zeros(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     steps = torch.zeros(n, dtype=torch.long)
@@ -67,11 +68,12 @@ def run_clips(tracker, clips: Sequence[MotionClip], *, policy: str = "student", 
     return rows
 
 
-def evaluate_tracker(tracker, clips: Sequence[MotionClip], *, policy: str = "student",
-                     timestep: float = 0.001) -> dict:
+def evaluate_tracker(tracker, clips: Sequence[MotionClip], *, policy: str = "student", timestep: float = 0.001,
+                     contacts: str = "full", solver: str = "exact") -> dict:
     """Rows per clip (:func:`run_clips`) and a summary: ``success_rate``, ``body_pos_error_mm``,
-    ``joint_error_rad``, ``completed_fraction``, ``anchor_success_rate`` and the mean anchor and heading errors."""
-    rows = run_clips(tracker, clips, policy=policy, timestep=timestep)
+    ``joint_error_rad``, ``completed_fraction``, ``anchor_success_rate`` and the mean anchor and heading errors.
+    ``contacts`` and ``solver``: the physics presets (:mod:`physiflow.envs.contacts`; the full model by default)."""
+    rows = run_clips(tracker, clips, policy=policy, timestep=timestep, contacts=contacts, solver=solver)
     summary = {
         "success_rate": float(np.mean([r["success"] for r in rows])),
         "body_pos_error_mm": float(np.mean([r["body_pos_error_mm"] for r in rows])),
