@@ -15,6 +15,11 @@ from physiflow.checkpoints import SHIPPED_STUDENT, SHIPPED_SYSTEM
 # that --help and usage errors answer at once.
 
 
+def _shown(path: Path) -> str:
+    """``path`` as the JSON records it: the shipped system as ``"shipped"``, any other as given."""
+    return "shipped" if Path(path).resolve() == SHIPPED_SYSTEM.resolve() else str(path)
+
+
 def _tracking(args: argparse.Namespace) -> dict:
     from physiflow.eval.tracking import evaluate_tracker
     from physiflow.modules.tracker import MotionTracker
@@ -67,7 +72,7 @@ def _tasks(args: argparse.Namespace) -> dict:
                           episodes=args.episodes, seed=args.seed, pushes=args.pushes)
     print((args.out / "table2.md").read_text())
     episodes = json.loads((args.out / "episodes.json").read_text())
-    return {"system": str(args.system) if args.system else None,
+    return {"system": _shown(args.system) if args.system else None,
             "tracker": str(args.tracker) if args.tracker else None,
             "episodes": args.episodes, "seed": args.seed, "pushes": args.pushes,
             "planning_anchor": system.hierarchy.condition_on, "rows": rows,
@@ -132,7 +137,7 @@ def _intent(args: argparse.Namespace) -> dict:
     system = PhysiFlowSystem.load(args.system)
     result = evaluate_intent(system.intent, args.out, episodes=args.episodes, probe_episodes=args.probe_episodes,
                              siglip=system.siglip, workers=args.workers)
-    result["system"] = str(args.system)
+    result["system"] = _shown(args.system)
     for name, value in result["metrics"].items():
         print(f"{name:26s} {value: .4f}")
     for task, value in result["goal_probe_r2_per_task"].items():
@@ -147,7 +152,7 @@ def _planner(args: argparse.Namespace) -> dict:
     system = PhysiFlowSystem.load(args.system)
     result = evaluate_planner(system, args.out, episodes=args.episodes, seed=args.seed, tasks=args.tasks,
                               workers=args.workers)
-    result["system"] = str(args.system)
+    result["system"] = _shown(args.system)
     for name in ("ceiling_posterior", "ceiling_prior", "ceiling_posterior_min", "z_sensitivity", "z_follow"):
         print(f"{name:24s} {result[name]: .4f}")
     for task, value in result["ceiling_posterior_per_task"].items():

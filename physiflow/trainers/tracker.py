@@ -277,12 +277,13 @@ class TrackerTrainer:
         start, self.iteration_ends = time.perf_counter(), []
         self._last_world = start
         progress = tqdm(total=remaining, desc=f"tracker {c.phase}", unit="frame")
+        row = {}
         try:
             row = self._train_loop(collector, progress, start, max_minutes)
-        finally:
+        finally:  # an interrupted run (Ctrl-C, SIGTERM as KeyboardInterrupt) keeps its last state too
             self._shutdown(collector)
             progress.close()
-        self.save_checkpoint()
+            self.save_checkpoint()
         return row
 
     def _train_loop(self, collector, progress, start: float, max_minutes: float | None) -> dict[str, float]:
