@@ -411,7 +411,8 @@ class TrackerTrainer:
         if hasattr(self.loss, "schedule_step"):
             self.loss.schedule_step.copy_(tensors["loss_schedule_step"])
         self.iteration, self.frames = int(meta["iteration"]), int(meta["frames"])
-        self.best_world_success = float(meta.get("best_world_success", -1.0))
+        self.best_world_success = max(float(meta.get("best_world_success", -1.0)), _recorded_world_success(
+            folder / f"best_{self.config.phase}.safetensors"))  # a best policy saved after the last state
         self.env.set_seed(self.config.seed + self.iteration)  # fresh episodes, a seed that depends on progress
 
     def _restore_sampling_weights(self, saved: torch.Tensor, path: Path) -> None:
@@ -420,6 +421,16 @@ class TrackerTrainer:
             return
         warnings.warn(f"{path}: its adaptive sampling weights are for a motion library of {saved.numel()} bins, "
                       f"this one has {self.library.bin_failure.numel()}: they restart uniform", stacklevel=3)
+
+
+def _recorded_world_success(path: Path) -> float:
+    """The ``world_success`` a best-policy checkpoint records (-1 where there is none)."""
+    if not path.is_file():
+        return -1.0
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return float((f.metadata() or {}).get("world_success", -1.0))
 
 
 def _flatten_optimizer(state: dict) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
