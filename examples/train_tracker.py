@@ -12,7 +12,7 @@
 # on MuJoCo Warp with `pip install 'physiflow[warp]'`:
 #
 #     python examples/train_tracker.py --backend warp --device cuda --envs 4096 --steps 24 --collector sync \
-#         --teacher-minutes 120 --student-minutes 60 --finetune-minutes 30 --out outputs/tracker_gpu
+#         --minutes 180 --out outputs/tracker_gpu
 #
 # Expected memory at that scale: MuJoCo Warp's model and data take about 0.11 MB per world (1.7 MB at 16
 # worlds, 6.9 MB at 64, measured on CPU), so about 0.45 GB at 4096; one batch of 4096 x 24 frames (student,
@@ -75,7 +75,8 @@ def train_config(phase: str, args) -> TrackerTrainConfig:
     return make(phase={"finetune": "student"}.get(phase, phase), num_envs=args.envs, steps_per_env=args.steps,
                 total_frames=args.max_frames, seed=args.seed, collector=args.collector,
                 anchor_observation=args.anchor_observation, bc_start=args.bc_start, bc_end=args.bc_end,
-                backend=args.backend, device=args.device, world_every_minutes=args.world_every)
+                backend=args.backend, device=args.device, world_every_minutes=args.world_every,
+                **({"contacts": "full"} if args.backend == "warp" else {}))  # warp: the full contact model only
 
 
 def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker=None) -> MotionTracker:

@@ -114,8 +114,8 @@ def test_checkpoint_round_trip(tracker, tmp_path):
 
 def test_trainer_runs_teacher_then_student_and_resumes(clips, tmp_path):
     library = MotionLibrary(clips, with_bodies=False)
-    config = TrackerTrainConfig(num_envs=2, steps_per_env=8, total_frames=48, epochs=2, minibatches=2,
-                                checkpoint_every=1, eval_every=2, eval_clips=1, collector="sync")
+    config = TrackerTrainConfig.paper(num_envs=2, steps_per_env=8, total_frames=48, epochs=2, minibatches=2,
+                                      checkpoint_every=1, eval_every=2, eval_clips=1, collector="sync")
     teacher = TrackerTrainer(library, config, tmp_path / "t", eval_library=library)
     row = teacher.train()
     assert teacher.frames == 48 and teacher.iteration == 3
@@ -129,8 +129,8 @@ def test_trainer_runs_teacher_then_student_and_resumes(clips, tmp_path):
     assert original.keys() == restored.keys()
     for pid, entry in original.items():
         torch.testing.assert_close(entry["exp_avg"], restored[pid]["exp_avg"])
-    student_cfg = TrackerTrainConfig(phase="student", num_envs=2, steps_per_env=8, total_frames=16, epochs=1,
-                                     collector="async")
+    student_cfg = TrackerTrainConfig.paper(phase="student", num_envs=2, steps_per_env=8, total_frames=16, epochs=1,
+                                           collector="async")
     student = TrackerTrainer(library, student_cfg, tmp_path / "s", tracker=teacher.tracker)
     frozen = teacher.tracker.teacher_head.net[0].weight.clone()
     row = student.train()
@@ -195,7 +195,7 @@ def test_checkpoints_of_the_earlier_metadata_layout_still_load(tmp_path):
 
 def test_async_collection_shares_the_library_and_follows_the_trained_policy(clips, tmp_path):
     library = MotionLibrary(clips, with_bodies=False)
-    config = TrackerTrainConfig(num_envs=2, steps_per_env=16, total_frames=64, epochs=1, collector="async")
+    config = TrackerTrainConfig.paper(num_envs=2, steps_per_env=16, total_frames=64, epochs=1, collector="async")
     trainer = TrackerTrainer(library, config, tmp_path)
     trainer.tracker.teacher_head.log_std.data.fill_(1.0)  # wild actions: the robot falls within the run
     before = library.bin_failure.clone()
@@ -275,7 +275,8 @@ def test_async_batches_are_measured_from_the_proximal_policy(tmp_path):
     """The asynchronous collector's batch comes from the policy one update older: its log-probs are replaced
     by the current policy's (decoupled PPO's proximal policy), so that the KL-adaptive rate sees this update."""
     library = MotionLibrary([synthesize("raise_arm", seed=0).clip], with_bodies=False)
-    trainer = TrackerTrainer(library, TrackerTrainConfig(num_envs=2, steps_per_env=4, collector="sync"), tmp_path)
+    trainer = TrackerTrainer(library, TrackerTrainConfig.paper(num_envs=2, steps_per_env=4, collector="sync"),
+                             tmp_path)
     collector = trainer._make_collector(8)
     batch = next(iter(collector))
     collector.shutdown()

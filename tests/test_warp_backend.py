@@ -78,8 +78,11 @@ def test_the_warp_backend_trains_a_tracker_iteration(tmp_path):
     from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
 
     library = MotionLibrary([synthesize("locomotion", seed=0).clip], with_bodies=False)
-    config = TrackerTrainConfig(backend="warp", collector="sync", num_envs=4, steps_per_env=4, total_frames=16,
-                                epochs=1, minibatches=1, randomization=NO_RANDOMIZATION, eval_every=10**9)
+    with pytest.raises(ValueError, match="use contacts='full'"):
+        TrackerTrainConfig(backend="warp")
+    config = TrackerTrainConfig(backend="warp", contacts="full", collector="sync", num_envs=4, steps_per_env=4,
+                                total_frames=16, epochs=1, minibatches=1, randomization=NO_RANDOMIZATION,
+                                eval_every=10**9, world_every_minutes=0.0)
     with pytest.raises(ValueError, match="collector='sync'"):
         TrackerTrainer(library, dataclasses.replace(config, collector="async"), tmp_path)
     trainer = TrackerTrainer(library, config, tmp_path)

@@ -106,6 +106,9 @@ class TrackerTrainConfig:
     def __post_init__(self):
         if self.phase not in PHASES:
             raise ValueError(f"phase must be one of {list(PHASES)}, got {self.phase!r}")
+        if self.backend == "warp" and self.contacts != "full":
+            raise ValueError(f"contacts={self.contacts!r} with backend='warp': the warp backend randomises geom "
+                             "friction only, not the explicit pairs'; use contacts='full'")
         self.task_config()  # an unknown gain scheme or action scaling is named here, before any env is built
 
     @classmethod
