@@ -37,7 +37,6 @@ def test_benchmark_runs_tiny_and_writes_its_named_figures(name, tmp_path):
     assert all(figures[k] > 0 for k in keys), {k: figures[k] for k in keys}
 
 
-@pytest.mark.slow
 def test_pipeline_benchmark_runs_tiny(tmp_path):
     out = tmp_path / "pipeline.json"
     assert bench(["pipeline", "--steps", "2", "--json", str(out)]) == 0
