@@ -351,3 +351,50 @@ def test_losses_read_only_the_keys_set_with_set_keys(data, loss_class, model_cla
     for key in out.keys():
         if key.startswith("loss_"):
             torch.testing.assert_close(out[key], expected[key])
+
+
+def test_state_noise_perturbs_the_state_and_returns_to_the_true_motion_by_the_last_frame(data):
+    from physiflow.losses.flow import StateNoise, perturb_state
+    from physiflow.robot.conventions import quat_yaw, rot6d_to_quat
+
+    state, motion = data["state"][:16], data["motion"][:16]
+    same_state, same_motion = perturb_state(state, motion, StateNoise())
+    torch.testing.assert_close(same_state, state)
+    torch.testing.assert_close(same_motion, motion)
+    noisy_state, noisy_motion = perturb_state(state, motion, StateNoise(joints=0.1, height=0.02, tilt=0.05),
+                                              generator=torch.Generator().manual_seed(0))
+    offset = noisy_state[:, 9:] - state[:, 9:]
+    assert 0.05 < float(offset.std()) < 0.15  # the joints moved by about the given std
+    torch.testing.assert_close(noisy_state[:, :2], state[:, :2])  # xy and heading are left alone
+    torch.testing.assert_close(quat_yaw(rot6d_to_quat(noisy_state[:, 3:9])), quat_yaw(rot6d_to_quat(state[:, 3:9])),
+                               atol=1e-5, rtol=0)
+    assert float((noisy_state[:, 2] - state[:, 2]).abs().max()) > 0
+    torch.testing.assert_close(noisy_motion[:, -1], motion[:, -1], atol=0.02, rtol=0)  # back on the motion by frame H
+    # (up to the heading turn a tilt makes at second order)
+    first = noisy_motion[:, 0, 9:] - motion[:, 0, 9:]
+    torch.testing.assert_close(first, offset * (1 - 1 / motion.shape[1]), atol=1e-5, rtol=0)  # the offset decays
+    from physiflow.losses.flow import perturbed_samples
+
+    copy = perturbed_samples(data[:16], StateNoise(joints=0.1), seed=3)
+    assert not torch.equal(copy["state"], state) and torch.equal(data["state"][:16], state)  # a copy, perturbed
+    torch.testing.assert_close(copy["z_vl"], data["z_vl"][:16])
+    with pytest.raises(ValueError, match=r"StateNoise\.joints"):
+        StateNoise(joints=-0.1)
+    with pytest.raises(ValueError, match=r"StateNoise\.fraction"):
+        StateNoise(fraction=1.5)
+
+
+def test_flow_matching_loss_trains_on_perturbed_states_only_in_training_mode(data):
+    from physiflow.losses.flow import StateNoise
+
+    flow = MotionFlowMatcher(TINY)
+    flow.fit_normalizer(data)
+    loss = FlowMatchingLoss(flow, state_noise=StateNoise(joints=0.3))
+    seen = []
+    original = flow.velocity
+    flow.velocity = lambda x, t, z, state: seen.append(state.clone()) or original(x, t, z, state)
+    batch = _batch(data)
+    loss(batch)
+    loss.eval()
+    loss(batch)
+    assert not torch.allclose(seen[0], batch["state"]) and torch.equal(seen[1], batch["state"])

@@ -114,6 +114,8 @@ def test_eval_planner_reports_the_ceilings_and_the_latent_figures(tiny_system_fo
     assert set(result["ceiling_posterior_per_task"]) == {"locomotion", "raise_arm"}
     assert 0.0 <= result["ceiling_posterior_min"] <= result["ceiling_posterior"] <= 1.0
     assert len(result["episodes_prior"]) == 2 and result["z_sensitivity"] > 0
+    assert 0.0 <= result["posterior_penetrating_frames"] <= 1.0 and result["posterior_max_stance_slide_m"] >= 0.0
+    assert result["posterior_jerk_p99"] >= 0.0
     assert "ceiling_posterior" in capsys.readouterr().out
 
 

@@ -294,3 +294,38 @@ def test_the_scene_runs_the_trackers_own_servos():
     env = make_dm_env("scene", scene_task="raise_arm", mode="physics", pd_gains="armature")
     kp, _ = pd_gain_arrays(SERVO_SCHEMES["armature"].gains)
     assert env.physics.model.actuator_gainprm[:, 0] == pytest.approx(kp)
+
+
+def test_stage4_samples_carry_the_latent_of_the_dataset_sample_at_their_episode_and_frame(tmp_path):
+    from physiflow.data.vla_dataset import VLADatasetConfig, generate_vla_dataset
+    from physiflow.trainers.system import stage4_samples
+
+    dataset = generate_vla_dataset(tmp_path, VLADatasetConfig(episodes=2, image_size=32, tasks=("turn_left",
+                                   "raise_arm"), extra_time=0.0, language_only_fraction=1.0), progress=False)
+    z = torch.randn(len(dataset), LATENT)
+    torch.manual_seed(0)
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+    samples = stage4_samples(tracker, dataset, z, episodes=2)
+    assert len(samples) > 2 and set(samples["motion_index"].tolist()) == {0, 1}
+    data = dataset.data
+    for i in range(len(samples)):
+        episode = dataset.episodes[int(samples["motion_index"][i])]["episode"]
+        row = int(torch.nonzero((data["episode"] == episode) & (data["frame"] == samples["frame"][i])))
+        torch.testing.assert_close(samples["z_vl"][i], z[row])
+        torch.testing.assert_close(samples["state"][i], data["state_heading"][row], atol=1e-5, rtol=0)
+
+
+def test_eval_tasks_plans_from_the_anchor_asked_for(system, tmp_path, capsys):
+    import json
+
+    from physiflow.eval.__main__ import main
+
+    folder = system.save(tmp_path / "system")
+    out = tmp_path / "result.json"
+    assert main(["tasks", "--system", str(folder), "--variants", "physiflow", "--modes", "kinematic", "--tasks",
+                 "raise_arm", "--episodes", "1", "--planning-anchor", "robot", "--out", str(tmp_path / "eval"),
+                 "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["planning_anchor"] == "robot"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["tasks", "--system", str(folder), "--planning-anchor", "nowhere", "--json", str(out)])
+    assert exit_info.value.code == 2 and "--planning-anchor: unknown 'nowhere'" in capsys.readouterr().err

@@ -144,8 +144,9 @@ def test_eval_cli_on_synthesized_motions(tracker, tmp_path):
     path = tracker.save(tmp_path / "s.safetensors")
     out = tmp_path / "eval.json"
     assert main(["tracking", "--checkpoint", str(path), "--synthesized", "1", "--json", str(out),
-                 "--timestep", "0.005"]) == 0
+                 "--timestep", "0.005", "--contacts", "pairs", "--solver", "fast"]) == 0
     result = json.loads(out.read_text())
+    assert (result["contacts"], result["solver"]) == ("pairs", "fast")  # the training physics, as asked
     assert set(result["synthesized_per_task"]) == {"navigation_long", "navigation_short", "navigate_sit",
                                                    "navigate_circle", "stand_up", "locomotion", "turn_around",
                                                    "turn_left", "raise_arm"}
@@ -297,7 +298,9 @@ def test_eval_tracking_usage_errors_exit_2(tmp_path, capsys):
 
     for args, message in ((["--synthesized", "-1"], "--synthesized must be >= 0"),
                           (["--synthesized", "1", "--timestep", "-0.001"], "must be a finite number > 0"),
-                          (["--synthesized", "1", "--timestep", "0.003"], "must be a multiple of it")):
+                          (["--synthesized", "1", "--timestep", "0.003"], "must be a multiple of it"),
+                          (["--synthesized", "1", "--contacts", "some"], "unknown contact preset"),
+                          (["--synthesized", "1", "--solver", "slow"], "unknown solver preset")):
         with pytest.raises(SystemExit) as exit_info:
             main(["tracking", *args, "--json", str(tmp_path / "x.json")])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err

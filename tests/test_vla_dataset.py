@@ -68,3 +68,18 @@ def test_seeds_that_overflow_the_scene_seed_are_refused():
         VLADatasetConfig(seed=5000)
     with pytest.raises(ValueError, match="episodes must be >= 0"):
         VLADatasetConfig(episodes=-1)
+
+
+def test_an_episodes_motion_is_rebuilt_from_its_samples(tmp_path, config):
+    dataset = generate_vla_dataset(tmp_path, VLADatasetConfig(**{**config.__dict__, "episodes": 2}), progress=False)
+    for episode in dataset.episodes:
+        rows = dataset.episode_rows(episode["episode"])
+        assert torch.all(torch.diff(dataset.data["frame"][rows]) > 0)
+        clip = dataset.episode_motion(episode["episode"])
+        frames = dataset.data["frame"][rows].numpy()
+        np.testing.assert_allclose(clip.state[frames], dataset.data["state"][rows].numpy(), atol=1e-5)
+        windows, valid = clip.future_windows(10, frame="heading")
+        np.testing.assert_allclose(windows[frames][valid[frames]], dataset.data["motion"][rows].numpy()[
+            valid[frames]], atol=1e-4)
+    with pytest.raises(ValueError, match="episode 7 is not in the dataset"):
+        dataset.episode_motion(7)

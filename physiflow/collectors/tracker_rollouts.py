@@ -21,7 +21,8 @@ def collect_tracker_rollouts(tracker, motions: Sequence[SynthesizedMotion], *, h
                              timestep: float = 0.005, latents: torch.Tensor | None = None) -> TensorDict:
     """Samples every ``every`` control steps: ``proprio`` (the student's proprioception history),
     ``state`` (reference state, heading frame), ``motion`` (next ``horizon`` reference frames), ``motion_mask``,
-    ``z_vl`` and ``task_id``; an episode stops where the tracker fails.
+    ``z_vl`` (``latents [num_tasks, D]`` indexed by ``task_id``), ``task_id``, and where it was recorded:
+    ``motion_index`` (into ``motions``) and ``frame``; an episode stops where the tracker fails.
 
     All motions run at once in one :class:`~physiflow.envs.TrackingEnv` (one env per motion, from its first
     frame, no randomisation) under the tracker's deterministic student actor."""
@@ -61,4 +62,5 @@ def _chunk_samples(motions: Sequence[SynthesizedMotion], recorded: list[tuple[in
         "motion": torch.as_tensor(np.array([windows[i][0][f] for i, f, _ in rows]), dtype=torch.float32),
         "motion_mask": torch.as_tensor(np.array([windows[i][1][f] for i, f, _ in rows])),
         "task_id": task, "z_vl": latents[task].float(),
+        "motion_index": torch.as_tensor([i for i, _, _ in rows]), "frame": torch.as_tensor([f for _, f, _ in rows]),
     }, batch_size=[len(task)])  # fmt: skip

@@ -33,9 +33,12 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from physiflow.envs import make_dm_env
+from physiflow.envs.config import ControlConfig
 from physiflow.modules.checkpoint import read_json
+from physiflow.modules.chunking import heading_to_world
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
+from physiflow.robot.conventions import unpack_state
 
 INDEX, META = "index.json", "meta.json"
 
@@ -211,3 +214,29 @@ class VLADataset:
     @property
     def meta(self) -> dict:
         return read_json(self.root / META, what="the dataset's summary")
+
+    def episode_rows(self, episode: int) -> torch.Tensor:
+        """Indices into :attr:`data` of ``episode``'s samples, in time order."""
+        rows = torch.nonzero(self.data["episode"] == episode).reshape(-1)
+        if len(rows) == 0:
+            raise ValueError(f"episode {episode} is not in the dataset at {self.root}")
+        return rows[self.data["frame"][rows].argsort()]
+
+    def episode_motion(self, episode: int) -> MotionClip:
+        """The 50 Hz motion the episode executed, rebuilt from its samples' world states and future windows
+        (every frame lies in a sample's window while ``record_every <= horizon``)."""
+        rows = self.episode_rows(episode)
+        states, frames = self.data["state"][rows], self.data["frame"][rows].tolist()
+        windows, valid = heading_to_world(self.data["motion"][rows], states), self.data["motion_mask"][rows]
+        length = frames[-1] + 1 + int(valid[-1].sum())
+        out, filled = torch.zeros(length, states.shape[-1]), torch.zeros(length, dtype=torch.bool)
+        for i, frame in enumerate(frames):
+            out[frame], filled[frame] = states[i], True
+            k = int(valid[i].sum())
+            out[frame + 1 : frame + 1 + k], filled[frame + 1 : frame + 1 + k] = windows[i, :k], True
+        if not filled.all():
+            raise ValueError(f"episode {episode} of {self.root}: frames {(~filled).nonzero().reshape(-1).tolist()[:5]}"
+                             " lie in no sample's window (record_every > horizon)")
+        s = unpack_state(out.double())
+        return MotionClip(1 / ControlConfig().control_dt, s.root_pos.numpy(), s.root_quat.numpy(),
+                          s.joint_pos.numpy())

@@ -14,6 +14,8 @@ Figures:
   ``ceiling_posterior_min`` — the worst task's.
 * ``z_sensitivity`` — the error of one chunk sampled from the true states with the latents shuffled across
   samples, divided by the error with each sample's own posterior latent (a planner that ignores its latent: 1).
+* ``posterior_penetrating_frames``, ``posterior_max_stance_slide_m``, ``posterior_jerk_p99`` — the executed
+  motion under the posterior latents as a reference for a tracker (:func:`reference_quality`), mean over episodes.
 * ``z_follow`` — how the flow follows its latent: the change that swapping the posterior latents across samples
   makes in the flow's motion over a chunk (frame ``execute``), correlated with the change the same swap makes in
   what the CVAE's decoder reads from the latent (a planner that ignores its latent: 0).
@@ -32,6 +34,7 @@ from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vl
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.motion.clip import MotionClip
+from physiflow.motion.quality import check_motion
 from physiflow.motion.tasks import TASKS, evaluate_task
 from physiflow.robot.conventions import unpack_state
 from physiflow.trainers.intent import encode_samples, posterior_latents, prepare_samples, prior_latents
@@ -52,8 +55,7 @@ def closed_loop_success(flow, dataset: VLADataset, latents: torch.Tensor, *, exe
     """One record per episode of ``dataset``: the hierarchy run kinematically on the episode's latent sequence
     (``latents [N, D]``, one per sample of ``dataset.data``), judged by the task's predicate."""
     data, episodes = dataset.data, dataset.episodes
-    rows = [torch.nonzero(data["episode"] == e["episode"]).reshape(-1) for e in episodes]
-    rows = [r[data["frame"][r].argsort()] for r in rows]
+    rows = [dataset.episode_rows(e["episode"]) for e in episodes]
     chunks = max(len(r) for r in rows)
     z = torch.stack([latents[torch.cat([r, r[-1:].expand(chunks - len(r))])] for r in rows])  # [E, chunks, D]
     starts = torch.stack([data["state"][r[0]] for r in rows])
@@ -66,8 +68,16 @@ def closed_loop_success(flow, dataset: VLADataset, latents: torch.Tensor, *, exe
         clip = MotionClip(50.0, s.root_pos.numpy(), s.root_quat.numpy(), s.joint_pos.numpy())
         result = evaluate_task(episode["task"], clip, episode["metadata"])
         records.append({"episode": episode["episode"], "task": episode["task"], "success": bool(result["success"]),
-                        **{k: float(v) for k, v in result.items() if k != "success"}})
+                        **{k: float(v) for k, v in result.items() if k != "success"}, **reference_quality(clip)})
     return records
+
+
+def reference_quality(clip: MotionClip) -> dict[str, float]:
+    """What a tracker would be asked to follow: the share of frames with a sole corner more than 1 cm into the
+    floor, the largest stance-foot slide (m) and the 99th percentile of joint jerk (rad/s^3)."""
+    report = check_motion(clip)
+    return {"penetrating_frames": float((clip.sole_points[..., 2].min(axis=(1, 2)) < -0.01).mean()),
+            "max_stance_slide_m": report.max_stance_slide_m, "jerk_p99": report.jerk_p99}
 
 
 @torch.no_grad()
@@ -133,6 +143,8 @@ def evaluate_planner(system, out: str | Path, *, episodes: int = 27, seed: int =
         result[f"ceiling_{name}_per_task"] = per_task
         result[f"episodes_{name}"] = records
     result["ceiling_posterior_min"] = min(result["ceiling_posterior_per_task"].values())
+    for key in ("penetrating_frames", "max_stance_slide_m", "jerk_p99"):
+        result[f"posterior_{key}"] = float(np.mean([r[key] for r in result["episodes_posterior"]]))
     data = dataset.data
     states, motion, mask = data["state_heading"], data["motion"], data["motion_mask"].float()
     result["z_sensitivity"] = z_sensitivity(flow, states, motion, mask, latents["posterior"], seed=seed)

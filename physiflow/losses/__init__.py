@@ -7,6 +7,7 @@ _HOMES = {
     "asymmetric_ppo_loss": "tracking",
     "CVAECurriculumLoss": "intent", "CurriculumWeights": "intent",
     "MotionChunkLoss": "flow", "FlowMatchingLoss": "flow", "DDPMLoss": "flow", "AutoregressiveLoss": "flow",
+    "StateNoise": "flow", "perturb_state": "flow", "perturbed_samples": "flow",
     "PhysicsAwareFinetuneLoss": "physics", "LatentVerbBCLoss": "leverb",
 }  # fmt: skip
 __getattr__, __all__ = lazy_exports("physiflow.losses", _HOMES)

@@ -9,10 +9,75 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
 from physiflow.losses.common import masked_mean_square
+from physiflow.modules.chunking import world_to_frame
+from physiflow.robot.conventions import axis_angle_to_quat, matrix_to_rot6d, quat_to_matrix, rot6d_to_matrix
+
+
+@dataclass(frozen=True)
+class StateNoise:
+    """Perturbation of the conditioning state in training, so that a generator learns to return to the data
+    from where its own plans drift in closed loop (DART's idea, applied to the planner's input).
+
+    A sample's heading-frame state gets Gaussian offsets of the joints (``joints``, rad), the pelvis height
+    (``height``, m) and the tilt (``tilt``, rad, about the heading frame's x and y axes); its target frames keep
+    the same offsets scaled by ``1 - k / H`` at frame ``k``, so the chunk returns to the true motion by its
+    last frame. ``fraction``: the share of samples perturbed. All zero: off (the paper's training).
+    """
+
+    joints: float = 0.0
+    height: float = 0.0
+    tilt: float = 0.0
+    fraction: float = 1.0
+
+    def __post_init__(self):
+        for name in ("joints", "height", "tilt"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"StateNoise.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.fraction <= 1.0:
+            raise ValueError(f"StateNoise.fraction must be in [0, 1], got {self.fraction}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.fraction > 0 and (self.joints > 0 or self.height > 0 or self.tilt > 0)
+
+
+def perturb_state(state: torch.Tensor, motion: torch.Tensor, noise: StateNoise, *,
+                  generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(state [B, 38], motion [B, H, 38])`` in the state's heading frame, perturbed as :class:`StateNoise`
+    says; xy is left as it is, and both are re-expressed in the perturbed state's own heading frame (as a
+    planner's input always is)."""
+    batch, horizon = motion.shape[:2]
+
+    def normal(*shape):
+        return torch.randn(*shape, generator=generator, dtype=state.dtype).to(state.device)
+
+    rows = (torch.rand(batch, generator=generator) < noise.fraction).to(state.device, state.dtype)[:, None]
+    joints, height = noise.joints * normal(batch, state.shape[-1] - 9) * rows, noise.height * normal(batch, 1) * rows
+    tilt = torch.cat([noise.tilt * normal(batch, 2), torch.zeros(batch, 1, dtype=state.dtype,
+                                                                 device=state.device)], -1) * rows
+    decay = 1.0 - torch.arange(1, horizon + 1, dtype=state.dtype, device=state.device) / horizon  # [H]
+    weights = torch.cat([torch.ones(1, dtype=state.dtype, device=state.device), decay])[None, :, None]  # [1, 1+H, 1]
+    frames = torch.cat([state[:, None], motion], dim=1)  # [B, 1+H, 38]
+    turn = quat_to_matrix(axis_angle_to_quat(weights * tilt[:, None]))
+    rotation = matrix_to_rot6d(turn @ rot6d_to_matrix(frames[..., 3:9]))
+    out = torch.cat([frames[..., :2], frames[..., 2:3] + weights * height[:, None], rotation,
+                     frames[..., 9:] + weights * joints[:, None]], dim=-1)
+    out = world_to_frame(out, out[:, 0])  # a tilt turns the heading at second order: back to the state's own
+    return out[:, 0], out[:, 1:]
+
+
+def perturbed_samples(data: TensorDictBase, noise: StateNoise, *, seed: int = 0) -> TensorDictBase:
+    """A copy of motion-chunk samples (``"state" [N, 38]``, ``"motion" [N, H, 38]``) as a loss with ``noise``
+    trains on them: what a generator's normaliser is fitted to (``fit_normalizer``), so that the corrections
+    towards the true motion are standardised like the motion itself."""
+    state, motion = perturb_state(data["state"], data["motion"], noise, generator=torch.Generator().manual_seed(seed))
+    return data.clone().update({"state": state, "motion": motion})
 
 
 class MotionChunkLoss(LossModule):
-    """Shared keys: ``z_vl [B, 256]``, ``state [B, 38]``, ``motion [B, H, 38]``, ``motion_mask [B, H]``."""
+    """Shared keys: ``z_vl [B, 256]``, ``state [B, 38]``, ``motion [B, H, 38]``, ``motion_mask [B, H]``.
+
+    ``state_noise``: a :class:`StateNoise` applied to every training batch (None: off)."""
 
     @dataclass
     class _AcceptedKeys:
@@ -28,9 +93,10 @@ class MotionChunkLoss(LossModule):
 
     out_keys: tuple[str, ...] = ()  # what forward returns (each subclass)
 
-    def __init__(self, model):
+    def __init__(self, model, *, state_noise: StateNoise | None = None):
         super().__init__()
         self.model = model
+        self.state_noise = state_noise
 
     @property
     def in_keys(self) -> list:
@@ -44,7 +110,10 @@ class MotionChunkLoss(LossModule):
         mask = td.get(k.motion_mask, None)
         if mask is None:
             mask = torch.ones(motion.shape[:-1], dtype=torch.bool, device=motion.device)
-        return td.get(k.z_vl), td.get(k.state), motion, mask
+        state = td.get(k.state)
+        if self.training and self.state_noise is not None and self.state_noise.enabled:
+            state, motion = perturb_state(state, motion, self.state_noise)
+        return td.get(k.z_vl), state, motion, mask
 
 
 class FlowMatchingLoss(MotionChunkLoss):
@@ -57,8 +126,8 @@ class FlowMatchingLoss(MotionChunkLoss):
 
     out_keys = ("loss_flow", "t_mean", "target_rms")
 
-    def __init__(self, model, *, alpha: float = 1.5, beta: float = 1.0):
-        super().__init__(model)
+    def __init__(self, model, *, alpha: float = 1.5, beta: float = 1.0, state_noise: StateNoise | None = None):
+        super().__init__(model, state_noise=state_noise)
         self.time_distribution = torch.distributions.Beta(torch.tensor(alpha), torch.tensor(beta))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -12,7 +12,7 @@ from torchrl.objectives import LossModule
 
 from physiflow.envs.tracking import reference_features, state_anchor_error
 from physiflow.losses.common import masked_mean_square
-from physiflow.losses.flow import FlowMatchingLoss, MotionChunkLoss
+from physiflow.losses.flow import FlowMatchingLoss, MotionChunkLoss, StateNoise
 from physiflow.modules.tracker import MotionTracker
 from physiflow.robot.kinematics import TorchForwardKinematics
 
@@ -25,8 +25,9 @@ class PhysicsAwareFinetuneLoss(LossModule):
     with the robot taken to be at the conditioning state); the frozen student tracker maps them, with the
     recorded proprioception (key ``proprio``, ``[B, history * 93]``), to actions. The error against the
     tracker's actions on the ground-truth reference is back-propagated through the tracker into the flow
-    model. The loss holds a frozen copy of the tracker's deterministic student (no gradient reaches its
-    parameters, and the caller's tracker is left as it is).
+    model. ``state_noise`` perturbs the flow-matching term's states (:class:`~physiflow.losses.flow.StateNoise`).
+    The loss holds a frozen copy of the tracker's deterministic student (no gradient reaches its parameters,
+    and the caller's tracker is left as it is).
     Returns ``loss_flow``, ``loss_tracking`` and the detached ``action_rmse``.
     """
 
@@ -42,14 +43,14 @@ class PhysicsAwareFinetuneLoss(LossModule):
     default_keys = _AcceptedKeys
 
     def __init__(self, flow, tracker: MotionTracker, *, flow_weight: float = 1.0, tracking_weight: float = 1.0,
-                 sample_steps: int = 4, frames: int = 5):
+                 sample_steps: int = 4, frames: int = 5, state_noise: StateNoise | None = None):
         super().__init__()
         self.flow = flow
         self.student = copy.deepcopy(tracker).requires_grad_(False).eval().deterministic_student()
         self.student_key = tracker.student_key
         self.anchor_mode = tracker.config.anchor_observation
         self.kinematics = TorchForwardKinematics() if self.anchor_mode != "none" else None
-        self.flow_loss = FlowMatchingLoss(flow)
+        self.flow_loss = FlowMatchingLoss(flow, state_noise=state_noise)
         self.flow_weight, self.tracking_weight = flow_weight, tracking_weight
         self.sample_steps, self.frames = sample_steps, frames
 

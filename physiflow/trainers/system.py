@@ -25,7 +25,7 @@ from physiflow.checkpoints import SHIPPED_STUDENT
 from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
 from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
 from physiflow.envs import make_env
-from physiflow.losses.flow import FlowMatchingLoss
+from physiflow.losses.flow import FlowMatchingLoss, StateNoise, perturbed_samples
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.modules.hierarchy import HierarchyConfig, hierarchical_env
@@ -34,7 +34,7 @@ from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
-from physiflow.motion import TASKS, synthesize
+from physiflow.motion.synth import SynthesizedMotion
 from physiflow.motion.tasks import NUM_TASKS
 from physiflow.trainers.flow import train_generator
 from physiflow.trainers.intent import (
@@ -66,7 +66,12 @@ class SystemTrainingConfig:
     augment_brightness: float = 0.0
     flow_steps: int = 600
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
+    flow_noise_joints: float = 0.0  # StateNoise of stages 3 and 4 (rad, m, rad; 0 = off)
+    flow_noise_height: float = 0.0
+    flow_noise_tilt: float = 0.0
+    flow_noise_fraction: float = 0.5  # share of samples perturbed
     finetune_steps: int = 40
+    finetune_episodes: int = 0  # dataset episodes the tracker runs for stage 4's samples (0 = every one)
     leverb_iterations: int = 3
     leverb_frames: int = 600  # frames collected per DAgger iteration
     batch_size: int = 32
@@ -80,6 +85,14 @@ class SystemTrainingConfig:
     def __post_init__(self):
         if self.flow_latents not in FLOW_LATENTS:
             raise ValueError(f"flow_latents must be one of {list(FLOW_LATENTS)}, got {self.flow_latents!r}")
+        if self.finetune_episodes < 0:
+            raise ValueError(f"finetune_episodes must be >= 0 (0 = every episode), got {self.finetune_episodes}")
+        self.state_noise()  # validates the noise fields
+
+    def state_noise(self) -> StateNoise:
+        """The conditioning-state perturbation of stages 3 and 4."""
+        return StateNoise(joints=self.flow_noise_joints, height=self.flow_noise_height, tilt=self.flow_noise_tilt,
+                          fraction=self.flow_noise_fraction)
 
 
 FLOW_LATENTS = ("prior", "posterior", "mix")
@@ -107,20 +120,27 @@ def flow_dataset(dataset: VLADataset, z: torch.Tensor) -> TensorDict:
                       batch_size=[len(z)])
 
 
-def task_mean_latents(z: torch.Tensor, task_id: torch.Tensor) -> torch.Tensor:
-    """``[9, D]`` mean prior latent per task (zeros for a task without samples)."""
-    out = torch.zeros(NUM_TASKS, z.shape[-1])
-    for t in task_id.unique():
-        out[int(t)] = z[task_id == t].mean(0)
-    return out
+def stage4_samples(tracker: MotionTracker, dataset: VLADataset, z: torch.Tensor, *, episodes: int = 0) -> TensorDict:
+    """Stage 4's samples on the dataset's own episodes: the tracker run in physics on each episode's motion
+    (the first ``episodes`` of them, 0 = all), every recorded sample carrying the latent ``z [N, D]`` of the
+    dataset sample at the same episode and frame (per-sample latents, as stage 3 trained on)."""
+    chosen = dataset.episodes[: episodes or None]
+    motions = [SynthesizedMotion(dataset.episode_motion(e["episode"]), e["instruction"], dict(e["metadata"]))
+               for e in chosen]
+    rollouts = collect_tracker_rollouts(tracker, motions, latents=torch.zeros(NUM_TASKS, z.shape[-1]))
+    data = dataset.data
+    row = {(int(e), int(f)): i for i, (e, f) in enumerate(zip(data["episode"].tolist(), data["frame"].tolist(),
+                                                                strict=True))}
+    index = [row[(chosen[m]["episode"], f)] for m, f in zip(rollouts["motion_index"].tolist(),
+                                                             rollouts["frame"].tolist(), strict=True)]
+    return rollouts.set("z_vl", z[torch.as_tensor(index)].detach())
 
 
-def train_stage4(flow: MotionFlowMatcher, tracker: MotionTracker, latents: torch.Tensor, config, logger):
-    """Physics-aware fine-tuning of ``flow`` (in place) through the frozen student tracker."""
-    motions = [synthesize(task, seed=10_000 + config.seed) for task in TASKS]
-    rollouts = collect_tracker_rollouts(tracker, motions, latents=latents)
-    loss = PhysicsAwareFinetuneLoss(flow, tracker)
-    return train_generator(loss, rollouts, steps=config.finetune_steps, batch_size=config.batch_size, lr=1e-4,
+def train_stage4(flow: MotionFlowMatcher, tracker: MotionTracker, samples: TensorDict, config, logger):
+    """Physics-aware fine-tuning of ``flow`` (in place) through the frozen student tracker on ``samples``
+    (:func:`stage4_samples`)."""
+    loss = PhysicsAwareFinetuneLoss(flow, tracker, state_noise=config.state_noise())
+    return train_generator(loss, samples, steps=config.finetune_steps, batch_size=config.batch_size, lr=1e-4,
                            logger=logger, parameters=list(flow.parameters()), desc="stage4")
 
 
@@ -174,14 +194,16 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
     data = flow_dataset(dataset, z)
     flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
                              else MotionGeneratorConfig.compact())
-    flow.fit_normalizer(data)
-    curves = {f"flow_curve{suffix}": train_generator(FlowMatchingLoss(flow), data, steps=config.flow_steps,
+    noise = config.state_noise()
+    flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
+    loss = FlowMatchingLoss(flow, state_noise=noise)
+    curves = {f"flow_curve{suffix}": train_generator(loss, data, steps=config.flow_steps,
                                                      batch_size=config.batch_size, seed=config.seed, logger=logger,
                                                      desc=f"flow{suffix}")}
     clock.lap(f"stage3_flow{suffix}")
     flow_no_stage4 = copy.deepcopy(flow)
-    curves[f"stage4_curve{suffix}"] = train_stage4(flow, tracker, task_mean_latents(z, data["task_id"]), config,
-                                                   logger)
+    stage4 = stage4_samples(tracker, dataset, z, episodes=config.finetune_episodes)
+    curves[f"stage4_curve{suffix}"] = train_stage4(flow, tracker, stage4, config, logger)
     clock.lap(f"stage4_finetune{suffix}")
     return intent, flow.eval(), flow_no_stage4.eval(), curves
 
