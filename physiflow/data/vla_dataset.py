@@ -74,7 +74,8 @@ def scene_seed(seed: int, episode: int) -> int:
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    tmp = path.with_suffix(".tmp")
+    """Atomically, through a temporary file of this process (readers of the same dataset may run beside it)."""
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(payload, indent=2))
     os.replace(tmp, path)
 

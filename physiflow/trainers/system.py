@@ -66,9 +66,9 @@ class SystemTrainingConfig:
     augment_brightness: float = 0.0
     flow_steps: int = 600
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
-    flow_noise_joints: float = 0.0  # StateNoise of stages 3 and 4 (rad, m, rad; 0 = off)
-    flow_noise_height: float = 0.0
-    flow_noise_tilt: float = 0.0
+    flow_noise_joints: float = 0.02  # StateNoise of stages 3 and 4 (rad, m, rad; all 0 = off, the paper's)
+    flow_noise_height: float = 0.01
+    flow_noise_tilt: float = 0.02
     flow_noise_fraction: float = 0.5  # share of samples perturbed
     finetune_steps: int = 40
     finetune_episodes: int = 0  # dataset episodes the tracker runs for stage 4's samples (0 = every one)
