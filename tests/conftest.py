@@ -1,8 +1,11 @@
 """Shared fixtures: the read-only ../shared folder (reference model, real motion clips)."""
 
+import os
 from pathlib import Path
 
 import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before any test module imports dm_control (physiflow sets it too, later)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REFERENCE_G1 = SHARED / "reference" / "unitree_g1" / "g1_29dof.xml"
