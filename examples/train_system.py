@@ -29,8 +29,8 @@ if __name__ == "__main__":
     parser.add_argument("--out", type=Path, default=Path("outputs/system"))
     for field in dataclasses.fields(SystemTrainingConfig):
         flag = "--" + field.name.replace("_", "-")
-        if field.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true")
+        if field.type in ("bool", bool):  # --flag / --no-flag, the field's default otherwise
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
         else:
             kind = {"int": int, "float": float}.get(str(field.type), str)
             parser.add_argument(flag, type=kind, default=field.default)

@@ -240,3 +240,52 @@ def test_partial_steps_leave_the_other_scene_envs_as_they_are():
     assert env.envs[0].task.step_index == 1 and env.envs[1].task.step_index == before
     torch.testing.assert_close(out["observation", "state"][1], td["observation", "state"][1])
     assert out["reward"][1] == 0
+
+
+def test_ego_camera_pitch_and_view_in_closed_form():
+    """The re-aimed camera reproduces the G1 MJCF's own mount at its pitch, and the projection test agrees with
+    the field of view's edges."""
+    import math
+
+    from physiflow.envs.scene_layout import camera_pitch_deg, ego_camera_quat, in_camera_view, set_camera
+    from physiflow.robot.g1 import EGO_CAMERA, load_g1_model
+
+    model = load_g1_model()
+    mount = camera_pitch_deg(model, EGO_CAMERA)
+    np.testing.assert_allclose(np.abs(ego_camera_quat(mount) @ model.cam_quat[model.camera(EGO_CAMERA).id]), 1.0,
+                               atol=1e-6)
+    set_camera(model, EGO_CAMERA, pitch_deg=30.0, fovy_deg=90.0)
+    assert camera_pitch_deg(model, EGO_CAMERA) == pytest.approx(30.0)
+    assert model.cam_fovy[model.camera(EGO_CAMERA).id] == 90.0
+    # a camera at the origin looking along +x (columns: right = -y, up = +z, backward = -x), fovy 60
+    mat = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    edge = math.tan(math.radians(30.0))
+    points = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.99 * edge], [1.0, 0.0, 1.01 * edge],
+                       [1.0, -0.99 * edge, 0.0], [1.0, 1.01 * edge, 0.0]])
+    assert in_camera_view(points, np.zeros(3), mat, 60.0).tolist() == [True, False, True, False, True, False]
+    for field, value in (("ego_pitch_deg", -90.0), ("ego_fovy_deg", 180.0)):
+        with pytest.raises(ValueError, match=field):
+            make_dm_env("scene", **{field: value})
+    env = make_dm_env("scene", seed=0, scene_task="navigation_long", mode="kinematic", ego_pitch_deg=25.0)
+    assert camera_pitch_deg(env.physics.model.ptr, EGO_CAMERA) == pytest.approx(25.0)
+
+
+def test_goal_object_is_in_the_default_ego_view_of_a_navigation_start():
+    """With the scenes' default camera the item of a navigation episode straight ahead is in the first ego
+    image (the MJCF's mount, 47.6 degrees down, sees only the floor at the robot's feet)."""
+    from physiflow.envs.scene_layout import (
+        EGO_FOVY_DEG,
+        EGO_PITCH_DEG,
+        ego_view_contains,
+        goal_object_point,
+        set_camera,
+    )
+    from physiflow.robot.g1 import EGO_CAMERA, load_g1_model
+
+    motion = synthesize("navigation_long", seed=0, item_position=[4.0, 0.0])
+    point, qpos = goal_object_point(motion.metadata), motion.clip.qpos[0]
+    model = load_g1_model()
+    assert not ego_view_contains(model, qpos, point)
+    set_camera(model, EGO_CAMERA, pitch_deg=EGO_PITCH_DEG, fovy_deg=EGO_FOVY_DEG)
+    assert ego_view_contains(model, qpos, point)
+    assert goal_object_point(synthesize("turn_left", seed=0).metadata) is None

@@ -246,10 +246,10 @@ def test_goal_probe_r2_is_one_for_a_linear_goal_and_near_zero_for_noise():
 
 def test_curriculum_loss_reads_only_the_keys_set_with_set_keys():
     """TorchRL's test of ``set_keys``: every accepted key renamed, a tensordict holding only the renamed keys."""
-    model = IntentCVAE(_config())
+    model = IntentCVAE(_config(odometry=True))
     td = _batch()
     td["goal"], td["goal_valid"] = torch.randn(4, 2), torch.ones(4, dtype=torch.bool)
-    td["task_id"] = torch.arange(4)
+    td["task_id"], td["odometry"] = torch.arange(4), torch.randn(4, 4)
     default = CVAECurriculumLoss.default_keys()
     fields = {name: getattr(default, name) for name in vars(default)}
     loss = CVAECurriculumLoss(model, CurriculumWeights(goal=1.0))
@@ -309,3 +309,32 @@ def test_train_intent_fits_statistics_augments_and_logs(tmp_path):
                                atol=1e-7)
     logged = {p.stem for p in tmp_path.rglob("*.csv")}
     assert {"loss_recon", "loss_goal", "raw_kl"} <= logged
+
+
+def test_odometry_token_moves_the_prior_and_is_required_when_configured(tmp_path):
+    model = IntentCVAE(_config(odometry=True)).eval()
+    td = _batch()
+    odometry = torch.tensor([[0.0, 0.0, 0.0, 0.0], [1.0, 0.5, 3.0, 4.0]]).repeat(2, 1)
+    model.fit_odometry_statistics(odometry)
+    args = (td["pixels", "ego"], td["pixels", "exo"], td["input_ids"], td["attention_mask"])
+    with torch.no_grad():
+        moved = model.infer(*args, odometry) - model.infer(*args, odometry.flip(0))
+    assert moved.abs().max() > 1e-4  # the prior reads the robot's progress
+    with pytest.raises(ValueError, match="odometry"):
+        model.infer(*args)
+    with pytest.raises(ValueError, match="odometry"):
+        IntentCVAE(_config()).fit_odometry_statistics(odometry)
+    module = model.inference_module()
+    assert ("observation", "odometry") in module.in_keys
+    assert ("observation", "odometry") not in IntentCVAE(_config()).inference_module().in_keys
+    loaded = IntentCVAE.load(model.save(tmp_path / "intent.safetensors"))
+    torch.testing.assert_close(loaded.odometry_std, model.odometry_std)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.infer(*args, odometry), model.infer(*args, odometry))
+
+
+def test_scene_views_name_the_camera_the_model_was_trained_on():
+    old = IntentCVAE(_config())  # a checkpoint from before the camera fields: the G1 MJCF's mount
+    assert old.scene_views == {"image_size": 32, "ego_pitch_deg": None, "ego_fovy_deg": None}
+    new = IntentCVAE(_config(ego_pitch_deg=30.0, ego_fovy_deg=90.0))
+    assert new.scene_views == {"image_size": 32, "ego_pitch_deg": 30.0, "ego_fovy_deg": 90.0}

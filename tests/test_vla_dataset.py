@@ -83,3 +83,34 @@ def test_an_episodes_motion_is_rebuilt_from_its_samples(tmp_path, config):
             valid[frames]], atol=1e-4)
     with pytest.raises(ValueError, match="episode 7 is not in the dataset"):
         dataset.episode_motion(7)
+
+
+def test_odometry_of_the_samples_matches_the_scene_env(tmp_path, config):
+    """The dataset's odometry (from its samples, 10 Hz) is what the scene env reports at the same steps (50 Hz
+    trajectory): the turn's angle by the end, no walk, the time since the start."""
+    from physiflow.data.vla_dataset import scene_seed
+    from physiflow.envs import make_dm_env
+
+    dataset = generate_vla_dataset(tmp_path, VLADatasetConfig(**{**config.__dict__, "episodes": 1}), progress=False)
+    odometry, episode = dataset.odometry(), dataset.episodes[0]
+    assert odometry.shape == (len(dataset), 4) and episode["task"] == "turn_left"
+    frames = dataset.data["frame"].tolist()
+    np.testing.assert_allclose(odometry[:, 3].numpy(), np.array(frames) * 0.02, atol=1e-6)
+    np.testing.assert_allclose(odometry[-1, 2], episode["metadata"]["turn_angle"], atol=0.02)
+    env = make_dm_env("scene", seed=scene_seed(config.seed, 0), scene_task="turn_left", mode="kinematic",
+                      extra_time=config.extra_time)
+    timestep, reported = env.reset(), {}
+    while not timestep.last():
+        reported[env.task.step_index] = timestep.observation["observation/odometry"]
+        timestep = env.step(timestep.observation["reference/future"][0])
+    np.testing.assert_allclose(np.stack([reported[f] for f in frames]), odometry.numpy(), atol=1e-4)
+
+
+def test_camera_settings_are_validated_and_recorded(tmp_path, config):
+    with pytest.raises(ValueError, match="ego_pitch_deg"):
+        VLADatasetConfig(ego_pitch_deg=95.0)
+    with pytest.raises(ValueError, match="ego_fovy_deg"):
+        VLADatasetConfig(ego_fovy_deg=0.0)
+    dataset = generate_vla_dataset(tmp_path, VLADatasetConfig(**{**config.__dict__, "episodes": 1,
+                                                                  "ego_pitch_deg": 20.0}), progress=False)
+    assert dataset.scene_views == {"image_size": 32, "ego_pitch_deg": 20.0, "ego_fovy_deg": config.ego_fovy_deg}

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from physiflow.bench import BENCHMARKS, format_table
 
-NAMES = ("backends", "cvae", "env", "flow", "motion", "physics", "pipeline", "robot", "tracker")
+NAMES = ("backends", "cvae", "ego_view", "env", "flow", "motion", "physics", "pipeline", "robot", "tracker")
 """Each benchmark lives in ``physiflow.bench.<name>``, imported only when it is asked for (its module pulls in
 torch, MuJoCo or transformers), so that ``--help`` and usage errors answer at once."""
 

@@ -46,7 +46,7 @@ def _realtime_factor(system: PhysiFlowSystem, args: argparse.Namespace) -> tuple
     from physiflow.envs import make_env
 
     policy = system.policy("physiflow", "physics", profile=True)
-    env = hierarchical_env(make_env("scene", scene_task=args.task, from_pixels=True, image_size=system.image_size,
+    env = hierarchical_env(make_env("scene", scene_task=args.task, from_pixels=True, **system.scene_views,
                                     mode="physics", extra_time=60.0, pd_gains=system.tracker.config.pd_gains), policy)
     td = env.step_and_maybe_reset(policy(env.reset()))[1]  # warm-up (first renders, lazy init)
     policy.timings.clear()

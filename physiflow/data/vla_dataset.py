@@ -34,8 +34,9 @@ from tqdm import tqdm
 
 from physiflow.envs import make_dm_env
 from physiflow.envs.config import ControlConfig
+from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG, check_camera_fovy, check_camera_pitch
 from physiflow.modules.checkpoint import read_json
-from physiflow.modules.chunking import heading_to_world
+from physiflow.modules.chunking import ODOMETRY_DIM, heading_to_world, odometry
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
 from physiflow.robot.conventions import unpack_state
@@ -56,16 +57,31 @@ class VLADatasetConfig:
     tasks: tuple[str, ...] = TASKS
     scene: str | None = None
     extra_time: float = 0.5
+    ego_pitch_deg: float | None = EGO_PITCH_DEG  # the scenes' ego camera (None: the G1 MJCF's mount)
+    ego_fovy_deg: float | None = EGO_FOVY_DEG
 
     def __post_init__(self):
         if self.episodes < 0:
             raise ValueError(f"episodes must be >= 0, got {self.episodes}")
+        if self.ego_pitch_deg is not None:
+            check_camera_pitch(self.ego_pitch_deg)
+        if self.ego_fovy_deg is not None:
+            check_camera_fovy(self.ego_fovy_deg)
         if not 0 <= scene_seed(self.seed, self.episodes) < 2**32:
             raise ValueError(f"seed {self.seed}: the scene seeds seed * {SEED_STRIDE} + episode must stay below "
                              f"2**32 (seed at most {(2**32 - 1 - self.episodes) // SEED_STRIDE})")
 
 
 SEED_STRIDE = 1_000_003
+
+
+def views_tag(views: dict) -> str:
+    """A folder-name tag of scene ``views`` (``image_size``, ``ego_pitch_deg``, ``ego_fovy_deg``): ``96px`` for
+    the G1 MJCF's ego mount, ``96px_ego30_fov90`` otherwise (cached held-out datasets are keyed by it)."""
+    tag = f"{views['image_size']}px"
+    if views.get("ego_pitch_deg") is not None or views.get("ego_fovy_deg") is not None:
+        tag += f"_ego{views.get('ego_pitch_deg')}_fov{views.get('ego_fovy_deg')}"
+    return tag
 
 
 def scene_seed(seed: int, episode: int) -> int:
@@ -96,7 +112,8 @@ def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[Tensor
     rng = np.random.RandomState(seed)
     with_images = rng.rand() >= config.language_only_fraction
     env = make_dm_env("scene", seed=seed, scene_task=task, from_pixels=with_images, extra_time=config.extra_time,
-                      mode="physics" if tracker is not None else "kinematic", image_size=config.image_size)
+                      mode="physics" if tracker is not None else "kinematic", image_size=config.image_size,
+                      ego_pitch_deg=config.ego_pitch_deg, ego_fovy_deg=config.ego_fovy_deg)
     timestep = env.reset()
     images, samples = [], []
     while not timestep.last():
@@ -216,12 +233,33 @@ class VLADataset:
     def meta(self) -> dict:
         return read_json(self.root / META, what="the dataset's summary")
 
+    @property
+    def scene_views(self) -> dict:
+        """The scene settings its views were rendered with: ``image_size``, ``ego_pitch_deg``, ``ego_fovy_deg``
+        (``None``: the G1 MJCF's ego mount, which datasets written before these fields used)."""
+        config = self.meta["config"]
+        return {"image_size": config["image_size"], "ego_pitch_deg": config.get("ego_pitch_deg"),
+                "ego_fovy_deg": config.get("ego_fovy_deg")}
+
     def episode_rows(self, episode: int) -> torch.Tensor:
         """Indices into :attr:`data` of ``episode``'s samples, in time order."""
         rows = torch.nonzero(self.data["episode"] == episode).reshape(-1)
         if len(rows) == 0:
             raise ValueError(f"episode {episode} is not in the dataset at {self.root}")
         return rows[self.data["frame"][rows].argsort()]
+
+    def odometry(self) -> torch.Tensor:
+        """``[N, 4]``: each sample's :func:`~physiflow.modules.chunking.odometry` since its episode's first sample
+        (the episode's start, where the instruction was given), in :attr:`data`'s order."""
+        out = torch.zeros(len(self), ODOMETRY_DIM)
+        dt = ControlConfig().control_dt
+        for e in self.episodes:
+            rows = self.episode_rows(e["episode"])
+            frames = self.data["frame"][rows]
+            if frames[0] != 0:
+                raise ValueError(f"episode {e['episode']} of {self.root} has no sample at its start (frame 0)")
+            out[rows] = odometry(self.data["state"][rows].double(), frames.double() * dt).float()
+        return out
 
     def episode_motion(self, episode: int) -> MotionClip:
         """The 50 Hz motion the episode executed, rebuilt from its samples' world states and future windows

@@ -9,6 +9,7 @@ frame. Two modes:
   directly, no dynamics (kinematic replay for data generation and kinematic evaluation).
 
 Observations: ``observation/proprio`` (proprioception history), ``observation/state`` (38-d state),
+``observation/odometry`` (the robot's progress since the start, :meth:`SceneTask.odometry`),
 ``reference/state`` and ``reference/future`` (the episode's motion at this step and the next 10 frames,
 for replay and tracking), ``instruction`` (text), ``task_id``, ``success`` (evaluated at the end of the
 episode, false before), ``fallen``; with pixels ``pixels/ego`` and ``pixels/exo`` (uint8, H x W x 3),
@@ -27,7 +28,15 @@ from dm_env import specs
 from physiflow.envs.base import PROPRIO_DIM, ControlConfig, G1Task
 from physiflow.envs.physics import G1Physics
 from physiflow.envs.randomization import NO_RANDOMIZATION, DomainRandomization
-from physiflow.envs.scene_layout import apply_layout, sample_layout
+from physiflow.envs.scene_layout import (
+    EGO_FOVY_DEG,
+    EGO_PITCH_DEG,
+    apply_layout,
+    check_camera_fovy,
+    check_camera_pitch,
+    sample_layout,
+)
+from physiflow.modules.chunking import ODOMETRY_DIM, odometry
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.synth import SynthesisError, SynthesizedMotion, synthesize
 from physiflow.motion.tasks import TASKS, evaluate_task, task_id
@@ -51,9 +60,16 @@ class SceneConfig(ControlConfig):
     render_every: int = 5  # control steps between renders (5 = 10 Hz)
     extra_time: float = 2.0  # seconds after the motion's end before the episode is truncated
     randomization: DomainRandomization = NO_RANDOMIZATION  # visuals are always randomised; physics optional
+    # the ego camera, degrees down from the torso's horizontal and vertical field of view (None: the MJCF's mount)
+    ego_pitch_deg: float | None = EGO_PITCH_DEG
+    ego_fovy_deg: float | None = EGO_FOVY_DEG
 
     def __post_init__(self):
         super().__post_init__()
+        if self.ego_pitch_deg is not None:
+            check_camera_pitch(self.ego_pitch_deg)
+        if self.ego_fovy_deg is not None:
+            check_camera_fovy(self.ego_fovy_deg)
         if self.scene_task is not None and self.scene_task not in TASKS:
             raise ValueError(f"unknown scene_task {self.scene_task!r}; expected one of {list(TASKS)}")
         if self.mode not in ("physics", "kinematic"):
@@ -67,6 +83,7 @@ class SceneTask(G1Task):
         super().__init__(config, random=random)
         self.motion_source = motion_source or self._synthesize
         self._renderer: mujoco.Renderer | None = None
+        self._odometry: np.ndarray | None = None
 
     @property
     def simulates_dynamics(self) -> bool:
@@ -103,7 +120,7 @@ class SceneTask(G1Task):
         physics.set_state(clip.qpos[0], np.zeros(physics.model.nv))
         self._qpos = [physics.data.qpos[:36].copy()]
         self.success = False
-        self._images = None
+        self._images = self._odometry = None
 
     def action_spec(self, physics: G1Physics) -> specs.Array:
         if self.config.mode == "physics":
@@ -135,6 +152,7 @@ class SceneTask(G1Task):
         out = {
             "observation/proprio": specs.Array((cfg.history * PROPRIO_DIM,), np.float64),
             "observation/state": specs.Array((STATE_DIM,), np.float64),
+            "observation/odometry": specs.Array((ODOMETRY_DIM,), np.float64),
             "reference/state": specs.Array((STATE_DIM,), np.float64),
             "reference/future": specs.Array((FUTURE_FRAMES, STATE_DIM), np.float64),
             "instruction": specs.StringArray(()),
@@ -160,6 +178,7 @@ class SceneTask(G1Task):
         out = {
             "observation/proprio": self.proprio_history(),
             "observation/state": self._state(physics.data.qpos),
+            "observation/odometry": self.odometry(),
             "reference/state": ref.state[frame],
             "reference/future": ref.state[future],
             "instruction": np.array(self.motion.instruction, dtype=object),
@@ -188,6 +207,18 @@ class SceneTask(G1Task):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    def odometry(self) -> np.ndarray:
+        """The robot's progress since the episode's start, where the instruction was given: :func:`~physiflow.
+        modules.chunking.odometry` (xy in the start's heading frame, heading change, time) of its trajectory at
+        the views' rate (every ``render_every`` steps, as the VLA dataset samples it), updated at that rate;
+        measured exactly here, as a real robot's odometry and IMU integration would estimate it."""
+        if self._odometry is None or self.step_index % self.config.render_every == 0:
+            qpos = torch.as_tensor(self.trajectory[:: self.config.render_every])
+            states = pack_state(qpos[:, :3], qpos[:, 3:7], qpos[:, 7:])
+            times = torch.arange(len(qpos), dtype=torch.float64) * self.config.render_every * self.config.control_dt
+            self._odometry = odometry(states, times)[-1].numpy()
+        return self._odometry
 
     @property
     def trajectory(self) -> np.ndarray:

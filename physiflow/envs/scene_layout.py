@@ -19,6 +19,7 @@ import numpy as np
 from physiflow.motion.clip import Seat
 from physiflow.motion.synth import ITEMS
 from physiflow.motion.tasks import task_spec
+from physiflow.robot.g1 import EGO_CAMERA
 
 SCENES = ("lab", "living_room")
 COLOR_RGBA = {
@@ -163,6 +164,12 @@ def _distance_to_wall(point: np.ndarray, direction: np.ndarray, layout: Layout, 
     return float(min(steps))
 
 
+EGO_PITCH_DEG = 30.0
+"""The scenes' ego camera: degrees down from the torso's horizontal (the G1 MJCF mounts it at 47.6), and ...
+"""
+EGO_FOVY_DEG = 90.0
+"""... its vertical field of view (the MJCF's: 58): chosen with ``python -m physiflow.bench ego_view`` so that the
+navigation tasks' goal objects are in the first ego image of most episodes."""
 EXO_AZIMUTH_DEG = 35.0
 """Exo cameras stand behind the robot's start (its heading is +x), up to this far to either side."""
 SEAT_BODY = "chair0"  # the chair a seated task's motion sits on
@@ -277,3 +284,82 @@ def apply_layout(model: mujoco.MjModel, layout: Layout) -> None:
         camera = model.camera(f"exo{i}").id
         model.cam_pos[camera] = pos
         model.cam_quat[camera] = look_at_quat(pos, target)
+
+
+def ego_camera_quat(pitch_deg: float) -> np.ndarray:
+    """wxyz orientation, in its body's frame, of an ego camera that looks along the body's +x pitched down by
+    ``pitch_deg`` (negative: up), with the image's right along the body's -y."""
+    check_camera_pitch(pitch_deg)
+    pitch = math.radians(pitch_deg)
+    right = np.array([0.0, -1.0, 0.0])
+    up = np.array([math.sin(pitch), 0.0, math.cos(pitch)])
+    rot = np.stack([right, up, np.cross(right, up)], axis=1)  # camera x, y, z (z = backward) as columns
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, rot.reshape(-1))
+    return quat
+
+
+def camera_pitch_deg(model: mujoco.MjModel, camera: str) -> float:
+    """How far ``camera`` looks down from its body's horizontal plane (degrees; the body upright)."""
+    rot = np.empty(9)
+    mujoco.mju_quat2Mat(rot, model.cam_quat[model.camera(camera).id])
+    forward = -rot.reshape(3, 3)[:, 2]
+    return math.degrees(math.asin(-forward[2]))
+
+
+def check_camera_pitch(pitch_deg: float, *, name: str = "ego_pitch_deg") -> None:
+    if not -90.0 < pitch_deg < 90.0:
+        raise ValueError(f"{name} must lie strictly between -90 and 90 degrees, got {pitch_deg!r}")
+
+
+def check_camera_fovy(fovy_deg: float, *, name: str = "ego_fovy_deg") -> None:
+    if not 0.0 < fovy_deg < 180.0:
+        raise ValueError(f"{name} must lie strictly between 0 and 180 degrees, got {fovy_deg!r}")
+
+
+def set_camera(model: mujoco.MjModel, camera: str, *, pitch_deg: float | None, fovy_deg: float | None) -> None:
+    """Re-aim ``camera`` (a body-mounted camera looking along its body's +x) at ``pitch_deg`` down and give it
+    ``fovy_deg``; ``None`` keeps the model's value."""
+    index = model.camera(camera).id
+    if pitch_deg is not None:
+        model.cam_quat[index] = ego_camera_quat(pitch_deg)
+    if fovy_deg is not None:
+        check_camera_fovy(fovy_deg)
+        model.cam_fovy[index] = fovy_deg
+
+
+def in_camera_view(points: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float,
+                   aspect: float = 1.0) -> np.ndarray:
+    """Whether each world point ``points [N, 3]`` projects inside the image of a pinhole camera at ``cam_pos
+    [3]`` with orientation ``cam_mat [3, 3]`` (MuJoCo's ``cam_xmat``: columns right, up, backward), vertical
+    field of view ``fovy_deg`` and width/height ``aspect``: ``[N]`` bool."""
+    local = (np.atleast_2d(points) - cam_pos) @ cam_mat.reshape(3, 3)  # camera frame coordinates
+    depth = -local[:, 2]
+    half = math.tan(math.radians(fovy_deg) / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inside = (np.abs(local[:, 1]) <= half * depth) & (np.abs(local[:, 0]) <= aspect * half * depth)
+    return inside & (depth > 0)
+
+
+ITEM_CENTRE_HEIGHT = 0.15  # the items' bodies are built about this high (a box's, a ball's, a bucket's centre)
+
+
+def goal_object_point(metadata: dict) -> np.ndarray | None:
+    """The world point ``[3]`` of the object a task's instruction names (its item's centre, or the seat of its
+    chair), or ``None`` for a task that names none."""
+    if "item_position" in metadata:
+        return np.append(metadata["item_position"], ITEM_CENTRE_HEIGHT)
+    if task_spec(metadata["task"]).seated:
+        return np.append(metadata["seat_position"], metadata["seat_height"])
+    return None
+
+
+def ego_view_contains(model: mujoco.MjModel, qpos: np.ndarray, point: np.ndarray) -> bool:
+    """Whether ``point [3]`` is inside the ego camera's square image with the robot at ``qpos``."""
+    data = mujoco.MjData(model)
+    data.qpos[: len(qpos)] = qpos
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_camlight(model, data)
+    camera = model.camera(EGO_CAMERA).id
+    return bool(in_camera_view(point[None], data.cam_xpos[camera], data.cam_xmat[camera],
+                               float(model.cam_fovy[camera]))[0])

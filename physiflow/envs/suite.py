@@ -16,13 +16,13 @@ from physiflow.envs.base import G1Environment
 from physiflow.envs.contacts import apply_physics_presets
 from physiflow.envs.physics import build_physics
 from physiflow.envs.scene import SceneConfig, SceneTask
-from physiflow.envs.scene_layout import add_scene, add_seat
+from physiflow.envs.scene_layout import add_scene, add_seat, set_camera
 from physiflow.envs.torchrl_env import DMControlBatchEnv
 from physiflow.envs.tracking import TrackingConfig, TrackingTask, default_tracking_clips
 from physiflow.envs.tracking_env import TrackingEnv
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.library import MotionLibrary
-from physiflow.robot.g1 import add_ground_plane, attach_pd_servos, g1_spec
+from physiflow.robot.g1 import EGO_CAMERA, add_ground_plane, attach_pd_servos, g1_spec
 
 TASK_NAMES = ("tracking", "scene")
 
@@ -90,6 +90,7 @@ def scene_env(*, seed: int = 0, motion_source=None, **cfg) -> G1Environment:
     attach_pd_servos(spec, config.pd_gains)
     spec.option.timestep = config.timestep
     physics = build_physics(spec)
+    set_camera(physics.model.ptr, EGO_CAMERA, pitch_deg=config.ego_pitch_deg, fovy_deg=config.ego_fovy_deg)
     task = SceneTask(config, random=np.random.RandomState(seed), motion_source=motion_source)
     return G1Environment(physics, task, n_sub_steps=config.substeps)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from physiflow.data.vla_dataset import VLADatasetConfig, generate_vla_dataset
+from physiflow.data.vla_dataset import VLADatasetConfig, generate_vla_dataset, views_tag
 from physiflow.eval.intent_metrics import intent_metrics
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.tokenizer import load_tokenizer
@@ -19,9 +19,10 @@ from physiflow.trainers.intent import prepare_samples
 PROBE_SEED, TEST_SEED = 3_001, 3_002  # dataset seeds no training run of ours uses
 
 
-def held_out_samples(root: str | Path, *, episodes: int, seed: int, image_size: int, tokenizer, workers: int = 2):
-    """Model inputs of ``episodes`` freshly generated episodes (cached in ``root``; the tasks in turn)."""
-    config = VLADatasetConfig(episodes=episodes, seed=seed, image_size=image_size)
+def held_out_samples(root: str | Path, *, episodes: int, seed: int, views: dict, tokenizer, workers: int = 2):
+    """Model inputs of ``episodes`` freshly generated episodes (cached in ``root``; the tasks in turn) with the
+    scene ``views`` (:attr:`IntentCVAE.scene_views`)."""
+    config = VLADatasetConfig(episodes=episodes, seed=seed, **views)
     return prepare_samples(generate_vla_dataset(root, config, workers=workers), tokenizer)
 
 
@@ -29,15 +30,16 @@ def evaluate_intent(model: IntentCVAE, out: str | Path, *, episodes: int = 45, p
                     siglip: str | None = None, workers: int = 2) -> dict:
     """Metrics of ``model`` on ``episodes`` test episodes, the probe fitted on ``probe_episodes`` others;
     per-task goal-probe R^2 too. Datasets are cached under ``out``."""
-    out, tokenizer, size = Path(out), load_tokenizer(siglip), model.config.image_size
-    probe = held_out_samples(out / f"probe_{size}px", episodes=probe_episodes, seed=PROBE_SEED, image_size=size,
+    out, tokenizer = Path(out), load_tokenizer(siglip)
+    views, tag = model.scene_views, views_tag(model.scene_views)
+    probe = held_out_samples(out / f"probe_{tag}", episodes=probe_episodes, seed=PROBE_SEED, views=views,
                              tokenizer=tokenizer, workers=workers)
-    test = held_out_samples(out / f"test_{size}px", episodes=episodes, seed=TEST_SEED, image_size=size,
+    test = held_out_samples(out / f"test_{tag}", episodes=episodes, seed=TEST_SEED, views=views,
                             tokenizer=tokenizer, workers=workers)
     metrics = intent_metrics(model, test, gallery=probe, probe_per_task=True)
     per_task = {key[len("goal_probe_r2["):-1]: metrics.pop(key) for key in list(metrics) if key.endswith("]")}
     return {"metrics": metrics, "goal_probe_r2_per_task": per_task,
             "samples": {"test": len(test["task_id"]), "probe": len(probe["task_id"])},
             "episodes": {"test": episodes, "probe": probe_episodes},
-            "seeds": {"test": TEST_SEED, "probe": PROBE_SEED}, "image_size": size,
+            "seeds": {"test": TEST_SEED, "probe": PROBE_SEED}, **views,
             "targets": {"goal_probe_r2": 0.8, "z_use_gap": 0.01}}

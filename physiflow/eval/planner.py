@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
+from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset, views_tag
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.motion.clip import MotionClip
@@ -42,10 +42,11 @@ from physiflow.trainers.intent import encode_samples, posterior_latents, prepare
 PLANNER_SEED = 3_004  # a dataset seed no training run of ours uses
 
 
-def held_out_episodes(root: str | Path, *, episodes: int, seed: int, image_size: int, tasks: Sequence[str],
+def held_out_episodes(root: str | Path, *, episodes: int, seed: int, views: dict, tasks: Sequence[str],
                       workers: int = 2) -> VLADataset:
-    """``episodes`` freshly generated episodes of ``tasks`` in turn, every one with views (cached in ``root``)."""
-    config = VLADatasetConfig(episodes=episodes, seed=seed, image_size=image_size, tasks=tuple(tasks),
+    """``episodes`` freshly generated episodes of ``tasks`` in turn, every one with the scene ``views``
+    (:attr:`IntentCVAE.scene_views`; cached in ``root``)."""
+    config = VLADatasetConfig(episodes=episodes, seed=seed, **views, tasks=tuple(tasks),
                               language_only_fraction=0.0)
     return generate_vla_dataset(root, config, workers=workers, progress=False)
 
@@ -126,9 +127,9 @@ def evaluate_planner(system, out: str | Path, *, episodes: int = 27, seed: int =
     if system.flow is None:
         raise ValueError("the system has no flow model: the planner evaluation needs one")
     intent, flow, hierarchy = system.intent, system.flow, system.hierarchy
-    size = intent.config.image_size
-    dataset = held_out_episodes(Path(out) / f"planner_{size}px_seed{seed}", episodes=episodes, seed=seed,
-                                image_size=size, tasks=tasks, workers=workers)
+    views = intent.scene_views
+    dataset = held_out_episodes(Path(out) / f"planner_{views_tag(views)}_seed{seed}", episodes=episodes, seed=seed,
+                                views=views, tasks=tasks, workers=workers)
     samples = prepare_samples(dataset, load_tokenizer(system.siglip))
     torch.manual_seed(seed)
     latents = {"posterior": posterior_latents(intent, samples), "prior": prior_latents(intent, samples).detach()}

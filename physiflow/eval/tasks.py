@@ -65,7 +65,7 @@ def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode
     torch.manual_seed(seed)
     randomization = dataclasses.replace(NO_RANDOMIZATION, push_velocity=pushes)
     env = hierarchical_env(make_env("scene", num_envs=episodes, scene_task=task, mode=scene_mode(mode),
-                                    from_pixels=system.reads_pixels, image_size=system.image_size, seed=seed,
+                                    from_pixels=system.reads_pixels, **system.scene_views, seed=seed,
                                     randomization=randomization, pd_gains=system.tracker.config.pd_gains), policy)
     dm_envs = env.base_env.envs
     recorder = _VideoRecorder(env) if video is not None else None

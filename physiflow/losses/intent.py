@@ -72,6 +72,7 @@ class CVAECurriculumLoss(LossModule):
         attention_mask: str = "attention_mask"
         motion: str = "motion_increments"
         has_images: str = "has_images"
+        odometry: str = "odometry"
         task_id: str = "task_id"
         goal: str = "goal"
         goal_valid: str = "goal_valid"
@@ -82,7 +83,8 @@ class CVAECurriculumLoss(LossModule):
 
     @property
     def in_keys(self) -> list:
-        """Every accepted key (after ``set_keys``); the views, ``has_images`` and the goal keys are optional."""
+        """Every accepted key (after ``set_keys``); the views, ``has_images``, ``odometry`` (read by a model with
+        ``config.odometry`` only) and the goal keys are optional."""
         return list(dataclasses.asdict(self.tensor_keys).values())
 
     @property
@@ -124,7 +126,7 @@ class CVAECurriculumLoss(LossModule):
         motion = tensordict.get(k.motion)
         has_images = tensordict.get(k.has_images, None)
         out = self.model(tensordict.get(k.ego, None), tensordict.get(k.exo, None), tensordict.get(k.input_ids),
-                         tensordict.get(k.attention_mask), motion, has_images)
+                         tensordict.get(k.attention_mask), motion, has_images, tensordict.get(k.odometry, None))
         weights = self.phase_weights()
         recon = self._weighted_mse(out["recon"], out["target"])
         kl_dims = gaussian_kl(out["mu_post"], out["sigma_post"], out["mu_prior"], out["sigma_prior"]).mean(0)

@@ -46,6 +46,24 @@ def world_to_frame(frames: torch.Tensor, anchor_world: torch.Tensor) -> torch.Te
     return torch.cat([position, matrix_to_rot6d(rotation), frames[..., 9:]], dim=-1)
 
 
+ODOMETRY_DIM = 4
+
+
+def odometry(states_world: torch.Tensor, times_s: torch.Tensor) -> torch.Tensor:
+    """What the robot knows of its own progress since its first state (where the instruction was given):
+    ``[T, 4]`` = the xy of each of ``states_world [T, 38]`` in the first state's heading frame (m), its heading
+    change unwrapped along the sequence (rad; consecutive states must be less than pi apart), and the time since
+    the first state (``times_s [T]``, s)."""
+    if states_world.dim() != 2 or states_world.shape[0] < 1 or times_s.shape != states_world.shape[:1]:
+        raise ValueError(f"odometry: expected states [T, 38] (T >= 1) and times [T], got "
+                         f"{tuple(states_world.shape)} and {tuple(times_s.shape)}")
+    start = states_world[:1]
+    xy = world_to_frame(states_world[None], start)[0, :, :2]
+    yaw = quat_yaw(rot6d_to_quat(states_world[:, 3:9]))
+    turned = torch.cat([yaw.new_zeros(1), torch.remainder(yaw.diff() + torch.pi, 2 * torch.pi) - torch.pi]).cumsum(0)
+    return torch.cat([xy, turned[:, None], (times_s - times_s[0])[:, None].to(xy.dtype)], dim=-1)
+
+
 def fuse_chunks(leftover: torch.Tensor, chunk: torch.Tensor, fuse: float) -> torch.Tensor:
     """Blend the previous chunk's not-yet-executed frames ``leftover [B, L, 38]`` into the first frames of
     ``chunk [B, H, 38]``; the old frames' weight falls linearly from ``fuse`` to 0 over the overlap."""

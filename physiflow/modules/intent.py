@@ -17,7 +17,8 @@
   writes standardised increments, so every feature weighs the same in the reconstruction and against the KL.
 
 Shapes: images ``[B, 3, S, S]`` float in [-1, 1] or uint8 ``[B, H, W, 3]`` (converted by :func:`preprocess_images`),
-``input_ids``/``attention_mask`` ``[B, L]``, ``motion`` increments ``[B, H, 38]``, ``has_images [B]`` bool.
+``input_ids``/``attention_mask`` ``[B, L]``, ``motion`` increments ``[B, H, 38]``, ``has_images [B]`` bool,
+``odometry [B, 4]`` (:func:`~physiflow.modules.chunking.odometry`; only with ``config.odometry``).
 """
 
 from __future__ import annotations
@@ -34,10 +35,13 @@ from torch import nn
 from transformers import SiglipTextConfig, SiglipTextModel, SiglipVisionConfig, SiglipVisionModel
 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.modules.chunking import ODOMETRY_DIM
 from physiflow.modules.tokenizer import PAD
 from physiflow.motion.tasks import NUM_TASKS
 
 DEFAULT_SIGLIP = "google/siglip-base-patch16-224"
+INTENT_IN_KEYS = (("pixels", "ego"), ("pixels", "exo"), "instruction", ("observation", "odometry"))
+"""The inference path's inputs in the scene env (the last only for a model with ``config.odometry``)."""
 
 
 @dataclass
@@ -57,8 +61,14 @@ class IntentCVAEConfig:
     lora_targets: tuple[str, ...] = ("q_proj", "v_proj")
     text_scale: float = 1.0  # text-conditioning scale of the motion decoder (0 = ablation "text scale 0")
     image_size: int = 224
+    # the scenes' ego camera the views come from (None: the G1 MJCF's mount, 47.6 degrees down, fovy 58)
+    ego_pitch_deg: float | None = None
+    ego_fovy_deg: float | None = None
     vision_pool: int = 1  # average-pool the patch grid by this factor before fusion (fewer fusion tokens)
     goal_dim: int = 2  # the goal head's output (a point in the robot's heading frame)
+    # ours, not the paper's: the robot's odometry since the instruction (chunking.odometry) as one more fusion
+    # token, so that the prior knows how far a turn or a walk has gone (False: the paper's views + text)
+    odometry: bool = False
     motion_std_floor: float = 1e-4  # smallest standard deviation used to standardise an increment feature
     vision_config: dict = field(default_factory=dict)  # SiglipVisionConfig kwargs (tiny configs for tests)
     text_config: dict = field(default_factory=dict)
@@ -151,6 +161,17 @@ class IntentCVAE(nn.Module):
         self.goal_head = nn.Linear(c.latent_dim, c.goal_dim)
         self.register_buffer("motion_mean", torch.zeros(c.motion_dim))
         self.register_buffer("motion_std", torch.ones(c.motion_dim))
+        if c.odometry:
+            self.odometry_proj = _mlp(ODOMETRY_DIM, d, d)
+            self.register_buffer("odometry_mean", torch.zeros(ODOMETRY_DIM))
+            self.register_buffer("odometry_std", torch.ones(ODOMETRY_DIM))
+
+    @property
+    def scene_views(self) -> dict:
+        """The scene settings of the views this model reads (``SceneConfig``/``VLADatasetConfig`` fields):
+        ``image_size``, ``ego_pitch_deg``, ``ego_fovy_deg``."""
+        c = self.config
+        return {"image_size": c.image_size, "ego_pitch_deg": c.ego_pitch_deg, "ego_fovy_deg": c.ego_fovy_deg}
 
     # ----------------------------------------------------------------- motion statistics
     @torch.no_grad()
@@ -164,6 +185,17 @@ class IntentCVAE(nn.Module):
             raise ValueError(f"motion: need at least 2 valid frames to fit statistics, got {frames.shape[0]}")
         self.motion_mean.copy_(frames.mean(0))
         self.motion_std.copy_(frames.std(0).clamp_min(self.config.motion_std_floor))
+
+    @torch.no_grad()
+    def fit_odometry_statistics(self, odometry: torch.Tensor) -> None:
+        """Per-feature mean and standard deviation of ``odometry [N, 4]`` (what the odometry token reads
+        standardised); a model without the odometry input refuses."""
+        if not self.config.odometry:
+            raise ValueError("fit_odometry_statistics: this model has no odometry input (config.odometry=False)")
+        if odometry.dim() != 2 or odometry.shape[-1] != ODOMETRY_DIM or odometry.shape[0] < 2:
+            raise ValueError(f"odometry: expected [N >= 2, {ODOMETRY_DIM}], got {tuple(odometry.shape)}")
+        self.odometry_mean.copy_(odometry.mean(0))
+        self.odometry_std.copy_(odometry.std(0).clamp_min(1e-3))
 
     def standardize(self, motion: torch.Tensor) -> torch.Tensor:
         """Raw increments ``[..., 38]`` -> standardised (what the posterior reads and the decoder writes)."""
@@ -195,15 +227,27 @@ class IntentCVAE(nn.Module):
         grid = tokens.transpose(1, 2).reshape(tokens.shape[0], -1, side, side)
         return F.avg_pool2d(grid, k).flatten(2).transpose(1, 2)
 
-    def encode(self, ego, exo, input_ids, attention_mask, has_images=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fused vision-language feature ``[B, D]`` and the text feature ``[B, D]``."""
+    def _odometry_tokens(self, odometry: torch.Tensor | None, batch: int) -> list[torch.Tensor]:
+        """``[B, 1, D]`` from ``odometry [B, 4]`` when the model reads it (else nothing)."""
+        if not self.config.odometry:
+            return []
+        if odometry is None or odometry.shape != (batch, ODOMETRY_DIM):
+            raise ValueError(f"odometry: this model reads the robot's odometry [B, {ODOMETRY_DIM}] (config.odometry"
+                             f"=True), got {None if odometry is None else tuple(odometry.shape)}")
+        standard = (odometry.to(self.odometry_mean.dtype) - self.odometry_mean) / self.odometry_std
+        return [self.odometry_proj(standard)[:, None]]
+
+    def encode(self, ego, exo, input_ids, attention_mask, has_images=None, odometry=None) -> tuple[torch.Tensor,
+                                                                                                  torch.Tensor]:
+        """Fused vision-language feature ``[B, D]`` and the text feature ``[B, D]`` (``odometry [B, 4]``: needed
+        when ``config.odometry``)."""
         batch = input_ids.shape[0]
         if has_images is None:
             has_images = torch.ones(batch, dtype=torch.bool, device=input_ids.device)
         text_tokens = self.text_proj(self.text(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state)
         text_tokens = text_tokens + self.view_embed[2]
         tokens = torch.cat([self._view_tokens(ego, has_images, 0, batch), self._view_tokens(exo, has_images, 1, batch),
-                            text_tokens], dim=1)
+                            *self._odometry_tokens(odometry, batch), text_tokens], dim=1)
         n_vis = tokens.shape[1] - text_tokens.shape[1]
         pad = torch.cat([torch.zeros(batch, n_vis, dtype=torch.bool, device=tokens.device), attention_mask == 0], 1)
         fused = self.fusion(tokens, src_key_padding_mask=pad)
@@ -235,21 +279,25 @@ class IntentCVAE(nn.Module):
         return self.discriminator(GradientReversal.apply(z, reversal)).squeeze(-1)
 
     # ----------------------------------------------------------------- paths
-    def infer(self, ego, exo, input_ids, attention_mask, *, sample: bool = False) -> torch.Tensor:
+    def infer(self, ego, exo, input_ids, attention_mask, odometry=None, *, sample: bool = False) -> torch.Tensor:
         """The 10 Hz inference path (prior only): ``z_vl [B, latent]`` (the prior mean unless ``sample``)."""
-        feature, _ = self.encode(ego, exo, input_ids, attention_mask)
+        feature, _ = self.encode(ego, exo, input_ids, attention_mask, odometry=odometry)
         mu, sigma = self.prior(feature)
         return mu + sigma * torch.randn_like(mu) if sample else mu
 
-    def inference_module(self, *, tokenizer=None, in_keys=(("pixels", "ego"), ("pixels", "exo"), "instruction"),
-                         out_keys=("z_vl",)) -> TensorDictModule:
-        """The 10 Hz inference path as a ``TensorDictModule``: uint8 views and instruction text -> ``z_vl``."""
+    def inference_module(self, *, tokenizer=None, in_keys=None, out_keys=("z_vl",)) -> TensorDictModule:
+        """The 10 Hz inference path as a ``TensorDictModule``: uint8 views, instruction text (and with
+        ``config.odometry`` the robot's odometry) -> ``z_vl``. ``in_keys`` default: :data:`INTENT_IN_KEYS` (the
+        scene env's keys), without its odometry key for a model that does not read it."""
+        if in_keys is None:
+            in_keys = INTENT_IN_KEYS if self.config.odometry else INTENT_IN_KEYS[:3]
         return TensorDictModule(IntentPrior(self, tokenizer=tokenizer), in_keys=list(in_keys), out_keys=list(out_keys))
 
-    def forward(self, ego, exo, input_ids, attention_mask, motion, has_images=None) -> dict[str, torch.Tensor]:
+    def forward(self, ego, exo, input_ids, attention_mask, motion, has_images=None,
+                odometry=None) -> dict[str, torch.Tensor]:
         """The training path: every quantity the curriculum loss needs (``motion``: raw increments; ``target``:
         the same standardised, what ``recon*`` reconstruct)."""
-        feature, text_feature = self.encode(ego, exo, input_ids, attention_mask, has_images)
+        feature, text_feature = self.encode(ego, exo, input_ids, attention_mask, has_images, odometry)
         mu_prior, sigma_prior = self.prior(feature)
         target = self.standardize(motion)
         mu_post, sigma_post = self.posterior(feature, target, mu_prior)
@@ -298,11 +346,13 @@ class IntentPrior(nn.Module):
         self.model = model
         self.tokenizer = tokenizer or load_tokenizer(None)
 
-    def forward(self, ego: torch.Tensor, exo: torch.Tensor, texts) -> torch.Tensor:
+    def forward(self, ego: torch.Tensor, exo: torch.Tensor, texts, odometry: torch.Tensor | None = None
+                ) -> torch.Tensor:
         texts = texts.tolist() if hasattr(texts, "tolist") else list(texts)
         size = self.model.config.image_size
         device = next(self.model.parameters()).device
         tokens = {k: v.to(device) for k, v in self.tokenizer(texts).items()}
         views = ((ego, "pixels/ego"), (exo, "pixels/exo"))
         images = [preprocess_images(x.to(device), size=size, key=k) for x, k in views]
-        return self.model.infer(*images, tokens["input_ids"], tokens["attention_mask"])
+        odometry = None if odometry is None else odometry.to(device)
+        return self.model.infer(*images, tokens["input_ids"], tokens["attention_mask"], odometry)

@@ -64,6 +64,10 @@ class GroundTruthSystem:
     reads_pixels = False
     image_size = 64  # unused: no brain reads the cameras
 
+    @property
+    def scene_views(self) -> dict:
+        return {"image_size": self.image_size}
+
     def __init__(self, tracker: MotionTracker, *, hierarchy: HierarchyConfig | None = None):
         self.tracker, self.hierarchy = tracker, hierarchy or HierarchyConfig()
 
@@ -103,6 +107,11 @@ class PhysiFlowSystem:
     @property
     def image_size(self) -> int:
         return self.intent.config.image_size
+
+    @property
+    def scene_views(self) -> dict:
+        """The scene settings of the views the intent reads (:attr:`IntentCVAE.scene_views`)."""
+        return self.intent.scene_views
 
     def available(self, variant: str, mode: str) -> bool:
         """Whether the system can run ``variant`` in ``mode``."""

@@ -35,14 +35,16 @@ def tiny_towers(image_size: int) -> dict:
 def prepare_samples(dataset: VLADataset, tokenizer) -> TensorDict:
     """Model inputs of every sample, a TensorDict ``[N]`` under :class:`CVAECurriculumLoss`'s default keys:
     uint8 views ``[N, S, S, 3]`` (the model converts each batch), tokens, raw motion increments ``[N, H, 38]``
-    with their mask (``"motion_mask"``), task, episode (``"episode"``), modality and the goal."""
+    with their mask (``"motion_mask"``), task, episode (``"episode"``), modality, the robot's odometry since the
+    episode's start (``"odometry" [N, 4]``) and the goal."""
     data, k = dataset.data, CVAECurriculumLoss.default_keys()
     tokens = tokenizer(dataset.instructions)
     states = torch.cat([data["state_heading"][:, None], data["motion"]], dim=1)
     out = {k.ego: data["pixels", "ego"].contiguous(), k.exo: data["pixels", "exo"].contiguous(),
            k.input_ids: tokens["input_ids"], k.attention_mask: tokens["attention_mask"],
            k.motion: states.diff(dim=1) * data["motion_mask"][..., None], "motion_mask": data["motion_mask"],
-           k.task_id: data["task_id"], "episode": data["episode"], k.has_images: data["has_images"]}
+           k.task_id: data["task_id"], "episode": data["episode"], k.has_images: data["has_images"],
+           k.odometry: dataset.odometry()}
     if "goal" in data.keys():
         out.update({k.goal: data["goal"], k.goal_valid: data["goal_valid"]})
     return TensorDict(out, batch_size=[len(data["task_id"])])
@@ -53,7 +55,7 @@ def encode_samples(model: IntentCVAE, samples: TensorDictBase) -> tuple[torch.Te
     text ``[B, D]``)."""
     k = CVAECurriculumLoss.default_keys()
     return model.encode(samples[k.ego], samples[k.exo], samples[k.input_ids], samples[k.attention_mask],
-                        samples.get(k.has_images, None))
+                        samples.get(k.has_images, None), samples.get(k.odometry, None))
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,8 @@ def train_intent(samples: TensorDictBase, *, steps: int, batch_size: int = 32, i
     loss = CVAECurriculumLoss(model, weights)
     keys = loss.tensor_keys
     model.fit_motion_statistics(samples[keys.motion], samples.get("motion_mask", None))
+    if config.odometry:
+        model.fit_odometry_statistics(samples[keys.odometry])
     optimizer = torch.optim.AdamW([p for p in loss.parameters() if p.requires_grad], lr=lr)
     generator = torch.Generator().manual_seed(seed)
     for step in tqdm(range(steps), desc="intent CVAE", disable=not progress):

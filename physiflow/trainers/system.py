@@ -60,6 +60,7 @@ class SystemTrainingConfig:
     intent_batch_size: int = 32
     intent_fusion_dim: int = 256
     intent_vision_pool: int = 1  # pool the patch grid before fusion (IntentCVAEConfig.vision_pool)
+    intent_odometry: bool = True  # the intent reads the robot's odometry (IntentCVAEConfig.odometry; False: paper)
     free_bits: float = 0.0  # CurriculumWeights.free_bits
     goal_weight: float = 0.0  # CurriculumWeights.goal
     augment_shift_px: int = 0  # ViewAugmentation of the CVAE's training views (0 and 0.0: off)
@@ -153,7 +154,7 @@ def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple
     with_learner = copy.copy(system)  # the same brains plus the learner, to build its policy
     with_learner.leverb = net
     learner = with_learner.policy("leverb", "physics")
-    env = hierarchical_env(make_env("scene", num_envs=2, from_pixels=True, image_size=config.image_size,
+    env = hierarchical_env(make_env("scene", num_envs=2, from_pixels=True, **system.scene_views,
                                     mode="physics", seed=config.seed + 500, pd_gains=system.tracker.config.pd_gains),
                            expert, learner)
     history = train_latent_verb_dagger(env, expert, learner, net, iterations=config.leverb_iterations,
@@ -175,6 +176,11 @@ class StageClock:
         self._start = now
 
 
+def camera(dataset: VLADataset) -> dict:
+    """The ego camera of ``dataset``'s views, as :class:`IntentCVAEConfig` fields."""
+    return {k: v for k, v in dataset.scene_views.items() if k != "image_size"}
+
+
 def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: MotionTracker,
                         config: SystemTrainingConfig, logger, clock: StageClock, *, suffix: str = "",
                         curriculum: bool = True):
@@ -187,7 +193,8 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
         intent = train_intent(samples, steps=config.intent_steps, batch_size=config.intent_batch_size,
                               image_size=config.image_size, siglip=config.siglip, seed=config.seed, loss_kw=loss_kw,
                               model_kw={"fusion_dim": config.intent_fusion_dim,
-                                        "vision_pool": config.intent_vision_pool}, logger=logger,
+                                        "vision_pool": config.intent_vision_pool, "odometry": config.intent_odometry,
+                                        **camera(dataset)}, logger=logger,
                               augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness))
     clock.lap(f"stage2_intent{suffix}")
     z = stage3_latents(intent, samples, config.flow_latents, seed=config.seed)
@@ -220,8 +227,8 @@ def train_system(out: str | Path, config: SystemTrainingConfig | None = None) ->
     dataset = VLADataset(config.dataset) if config.dataset else generate_vla_dataset(
         out / "dataset", VLADatasetConfig(episodes=config.episodes, seed=config.seed, image_size=config.image_size),
         workers=config.dataset_workers)
-    if dataset.meta["config"]["image_size"] != config.image_size:
-        raise ValueError(f"dataset {dataset.root} has {dataset.meta['config']['image_size']} px views, the config "
+    if dataset.scene_views["image_size"] != config.image_size:
+        raise ValueError(f"dataset {dataset.root} has {dataset.scene_views['image_size']} px views, the config "
                          f"asks for image_size={config.image_size}")
     samples = prepare_samples(dataset, load_tokenizer(config.siglip))
     clock.lap("stage2_dataset")
