@@ -26,3 +26,30 @@ def reference_g1_path() -> Path:
 @pytest.fixture(scope="session")
 def g1_moves_dir() -> Path:
     return _require(G1_MOVES, "real G1 motion clips are")
+
+
+@pytest.fixture(scope="session")
+def make_tiny_brains():
+    """``make(latent=16, **intent_fields) -> (intent, flow, tracker)``: untrained brains small enough for a test
+    (32 px views, config-built towers)."""
+    import torch
+
+    from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+    from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
+    from physiflow.modules.tokenizer import WordTokenizer
+    from physiflow.modules.tracker import MotionTracker, TrackerConfig
+
+    def make(latent: int = 16, **intent_fields):
+        torch.manual_seed(0)
+        text = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+                "vocab_size": WordTokenizer().vocab_size, "max_position_embeddings": 16}
+        vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
+                  "patch_size": 16}
+        intent = IntentCVAE(IntentCVAEConfig(latent_dim=latent, fusion_dim=32, fusion_layers=1, fusion_heads=2,
+                                             image_size=32, vision_config=vision, text_config=text, **intent_fields))
+        flow = MotionFlowMatcher(MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1,
+                                                       head_dim=16, intermediate_size=64, time_embed_dim=16,
+                                                       latent_dim=latent, sample_steps=2))
+        return intent, flow, MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+
+    return make

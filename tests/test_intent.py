@@ -338,3 +338,90 @@ def test_scene_views_name_the_camera_the_model_was_trained_on():
     assert old.scene_views == {"image_size": 32, "ego_pitch_deg": None, "ego_fovy_deg": None}
     new = IntentCVAE(_config(ego_pitch_deg=30.0, ego_fovy_deg=90.0))
     assert new.scene_views == {"image_size": 32, "ego_pitch_deg": 30.0, "ego_fovy_deg": 90.0}
+
+
+def test_keypoint_tower_localises_a_coloured_blob_named_by_its_condition():
+    """Two blobs (red and blue) at random places; the condition names one; a linear read-out of the tower's
+    keypoints learns where the named one is within a short run (mean error well under the blobs' spread)."""
+    from physiflow.modules.vision import KeypointTowerConfig, KeypointVisionTower
+
+    torch.manual_seed(0)
+    size, batch = 24, 64
+    grid = torch.stack(torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")[::-1])
+
+    def scenes(n, gen):
+        places = torch.rand(n, 2, 2, generator=gen) * 1.6 - 0.8  # [n, blob, (x, y)]
+        images = torch.full((n, 3, size, size), -1.0)
+        for blob, channel in ((0, 0), (1, 2)):
+            near = ((grid[None] - places[:, blob, :, None, None]).square().sum(1) < 0.04)
+            images[:, channel][near] = 1.0
+        which = torch.randint(0, 2, (n,), generator=gen)
+        return images, torch.nn.functional.one_hot(which, 2).float(), places[torch.arange(n), which]
+
+    tower = KeypointVisionTower(KeypointTowerConfig(channels=16, keypoints=4), condition_dim=2)
+    readout = torch.nn.Linear(4 * tower.hidden_size, 2)
+    optimizer = torch.optim.Adam([*tower.parameters(), *readout.parameters()], lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        images, condition, target = scenes(batch, gen)
+        loss = (readout(tower(images, condition).flatten(1)) - target).square().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    images, condition, target = scenes(256, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        error = (readout(tower(images, condition).flatten(1)) - target).norm(dim=-1).mean()
+    spread = (target - target.mean(0)).norm(dim=-1).mean()
+    assert error < 0.3 * spread, (float(error), float(spread))
+
+
+def test_intent_with_the_keypoint_tower_trains_saves_and_loads(tmp_path):
+    from physiflow.modules.vision import KeypointVisionTower
+
+    model = IntentCVAE(_config(vision_tower="keypoints", vision_config={"channels": 8, "keypoints": 4}))
+    assert isinstance(model.vision, KeypointVisionTower)
+    assert all(p.requires_grad for p in model.vision.parameters())  # trained from scratch, no LoRA
+    td = _batch()
+    out = CVAECurriculumLoss(model)(td)
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    total.backward()
+    assert model.vision.heatmaps.weight.grad.abs().sum() > 0
+    loaded = IntentCVAE.load(model.eval().save(tmp_path / "kp.safetensors"))
+    args = (td["pixels", "ego"], td["pixels", "exo"], td["input_ids"], td["attention_mask"])
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.infer(*args), model.infer(*args))
+    with pytest.raises(ValueError, match="vision_tower"):
+        IntentCVAEConfig(vision_tower="resnet")
+    with pytest.raises(ValueError, match="vision_pool"):
+        IntentCVAEConfig(vision_tower="keypoints", vision_pool=2)
+
+
+def test_progress_probe_reads_remaining_distance_and_turn_from_the_goal():
+    """The remaining distance is the goal's norm and the remaining turn its bearing; a latent that holds them
+    linearly scores R^2 1 on both parts, one that holds noise about 0."""
+    import math
+
+    import numpy as np
+
+    from physiflow.eval.intent_metrics import _progress_probe
+    from physiflow.motion.tasks import TASKS, remaining
+
+    assert remaining("distance", np.array([3.0, 4.0])) == pytest.approx(5.0)
+    assert remaining("turn", np.array([0.0, 1.0])) == pytest.approx(math.pi / 2)
+    with pytest.raises(ValueError, match="progress kind"):
+        remaining("height", np.zeros(2))
+    gen = torch.Generator().manual_seed(0)
+
+    def samples(n):
+        task = torch.tensor([TASKS.index(t) for t in ("navigation_long", "turn_left")]).repeat(n // 2)
+        goal = torch.rand(n, 2, generator=gen) * 2 + 0.1
+        td = TensorDict({"task_id": task, "goal": goal, "goal_valid": torch.ones(n, dtype=torch.bool),
+                         "has_images": torch.ones(n, dtype=torch.bool)}, [n])
+        exact = torch.stack([goal.norm(dim=-1), torch.atan2(goal[:, 1], goal[:, 0])], -1).float()
+        return td, torch.cat([exact, torch.randn(n, 6, generator=gen) * 1e-3], -1)
+
+    (train, z_train), (test, z_test) = samples(400), samples(200)
+    result = _progress_probe(z_train, train, z_test, test)
+    assert result["progress_probe_r2[distance]"] > 0.99 and result["progress_probe_r2[turn]"] > 0.99
+    noise = _progress_probe(torch.randn(400, 8, generator=gen), train, torch.randn(200, 8, generator=gen), test)
+    assert noise["progress_probe_r2"] < 0.1

@@ -80,24 +80,10 @@ def test_latent_sensitivity_is_one_for_a_planner_that_ignores_its_latent_and_mor
 
 
 @pytest.fixture(scope="module")
-def tiny_system_folder(tmp_path_factory):
-    from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
-    from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
+def tiny_system_folder(tmp_path_factory, make_tiny_brains):
     from physiflow.modules.system import PhysiFlowSystem
-    from physiflow.modules.tokenizer import WordTokenizer
-    from physiflow.modules.tracker import MotionTracker, TrackerConfig
 
-    torch.manual_seed(0)
-    text = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
-            "vocab_size": WordTokenizer().vocab_size, "max_position_embeddings": 16}
-    vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
-              "patch_size": 16}
-    intent = IntentCVAE(IntentCVAEConfig(latent_dim=16, fusion_dim=32, fusion_layers=1, fusion_heads=2,
-                                         image_size=32, vision_config=vision, text_config=text))
-    flow = MotionFlowMatcher(MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1,
-                                                   head_dim=16, intermediate_size=64, time_embed_dim=16,
-                                                   latent_dim=16, sample_steps=2))
-    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+    intent, flow, tracker = make_tiny_brains()
     folder = tmp_path_factory.mktemp("planner") / "system"
     return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow).save(folder)
 

@@ -4,9 +4,10 @@ import pytest
 import torch
 
 from physiflow.data.motion_chunks import task_latents
+from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG
 from physiflow.eval.tasks import run_episodes, summarize, wilson_interval, write_table
 from physiflow.export import example_inputs, export_inference_path
-from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import (
     HierarchicalPolicy,
     HierarchyConfig,
@@ -17,10 +18,9 @@ from physiflow.modules.hierarchy import (
     hierarchical_env,
     hierarchical_scene_env,
 )
-from physiflow.modules.intent import IntentCVAE, IntentCVAEConfig
+from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
 from physiflow.modules.system import PhysiFlowSystem
-from physiflow.modules.tokenizer import WordTokenizer
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.trainers.leverb import train_latent_verb_dagger
 
@@ -28,18 +28,10 @@ LATENT = 16
 
 
 @pytest.fixture(scope="module")
-def system() -> PhysiFlowSystem:
-    torch.manual_seed(0)
-    text = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
-            "vocab_size": WordTokenizer().vocab_size, "max_position_embeddings": 16}
-    vision = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1, "num_attention_heads": 2,
-              "patch_size": 16}
-    intent = IntentCVAE(IntentCVAEConfig(latent_dim=LATENT, fusion_dim=32, fusion_layers=1, fusion_heads=2,
-                                         image_size=32, vision_config=vision, text_config=text))
-    flow = MotionFlowMatcher(MotionGeneratorConfig(hidden_size=32, num_layers=1, num_heads=2, num_kv_heads=1,
-                                                   head_dim=16, intermediate_size=64, time_embed_dim=16,
-                                                   latent_dim=LATENT, sample_steps=2))
-    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+def system(make_tiny_brains) -> PhysiFlowSystem:
+    """Tiny brains; the intent reads the odometry and the scenes' default camera (the planner tests' does not)."""
+    intent, flow, tracker = make_tiny_brains(LATENT, odometry=True, ego_pitch_deg=EGO_PITCH_DEG,
+                                             ego_fovy_deg=EGO_FOVY_DEG)
     leverb = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(32,)))
     return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, leverb=leverb,
                            intent_no_curriculum=intent, flow_no_curriculum=flow)

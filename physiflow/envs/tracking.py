@@ -56,7 +56,14 @@ from physiflow.envs.randomization import privileged_vector
 from physiflow.envs.scene_layout import place_seat
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.library import MotionLibrary
-from physiflow.robot.conventions import axis_angle_to_quat, quat_mul, quat_to_matrix, rot6d_to_matrix
+from physiflow.robot.conventions import (
+    axis_angle_to_quat,
+    matrix_yaw,
+    quat_mul,
+    quat_to_matrix,
+    rot6d_to_matrix,
+    yaw_to_matrix,
+)
 from physiflow.robot.g1 import G1_BODY_NAMES
 
 KEY_BODIES: tuple[str, ...] = (
@@ -281,10 +288,8 @@ class TrackingStep(NamedTuple):
 
 def _heading_frames(rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Yaw ``[N]`` of rotation matrices ``[N, 3, 3]`` and the yaw rotations ``Rz [N, 3, 3]`` (world from heading)."""
-    yaw = torch.atan2(rotation[:, 1, 0], rotation[:, 0, 0])
-    c, s, zero, one = torch.cos(yaw), torch.sin(yaw), torch.zeros_like(yaw), torch.ones_like(yaw)
-    rz = torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=1).reshape(-1, 3, 3)
-    return yaw, rz
+    yaw = matrix_yaw(rotation)
+    return yaw, yaw_to_matrix(yaw)
 
 
 def _future_observation(future: torch.Tensor, root: torch.Tensor, rz: torch.Tensor) -> torch.Tensor:
@@ -308,7 +313,7 @@ def reference_features(state: torch.Tensor, frames: torch.Tensor, *, dt: float =
     previous = torch.cat([state[:, None], frames[:, :-1]], dim=1)
     rot = rot6d_to_matrix(frames[..., 3:9])  # [B, K, 3, 3], yaw relative to the robot's heading
     rot_prev = rot6d_to_matrix(previous[..., 3:9])
-    yaw = torch.atan2(rot[..., 1, 0], rot[..., 0, 0])
+    yaw = matrix_yaw(rot)
     cos, sin = torch.cos(yaw), torch.sin(yaw)
     velocity = (frames[..., :3] - previous[..., :3]) / dt
     lin_heading = torch.stack([cos * velocity[..., 0] + sin * velocity[..., 1],

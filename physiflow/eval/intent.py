@@ -37,9 +37,10 @@ def evaluate_intent(model: IntentCVAE, out: str | Path, *, episodes: int = 45, p
     test = held_out_samples(out / f"test_{tag}", episodes=episodes, seed=TEST_SEED, views=views,
                             tokenizer=tokenizer, workers=workers)
     metrics = intent_metrics(model, test, gallery=probe, probe_per_task=True)
-    per_task = {key[len("goal_probe_r2["):-1]: metrics.pop(key) for key in list(metrics) if key.endswith("]")}
+    prefix = "goal_probe_r2["
+    per_task = {key[len(prefix):-1]: metrics.pop(key) for key in list(metrics) if key.startswith(prefix)}
     return {"metrics": metrics, "goal_probe_r2_per_task": per_task,
             "samples": {"test": len(test["task_id"]), "probe": len(probe["task_id"])},
             "episodes": {"test": episodes, "probe": probe_episodes},
             "seeds": {"test": TEST_SEED, "probe": PROBE_SEED}, **views,
-            "targets": {"goal_probe_r2": 0.8, "z_use_gap": 0.01}}
+            "targets": {"goal_probe_r2": 0.8, "z_use_gap": 0.01, "progress_probe_r2": 0.8}}

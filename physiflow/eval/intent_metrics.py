@@ -26,6 +26,10 @@ and, beyond the paper:
   robot's heading frame (:func:`~physiflow.motion.tasks.task_goal`), fitted on the ``gallery`` (the training
   episodes) and scored on the batch: ``1 - SSE / SST`` pooled over both coordinates, on the samples with
   images and a goal. How well the prior says where to go from the two views and the instruction.
+* ``progress_probe_r2`` — how much of the task is left: the same ridge probe from ``mu_rho`` to the remaining
+  distance (on the tasks whose progress is a distance) and, separately, to the remaining turn (the turns), from
+  the goal in the heading frame (:func:`~physiflow.motion.tasks.remaining`); the mean of the two R^2
+  (``progress_probe_r2[distance]``, ``progress_probe_r2[turn]``).
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from tensordict import TensorDictBase
 
 from physiflow.losses.common import gaussian_kl
 from physiflow.losses.intent import CVAECurriculumLoss
-from physiflow.motion.tasks import TASKS
+from physiflow.motion.tasks import PROGRESS_KINDS, TASK_SPECS, TASKS, remaining
 from physiflow.trainers.intent import encode_samples, prior_latents
 
 PROBE_RIDGE = 1.0  # ridge penalty of the goal probe (on latents centred by the training mean)
@@ -99,6 +103,26 @@ def goal_probe_r2(train_z: torch.Tensor, train_goal: torch.Tensor, test_z: torch
     return float(1.0 - sse / sst)
 
 
+def _progress_rows(samples: TensorDictBase, kind: str) -> torch.Tensor:
+    tasks = torch.tensor([i for i, name in enumerate(TASKS) if TASK_SPECS[name].progress == kind])
+    return _goal_rows(samples) & torch.isin(samples["task_id"], tasks)
+
+
+def _progress_probe(train_z, gallery: TensorDictBase, test_z, batch: TensorDictBase) -> dict[str, float]:
+    """``progress_probe_r2`` and its parts (see the module docstring)."""
+    goal, out = CVAECurriculumLoss.default_keys().goal, {}
+    for kind in (k for k in PROGRESS_KINDS if k is not None):
+        fit, test = _progress_rows(gallery, kind), _progress_rows(batch, kind)
+        if fit.sum() < 2 or test.sum() < 2:
+            continue
+        target = [torch.as_tensor(remaining(kind, s[goal][rows].numpy()))[:, None] for s, rows in ((gallery, fit),
+                                                                                                  (batch, test))]
+        out[f"progress_probe_r2[{kind}]"] = goal_probe_r2(train_z[fit], target[0], test_z[test], target[1])
+    if out:
+        out["progress_probe_r2"] = sum(out.values()) / len(out)
+    return out
+
+
 @torch.no_grad()
 def intent_metrics(model, batch: TensorDictBase, gallery: TensorDictBase | None = None, *,
                    chunk: int = 256, probe_per_task: bool = False) -> dict[str, float]:
@@ -129,6 +153,7 @@ def intent_metrics(model, batch: TensorDictBase, gallery: TensorDictBase | None 
         train_rows, test_rows = _goal_rows(gallery), _goal_rows(batch)
         fit = (g_latent[train_rows], gallery[goal][train_rows])
         metrics["goal_probe_r2"] = goal_probe_r2(*fit, mu_prior[test_rows], batch[goal][test_rows])
+        metrics.update(_progress_probe(g_latent, gallery, mu_prior, batch))
         for index, name in enumerate(TASKS if probe_per_task else ()):
             rows = test_rows & (task == index)
             if rows.sum() >= 2:

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from physiflow.modules.chunking import ODOMETRY_DIM
 from physiflow.modules.system import PhysiFlowSystem
 
 
@@ -48,14 +49,15 @@ class MeanAction(nn.Module):
 
 
 class PriorPath(nn.Module):
-    """The CVAE's 10 Hz prior path on preprocessed images and tokens."""
+    """The CVAE's 10 Hz prior path on preprocessed images and tokens (and the odometry ``[B, 4]`` for a model
+    that reads it)."""
 
     def __init__(self, intent: nn.Module):
         super().__init__()
         self.intent = intent
 
-    def forward(self, ego, exo, input_ids, attention_mask) -> torch.Tensor:
-        return self.intent.infer(ego, exo, input_ids, attention_mask)
+    def forward(self, ego, exo, input_ids, attention_mask, *odometry) -> torch.Tensor:
+        return self.intent.infer(ego, exo, input_ids, attention_mask, *odometry)
 
 
 def example_inputs(system: PhysiFlowSystem, *, batch: int = 1, seed: int = 0) -> dict[str, tuple[torch.Tensor, ...]]:
@@ -66,8 +68,9 @@ def example_inputs(system: PhysiFlowSystem, *, batch: int = 1, seed: int = 0) ->
     images = tuple(2 * torch.rand(batch, 3, size, size, generator=g) - 1 for _ in range(2))
     horizon = system.flow.config.horizon
     obs_dim = system.tracker.student_head.norm.mean.shape[0]
+    odometry = (torch.randn(batch, ODOMETRY_DIM, generator=g),) if system.intent.config.odometry else ()
     return {
-        "intent_prior": (*images, tokens["input_ids"], tokens["attention_mask"]),
+        "intent_prior": (*images, tokens["input_ids"], tokens["attention_mask"], *odometry),
         "flow_sampler": (torch.randn(batch, latent, generator=g), 0.1 * torch.randn(batch, 38, generator=g),
                          torch.randn(batch, horizon, 38, generator=g)),
         "tracker": (torch.randn(batch, obs_dim, generator=g),),

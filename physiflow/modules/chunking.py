@@ -14,10 +14,10 @@ import torch
 from physiflow.robot.conventions import (
     matrix_to_rot6d,
     quat_apply,
-    quat_to_matrix,
     quat_yaw,
     rot6d_to_matrix,
     rot6d_to_quat,
+    yaw_to_matrix,
     yaw_to_quat,
 )
 
@@ -28,10 +28,6 @@ def world_to_heading_state(state_world: torch.Tensor) -> torch.Tensor:
     relative = yaw_to_matrix(-yaw) @ rot6d_to_matrix(state_world[:, 3:9])
     zeros = torch.zeros_like(state_world[:, :2])
     return torch.cat([zeros, state_world[:, 2:3], matrix_to_rot6d(relative), state_world[:, 9:]], dim=-1)
-
-
-def yaw_to_matrix(yaw: torch.Tensor) -> torch.Tensor:
-    return quat_to_matrix(yaw_to_quat(yaw))
 
 
 def world_to_frame(frames: torch.Tensor, anchor_world: torch.Tensor) -> torch.Tensor:

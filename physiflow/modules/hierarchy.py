@@ -46,7 +46,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from physiflow.envs.config import PROPRIO_DIM
 from physiflow.envs.tracking import reference_features, state_anchor_error
 from physiflow.modules.chunking import fuse_chunks, heading_to_world, world_to_frame, world_to_heading_state
-from physiflow.robot.conventions import NUM_JOINTS, STATE_DIM, matrix_to_rot6d, rot6d_to_matrix
+from physiflow.robot.conventions import (
+    NUM_JOINTS,
+    STATE_DIM,
+    matrix_to_rot6d,
+    matrix_yaw,
+    rot6d_to_matrix,
+    yaw_to_matrix,
+)
 from physiflow.robot.kinematics import TorchForwardKinematics
 
 STATE = "hierarchy"
@@ -68,15 +75,8 @@ def planning_anchor(rule: str, robot: torch.Tensor, reference: torch.Tensor) -> 
     if rule != "reanchored":
         raise ValueError(f"unknown planning anchor {rule!r}; known: {list(PLANNING_ANCHORS)}")
     rotation = rot6d_to_matrix(reference[:, 3:9])
-    turn = _yaw(rot6d_to_matrix(robot[:, 3:9])) - _yaw(rotation)
-    c, s, zero, one = torch.cos(turn), torch.sin(turn), torch.zeros_like(turn), torch.ones_like(turn)
-    rz = torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=-1).reshape(-1, 3, 3)
+    rz = yaw_to_matrix(matrix_yaw(rot6d_to_matrix(robot[:, 3:9])) - matrix_yaw(rotation))
     return torch.cat([robot[:, :2], reference[:, 2:3], matrix_to_rot6d(rz @ rotation), reference[:, 9:]], dim=-1)
-
-
-def _yaw(rotation: torch.Tensor) -> torch.Tensor:
-    """Heading angle ``[B]`` of rotation matrices ``[B, 3, 3]``."""
-    return torch.atan2(rotation[:, 1, 0], rotation[:, 0, 0])
 
 
 @dataclass(frozen=True)

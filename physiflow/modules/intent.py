@@ -2,7 +2,9 @@
 
 * Towers: SigLIP vision (ego and exo views) and SigLIP text, loaded with ``from_pretrained`` (a model id
   such as ``google/siglip-base-patch16-224`` or a local directory) or built from configs; frozen, with
-  LoRA adapters (peft) on their attention projections unless ``use_lora=False``.
+  LoRA adapters (peft) on their attention projections unless ``use_lora=False``. ``vision_tower="keypoints"``
+  replaces the vision tower by a :class:`~physiflow.modules.vision.KeypointVisionTower` trained from scratch
+  (instruction-conditioned spatial-softmax keypoints, for CPU-sized models without pretrained weights).
 * A fusion transformer over ``[ego tokens, exo tokens, text tokens]`` (patch tokens optionally average-pooled
   ``vision_pool`` x ``vision_pool``) (a learned "no image" token stands in
   for language-only samples) gives a pooled vision-language feature.
@@ -37,6 +39,7 @@ from transformers import SiglipTextConfig, SiglipTextModel, SiglipVisionConfig, 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.chunking import ODOMETRY_DIM
 from physiflow.modules.tokenizer import PAD
+from physiflow.modules.vision import KeypointTowerConfig, KeypointVisionTower
 from physiflow.motion.tasks import NUM_TASKS
 
 DEFAULT_SIGLIP = "google/siglip-base-patch16-224"
@@ -65,6 +68,9 @@ class IntentCVAEConfig:
     ego_pitch_deg: float | None = None
     ego_fovy_deg: float | None = None
     vision_pool: int = 1  # average-pool the patch grid by this factor before fusion (fewer fusion tokens)
+    # "siglip": the SigLIP vision tower (frozen, LoRA); "keypoints": a KeypointVisionTower trained from scratch,
+    # conditioned on the instruction (its vision_config: KeypointTowerConfig fields)
+    vision_tower: str = "siglip"
     goal_dim: int = 2  # the goal head's output (a point in the robot's heading frame)
     # ours, not the paper's: the robot's odometry since the instruction (chunking.odometry) as one more fusion
     # token, so that the prior knows how far a turn or a walk has gone (False: the paper's views + text)
@@ -72,6 +78,15 @@ class IntentCVAEConfig:
     motion_std_floor: float = 1e-4  # smallest standard deviation used to standardise an increment feature
     vision_config: dict = field(default_factory=dict)  # SiglipVisionConfig kwargs (tiny configs for tests)
     text_config: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.vision_tower not in VISION_TOWERS:
+            raise ValueError(f"vision_tower must be one of {list(VISION_TOWERS)}, got {self.vision_tower!r}")
+        if self.vision_tower == "keypoints" and self.vision_pool != 1:
+            raise ValueError(f"vision_pool={self.vision_pool}: the keypoint tower has no patch grid to pool (use 1)")
+
+
+VISION_TOWERS = ("siglip", "keypoints")
 
 
 class GradientReversal(torch.autograd.Function):
@@ -103,11 +118,18 @@ end token), given to a text tower built from a config so that its ids lie inside
 
 
 def load_towers(config: IntentCVAEConfig, pretrained: str | Path | None) -> tuple[nn.Module, nn.Module]:
-    """SigLIP vision and text towers from ``pretrained`` (id or directory), or from the config's dicts."""
+    """Vision and text towers: SigLIP's from ``pretrained`` (id or directory), or from the config's dicts; with
+    ``vision_tower="keypoints"`` a fresh :class:`KeypointVisionTower` (conditioned on the fused text feature)."""
     if pretrained is not None:
-        return SiglipVisionModel.from_pretrained(str(pretrained)), SiglipTextModel.from_pretrained(str(pretrained))
-    vision = SiglipVisionModel(SiglipVisionConfig(image_size=config.image_size, **config.vision_config))
-    return vision, SiglipTextModel(SiglipTextConfig(**_special_ids_in_vocabulary(config.text_config)))
+        text = SiglipTextModel.from_pretrained(str(pretrained))
+        vision = SiglipVisionModel.from_pretrained(str(pretrained)) if config.vision_tower == "siglip" else None
+    else:
+        text = SiglipTextModel(SiglipTextConfig(**_special_ids_in_vocabulary(config.text_config)))
+        vision = (SiglipVisionModel(SiglipVisionConfig(image_size=config.image_size, **config.vision_config))
+                  if config.vision_tower == "siglip" else None)
+    if vision is None:
+        vision = KeypointVisionTower(KeypointTowerConfig(**config.vision_config), condition_dim=config.fusion_dim)
+    return vision, text
 
 
 def _special_ids_in_vocabulary(text_config: dict) -> dict:
@@ -143,8 +165,10 @@ class IntentCVAE(nn.Module):
         super().__init__()
         self.config = c = config or IntentCVAEConfig()
         vision, text = load_towers(c, pretrained)
-        self.vision, self.text = _freeze_with_lora(vision, c), _freeze_with_lora(text, c)
-        vis_dim, txt_dim = vision.config.hidden_size, text.config.hidden_size
+        self.text = _freeze_with_lora(text, c)
+        self.vision = _freeze_with_lora(vision, c) if c.vision_tower == "siglip" else vision
+        vis_dim = vision.config.hidden_size if c.vision_tower == "siglip" else vision.hidden_size
+        txt_dim = text.config.hidden_size
         d = c.fusion_dim
         self.vision_proj, self.text_proj = nn.Linear(vis_dim, d), nn.Linear(txt_dim, d)
         self.view_embed = nn.Parameter(torch.zeros(3, d))  # ego, exo, text
@@ -206,12 +230,17 @@ class IntentCVAE(nn.Module):
         return motion * self.motion_std + self.motion_mean
 
     # ----------------------------------------------------------------- encoders
-    def _view_tokens(self, images: torch.Tensor | None, has_images: torch.Tensor, view: int, batch: int):
+    def _view_tokens(self, images: torch.Tensor | None, has_images: torch.Tensor, view: int, batch: int,
+                     text_feature: torch.Tensor | None = None):
+        """``[B, P, D]`` tokens of one view (``text_feature [B, D]`` conditions the keypoint tower)."""
         if images is None:
             return self.no_image.expand(batch, 1, -1)
         if images.dtype == torch.uint8:
             images = preprocess_images(images, size=self.config.image_size, key=("ego", "exo")[view])
-        patches = self._pool(self.vision(pixel_values=images).last_hidden_state)
+        if self.config.vision_tower == "keypoints":
+            patches = self.vision(images, text_feature)
+        else:
+            patches = self._pool(self.vision(pixel_values=images).last_hidden_state)
         tokens = self.vision_proj(patches) + self.view_embed[view]
         return torch.where(has_images[:, None, None], tokens, self.no_image.expand_as(tokens))
 
@@ -246,14 +275,16 @@ class IntentCVAE(nn.Module):
             has_images = torch.ones(batch, dtype=torch.bool, device=input_ids.device)
         text_tokens = self.text_proj(self.text(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state)
         text_tokens = text_tokens + self.view_embed[2]
-        tokens = torch.cat([self._view_tokens(ego, has_images, 0, batch), self._view_tokens(exo, has_images, 1, batch),
-                            *self._odometry_tokens(odometry, batch), text_tokens], dim=1)
+        text_keep = attention_mask.unsqueeze(-1).to(text_tokens.dtype)
+        text_feature = (text_tokens * text_keep).sum(1) / text_keep.sum(1).clamp_min(1)
+        views = [self._view_tokens(images, has_images, view, batch, text_feature) for view, images in enumerate((ego,
+                                                                                                                 exo))]
+        tokens = torch.cat([*views, *self._odometry_tokens(odometry, batch), text_tokens], dim=1)
         n_vis = tokens.shape[1] - text_tokens.shape[1]
         pad = torch.cat([torch.zeros(batch, n_vis, dtype=torch.bool, device=tokens.device), attention_mask == 0], 1)
         fused = self.fusion(tokens, src_key_padding_mask=pad)
         keep = (~pad).unsqueeze(-1).to(fused.dtype)
-        text_keep = attention_mask.unsqueeze(-1).to(fused.dtype)
-        return (fused * keep).sum(1) / keep.sum(1), (text_tokens * text_keep).sum(1) / text_keep.sum(1).clamp_min(1)
+        return (fused * keep).sum(1) / keep.sum(1), text_feature
 
     @staticmethod
     def _gaussian(params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -312,7 +343,8 @@ class IntentCVAE(nn.Module):
     def save(self, path: str | Path) -> Path:
         """Every weight (towers, adapters, heads) in safetensors, with the configuration as metadata."""
         config = dataclasses.asdict(self.config)
-        config["vision_config"] = _tower_config(self.vision)
+        config["vision_config"] = (_tower_config(self.vision) if self.config.vision_tower == "siglip"
+                                   else dataclasses.asdict(self.vision.config))
         config["text_config"] = _tower_config(self.text)
         return save_checkpoint(self, path, kind="IntentCVAE", config=config)
 

@@ -136,6 +136,9 @@ class TaskSpec:
         props: scene objects the task needs: ``"chair"`` (its motion sits on or stands up from the seat,
             the clip carries its :class:`~physiflow.motion.clip.Seat`) and ``"item"`` (a coloured item at
             ``metadata["item_position"]``).
+        progress: what measures how far the task has gone, read off the goal in the robot's heading frame
+            (:func:`remaining`): ``"distance"`` (to the goal), ``"turn"`` (the heading still to turn) or
+            ``None``.
     """
 
     name: str
@@ -145,11 +148,15 @@ class TaskSpec:
     predicate: Predicate
     goal: Callable[[Mapping[str, Any]], np.ndarray] | None = None
     props: tuple[str, ...] = ()
+    progress: str | None = None
 
     def __post_init__(self):
         unknown = set(self.props) - {"chair", "item"}
         if unknown:
             raise ValueError(f"task {self.name!r}: unknown props {sorted(unknown)}; expected 'chair' or 'item'")
+        if self.progress not in PROGRESS_KINDS:
+            raise ValueError(f"task {self.name!r}: progress must be one of {list(PROGRESS_KINDS)}, got "
+                             f"{self.progress!r}")
 
     @property
     def seated(self) -> bool:
@@ -157,27 +164,41 @@ class TaskSpec:
         return "chair" in self.props
 
 
+PROGRESS_KINDS = ("distance", "turn", None)
+
+
+def remaining(kind: str, goal_heading: np.ndarray) -> np.ndarray:
+    """How much of a task is left, from its goal point in the robot's heading frame ``goal_heading [..., 2]``:
+    ``"distance"``, its norm (m); ``"turn"``, its bearing (rad; a turn's goal lies along the final heading)."""
+    if kind == "distance":
+        return np.linalg.norm(goal_heading, axis=-1)
+    if kind == "turn":
+        return np.arctan2(goal_heading[..., 1], goal_heading[..., 0])
+    raise ValueError(f"unknown progress kind {kind!r}; expected 'distance' or 'turn'")
+
+
 _NAVIGATION = ("walk to the {color} {item}", "go to the {color} {item}")
 TASK_SPECS: Mapping[str, TaskSpec] = {spec.name: spec for spec in (
     TaskSpec("navigation_long", 0, "Navigation (long)", (*_NAVIGATION, "head over to the {color} {item}",
              "make your way to the {color} {item}", "approach the {color} {item}"), _final_distance, _target,
-             ("item",)),
+             ("item",), "distance"),
     TaskSpec("navigation_short", 1, "Navigation (short)", (*_NAVIGATION, "step over to the {color} {item}",
-             "move to the {color} {item}", "approach the {color} {item}"), _final_distance, _target, ("item",)),
+             "move to the {color} {item}", "approach the {color} {item}"), _final_distance, _target, ("item",),
+             "distance"),
     TaskSpec("navigate_sit", 2, "Nav & Sit", ("walk to the {color} chair and sit down",
              "go and sit on the {color} chair", "take a seat on the {color} chair",
-             "sit down on the {color} chair"), _seated, _seat, ("chair",)),
+             "sit down on the {color} chair"), _seated, _seat, ("chair",), "distance"),
     TaskSpec("navigate_circle", 3, "Nav & Circle", ("walk around the {color} {item}", "circle the {color} {item}",
              "go to the {color} {item} and walk around it", "make a loop around the {color} {item}"), _circled,
-             _item, ("item",)),
+             _item, ("item",), "distance"),
     TaskSpec("stand_up", 4, "Stand up", ("stand up", "get up from the chair", "rise from your seat",
              "stand up from the {color} chair"), _stood_up, _seat, ("chair",)),
     TaskSpec("locomotion", 5, "Locomotion", ("walk forward", "walk straight ahead", "take a few steps forward",
-             "move forward"), _walked, _target),
+             "move forward"), _walked, _target, (), "distance"),
     TaskSpec("turn_around", 6, "Turn around", ("turn around", "turn to face the other way", "do an about-face",
-             "turn back"), _turned_around, _turn_point),
+             "turn back"), _turned_around, _turn_point, (), "turn"),
     TaskSpec("turn_left", 7, "Turn left", ("turn left", "rotate to your left", "face to the left",
-             "turn to your left"), _turned_left, _turn_point),
+             "turn to your left"), _turned_left, _turn_point, (), "turn"),
     TaskSpec("raise_arm", 8, "Raise arm", ("raise your {side} arm", "lift your {side} hand up",
              "put your {side} arm up", "raise your {side} hand"), _arm_raised),
 )}  # fmt: skip

@@ -208,6 +208,17 @@ def yaw_to_quat(yaw: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.cos(half), zeros, zeros, torch.sin(half)], dim=-1)
 
 
+def matrix_yaw(m: torch.Tensor) -> torch.Tensor:
+    """Heading angle ``[...]`` (rad, in (-pi, pi]) of rotation matrices ``[..., 3, 3]``."""
+    return torch.atan2(m[..., 1, 0], m[..., 0, 0])
+
+
+def yaw_to_matrix(yaw: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``[..., 3, 3]`` about +z by ``yaw [...]``."""
+    c, s, zero, one = torch.cos(yaw), torch.sin(yaw), torch.zeros_like(yaw), torch.ones_like(yaw)
+    return torch.stack([c, -s, zero, s, c, zero, zero, zero, one], dim=-1).reshape(*yaw.shape, 3, 3)
+
+
 def heading_quat(q: torch.Tensor) -> torch.Tensor:
     """The heading (yaw-only) part ``[..., 4]`` of wxyz quaternions ``[..., 4]``."""
     return yaw_to_quat(quat_yaw(q))

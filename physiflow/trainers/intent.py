@@ -108,8 +108,11 @@ def train_intent(samples: TensorDictBase, *, steps: int, batch_size: int = 32, i
     third of the steps each. ``samples``: :func:`prepare_samples`' TensorDict. ``logger`` (a torchrl logger)
     gets every ``loss_*``/``raw_*`` entry; ``augmentation`` is applied to the views of each batch."""
     torch.manual_seed(seed)
+    model_kw = model_kw or {}
     towers = {} if siglip else tiny_towers(image_size)
-    config = IntentCVAEConfig(image_size=image_size, **{**towers, **(model_kw or {})})
+    if model_kw.get("vision_tower", "siglip") != "siglip":
+        towers.pop("vision_config", None)  # the tiny SigLIP vision sizes do not apply to another tower
+    config = IntentCVAEConfig(image_size=image_size, **{**towers, **model_kw})
     model = IntentCVAE(config, pretrained=siglip)
     weights = CurriculumWeights(**{"phase1_steps": steps // 3, "warmup_steps": steps // 3, **(loss_kw or {})})
     loss = CVAECurriculumLoss(model, weights)

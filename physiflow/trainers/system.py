@@ -61,6 +61,7 @@ class SystemTrainingConfig:
     intent_fusion_dim: int = 256
     intent_vision_pool: int = 1  # pool the patch grid before fusion (IntentCVAEConfig.vision_pool)
     intent_odometry: bool = True  # the intent reads the robot's odometry (IntentCVAEConfig.odometry; False: paper)
+    intent_vision_tower: str = "siglip"  # IntentCVAEConfig.vision_tower: "siglip" (the paper's) or "keypoints"
     free_bits: float = 0.0  # CurriculumWeights.free_bits
     goal_weight: float = 0.0  # CurriculumWeights.goal
     augment_shift_px: int = 0  # ViewAugmentation of the CVAE's training views (0 and 0.0: off)
@@ -194,6 +195,7 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
                               image_size=config.image_size, siglip=config.siglip, seed=config.seed, loss_kw=loss_kw,
                               model_kw={"fusion_dim": config.intent_fusion_dim,
                                         "vision_pool": config.intent_vision_pool, "odometry": config.intent_odometry,
+                                        "vision_tower": config.intent_vision_tower,
                                         **camera(dataset)}, logger=logger,
                               augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness))
     clock.lap(f"stage2_intent{suffix}")
