@@ -104,12 +104,12 @@ true future (a latent that decides the motion), or each sample's one or the othe
 
 def stage3_latents(intent: IntentCVAE, samples: TensorDictBase, which: str, *, seed: int = 0) -> torch.Tensor:
     """``z_vl [N, D]`` of every sample for stage 3 (see :data:`FLOW_LATENTS`)."""
+    if which == "posterior":
+        return posterior_latents(intent, samples)
     prior = prior_latents(intent, samples).detach()
     if which == "prior":
         return prior
     posterior = posterior_latents(intent, samples)
-    if which == "posterior":
-        return posterior
     pick = torch.rand(len(prior), generator=torch.Generator().manual_seed(seed)) < 0.5
     return torch.where(pick[:, None], posterior, prior)
 
