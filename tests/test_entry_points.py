@@ -21,6 +21,8 @@ TINY_BENCHMARKS = {
     "robot": (["--seconds", "0.05", "--repeats", "1"], ["physiflow_standing_steps_per_s", "speedup_standing"]),
     "tracker": (["--envs", "2", "--steps", "4", "--iterations", "1", "--latency-steps", "2"],
                 ["train_fps_before", "train_fps", "train_speedup", "env_fps", "ratio", "student_step_ms"]),
+    "ego_view": (["--episodes", "1", "--pitches", "30", "--fovys", "90"],
+                 ["mount_pitch_deg", "mount_fovy_deg", "share[pitch=30,fovy=90]"]),
     "physics": (["--steps", "20", "--repeats", "1"],
                 ["steps_per_s_full", "steps_per_s_pairs", "steps_per_s_pairs_fast_solver"]),
 }
