@@ -29,7 +29,9 @@ import json
 import shutil
 from pathlib import Path
 
-from physiflow.checkpoints import SHIPPED_STUDENT
+from safetensors import safe_open
+
+from physiflow.checkpoints import SHIPPED_STUDENT, SHIPPED_SYSTEM
 from physiflow.eval.tracking import evaluate_tracker
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import TASKS, MotionLibrary, read_clips, synthesize
@@ -92,6 +94,25 @@ def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker
     return trainer.tracker
 
 
+def ship_peers(checkpoint: Path, val, out: Path) -> None:
+    """Ship a peers'-recipe checkpoint: evaluate it (new task motions, held-out real clips) into
+    ``OUT/report.json``, copy it to the package's student and the shipped system's tracker, and drop the old
+    recipe's teacher (this recipe has none: the checkpoint holds its privileged critic)."""
+    tracker = MotionTracker.load(checkpoint)
+    with safe_open(checkpoint, "pt") as f:
+        frames = f.metadata().get("frames")
+    report = {"checkpoint": checkpoint.name, "frames": frames,
+              "student_on_new_task_motions": evaluate_tracker(tracker, task_motions(2, offset=1000).clips),
+              "student_on_held_out_real": evaluate_tracker(tracker, val.clips)}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps({k: v["summary"] for k, v in report.items() if isinstance(v, dict)}))
+    for target in (SHIPPED_STUDENT, SHIPPED_SYSTEM / "tracker.safetensors"):
+        shutil.copy(checkpoint, target)
+    SHIPPED_STUDENT.with_name("tracker_teacher.safetensors").unlink(missing_ok=True)
+    shutil.copy(out / "report.json", SHIPPED_STUDENT.with_name("tracker_report.json"))
+
+
 def plot_world_success(log_dir: Path, path: Path) -> None:
     """Nine-task success in physics (and the share of falls) against training frames, from the CSV logs."""
     import matplotlib
@@ -148,6 +169,9 @@ if __name__ == "__main__":
     parser.add_argument("--bc-start", type=float, default=TrackerTrainConfig.bc_start)
     parser.add_argument("--bc-end", type=float, default=TrackerTrainConfig.bc_end)
     parser.add_argument("--ship", action="store_true", help="copy the final checkpoints into the package")
+    parser.add_argument("--ship-checkpoint", type=Path, default=None,
+                        help="the peers' recipe: ship this checkpoint without training (default with --ship: "
+                             "OUT/ppo/checkpoints/best_ppo.safetensors after training)")
     parser.add_argument("--recipe", choices=("peers", "paper"), default="peers",
                         help="peers: one asymmetric PPO stage (armature gains, per-joint action scales); "
                              "paper: teacher -> student -> fine-tune with the shipped student's settings")
@@ -160,9 +184,13 @@ if __name__ == "__main__":
 
     library, val = general_motions(args.clips, args.synth_seeds, args.val_real, args.seed)
     if args.recipe == "peers":  # one asymmetric PPO stage on general and task motions (and their mirror images)
-        clips = library.clips + task_motions(args.synth_seeds).clips
-        both = MotionLibrary(clips + ([c.mirrored() for c in clips] if args.mirror else []), with_bodies=False)
-        run_phase("ppo", both, val, args.out, args.minutes, args)
+        if args.ship_checkpoint is None:
+            clips = library.clips + task_motions(args.synth_seeds).clips
+            both = MotionLibrary(clips + ([c.mirrored() for c in clips] if args.mirror else []), with_bodies=False)
+            run_phase("ppo", both, val, args.out, args.minutes, args)
+        if args.ship or args.ship_checkpoint is not None:
+            ship_peers(args.ship_checkpoint or args.out / "ppo" / "checkpoints" / "best_ppo.safetensors", val,
+                       args.out)
         raise SystemExit(0)
     if args.from_shipped:
         teacher = student = shipped_tracker(TrackerTrainConfig(anchor_observation=args.anchor_observation))

@@ -231,6 +231,23 @@ def test_train_system_runs_every_stage_and_the_baseline_at_a_tiny_scale(tmp_path
         torch.testing.assert_close(loaded.leverb.state_dict()[name], value, msg=name)
 
 
+def test_train_system_reuses_a_stage_3_flow_and_runs_only_stage_4_on_it(tmp_path):
+    from physiflow.trainers.system import SystemTrainingConfig, train_system
+
+    first, _ = train_system(tmp_path / "first", SystemTrainingConfig(episodes=9, intent_steps=2, flow_steps=2,
+                                                                     finetune_steps=1, leverb_iterations=0))
+    first.flow_no_stage4.save(tmp_path / "stage3.safetensors")
+    first.intent.save(tmp_path / "intent.safetensors")
+    config = SystemTrainingConfig(dataset=str(tmp_path / "first" / "dataset"), finetune_steps=2, leverb_iterations=0,
+                                  intent=str(tmp_path / "intent.safetensors"),
+                                  flow=str(tmp_path / "stage3.safetensors"))
+    system, report = train_system(tmp_path / "second", config)
+    assert "flow_curve" not in report and len(report["stage4_curve"]) == 2
+    for name, value in first.flow_no_stage4.state_dict().items():  # stage 4 starts from the flow given
+        torch.testing.assert_close(system.flow_no_stage4.state_dict()[name], value, msg=name)
+    assert any(not torch.equal(system.flow.state_dict()[n], v) for n, v in first.flow_no_stage4.state_dict().items())
+
+
 def test_a_damaged_system_folder_is_refused_naming_the_file(system, tmp_path):
     import json
 

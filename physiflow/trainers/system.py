@@ -80,6 +80,7 @@ class SystemTrainingConfig:
     paper_scale_flow: bool = False
     tracker: str | None = None  # tracker checkpoint; None = the shipped student
     intent: str | None = None  # a trained IntentCVAE checkpoint to reuse (stage 2's training is skipped)
+    flow: str | None = None  # a flow model before stage 4 to reuse (stage 3's training is skipped; stage 4 runs)
     leverb: str | None = None  # a trained LatentVerbPolicy checkpoint to reuse (its DAgger is skipped)
     no_curriculum_ablation: bool = False  # also train stages 2-4 with the CVAE curriculum off (Table II ablation)
     seed: int = 0
@@ -136,6 +137,18 @@ def stage4_samples(tracker: MotionTracker, dataset: VLADataset, z: torch.Tensor,
     index = [row[(chosen[m]["episode"], f)] for m, f in zip(rollouts["motion_index"].tolist(),
                                                              rollouts["frame"].tolist(), strict=True)]
     return rollouts.set("z_vl", z[torch.as_tensor(index)].detach())
+
+
+def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tuple[MotionFlowMatcher, list]:
+    """Stage 3: a new flow model trained on ``data`` (:func:`flow_dataset`); ``(the model, its loss curve)``."""
+    flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
+                             else MotionGeneratorConfig.compact())
+    noise = config.state_noise()
+    flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
+    loss = FlowMatchingLoss(flow, state_noise=noise)
+    curve = train_generator(loss, data, steps=config.flow_steps, batch_size=config.batch_size, seed=config.seed,
+                            logger=logger, desc=f"flow{suffix}")
+    return flow, curve
 
 
 def train_stage4(flow: MotionFlowMatcher, tracker: MotionTracker, samples: TensorDict, config, logger):
@@ -200,15 +213,11 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
                               augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness))
     clock.lap(f"stage2_intent{suffix}")
     z = stage3_latents(intent, samples, config.flow_latents, seed=config.seed)
-    data = flow_dataset(dataset, z)
-    flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
-                             else MotionGeneratorConfig.compact())
-    noise = config.state_noise()
-    flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
-    loss = FlowMatchingLoss(flow, state_noise=noise)
-    curves = {f"flow_curve{suffix}": train_generator(loss, data, steps=config.flow_steps,
-                                                     batch_size=config.batch_size, seed=config.seed, logger=logger,
-                                                     desc=f"flow{suffix}")}
+    curves = {}
+    if config.flow is not None and curriculum:
+        flow = MotionFlowMatcher.load(config.flow)
+    else:
+        flow, curves[f"flow_curve{suffix}"] = train_flow_stage(flow_dataset(dataset, z), config, logger, suffix)
     clock.lap(f"stage3_flow{suffix}")
     flow_no_stage4 = copy.deepcopy(flow)
     stage4 = stage4_samples(tracker, dataset, z, episodes=config.finetune_episodes)
@@ -262,7 +271,7 @@ def plot_training(report: dict, path: str | Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
-    flow, stage4 = report["flow_curve"], report["stage4_curve"]
+    flow, stage4 = report.get("flow_curve", []), report["stage4_curve"]  # no stage-3 curve for a reused flow
     ax[0].plot(flow, label="stage 3: flow matching")
     ax[0].plot(range(len(flow), len(flow) + len(stage4)), stage4, label="stage 4: flow + tracking")
     ax[0].set(xlabel="step", ylabel="loss", yscale="log")
