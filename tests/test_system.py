@@ -119,7 +119,8 @@ def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
     path = tracker.save(tmp_path / "tracker.safetensors")
     out = tmp_path / "result.json"
     assert main(["tasks", "--tracker", str(path), "--tasks", "raise_arm", "--modes", "physics", "--episodes", "1",
-                 "--pushes", "0.3", "--out", str(tmp_path / "eval"), "--json", str(out)]) == 0
+                 "--pushes", "0.3", "--videos", "all", "--out", str(tmp_path / "eval"), "--json", str(out)]) == 0
+    assert (tmp_path / "eval" / "videos" / "ground_truth_motion_physics_raise_arm.mp4").stat().st_size > 0
     result = json.loads(out.read_text())
     assert result["pushes"] == 0.3
     (row,) = result["rows"]
@@ -128,7 +129,7 @@ def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
     assert "hand_above_head_m" in episode["outcome"] and isinstance(episode["outcome"]["success"], bool)
     for bad, message in ((["--episodes", "0"], "must be > 0"), (["--json", str(tmp_path)], "is a folder"),
                          (["--variants", "physiflow"], "need a system"), (["--pushes", "-1"], "--pushes must be"),
-                         (["--system", str(tmp_path)], "not both")):
+                         (["--system", str(tmp_path)], "not both"), (["--videos", "fly"], "--videos: unknown")):
         args = ["tasks", "--tracker", str(path), "--json", str(out), *bad]
         with pytest.raises(SystemExit) as exit_info:
             main(args)

@@ -69,7 +69,7 @@ def _tasks(args: argparse.Namespace) -> dict:
     if args.planning_anchor is not None:
         system.hierarchy = dataclasses.replace(system.hierarchy, condition_on=args.planning_anchor)
     rows = evaluate_tasks(system, args.out, variants=args.variants, modes=args.modes, tasks=args.tasks,
-                          episodes=args.episodes, seed=args.seed, pushes=args.pushes)
+                          episodes=args.episodes, seed=args.seed, pushes=args.pushes, videos=args.videos)
     print((args.out / "table2.md").read_text())
     episodes = json.loads((args.out / "episodes.json").read_text())
     return {"system": _shown(args.system) if args.system else None,
@@ -98,6 +98,9 @@ def _add_tasks_parser(sub) -> None:
     tasks.add_argument("--planning-anchor", default=None,
                        help="where each chunk is planned from: robot, reference or reanchored "
                             "(HierarchyConfig.condition_on; default: the system's)")
+    tasks.add_argument("--videos", nargs="*", default=["navigate_sit", "raise_arm"],
+                       help="tasks whose first physics episode is filmed (PhysiFlow and the ground-truth motion) into "
+                            "OUT/videos; 'all' for the nine, none to film nothing (default: navigate_sit raise_arm)")
     tasks.add_argument("--out", type=Path, default=Path("outputs/eval_tasks"))
     tasks.add_argument("--json", type=Path, required=True)
 
@@ -111,6 +114,11 @@ def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Names
     if args.planning_anchor is not None and args.planning_anchor not in PLANNING_ANCHORS:
         parser.error(f"--planning-anchor: unknown {args.planning_anchor!r}; expected one of {list(PLANNING_ANCHORS)}")
 
+    if args.videos == ["all"]:
+        args.videos = list(TASKS)
+    unknown = [t for t in args.videos if t not in TASKS]
+    if unknown:
+        parser.error(f"--videos: unknown {unknown}; expected 'all' or some of {list(TASKS)}")
     for name, known in (("variants", VARIANTS), ("modes", MODES), ("tasks", TASKS)):
         given = getattr(args, name)
         unknown = [v for v in given or () if v not in known]
