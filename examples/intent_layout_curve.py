@@ -26,7 +26,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from physiflow.data.vla_dataset import VLADataset
-from physiflow.eval.intent import PROBE_SEED, TEST_SEED, held_out_samples
+from physiflow.eval.intent import held_out_sets
 from physiflow.eval.intent_metrics import intent_metrics
 from physiflow.modules.intent import VISION_TOWERS
 from physiflow.modules.tokenizer import load_tokenizer
@@ -41,10 +41,8 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
     tokenizer = load_tokenizer(None)
     samples = prepare_samples(dataset, tokenizer)
     views = dataset.scene_views
-    held_out = {name: held_out_samples(args.out / f"{name}_{seed}", episodes=count, seed=seed, views=views,
-                                       tokenizer=tokenizer, workers=args.workers)
-                for name, seed, count in (("probe", PROBE_SEED, args.probe_episodes),
-                                          ("test", TEST_SEED, args.test_episodes))}
+    probe, test = held_out_sets(args.held_out, views=views, tokenizer=tokenizer, episodes=args.test_episodes,
+                                probe_episodes=args.probe_episodes, workers=args.workers)
     rows = []
     for n in layouts:
         if n > len(dataset.episodes):
@@ -55,7 +53,7 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
                                        "odometry": args.odometry, **camera(dataset)},
                              loss_kw={"free_bits": 0.02, "goal": 1.0}, seed=args.seed,
                              augmentation=ViewAugmentation(brightness=0.15))
-        metrics = intent_metrics(model, held_out["test"], gallery=held_out["probe"])
+        metrics = intent_metrics(model, test, gallery=probe)
         rows.append({"layouts": n, "samples": int(keep.sum()), **{k: metrics.get(k) for k in FIGURES}})
         print(json.dumps(rows[-1]))
     return rows
@@ -88,7 +86,10 @@ if __name__ == "__main__":
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("outputs/layout_curve"))
+    parser.add_argument("--held-out", type=Path, default=None,
+                        help="cache of the held-out episodes (default: OUT; `eval intent --out` shares its layout)")
     args = parser.parse_args()
+    args.held_out = args.held_out or args.out
     args.out.mkdir(parents=True, exist_ok=True)
     rows = layout_curve(VLADataset(args.dataset), args.layouts, args)
     with (args.out / "layout_curve.csv").open("w", newline="") as f:

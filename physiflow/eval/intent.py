@@ -26,16 +26,25 @@ def held_out_samples(root: str | Path, *, episodes: int, seed: int, views: dict,
     return prepare_samples(generate_vla_dataset(root, config, workers=workers), tokenizer)
 
 
+def held_out_sets(out: str | Path, *, views: dict, tokenizer, episodes: int = 45, probe_episodes: int = 90,
+                  workers: int = 2):
+    """``(probe, test)``: the model inputs of the probe's and the test's fresh episodes for scene ``views``,
+    cached under ``out`` in folders named by the views (``probe_<views_tag>``, ``test_<views_tag>``)."""
+    tag = views_tag(views)
+    probe = held_out_samples(Path(out) / f"probe_{tag}", episodes=probe_episodes, seed=PROBE_SEED, views=views,
+                             tokenizer=tokenizer, workers=workers)
+    test = held_out_samples(Path(out) / f"test_{tag}", episodes=episodes, seed=TEST_SEED, views=views,
+                            tokenizer=tokenizer, workers=workers)
+    return probe, test
+
+
 def evaluate_intent(model: IntentCVAE, out: str | Path, *, episodes: int = 45, probe_episodes: int = 90,
                     siglip: str | None = None, workers: int = 2) -> dict:
     """Metrics of ``model`` on ``episodes`` test episodes, the probe fitted on ``probe_episodes`` others;
     per-task goal-probe R^2 too. Datasets are cached under ``out``."""
-    out, tokenizer = Path(out), load_tokenizer(siglip)
-    views, tag = model.scene_views, views_tag(model.scene_views)
-    probe = held_out_samples(out / f"probe_{tag}", episodes=probe_episodes, seed=PROBE_SEED, views=views,
-                             tokenizer=tokenizer, workers=workers)
-    test = held_out_samples(out / f"test_{tag}", episodes=episodes, seed=TEST_SEED, views=views,
-                            tokenizer=tokenizer, workers=workers)
+    views = model.scene_views
+    probe, test = held_out_sets(out, views=views, tokenizer=load_tokenizer(siglip), episodes=episodes,
+                                probe_episodes=probe_episodes, workers=workers)
     metrics = intent_metrics(model, test, gallery=probe, probe_per_task=True)
     prefix = "goal_probe_r2["
     per_task = {key[len(prefix):-1]: metrics.pop(key) for key in list(metrics) if key.startswith(prefix)}
