@@ -108,6 +108,34 @@ def test_task_evaluation_writes_table_ii(system, tmp_path):
     assert (tmp_path / "table2.csv").is_file() and (tmp_path / "table2.json").is_file()
 
 
+def test_eval_table_merges_task_results_and_refuses_ones_that_do_not_match(tmp_path):
+    """`eval table A.json B.json`: one Table II (with the falls) from runs on the same episodes; a result on other
+    episodes or a row given twice is refused, naming the file."""
+    import json
+
+    from physiflow.eval.__main__ import main
+
+    def result(variant, success, fell, episodes=2):
+        records = [{"task": "raise_arm", "variant": variant, "mode": "physics", "seed": i, "success": success,
+                    "fell": fell, "steps": 10, "outcome": {}} for i in range(episodes)]
+        return {"episodes": episodes, "seed": 0, "pushes": 0.0, "planning_anchor": "reference",
+                "rows": summarize(records)}
+
+    paths = {name: tmp_path / f"{name}.json" for name in ("a", "b", "other")}
+    for name, value in (("a", result("physiflow", True, False)), ("b", result("leverb", False, True)),
+                        ("other", result("no_stage4", True, False, episodes=3))):
+        paths[name].write_text(json.dumps(value))
+    out = tmp_path / "merged.json"
+    assert main(["table", str(paths["a"]), str(paths["b"]), "--out", str(tmp_path / "t"), "--json", str(out)]) == 0
+    table = (tmp_path / "t" / "table2.md").read_text()
+    assert "| physiflow (physics) | 100 [34, 100] | 100.0 | 0 / 2 |" in table
+    assert "| leverb (physics) | 0 [0, 66] | 0.0 | 2 / 2 |" in table
+    assert [r["method"] for r in json.loads(out.read_text())["rows"]] == ["physiflow (physics)", "leverb (physics)"]
+    for bad, message in (([paths["a"], paths["other"]], "'episodes': 3"), ([paths["a"], paths["a"]], "already in")):
+        with pytest.raises(SystemExit, match=message):
+            main(["table", *map(str, bad), "--out", str(tmp_path / "t"), "--json", str(out)])
+
+
 def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
     """`eval tasks --tracker`: the ground-truth motion through a tracker alone, no rendering, each episode's
     predicate figures in the JSON; usage errors before any work."""

@@ -1,4 +1,5 @@
-"""``python -m physiflow.eval NAME ...``: evaluations (``tracking``, ``tasks``, ``intent``)."""
+"""``python -m physiflow.eval NAME ...``: evaluations (``tracking``, ``tasks``, ``intent``, ``planner``) and
+``table`` (one Table II from several ``tasks`` results)."""
 
 from __future__ import annotations
 
@@ -200,6 +201,38 @@ def _check_planner_arguments(parser: argparse.ArgumentParser, args: argparse.Nam
         parser.error(f"--system {args.system}: the system has no flow model (system.json lists {sorted(files)})")
 
 
+def _table(args: argparse.Namespace) -> dict:
+    from physiflow.eval.tasks import merge_results, plot_table, write_table
+
+    results = []
+    for path in args.results:
+        try:
+            results.append(json.loads(path.read_text()))
+        except (OSError, json.JSONDecodeError) as error:
+            raise SystemExit(f"{path}: not an `eval tasks` JSON result ({error})") from error
+        if "rows" not in results[-1]:
+            raise SystemExit(f"{path}: not an `eval tasks` JSON result (no 'rows')")
+    try:
+        rows = merge_results(results, [str(p) for p in args.results])
+    except ValueError as error:
+        raise SystemExit(str(error)) from error
+    write_table(rows, args.out)
+    plot_table(rows, args.out / "table2.png")
+    print((args.out / "table2.md").read_text())
+    keys = ("system", "tracker", "episodes", "seed", "pushes", "planning_anchor")
+    return {"sources": [{"path": str(p), **{k: r.get(k) for k in keys}} for p, r in zip(args.results, results,
+                                                                                           strict=True)],
+            "rows": rows}
+
+
+def _add_table_parser(sub) -> None:
+    table = sub.add_parser("table", help="one Table II (table2.md/.csv/.json/.png) from several `eval tasks` "
+                                         "JSON results with the same episodes, seed, pushes and planning anchor")
+    table.add_argument("results", type=Path, nargs="+", help="`eval tasks --json` files, rows kept in this order")
+    table.add_argument("--out", type=Path, default=Path("outputs/table2"))
+    table.add_argument("--json", type=Path, required=True)
+
+
 def _add_intent_parser(sub) -> None:
     intent = sub.add_parser("intent", help="Table I metrics, z_use_gap and goal_probe_r2 of a system's intent CVAE "
                                            "on freshly generated held-out episodes")
@@ -231,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     _add_tasks_parser(sub)
     _add_intent_parser(sub)
     _add_planner_parser(sub)
+    _add_table_parser(sub)
     args = parser.parse_args(argv)
     args.argv = argv
     if args.json.is_dir():
@@ -245,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         result = _planner(args)
     elif args.name == "intent":
         result = _intent(args)
+    elif args.name == "table":
+        result = _table(args)
     else:
         if args.synthesized < 0:
             parser.error(f"--synthesized must be >= 0, got {args.synthesized}")

@@ -101,8 +101,8 @@ def _outcome(result: dict) -> dict:
 
 
 def summarize(records: Sequence[dict]) -> list[dict]:
-    """Table II rows: per (variant, mode), each task's success rate with its Wilson 95 % interval, and
-    the average over tasks."""
+    """Table II rows: per (variant, mode), each task's success rate with its Wilson 95 % interval, the
+    average over tasks, and the episodes that fell (``falls`` of ``episodes``)."""
     rows = []
     for key in dict.fromkeys((r["variant"], r["mode"]) for r in records):
         row = {"method": f"{key[0]} ({key[1]})", "variant": key[0], "mode": key[1], "tasks": {}}
@@ -112,6 +112,8 @@ def summarize(records: Sequence[dict]) -> list[dict]:
                 lo, hi = wilson_interval(sum(hits), len(hits))
                 row["tasks"][task] = {"rate": sum(hits) / len(hits), "ci95": [lo, hi], "n": len(hits)}
         row["average"] = float(np.mean([t["rate"] for t in row["tasks"].values()]))
+        falls = [r["fell"] for r in records if (r["variant"], r["mode"]) == key]
+        row["falls"], row["episodes"] = int(sum(falls)), len(falls)
         rows.append(row)
     return rows
 
@@ -120,26 +122,46 @@ def write_table(rows: Sequence[dict], out: Path) -> None:
     """``table2.md``, ``table2.csv`` and ``table2.json`` in the paper's layout (tasks as columns)."""
     out.mkdir(parents=True, exist_ok=True)
     tasks = [t for t in TASKS if any(t in r["tasks"] for r in rows)]
-    header = ["method", *tasks, "average"]
+    header = ["method", *tasks, "average", "falls"]
 
     def cell(row, task):
         t = row["tasks"].get(task)
         return "n/a" if t is None else f"{100 * t['rate']:.0f} [{100 * t['ci95'][0]:.0f}, {100 * t['ci95'][1]:.0f}]"
 
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join([r["method"], *[cell(r, t) for t in tasks], f"{100 * r['average']:.1f}"]) + " |"
-              for r in rows]
+    lines += ["| " + " | ".join([r["method"], *[cell(r, t) for t in tasks], f"{100 * r['average']:.1f}",
+                                 f"{r['falls']} / {r['episodes']}"]) + " |" for r in rows]
     n = max((t["n"] for r in rows for t in r["tasks"].values()), default=0)
     lines.append(f"\nSuccess rate (%) [Wilson 95 % interval], {n} seeded episodes per task.")
     (out / "table2.md").write_text("\n".join(lines) + "\n")
     with (out / "table2.csv").open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["method", *[x for t in tasks for x in (t, f"{t}_lo", f"{t}_hi")], "average"])
+        writer.writerow(["method", *[x for t in tasks for x in (t, f"{t}_lo", f"{t}_hi")], "average", "falls",
+                         "episodes"])
         for r in rows:
             cells = [x for t in tasks for x in ([r["tasks"][t]["rate"], *r["tasks"][t]["ci95"]] if t in r["tasks"]
                                                  else ["", "", ""])]
-            writer.writerow([r["method"], *cells, r["average"]])
+            writer.writerow([r["method"], *cells, r["average"], r["falls"], r["episodes"]])
     (out / "table2.json").write_text(json.dumps(list(rows), indent=2))
+
+
+def merge_results(results: Sequence[dict], names: Sequence[str]) -> list[dict]:
+    """The Table II rows of several ``eval tasks`` JSON results (``names``: where each came from, for errors),
+    in order; refused when they differ in episodes, seed, pushes or planning anchor, or repeat a row."""
+    keys = ("episodes", "seed", "pushes", "planning_anchor")
+    first = {k: results[0].get(k) for k in keys}
+    rows, seen = [], set()
+    for result, name in zip(results, names, strict=True):
+        differ = {k: result.get(k) for k in keys if result.get(k) != first[k]}
+        if differ:
+            expected = {k: first[k] for k in differ}
+            raise ValueError(f"{name}: {differ} differs from {names[0]}'s {expected}")
+        for row in result["rows"]:
+            if row["method"] in seen:
+                raise ValueError(f"{name}: the row {row['method']!r} is already in an earlier file")
+            seen.add(row["method"])
+            rows.append(row)
+    return rows
 
 
 def plot_table(rows: Sequence[dict], path: Path) -> None:

@@ -87,7 +87,9 @@ class HierarchyConfig:
     horizon: int = 10  # frames per chunk
     latent_dim: int = 256
     fuse: float = 0.0  # overlap fusion of consecutive chunks (0 = off), see fuse_chunks
-    condition_on: str = "reanchored"  # the planning anchor, one of PLANNING_ANCHORS (see planning_anchor)
+    # the planning anchor, one of PLANNING_ANCHORS (see planning_anchor): "reference" keeps the plan a world-frame
+    # motion that an anchor-tracking tracker pulls the robot back onto, as it does the ground-truth motion
+    condition_on: str = "reference"
     history: int = 5  # proprioception frames in the observation
     state_key: tuple[str, ...] = ("observation", "state")
     state_root: str = STATE  # where the recurrent state lives (two hierarchies in one TensorDict need two)
