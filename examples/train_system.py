@@ -13,27 +13,16 @@
 # %%
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import os
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from physiflow.trainers.system import SystemTrainingConfig, plot_training, train_system
+from physiflow.trainers.system import SystemTrainingConfig, plot_training, system_training_parser, train_system
 
 # %%
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--out", type=Path, default=Path("outputs/system"))
-    for field in dataclasses.fields(SystemTrainingConfig):
-        flag = "--" + field.name.replace("_", "-")
-        if field.type in ("bool", bool):  # --flag / --no-flag, the field's default otherwise
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
-        else:
-            kind = {"int": int, "float": float}.get(str(field.type), str)
-            parser.add_argument(flag, type=kind, default=field.default)
+    parser = system_training_parser(__doc__)
     args = vars(parser.parse_args())
     out = args.pop("out")
     system, report = train_system(out, SystemTrainingConfig(**args))

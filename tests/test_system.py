@@ -260,6 +260,16 @@ def test_train_system_runs_every_stage_and_the_baseline_at_a_tiny_scale(tmp_path
         torch.testing.assert_close(loaded.leverb.state_dict()[name], value, msg=name)
 
 
+def test_the_training_command_line_sets_every_config_field_and_reads_no_flags_as_set():
+    from physiflow.trainers.system import SystemTrainingConfig, system_training_parser
+
+    parser = system_training_parser()
+    defaults = vars(parser.parse_args([]))
+    assert defaults.pop("out").name == "system" and SystemTrainingConfig(**defaults) == SystemTrainingConfig()
+    args = vars(parser.parse_args(["--no-curriculum-ablation", "--no-intent-odometry", "--flow-steps", "7"]))
+    assert args["no_curriculum_ablation"] is True and args["intent_odometry"] is False and args["flow_steps"] == 7
+
+
 def test_train_system_reuses_a_stage_3_flow_and_runs_only_stage_4_on_it(tmp_path):
     from physiflow.trainers.system import SystemTrainingConfig, train_system
 

@@ -12,7 +12,9 @@ plus the LeVERB-style baseline by DAgger in the scenes. Returns a :class:`PhysiF
 
 from __future__ import annotations
 
+import argparse
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,6 +103,24 @@ class SystemTrainingConfig:
 FLOW_LATENTS = ("prior", "posterior", "mix")
 """What stage 3 conditions the flow on: the CVAE prior's mean (what inference has), the posterior's mean given the
 true future (a latent that decides the motion), or each sample's one or the other at random."""
+
+
+def system_training_parser(description: str | None = None) -> argparse.ArgumentParser:
+    """The command line of ``examples/train_system.py``: ``--out`` and one flag per :class:`SystemTrainingConfig`
+    field; booleans as ``--flag/--no-flag``, but a field named ``no_<x>`` as the single flag ``--no-<x>`` (which
+    sets it), since argparse would read ``--no-<x>`` as the negation of ``--<x>``."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--out", type=Path, default=Path("outputs/system"))
+    for field in dataclasses.fields(SystemTrainingConfig):
+        flag = "--" + field.name.replace("_", "-")
+        if field.type in ("bool", bool) and field.name.startswith("no_"):
+            parser.add_argument(flag, action="store_const", const=not field.default, default=field.default)
+        elif field.type in ("bool", bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
+        else:
+            kind = {"int": int, "float": float}.get(str(field.type), str)
+            parser.add_argument(flag, type=kind, default=field.default)
+    return parser
 
 
 def stage3_latents(intent: IntentCVAE, samples: TensorDictBase, which: str, *, seed: int = 0) -> torch.Tensor:
