@@ -119,7 +119,7 @@ def test_eval_table_merges_task_results_and_refuses_ones_that_do_not_match(tmp_p
         records = [{"task": "raise_arm", "variant": variant, "mode": "physics", "seed": i, "success": success,
                     "fell": fell, "steps": 10, "outcome": {}} for i in range(episodes)]
         return {"episodes": episodes, "seed": 0, "pushes": 0.0, "planning_anchor": "reference",
-                "rows": summarize(records)}
+                "rows": summarize(records), "episode_records": records}
 
     paths = {name: tmp_path / f"{name}.json" for name in ("a", "b", "other")}
     for name, value in (("a", result("physiflow", True, False)), ("b", result("leverb", False, True)),

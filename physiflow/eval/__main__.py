@@ -210,8 +210,8 @@ def _table(args: argparse.Namespace) -> dict:
             results.append(json.loads(path.read_text()))
         except (OSError, json.JSONDecodeError) as error:
             raise SystemExit(f"{path}: not an `eval tasks` JSON result ({error})") from error
-        if "rows" not in results[-1]:
-            raise SystemExit(f"{path}: not an `eval tasks` JSON result (no 'rows')")
+        if "episode_records" not in results[-1]:
+            raise SystemExit(f"{path}: not an `eval tasks` JSON result (no 'episode_records')")
     try:
         rows = merge_results(results, [str(p) for p in args.results])
     except ValueError as error:

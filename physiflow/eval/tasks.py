@@ -146,22 +146,24 @@ def write_table(rows: Sequence[dict], out: Path) -> None:
 
 
 def merge_results(results: Sequence[dict], names: Sequence[str]) -> list[dict]:
-    """The Table II rows of several ``eval tasks`` JSON results (``names``: where each came from, for errors),
-    in order; refused when they differ in episodes, seed, pushes or planning anchor, or repeat a row."""
+    """The Table II rows (:func:`summarize`) of the episode records of several ``eval tasks`` JSON results
+    (``names``: where each came from, for errors), in order; refused when they differ in episodes, seed, pushes
+    or planning anchor, or repeat a (variant, mode)."""
     keys = ("episodes", "seed", "pushes", "planning_anchor")
     first = {k: results[0].get(k) for k in keys}
-    rows, seen = [], set()
+    records, seen = [], set()
     for result, name in zip(results, names, strict=True):
         differ = {k: result.get(k) for k in keys if result.get(k) != first[k]}
         if differ:
             expected = {k: first[k] for k in differ}
             raise ValueError(f"{name}: {differ} differs from {names[0]}'s {expected}")
-        for row in result["rows"]:
-            if row["method"] in seen:
-                raise ValueError(f"{name}: the row {row['method']!r} is already in an earlier file")
-            seen.add(row["method"])
-            rows.append(row)
-    return rows
+        pairs = dict.fromkeys((r["variant"], r["mode"]) for r in result["episode_records"])
+        repeated = [f"{v} ({m})" for v, m in pairs if (v, m) in seen]
+        if repeated:
+            raise ValueError(f"{name}: the rows {repeated} are already in an earlier file")
+        seen.update(pairs)
+        records += result["episode_records"]
+    return summarize(records)
 
 
 def plot_table(rows: Sequence[dict], path: Path) -> None:
