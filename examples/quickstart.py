@@ -98,6 +98,7 @@ if __name__ == "__main__":
     parser.add_argument("--out", type=Path, default=Path("outputs/quickstart"), help="report folder")
     parser.add_argument("--seconds", type=float, default=4.0)
     parser.add_argument("--episodes", type=int, default=1, help="evaluation episodes per task")
+    parser.add_argument("--workers", type=int, default=2, help="processes running the evaluation's runs")
     parser.add_argument("--train", action="store_true",
                         help="train a small-scale system first and evaluate it instead of the shipped one")
     args = parser.parse_args()
@@ -109,7 +110,7 @@ if __name__ == "__main__":
         system = PhysiFlowSystem.load()
     rows = evaluate_tasks(system, args.out, variants=("physiflow", "ground_truth_motion", "leverb"),
                           modes=("kinematic", "physics"), episodes=args.episodes,
-                          videos=("navigation_short", "navigate_sit", "raise_arm"))
+                          videos=("navigation_short", "navigate_sit", "raise_arm"), workers=args.workers)
     summary["table2_average"] = {r["method"]: r["average"] for r in rows}
     print((args.out / "table2.md").read_text())
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))

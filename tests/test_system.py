@@ -5,7 +5,7 @@ import torch
 
 from physiflow.data.motion_chunks import task_latents
 from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG
-from physiflow.eval.tasks import run_episodes, summarize, wilson_interval, write_table
+from physiflow.eval.tasks import evaluate_tasks, run_episodes, summarize, wilson_interval, write_table
 from physiflow.export import example_inputs, export_inference_path
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import (
@@ -106,6 +106,17 @@ def test_task_evaluation_writes_table_ii(system, tmp_path):
     table = (tmp_path / "table2.md").read_text()
     assert "ground_truth_motion (kinematic) | 100 [21, 100]" in table and "leverb (physics) | 0 [0, 79]" in table
     assert (tmp_path / "table2.csv").is_file() and (tmp_path / "table2.json").is_file()
+
+
+def test_task_evaluation_in_two_processes_gives_the_records_of_one(system, tmp_path):
+    kwargs = {"variants": ("ground_truth_motion",), "modes": ("kinematic",), "tasks": ("raise_arm", "turn_left"),
+              "episodes": 1, "seed": 3, "videos": (), "progress": False}
+    one = evaluate_tasks(system, tmp_path / "one", **kwargs)
+    two = evaluate_tasks(system, tmp_path / "two", workers=2, **kwargs)
+    assert one == two
+    assert (tmp_path / "one" / "episodes.json").read_text() == (tmp_path / "two" / "episodes.json").read_text()
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        evaluate_tasks(system, tmp_path, workers=0)
 
 
 def test_eval_table_merges_task_results_and_refuses_ones_that_do_not_match(tmp_path):

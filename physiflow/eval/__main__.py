@@ -70,7 +70,8 @@ def _tasks(args: argparse.Namespace) -> dict:
     if args.planning_anchor is not None:
         system.hierarchy = dataclasses.replace(system.hierarchy, condition_on=args.planning_anchor)
     rows = evaluate_tasks(system, args.out, variants=args.variants, modes=args.modes, tasks=args.tasks,
-                          episodes=args.episodes, seed=args.seed, pushes=args.pushes, videos=args.videos)
+                          episodes=args.episodes, seed=args.seed, pushes=args.pushes, videos=args.videos,
+                          workers=args.workers)
     print((args.out / "table2.md").read_text())
     episodes = json.loads((args.out / "episodes.json").read_text())
     return {"system": _shown(args.system) if args.system else None,
@@ -102,6 +103,8 @@ def _add_tasks_parser(sub) -> None:
     tasks.add_argument("--videos", nargs="*", default=["navigate_sit", "raise_arm"],
                        help="tasks whose first physics episode is filmed (PhysiFlow and the ground-truth motion) into "
                             "OUT/videos; 'all' for the nine, none to film nothing (default: navigate_sit raise_arm)")
+    tasks.add_argument("--workers", type=positive_int, default=1,
+                       help="processes running the (variant, mode, task) runs side by side (the same records)")
     tasks.add_argument("--out", type=Path, default=Path("outputs/eval_tasks"))
     tasks.add_argument("--json", type=Path, required=True)
 

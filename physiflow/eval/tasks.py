@@ -13,7 +13,9 @@ import csv
 import dataclasses
 import json
 import math
+import multiprocessing
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -191,17 +193,35 @@ def plot_table(rows: Sequence[dict], path: Path) -> None:
 def evaluate_tasks(system: PhysiFlowSystem | GroundTruthSystem, out: str | Path, *, variants: Sequence[str] = VARIANTS,
                    modes: Sequence[str] = MODES, tasks: Sequence[str] = TASKS, episodes: int = 5, seed: int = 0,
                    videos: Sequence[str] = ("navigate_sit", "raise_arm"), progress: bool = True,
-                   pushes: float = 0.0) -> list[dict]:
+                   pushes: float = 0.0, workers: int = 1) -> list[dict]:
     """Run every available (variant, mode) on ``tasks`` and write the table, CSV, JSON, plot and videos of
-    the first episode of ``videos`` tasks (PhysiFlow in physics mode) into ``out``; returns the rows."""
+    the first episode of ``videos`` tasks (PhysiFlow in physics mode) into ``out``; returns the rows.
+    ``workers > 1``: the (variant, mode, task) runs go to that many processes (each one thread), with the same
+    records as in one process (each run seeds its own noise)."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     combos = [(v, m, t) for v in variants for m in modes for t in tasks if system.available(v, m)]
-    records = []
-    for variant, mode, task in tqdm(combos, desc="nine-task evaluation", disable=not progress):
-        video = out / "videos" / f"{variant}_{mode}_{task}.mp4" if (
-            variant in ("physiflow", "ground_truth_motion") and mode == "physics" and task in videos) else None
-        records += run_episodes(system, variant, mode, task, episodes=episodes, seed=seed, video=video,
-                                pushes=pushes)
+    runs = [dict(variant=v, mode=m, task=t, episodes=episodes, seed=seed, pushes=pushes,
+                 video=out / "videos" / f"{v}_{m}_{t}.mp4" if (
+                     v in ("physiflow", "ground_truth_motion") and m == "physics" and t in videos) else None)
+            for v, m, t in combos]
+    bar = tqdm(total=len(runs), desc="nine-task evaluation", disable=not progress)
+    if workers == 1:
+        records = []
+        for run in runs:
+            records += run_episodes(system, **run)
+            bar.update()
+    else:
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=torch.set_num_threads,
+                                 initargs=(1,)) as pool:
+            futures = [pool.submit(run_episodes, system, **run) for run in runs]
+            for future in as_completed(futures):
+                future.result()  # a failed run raises here, at once
+                bar.update()
+            records = [r for future in futures for r in future.result()]
+    bar.close()
     rows = summarize(records)
     write_table(rows, out)
     plot_table(rows, out / "table2.png")
