@@ -29,10 +29,9 @@ import json
 import shutil
 from pathlib import Path
 
-from safetensors import safe_open
-
 from physiflow.checkpoints import SHIPPED_STUDENT, SHIPPED_SYSTEM
 from physiflow.eval.tracking import evaluate_tracker
+from physiflow.modules.checkpoint import read_checkpoint_config
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import TASKS, MotionLibrary, read_clips, synthesize
 from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
@@ -99,9 +98,8 @@ def ship_peers(checkpoint: Path, val, out: Path) -> None:
     ``OUT/report.json``, copy it to the package's student and the shipped system's tracker, and drop the old
     recipe's teacher (this recipe has none: the checkpoint holds its privileged critic)."""
     tracker = MotionTracker.load(checkpoint)
-    with safe_open(checkpoint, "pt") as f:
-        frames = f.metadata().get("frames")
-    report = {"checkpoint": checkpoint.name, "frames": frames,
+    _, metadata = read_checkpoint_config(checkpoint, kind="MotionTracker")
+    report = {"checkpoint": checkpoint.name, "frames": metadata.get("frames"),
               "student_on_new_task_motions": evaluate_tracker(tracker, task_motions(2, offset=1000).clips),
               "student_on_held_out_real": evaluate_tracker(tracker, val.clips)}
     out.mkdir(parents=True, exist_ok=True)
