@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
 
@@ -52,6 +53,23 @@ def test_interrupted_runs_leave_complete_episodes_and_resume(tmp_path, config):
     assert json.loads((tmp_path / "meta.json").read_text())["last_run"]["new_samples"] > 0
     with pytest.raises(FileNotFoundError, match="no VLA dataset"):
         VLADataset(tmp_path / "missing")
+
+
+def test_readers_share_one_memory_mapped_join_rebuilt_when_the_index_changes(tmp_path, config):
+    from tensordict import MemoryMappedTensor
+
+    generate_vla_dataset(tmp_path, VLADatasetConfig(**{**config.__dict__, "episodes": 2}), progress=False)
+    first, second = VLADataset(tmp_path), VLADataset(tmp_path)
+    assert isinstance(second.data["pixels", "ego"], MemoryMappedTensor)  # pages shared, not a copy per reader
+    assert (tmp_path / "consolidated").is_dir() and not list(tmp_path.glob(".consolidated*"))
+    for e in first.episodes:  # the join holds each episode's own samples, in the index's order
+        episode = TensorDict.load_memmap(tmp_path / "episodes" / f"{e['episode']:06d}")
+        rows = second.episode_rows(e["episode"])
+        torch.testing.assert_close(second.data["state"][rows], episode["state"])
+        torch.testing.assert_close(second.data["pixels", "exo"][rows], episode["pixels", "exo"])
+    grown = generate_vla_dataset(tmp_path, config, progress=False)
+    assert len(grown) == sum(e["samples"] for e in grown.episodes) > len(first)  # a stale join is rebuilt
+    torch.testing.assert_close(grown.data["state"][: len(first)], first.data["state"])
 
 
 def test_parallel_generation_matches_the_serial_dataset(tmp_path, config):

@@ -13,6 +13,9 @@ Storage: one ``TensorDict.memmap`` folder per episode, written under a temporary
 place when complete, then listed in ``index.json`` (rewritten atomically). An interrupted run leaves a
 valid dataset of complete episodes, and a new run resumes after them. ``meta.json`` records counts, seeds,
 the task mix, package versions and the throughput. ``workers > 1`` generates episodes in parallel processes.
+A reader joins the listed episodes once into ``consolidated/`` (one memory-mapped TensorDict, written under a
+temporary name and renamed, rebuilt when the index changes): processes reading the same dataset then share its
+pages instead of each holding a copy of every view.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from physiflow.motion.clip import MotionClip
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
 from physiflow.robot.conventions import unpack_state
 
-INDEX, META = "index.json", "meta.json"
+INDEX, META, CONSOLIDATED = "index.json", "meta.json", "consolidated"
 
 
 @dataclass
@@ -213,6 +216,27 @@ def _read_index(root: Path) -> dict:
     return index
 
 
+def _consolidated(root: Path, episodes: list[dict]) -> TensorDict:
+    """The samples of ``episodes`` (index entries) in their order, memory-mapped from ``root/consolidated``,
+    which is (re)written first when it does not hold exactly these episodes."""
+    folder, stamp = root / CONSOLIDATED, [[e["episode"], e["samples"]] for e in episodes]
+    listing = folder / "episodes.json"
+    if listing.is_file() and json.loads(listing.read_text()) == stamp:
+        return TensorDict.load_memmap(folder)
+    parts = [TensorDict.load_memmap(root / "episodes" / f"{e['episode']:06d}") for e in episodes]
+    partial = root / f".{CONSOLIDATED}.{os.getpid()}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    joined = parts[0][0].expand(sum(len(p) for p in parts)).memmap_like(partial)
+    start = 0
+    for part in parts:
+        joined[start : start + len(part)] = part
+        start += len(part)
+    (partial / "episodes.json").write_text(json.dumps(stamp))
+    shutil.rmtree(folder, ignore_errors=True)  # a stale join, of an earlier index
+    os.replace(partial, folder)  # the join appears only once complete
+    return TensorDict.load_memmap(folder)
+
+
 class VLADataset:
     """Reader of a generated dataset: complete episodes only, memory-mapped."""
 
@@ -221,10 +245,9 @@ class VLADataset:
         if not (self.root / INDEX).is_file():
             raise FileNotFoundError(f"no VLA dataset at {self.root} (missing {INDEX})")
         self.episodes = _read_index(self.root)["episodes"]
-        parts = [TensorDict.load_memmap(self.root / "episodes" / f"{e['episode']:06d}") for e in self.episodes]
-        self.data = torch.cat(parts) if parts else TensorDict({}, [0])
+        self.data = _consolidated(self.root, self.episodes) if self.episodes else TensorDict({}, [0])
         by_episode = {e["episode"]: e["instruction"] for e in self.episodes}
-        self.instructions = [by_episode[int(i)] for i in self.data["episode"]] if parts else []
+        self.instructions = [by_episode[int(i)] for i in self.data["episode"]] if self.episodes else []
 
     def __len__(self) -> int:
         return self.data.shape[0]
