@@ -204,6 +204,25 @@ def test_scene_layout_matches_the_metadata():
     assert meta["color"] in env.task.motion.instruction
 
 
+def test_the_walls_enclose_the_room_and_nothing_stands_between_the_start_and_the_goal():
+    """The four walls stand on the room's sides, each along its side (world geoms keep the orientation they were
+    compiled with: a wall turned only in ``geom_quat`` once cut through the middle of every room), and no wall
+    crosses the straight line from the start to the named object."""
+    env = make_dm_env("scene", seed=7, scene_task="navigation_long", mode="kinematic")
+    env.reset()
+    layout, model, data = env.task.layout, env.physics.model.ptr, env.physics.data.ptr
+    goal = np.asarray(env.task.motion.metadata["item_position"])
+    for i in range(4):
+        geom = model.geom(f"wall{i}").id
+        offset = data.geom_xpos[geom, :2] - layout.room_center
+        assert np.linalg.norm(offset) == pytest.approx(layout.room_half)
+        along = data.geom_xmat[geom].reshape(3, 3)[:2, 0]  # the box's long axis
+        assert abs(along @ offset) < 1e-6 * layout.room_half
+        normal = offset / layout.room_half
+        for point in np.linspace([0.0, 0.0], goal, 20):  # the walk to the goal stays on the room's side of it
+            assert (point - layout.room_center) @ normal < layout.room_half
+
+
 def test_exo_cameras_stand_behind_the_start_and_see_it():
     from physiflow.envs.scene_layout import EXO_AZIMUTH_DEG
 

@@ -30,6 +30,8 @@ CHAIR_SEAT_HEIGHT = 0.42  # seat height of the chair body as built; lowered per 
 HIDDEN = np.array([0.0, 0.0, -20.0])  # where unused props wait (far below the floor, out of view)
 FLOORS = ("floor_tile", "floor_wood", "floor_carpet", "floor_concrete")
 WALLS = ("wall_paint", "wall_panel", "wall_brick")
+WALL_SIDES = ((0, 1, 0.0), (0, -1, 0.0), (1, 0, math.pi / 2), (-1, 0, math.pi / 2))
+"""Each room wall's side of the room centre (in units of the room's half size) and its yaw."""
 PROPS = ("chair0", "chair1", "sofa", "table0", "table1", "box0", "box1", "box2")
 SCENE_PROPS = {"lab": ("chair0", "chair1", "table0", "table1", "box0", "box1", "box2"),
                "living_room": ("chair0", "chair1", "sofa", "table0", "box0")}
@@ -111,9 +113,9 @@ def add_scene(spec: mujoco.MjSpec, *, num_exo: int = 1, image_size: int = 224) -
         spec.add_material(name=f"{name}_mat", rgba=[0.5, 0.5, 0.5, 1.0])
     world = spec.worldbody
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05], material="floor_tile")
-    for i in range(4):
+    for i, (_, _, yaw) in enumerate(WALL_SIDES):  # world geoms: their orientation is fixed when compiled
         world.add_geom(name=f"wall{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[15.0, 0.05, 1.5],
-                       pos=[0, 6.0, 1.5], material="wall_paint")
+                       pos=[0, 6.0, 1.5], quat=_yaw_quat(yaw), material="wall_paint")
     for name in PROPS:
         if name.startswith("table"):
             _add_table(world, name)
@@ -270,11 +272,9 @@ def apply_layout(model: mujoco.MjModel, layout: Layout) -> None:
     for material, rgb in layout.colors.items():
         model.mat_rgba[model.material(material).id, :3] = rgb
     model.geom_matid[model.geom("floor").id] = model.material(layout.floor).id
-    cx, cy, h = layout.room_center[0], layout.room_center[1], layout.room_half
-    for i, (dx, dy, yaw) in enumerate([(0, h, 0.0), (0, -h, 0.0), (h, 0, math.pi / 2), (-h, 0, math.pi / 2)]):
+    for i, (dx, dy, _) in enumerate(WALL_SIDES):
         geom = model.geom(f"wall{i}").id
-        model.geom_pos[geom] = [cx + dx, cy + dy, 1.5]
-        model.geom_quat[geom] = _yaw_quat(yaw)
+        model.geom_pos[geom] = [*(layout.room_center + layout.room_half * np.array([dx, dy])), 1.5]
         model.geom_matid[geom] = model.material(layout.wall).id
     for i, (pos, intensity) in enumerate(layout.lights):
         light = model.light(f"light{i}").id
@@ -328,17 +328,29 @@ def set_camera(model: mujoco.MjModel, camera: str, *, pitch_deg: float | None, f
         model.cam_fovy[index] = fovy_deg
 
 
-def in_camera_view(points: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float,
-                   aspect: float = 1.0) -> np.ndarray:
-    """Whether each world point ``points [N, 3]`` projects inside the image of a pinhole camera at ``cam_pos
-    [3]`` with orientation ``cam_mat [3, 3]`` (MuJoCo's ``cam_xmat``: columns right, up, backward), vertical
-    field of view ``fovy_deg`` and width/height ``aspect``: ``[N]`` bool."""
+def image_coordinates(points: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float,
+                      aspect: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of world points ``points [N, 3]`` into the image of a camera at ``cam_pos [3]`` with
+    orientation ``cam_mat [3, 3]`` (MuJoCo's ``cam_xmat``: columns right, up, backward), vertical field of view
+    ``fovy_deg`` and width/height ``aspect``: ``(uv [N, 2], depth [N])``, where ``u`` runs from -1 (left edge)
+    to 1 (right edge) and ``v`` from -1 (top row) to 1 (bottom row), as a rendered image's columns and rows
+    (:func:`~physiflow.modules.vision.coordinate_grid`); ``depth`` is the distance along the view axis
+    (not positive: behind the camera, where ``uv`` is meaningless)."""
     local = (np.atleast_2d(points) - cam_pos) @ cam_mat.reshape(3, 3)  # camera frame coordinates
     depth = -local[:, 2]
     half = math.tan(math.radians(fovy_deg) / 2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inside = (np.abs(local[:, 1]) <= half * depth) & (np.abs(local[:, 0]) <= aspect * half * depth)
-    return inside & (depth > 0)
+        uv = np.stack([local[:, 0] / (aspect * half * depth), -local[:, 1] / (half * depth)], axis=1)
+    return uv, depth
+
+
+def in_camera_view(points: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float,
+                   aspect: float = 1.0) -> np.ndarray:
+    """Whether each world point ``points [N, 3]`` projects inside the camera's image (see
+    :func:`image_coordinates`): ``[N]`` bool."""
+    uv, depth = image_coordinates(points, cam_pos, cam_mat, fovy_deg, aspect)
+    with np.errstate(invalid="ignore"):
+        return (np.abs(uv) <= 1).all(axis=1) & (depth > 0)
 
 
 ITEM_CENTRE_HEIGHT = 0.15  # the items' bodies are built about this high (a box's, a ball's, a bucket's centre)
@@ -354,12 +366,26 @@ def goal_object_point(metadata: dict) -> np.ndarray | None:
     return None
 
 
+def ego_image_points(model: mujoco.MjModel, qpos: np.ndarray, points: np.ndarray) -> tuple[np.ndarray,
+                                                                                           np.ndarray]:
+    """Where each world point ``points [N, 3]`` lies in the ego camera's square image with the robot at the
+    matching ``qpos [N, >=36]`` (root position, wxyz quaternion, joints): ``(uv [N, 2], inside [N])``
+    (:func:`image_coordinates`; ``inside``: in front of the camera and within the image)."""
+    qpos, points = np.atleast_2d(qpos), np.atleast_2d(points)
+    if len(qpos) != len(points):
+        raise ValueError(f"qpos and points: one point per pose, got {len(qpos)} poses and {len(points)} points")
+    data, camera = mujoco.MjData(model), model.camera(EGO_CAMERA).id
+    fovy = float(model.cam_fovy[camera])
+    uv, inside = np.zeros((len(qpos), 2)), np.zeros(len(qpos), dtype=bool)
+    for i, (q, point) in enumerate(zip(qpos, points, strict=True)):
+        data.qpos[: len(q)] = q
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
+        uv[i] = image_coordinates(point[None], data.cam_xpos[camera], data.cam_xmat[camera], fovy)[0][0]
+        inside[i] = in_camera_view(point[None], data.cam_xpos[camera], data.cam_xmat[camera], fovy)[0]
+    return uv, inside
+
+
 def ego_view_contains(model: mujoco.MjModel, qpos: np.ndarray, point: np.ndarray) -> bool:
     """Whether ``point [3]`` is inside the ego camera's square image with the robot at ``qpos``."""
-    data = mujoco.MjData(model)
-    data.qpos[: len(qpos)] = qpos
-    mujoco.mj_kinematics(model, data)
-    mujoco.mj_camlight(model, data)
-    camera = model.camera(EGO_CAMERA).id
-    return bool(in_camera_view(point[None], data.cam_xpos[camera], data.cam_xmat[camera],
-                               float(model.cam_fovy[camera]))[0])
+    return bool(ego_image_points(model, qpos, point)[1][0])
