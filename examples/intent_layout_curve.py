@@ -33,7 +33,7 @@ from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.trainers.intent import ViewAugmentation, prepare_samples, train_intent
 from physiflow.trainers.system import camera
 
-FIGURES = ("goal_probe_r2", "progress_probe_r2", "z_use_gap")
+FIGURES = ("goal_probe_r2", "progress_probe_r2", "z_use_gap", "pointer_error")
 
 
 # %%
@@ -51,7 +51,7 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
         model = train_intent(samples[keep], steps=args.steps, batch_size=args.batch, image_size=views["image_size"],
                              model_kw={"fusion_dim": args.fusion_dim, "vision_tower": args.vision_tower,
                                        "odometry": args.odometry, **camera(dataset)},
-                             loss_kw={"free_bits": 0.02, "goal": 1.0}, seed=args.seed,
+                             loss_kw={"free_bits": 0.02, "goal": 1.0, "pointer": args.pointer_weight}, seed=args.seed,
                              augmentation=ViewAugmentation(brightness=0.15))
         metrics = intent_metrics(model, test, gallery=probe)
         rows.append({"layouts": n, "samples": int(keep.sum()), **{k: metrics.get(k) for k in FIGURES}})
@@ -81,6 +81,7 @@ if __name__ == "__main__":
     parser.add_argument("--fusion-dim", type=int, default=128)
     parser.add_argument("--vision-tower", choices=VISION_TOWERS, default="keypoints")
     parser.add_argument("--odometry", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--pointer-weight", type=float, default=0.0, help="CurriculumWeights.pointer (keypoints)")
     parser.add_argument("--probe-episodes", type=int, default=90)
     parser.add_argument("--test-episodes", type=int, default=45)
     parser.add_argument("--workers", type=int, default=2)

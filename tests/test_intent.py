@@ -224,8 +224,8 @@ def test_vision_pooling_shrinks_the_fusion_sequence():
     pooled = IntentCVAE(_config(vision_pool=2, image_size=64, vision_config={**TINY_VISION, "patch_size": 8}))
     td = _batch()
     images = torch.randint(0, 256, (4, 64, 64, 3), dtype=torch.uint8)  # uint8 views are converted by the model
-    tokens = pooled._view_tokens(images, td["has_images"], 0, 4)
-    assert tokens.shape == (4, 16, 32)  # an 8 x 8 patch grid pooled 2 x 2
+    tokens, keypoints = pooled._view_tokens(images, td["has_images"], 0, 4)
+    assert tokens.shape == (4, 16, 32) and keypoints is None  # an 8 x 8 patch grid pooled 2 x 2; no keypoints
     with pytest.raises(ValueError, match="vision_pool=3 needs a square patch grid"):
         IntentCVAE(_config(vision_pool=3, image_size=64, vision_config={**TINY_VISION, "patch_size": 8}))._view_tokens(
             images, td["has_images"], 0, 4)
@@ -250,6 +250,7 @@ def test_curriculum_loss_reads_only_the_keys_set_with_set_keys():
     td = _batch()
     td["goal"], td["goal_valid"] = torch.randn(4, 2), torch.ones(4, dtype=torch.bool)
     td["task_id"], td["odometry"] = torch.arange(4), torch.randn(4, 4)
+    td["goal_pixel"], td["goal_pixel_valid"] = torch.rand(4, 2), torch.ones(4, dtype=torch.bool)
     default = CVAECurriculumLoss.default_keys()
     fields = {name: getattr(default, name) for name in vars(default)}
     loss = CVAECurriculumLoss(model, CurriculumWeights(goal=1.0))
@@ -425,3 +426,26 @@ def test_progress_probe_reads_remaining_distance_and_turn_from_the_goal():
     assert result["progress_probe_r2[distance]"] > 0.99 and result["progress_probe_r2[turn]"] > 0.99
     noise = _progress_probe(torch.randn(400, 8, generator=gen), train, torch.randn(200, 8, generator=gen), test)
     assert noise["progress_probe_r2"] < 0.1
+
+
+def test_pointer_term_pulls_the_first_ego_keypoint_onto_the_named_object():
+    """The pointer term is the first ego keypoint's squared image-plane error on the samples with images whose
+    object is in view; it trains the tower and is refused for a tower without keypoints."""
+    model = IntentCVAE(_config(vision_tower="keypoints", vision_config={"channels": 8, "keypoints": 4}))
+    td = _batch()
+    td["goal_pixel"] = torch.tensor([[0.5, -0.5], [0.0, 0.0], [0.3, 0.3], [-0.9, 0.9]])
+    td["goal_pixel_valid"] = torch.tensor([True, False, True, False])  # sample 2 has no images: not used
+    loss = CVAECurriculumLoss(model, CurriculumWeights(pointer=2.0))
+    out = loss(td)
+    _, _, keypoints = model.encode_with_keypoints(td["pixels", "ego"], td["pixels", "exo"], td["input_ids"],
+                                                  td["attention_mask"], td["has_images"])
+    expected = (keypoints[0, 0] - td["goal_pixel"][0]).square().sum()
+    torch.testing.assert_close(out["raw_pointer"], expected.detach())
+    torch.testing.assert_close(out["loss_pointer"], 2.0 * expected)
+    out["loss_pointer"].backward()
+    assert model.vision.heatmaps.weight.grad.abs().sum() > 0
+    assert float(CVAECurriculumLoss(model)(td)["loss_pointer"]) == 0.0  # off by default
+    td["goal_pixel_valid"][:] = False
+    assert float(loss(td)["raw_pointer"]) == 0.0  # no object in view
+    with pytest.raises(ValueError, match="pointer"):
+        CVAECurriculumLoss(IntentCVAE(_config()), CurriculumWeights(pointer=1.0))

@@ -132,3 +132,29 @@ def test_camera_settings_are_validated_and_recorded(tmp_path, config):
     dataset = generate_vla_dataset(tmp_path, VLADatasetConfig(**{**config.__dict__, "episodes": 1,
                                                                   "ego_pitch_deg": 20.0}), progress=False)
     assert dataset.scene_views == {"image_size": 32, "ego_pitch_deg": 20.0, "ego_fovy_deg": config.ego_fovy_deg}
+
+
+def test_ego_goal_pixels_project_the_named_object_into_each_samples_view(tmp_path):
+    """Where the named object lies in each ego image (the pointer term's target): the pinhole projection from
+    the sample's pose, inside the image where valid, invalid for language-only samples."""
+    from physiflow.envs.scene_layout import ego_image_points, goal_object_point, set_camera
+    from physiflow.robot.conventions import unpack_state
+    from physiflow.robot.g1 import EGO_CAMERA, load_g1_model
+
+    config = VLADatasetConfig(episodes=2, image_size=32, language_only_fraction=0.0, seed=1,
+                              tasks=("navigation_short", "raise_arm"), extra_time=0.0)
+    dataset = generate_vla_dataset(tmp_path, config, progress=False)
+    uv, valid = dataset.ego_goal_pixels()
+    assert uv.shape == (len(dataset), 2) and valid.dtype == torch.bool
+    episode = dataset.data["episode"]
+    assert not valid[episode == 1].any()  # raise_arm names no object
+    assert valid[episode == 0].any() and bool((uv[valid].abs() <= 1).all())
+    model = load_g1_model()
+    set_camera(model, EGO_CAMERA, pitch_deg=config.ego_pitch_deg, fovy_deg=config.ego_fovy_deg)
+    row = int(torch.nonzero(valid)[0])
+    s = unpack_state(dataset.data["state"][row].double())
+    qpos = torch.cat([s.root_pos, s.root_quat, s.joint_pos]).numpy()
+    point = goal_object_point(dataset.episodes[0]["metadata"])
+    expected, inside = ego_image_points(model, qpos, point)
+    assert inside[0]
+    np.testing.assert_allclose(uv[row].numpy(), expected[0], atol=1e-5)

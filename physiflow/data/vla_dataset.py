@@ -37,12 +37,21 @@ from tqdm import tqdm
 
 from physiflow.envs import make_dm_env
 from physiflow.envs.config import ControlConfig
-from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG, check_camera_fovy, check_camera_pitch
+from physiflow.envs.scene_layout import (
+    EGO_FOVY_DEG,
+    EGO_PITCH_DEG,
+    check_camera_fovy,
+    check_camera_pitch,
+    ego_image_points,
+    goal_object_point,
+    set_camera,
+)
 from physiflow.modules.checkpoint import read_json
 from physiflow.modules.chunking import ODOMETRY_DIM, heading_to_world, odometry
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
 from physiflow.robot.conventions import unpack_state
+from physiflow.robot.g1 import EGO_CAMERA, load_g1_model
 
 INDEX, META, CONSOLIDATED = "index.json", "meta.json", "consolidated"
 
@@ -283,6 +292,27 @@ class VLADataset:
                 raise ValueError(f"episode {e['episode']} of {self.root} has no sample at its start (frame 0)")
             out[rows] = odometry(self.data["state"][rows].double(), frames.double() * dt).float()
         return out
+
+    def ego_goal_pixels(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Where the object each sample's instruction names lies in its ego image: ``(uv [N, 2], valid [N])`` in
+        :attr:`data`'s order (image coordinates in [-1, 1], :func:`~physiflow.envs.scene_layout.ego_image_points`,
+        from the sample's pose and the dataset's ego camera); ``valid`` where the sample has views, its task names
+        an object and the object is in the image (occlusion not considered)."""
+        model = load_g1_model()
+        views = self.scene_views
+        set_camera(model, EGO_CAMERA, pitch_deg=views["ego_pitch_deg"], fovy_deg=views["ego_fovy_deg"])
+        uv, valid = torch.zeros(len(self), 2), torch.zeros(len(self), dtype=torch.bool)
+        for e in self.episodes:
+            point = goal_object_point(e["metadata"])
+            if point is None or not e["has_images"]:
+                continue
+            rows = self.episode_rows(e["episode"])
+            s = unpack_state(self.data["state"][rows].double())
+            qpos = torch.cat([s.root_pos, s.root_quat, s.joint_pos], dim=-1).numpy()
+            pixels, inside = ego_image_points(model, qpos, np.repeat(point[None], len(rows), axis=0))
+            uv[rows] = torch.as_tensor(np.where(inside[:, None], pixels, 0.0), dtype=torch.float32)
+            valid[rows] = torch.as_tensor(inside)
+        return uv, valid
 
     def episode_motion(self, episode: int) -> MotionClip:
         """The 50 Hz motion the episode executed, rebuilt from its samples' world states and future windows

@@ -30,6 +30,9 @@ and, beyond the paper:
   distance (on the tasks whose progress is a distance) and, separately, to the remaining turn (the turns), from
   the goal in the heading frame (:func:`~physiflow.motion.tasks.remaining`); the mean of the two R^2
   (``progress_probe_r2[distance]``, ``progress_probe_r2[turn]``).
+* ``pointer_error`` — for the keypoint vision tower, the mean image-plane distance (image coordinates in
+  [-1, 1]) of the ego view's first keypoint to the named object, on the samples where it is in view: how well
+  the tower finds the object (what the ``pointer`` loss term trains).
 """
 
 from __future__ import annotations
@@ -52,8 +55,9 @@ def _per_sample_mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def _sample_terms(model, part: TensorDictBase) -> dict[str, torch.Tensor]:
     """Per-sample errors and latents of one chunk (``shuffled``: the future of the chunk's previous sample)."""
-    feature, text = encode_samples(model, part)
-    target = model.standardize(part[CVAECurriculumLoss.default_keys().motion])
+    keys = CVAECurriculumLoss.default_keys()
+    feature, text, keypoints = encode_samples(model, part, keypoints=True)
+    target = model.standardize(part[keys.motion])
     mu_prior, sigma_prior = model.prior(feature)
     mu_post, sigma_post = model.posterior(feature, target, mu_prior)
     shuffled, _ = model.posterior(feature, target.roll(1, dims=0), mu_prior)
@@ -65,7 +69,18 @@ def _sample_terms(model, part: TensorDictBase) -> dict[str, torch.Tensor]:
         "z_zero": _per_sample_mse(model.decode(torch.zeros_like(mu_post), text), target),
         "kl": gaussian_kl(mu_post, sigma_post, mu_prior, sigma_prior).sum(-1),
         "mu_prior": mu_prior, "text_latent": model.text_latent(text),
+        **_pointer_error(part, keypoints),
     }
+
+
+def _pointer_error(part: TensorDictBase, keypoints: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    """``{"pointer_error" [B]}``: image-plane distance of the ego view's first keypoint to the named object,
+    NaN where the object is not in view (nothing without keypoints or goal pixels)."""
+    keys = CVAECurriculumLoss.default_keys()
+    if keypoints is None or keys.goal_pixel not in part.keys():
+        return {}
+    error = (keypoints[:, 0] - part[keys.goal_pixel]).norm(dim=-1)
+    return {"pointer_error": torch.where(part[keys.goal_pixel_valid], error, torch.nan)}
 
 
 def _retrieval(query: torch.Tensor, q_task, q_episode, gallery: torch.Tensor, g_task, g_episode) -> tuple[float, float]:
@@ -148,6 +163,8 @@ def intent_metrics(model, batch: TensorDictBase, gallery: TensorDictBase | None 
         "text_use_gap_zero": mean["text_zero"] - mean["recon_prior"],
         "z_use_gap": mean["z_zero"] - mean["recon_post"],
     }  # fmt: skip
+    if "pointer_error" in terms and terms["pointer_error"].isfinite().any():
+        metrics["pointer_error"] = float(terms["pointer_error"].nanmean())
     goal = CVAECurriculumLoss.default_keys().goal
     if goal in batch.keys() and goal in gallery.keys():
         train_rows, test_rows = _goal_rows(gallery), _goal_rows(batch)

@@ -16,6 +16,11 @@
 * ``L_goal`` (ours, not the paper's; off unless ``goal > 0``) — goal regression from ``mu_rho``: squared error to
   the task's goal point in the robot's heading frame (metres), on the samples with images and a goal; 0 when
   the batch has no ``goal``. It is on from the first step, like the reconstruction.
+* ``L_pointer`` (ours; off unless ``pointer > 0``; the keypoint vision tower only) — the ego view's first
+  keypoint is pulled onto the named object's place in that image (``goal_pixel [B, 2]``, image coordinates in
+  [-1, 1], where ``goal_pixel_valid``): squared error, on the samples with images where the object is in view.
+  It teaches the tower where "the red box" is directly, instead of through the goal regression. On from the first
+  step.
 
 Phase 1 (``step < phase1_steps``) optimises recon + KL only; phase 2 warms PC, VL, aux and disc in linearly over
 ``warmup_steps``. Each Table I ablation is a switch: ``use_pc``, ``use_disc``, ``use_vl``, ``curriculum``
@@ -49,6 +54,7 @@ class CurriculumWeights:
     disc: float = 0.1
     tau: float = 0.07
     goal: float = 0.0
+    pointer: float = 0.0
     zuse_margin: float = 0.05
     time_decay: float = 0.9
     phase1_steps: int = 1000
@@ -76,15 +82,17 @@ class CVAECurriculumLoss(LossModule):
         task_id: str = "task_id"
         goal: str = "goal"
         goal_valid: str = "goal_valid"
+        goal_pixel: str = "goal_pixel"
+        goal_pixel_valid: str = "goal_pixel_valid"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    TERMS = ("recon", "kl", "pc", "vl", "aux", "disc", "goal")
+    TERMS = ("recon", "kl", "pc", "vl", "aux", "disc", "goal", "pointer")
 
     @property
     def in_keys(self) -> list:
         """Every accepted key (after ``set_keys``); the views, ``has_images``, ``odometry`` (read by a model with
-        ``config.odometry`` only) and the goal keys are optional."""
+        ``config.odometry`` only), the goal and the goal-pixel keys are optional."""
         return list(dataclasses.asdict(self.tensor_keys).values())
 
     @property
@@ -96,6 +104,9 @@ class CVAECurriculumLoss(LossModule):
         super().__init__()
         self.model = model
         self.weights = weights or CurriculumWeights()
+        if self.weights.pointer != 0 and model.config.vision_tower != "keypoints":
+            raise ValueError(f"CurriculumWeights.pointer={self.weights.pointer}: the pointer term trains the keypoint "
+                             f"vision tower, this model's is {model.config.vision_tower!r}")
         self.register_buffer("step", torch.zeros((), dtype=torch.long))
 
     def step_schedule(self) -> None:
@@ -110,7 +121,8 @@ class CVAECurriculumLoss(LossModule):
         else:
             ramp = 1.0
         return {"recon": 1.0, "kl": w.beta, "pc": ramp * w.pc * w.use_pc, "vl": ramp * w.vl * w.use_vl,
-                "aux": ramp, "disc": ramp * w.disc * w.use_disc, "goal": w.goal}
+                "aux": ramp, "disc": ramp * w.disc * w.use_disc, "goal": w.goal,
+                "pointer": w.pointer}
 
     def time_weights(self, horizon: int, device) -> torch.Tensor:
         decay = self.weights.time_decay if self.weights.curriculum else 1.0
@@ -140,7 +152,9 @@ class CVAECurriculumLoss(LossModule):
                                                                         device=motion.device)
         disc = F.binary_cross_entropy_with_logits(self.model.discriminate(out["z"]), modality.float())
         goal = self._goal(tensordict, out["goal"], has_images)
-        terms = {"recon": recon, "kl": kl, "pc": pc, "vl": vl, "aux": aux, "disc": disc, "goal": goal}
+        pointer = self._pointer(tensordict, out.get("ego_keypoints"), has_images, recon)
+        terms = {"recon": recon, "kl": kl, "pc": pc, "vl": vl, "aux": aux, "disc": disc, "goal": goal,
+                 "pointer": pointer}
         result = {f"loss_{name}": weights[name] * (kl_cost if name == "kl" else value)
                   for name, value in terms.items()}
         result.update({f"raw_{name}": value.detach() for name, value in terms.items()})
@@ -168,3 +182,18 @@ class CVAECurriculumLoss(LossModule):
         if not use.any():
             return predicted.sum() * 0.0
         return (predicted[use] - goal[use]).square().sum(-1).mean()
+
+    def _pointer(self, tensordict: TensorDictBase, keypoints: torch.Tensor | None, has_images: torch.Tensor | None,
+                 like: torch.Tensor) -> torch.Tensor:
+        """Squared image-plane error of the ego view's first keypoint (``keypoints [B, K, 2]``) to the named
+        object, on the samples with images where it is in view (0 when there are none, or no keypoints)."""
+        k = self.tensor_keys
+        target = tensordict.get(k.goal_pixel, None) if self.weights.pointer != 0 else None
+        if target is None or keypoints is None:
+            return like * 0.0
+        use = tensordict.get(k.goal_pixel_valid)
+        if has_images is not None:
+            use = use & has_images
+        if not use.any():
+            return keypoints.sum() * 0.0
+        return (keypoints[use, 0] - target[use]).square().sum(-1).mean()

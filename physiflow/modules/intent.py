@@ -231,18 +231,21 @@ class IntentCVAE(nn.Module):
 
     # ----------------------------------------------------------------- encoders
     def _view_tokens(self, images: torch.Tensor | None, has_images: torch.Tensor, view: int, batch: int,
-                     text_feature: torch.Tensor | None = None):
-        """``[B, P, D]`` tokens of one view (``text_feature [B, D]`` conditions the keypoint tower)."""
+                     text_feature: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``[B, P, D]`` tokens of one view (``text_feature [B, D]`` conditions the keypoint tower) and, for the
+        keypoint tower, its keypoints' image positions ``[B, K, 2]`` (else ``None``)."""
         if images is None:
-            return self.no_image.expand(batch, 1, -1)
+            return self.no_image.expand(batch, 1, -1), None
         if images.dtype == torch.uint8:
             images = preprocess_images(images, size=self.config.image_size, key=("ego", "exo")[view])
+        keypoints = None
         if self.config.vision_tower == "keypoints":
             patches = self.vision(images, text_feature)
+            keypoints = patches[..., :2]
         else:
             patches = self._pool(self.vision(pixel_values=images).last_hidden_state)
         tokens = self.vision_proj(patches) + self.view_embed[view]
-        return torch.where(has_images[:, None, None], tokens, self.no_image.expand_as(tokens))
+        return torch.where(has_images[:, None, None], tokens, self.no_image.expand_as(tokens)), keypoints
 
     def _pool(self, tokens: torch.Tensor) -> torch.Tensor:
         """Average ``vision_pool`` x ``vision_pool`` neighbourhoods of the square patch grid ``[B, P, C]``."""
@@ -270,6 +273,12 @@ class IntentCVAE(nn.Module):
                                                                                                   torch.Tensor]:
         """Fused vision-language feature ``[B, D]`` and the text feature ``[B, D]`` (``odometry [B, 4]``: needed
         when ``config.odometry``)."""
+        fused, text_feature, _ = self.encode_with_keypoints(ego, exo, input_ids, attention_mask, has_images, odometry)
+        return fused, text_feature
+
+    def encode_with_keypoints(self, ego, exo, input_ids, attention_mask, has_images=None, odometry=None):
+        """:meth:`encode`'s two features and the ego view's keypoint image positions ``[B, K, 2]`` (in [-1, 1],
+        as :func:`~physiflow.envs.scene_layout.image_coordinates`; ``None`` without the keypoint tower or views)."""
         batch = input_ids.shape[0]
         if has_images is None:
             has_images = torch.ones(batch, dtype=torch.bool, device=input_ids.device)
@@ -277,14 +286,14 @@ class IntentCVAE(nn.Module):
         text_tokens = text_tokens + self.view_embed[2]
         text_keep = attention_mask.unsqueeze(-1).to(text_tokens.dtype)
         text_feature = (text_tokens * text_keep).sum(1) / text_keep.sum(1).clamp_min(1)
-        views = [self._view_tokens(images, has_images, view, batch, text_feature) for view, images in enumerate((ego,
-                                                                                                                 exo))]
-        tokens = torch.cat([*views, *self._odometry_tokens(odometry, batch), text_tokens], dim=1)
+        (ego_tokens, ego_keypoints), (exo_tokens, _) = (
+            self._view_tokens(images, has_images, view, batch, text_feature) for view, images in enumerate((ego, exo)))
+        tokens = torch.cat([ego_tokens, exo_tokens, *self._odometry_tokens(odometry, batch), text_tokens], dim=1)
         n_vis = tokens.shape[1] - text_tokens.shape[1]
         pad = torch.cat([torch.zeros(batch, n_vis, dtype=torch.bool, device=tokens.device), attention_mask == 0], 1)
         fused = self.fusion(tokens, src_key_padding_mask=pad)
         keep = (~pad).unsqueeze(-1).to(fused.dtype)
-        return (fused * keep).sum(1) / keep.sum(1), text_feature
+        return (fused * keep).sum(1) / keep.sum(1), text_feature, ego_keypoints
 
     @staticmethod
     def _gaussian(params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -327,8 +336,10 @@ class IntentCVAE(nn.Module):
     def forward(self, ego, exo, input_ids, attention_mask, motion, has_images=None,
                 odometry=None) -> dict[str, torch.Tensor]:
         """The training path: every quantity the curriculum loss needs (``motion``: raw increments; ``target``:
-        the same standardised, what ``recon*`` reconstruct)."""
-        feature, text_feature = self.encode(ego, exo, input_ids, attention_mask, has_images, odometry)
+        the same standardised, what ``recon*`` reconstruct; ``ego_keypoints``: the keypoint tower's ego
+        keypoints ``[B, K, 2]``, ``None`` for another tower)."""
+        feature, text_feature, ego_keypoints = self.encode_with_keypoints(ego, exo, input_ids, attention_mask,
+                                                                          has_images, odometry)
         mu_prior, sigma_prior = self.prior(feature)
         target = self.standardize(motion)
         mu_post, sigma_post = self.posterior(feature, target, mu_prior)
@@ -337,7 +348,7 @@ class IntentCVAE(nn.Module):
                 "z": z, "recon": self.decode(z, text_feature), "recon_prior": self.decode(mu_prior, text_feature),
                 "recon_post_mean": self.decode(mu_post, text_feature), "text_latent": self.text_latent(text_feature),
                 "task_logits": self.classifier(mu_prior), "goal": self.goal_head(mu_prior), "target": target,
-                "text_feature": text_feature}
+                "text_feature": text_feature, "ego_keypoints": ego_keypoints}
 
     # ----------------------------------------------------------------- checkpoints
     def save(self, path: str | Path) -> Path:

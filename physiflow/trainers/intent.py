@@ -36,7 +36,8 @@ def prepare_samples(dataset: VLADataset, tokenizer) -> TensorDict:
     """Model inputs of every sample, a TensorDict ``[N]`` under :class:`CVAECurriculumLoss`'s default keys:
     uint8 views ``[N, S, S, 3]`` (the model converts each batch), tokens, raw motion increments ``[N, H, 38]``
     with their mask (``"motion_mask"``), task, episode (``"episode"``), modality, the robot's odometry since the
-    episode's start (``"odometry" [N, 4]``) and the goal."""
+    episode's start (``"odometry" [N, 4]``), the goal and where its object is in the ego image
+    (:meth:`~physiflow.data.vla_dataset.VLADataset.ego_goal_pixels`)."""
     data, k = dataset.data, CVAECurriculumLoss.default_keys()
     tokens = tokenizer(dataset.instructions)
     states = torch.cat([data["state_heading"][:, None], data["motion"]], dim=1)
@@ -46,16 +47,20 @@ def prepare_samples(dataset: VLADataset, tokenizer) -> TensorDict:
            k.task_id: data["task_id"], "episode": data["episode"], k.has_images: data["has_images"],
            k.odometry: dataset.odometry()}
     if "goal" in data.keys():
-        out.update({k.goal: data["goal"], k.goal_valid: data["goal_valid"]})
+        uv, in_view = dataset.ego_goal_pixels()
+        out.update({k.goal: data["goal"], k.goal_valid: data["goal_valid"], k.goal_pixel: uv,
+                    k.goal_pixel_valid: in_view})
     return TensorDict(out, batch_size=[len(data["task_id"])])
 
 
-def encode_samples(model: IntentCVAE, samples: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+def encode_samples(model: IntentCVAE, samples: TensorDictBase, *, keypoints: bool = False) -> tuple:
     """``model.encode`` on samples under :class:`CVAECurriculumLoss`'s default keys: (fused ``[B, D]``,
-    text ``[B, D]``)."""
+    text ``[B, D]``), and with ``keypoints`` the ego keypoints ``[B, K, 2]`` too (``None`` without the keypoint
+    tower; :meth:`IntentCVAE.encode_with_keypoints`)."""
     k = CVAECurriculumLoss.default_keys()
-    return model.encode(samples[k.ego], samples[k.exo], samples[k.input_ids], samples[k.attention_mask],
-                        samples.get(k.has_images, None), samples.get(k.odometry, None))
+    encode = model.encode_with_keypoints if keypoints else model.encode
+    return encode(samples[k.ego], samples[k.exo], samples[k.input_ids], samples[k.attention_mask],
+                  samples.get(k.has_images, None), samples.get(k.odometry, None))
 
 
 @dataclass(frozen=True)

@@ -66,6 +66,7 @@ class SystemTrainingConfig:
     intent_vision_tower: str = "siglip"  # IntentCVAEConfig.vision_tower: "siglip" (the paper's) or "keypoints"
     free_bits: float = 0.0  # CurriculumWeights.free_bits
     goal_weight: float = 0.0  # CurriculumWeights.goal
+    pointer_weight: float = 0.0  # CurriculumWeights.pointer (the keypoint tower's ego keypoint on the named object)
     augment_shift_px: int = 0  # ViewAugmentation of the CVAE's training views (0 and 0.0: off)
     augment_brightness: float = 0.0
     flow_steps: int = 600
@@ -223,7 +224,8 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
     if config.intent is not None and curriculum:
         intent = IntentCVAE.load(config.intent)
     else:
-        loss_kw = {"free_bits": config.free_bits, "goal": config.goal_weight, "curriculum": curriculum}
+        loss_kw = {"free_bits": config.free_bits, "goal": config.goal_weight, "pointer": config.pointer_weight,
+                   "curriculum": curriculum}
         intent = train_intent(samples, steps=config.intent_steps, batch_size=config.intent_batch_size,
                               image_size=config.image_size, siglip=config.siglip, seed=config.seed, loss_kw=loss_kw,
                               model_kw={"fusion_dim": config.intent_fusion_dim,
