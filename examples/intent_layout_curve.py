@@ -3,8 +3,8 @@
 #
 # Trains the intent CVAE on the first N episodes (one layout each) of a VLA dataset for each N of `--layouts`,
 # with the same steps, seed and settings, and scores each on fresh held-out episodes (seeds no training run uses,
-# `physiflow.eval.intent`): `goal_probe_r2`, `progress_probe_r2`, `z_use_gap`. Writes `layout_curve.csv/.json`
-# and `layout_curve.png` (R^2 against layouts, log scale).
+# `physiflow.eval.intent`): `goal_probe_r2`, `progress_probe_r2`, `z_use_gap`, `pointer_error`. Writes
+# `layout_curve.csv/.json` and `layout_curve.png` (R^2 against layouts, log scale); `--save` keeps each model.
 #
 #     python examples/intent_layout_curve.py --dataset outputs/vla_ego30 --layouts 150,300,600,1200 \
 #         --steps 3000 --vision-tower keypoints --out outputs/layout_curve
@@ -53,6 +53,8 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
                                        "odometry": args.odometry, **camera(dataset)},
                              loss_kw={"free_bits": 0.02, "goal": 1.0, "pointer": args.pointer_weight}, seed=args.seed,
                              augmentation=ViewAugmentation(brightness=0.15))
+        if args.save:
+            model.save(args.out / f"intent_{n}_layouts.safetensors")
         metrics = intent_metrics(model, test, gallery=probe)
         rows.append({"layouts": n, "samples": int(keep.sum()), **{k: metrics.get(k) for k in FIGURES}})
         print(json.dumps(rows[-1]))
@@ -81,6 +83,7 @@ if __name__ == "__main__":
     parser.add_argument("--fusion-dim", type=int, default=128)
     parser.add_argument("--vision-tower", choices=VISION_TOWERS, default="keypoints")
     parser.add_argument("--odometry", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--save", action="store_true", help="write each model to OUT/intent_<N>_layouts.safetensors")
     parser.add_argument("--pointer-weight", type=float, default=0.0, help="CurriculumWeights.pointer (keypoints)")
     parser.add_argument("--probe-episodes", type=int, default=90)
     parser.add_argument("--test-episodes", type=int, default=45)
