@@ -47,8 +47,9 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
     for n in layouts:
         if n > len(dataset.episodes):
             raise SystemExit(f"--layouts {n}: the dataset has only {len(dataset.episodes)} episodes")
-        keep = samples["episode"] < dataset.episodes[n - 1]["episode"] + 1
-        model = train_intent(samples[keep], steps=args.steps, batch_size=args.batch, image_size=views["image_size"],
+        # the first n episodes: a slice, so that the views stay memory-mapped
+        count = int((samples["episode"] <= dataset.episodes[n - 1]["episode"]).sum())
+        model = train_intent(samples[:count], steps=args.steps, batch_size=args.batch, image_size=views["image_size"],
                              model_kw={"fusion_dim": args.fusion_dim, "vision_tower": args.vision_tower,
                                        "odometry": args.odometry, **camera(dataset)},
                              loss_kw={"free_bits": 0.02, "goal": 1.0, "pointer": args.pointer_weight}, seed=args.seed,
@@ -56,7 +57,7 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
         if args.save:
             model.save(args.out / f"intent_{n}_layouts.safetensors")
         metrics = intent_metrics(model, test, gallery=probe)
-        rows.append({"layouts": n, "samples": int(keep.sum()), **{k: metrics.get(k) for k in FIGURES}})
+        rows.append({"layouts": n, "samples": count, **{k: metrics.get(k) for k in FIGURES}})
         print(json.dumps(rows[-1]))
     return rows
 
