@@ -348,7 +348,11 @@ def in_camera_view(points: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray,
                    aspect: float = 1.0) -> np.ndarray:
     """Whether each world point ``points [N, 3]`` projects inside the camera's image (see
     :func:`image_coordinates`): ``[N]`` bool."""
-    uv, depth = image_coordinates(points, cam_pos, cam_mat, fovy_deg, aspect)
+    return _within_image(*image_coordinates(points, cam_pos, cam_mat, fovy_deg, aspect))
+
+
+def _within_image(uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """``[N]`` bool: in front of the camera and inside the image (:func:`image_coordinates`' output)."""
     with np.errstate(invalid="ignore"):
         return (np.abs(uv) <= 1).all(axis=1) & (depth > 0)
 
@@ -381,8 +385,8 @@ def ego_image_points(model: mujoco.MjModel, qpos: np.ndarray, points: np.ndarray
         data.qpos[: len(q)] = q
         mujoco.mj_kinematics(model, data)
         mujoco.mj_camlight(model, data)
-        uv[i] = image_coordinates(point[None], data.cam_xpos[camera], data.cam_xmat[camera], fovy)[0][0]
-        inside[i] = in_camera_view(point[None], data.cam_xpos[camera], data.cam_xmat[camera], fovy)[0]
+        projected, depth = image_coordinates(point[None], data.cam_xpos[camera], data.cam_xmat[camera], fovy)
+        uv[i], inside[i] = projected[0], _within_image(projected, depth)[0]
     return uv, inside
 
 
