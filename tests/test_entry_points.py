@@ -11,6 +11,7 @@ import pytest
 from physiflow.bench.__main__ import main as bench
 
 ROOT = Path(__file__).resolve().parents[1]
+REFERENCE_G1 = ROOT.parent / "shared" / "reference" / "unitree_g1" / "g1_29dof.xml"
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "physiflow" / "checkpoints" / "README.md"]
 
 TINY_BENCHMARKS = {
@@ -31,6 +32,9 @@ TINY_BENCHMARKS = {
 @pytest.mark.parametrize("name", sorted(TINY_BENCHMARKS))
 def test_benchmark_runs_tiny_and_writes_its_named_figures(name, tmp_path):
     args, keys = TINY_BENCHMARKS[name]
+    if name == "robot":  # the speedup needs Unitree's MJCF beside the checkout (absent in a bare clone)
+        args = [*args, "--reference", str(REFERENCE_G1)]
+        keys = keys if REFERENCE_G1.is_file() else [k for k in keys if not k.startswith("speedup")]
     out = tmp_path / f"{name}.json"
     assert bench([name, *args, "--json", str(out)]) == 0
     figures = json.loads(out.read_text())["figures"]
