@@ -1,5 +1,6 @@
 """Motion generators: Gemma backbone, flow-matching loss and samplers, baselines, chunking, stage 4."""
 
+import dataclasses
 import json
 import math
 
@@ -64,7 +65,7 @@ def test_flow_matching_loss_masks_padding_and_samples_beta_times(data):
 
 def test_samplers_integrate_from_noise_to_data():
     flow = MotionFlowMatcher(TINY)
-    flow.velocity = lambda x, t, z, s: x  # dx/dt = x integrated from t=1 to t=0
+    flow.velocity = lambda x, t, z, s, previous: x  # dx/dt = x integrated from t=1 to t=0
     noise = torch.ones(1, 10, 38)
     z, s = torch.zeros(1, 256), torch.zeros(1, 38)
     euler = flow.sample(z, s, steps=4, noise=noise)
@@ -126,7 +127,7 @@ def test_ddpm_posterior_step_matches_the_closed_form_and_clamps_x0():
     with torch.no_grad():
         eps = ddpm.epsilon(x, torch.full((2,), k), z, s)
         torch.manual_seed(0)
-        ours = ddpm._ancestral_step(x, k, z, s, None)
+        ours = ddpm._ancestral_step(x, k, z, s, None, None)
     beta, abar, prev = ddpm.betas[k], ddpm.alpha_bar[k], ddpm.alpha_bar[k - 1]
     mean = (x - beta / torch.sqrt(1 - abar) * eps) / torch.sqrt(1 - beta)  # Ho et al., eq. 11
     torch.manual_seed(0)
@@ -333,12 +334,14 @@ def test_low_rank_noise_prior_keeps_flow_and_samples_in_the_top_frame_components
 
 @pytest.mark.parametrize("loss_class, model_class", [(FlowMatchingLoss, MotionFlowMatcher), (DDPMLoss, MotionDDPM),
                                                      (AutoregressiveLoss, MotionAutoregressive)])
-def test_losses_read_only_the_keys_set_with_set_keys(data, loss_class, model_class):
-    """TorchRL's test of ``set_keys``: every accepted key renamed, a tensordict holding only the renamed keys."""
-    model = model_class(TINY)
+@pytest.mark.parametrize("context", [0, 1])
+def test_losses_read_only_the_keys_set_with_set_keys(data, loss_class, model_class, context):
+    """TorchRL's test of ``set_keys``: every accepted key renamed, a tensordict holding only the renamed keys
+    (``previous`` is read only by a model with motion context)."""
+    model = model_class(dataclasses.replace(TINY, context_frames=context))
     model.fit_normalizer(data)
     loss = loss_class(model)
-    fields = list(vars(loss.default_keys()))
+    fields = [name for name in vars(loss.default_keys()) if context or name != "previous"]
     loss.set_keys(**{name: f"renamed_{name}" for name in fields})
     batch = data[:4]
     renamed = TensorDict({f"renamed_{name}": batch[name] for name in fields}, batch_size=[4])
@@ -358,10 +361,11 @@ def test_state_noise_perturbs_the_state_and_returns_to_the_true_motion_by_the_la
     from physiflow.robot.conventions import quat_yaw, rot6d_to_quat
 
     state, motion = data["state"][:16], data["motion"][:16]
-    same_state, same_motion = perturb_state(state, motion, StateNoise())
+    same_state, same_motion, none = perturb_state(state, motion, StateNoise())
+    assert none is None
     torch.testing.assert_close(same_state, state)
     torch.testing.assert_close(same_motion, motion)
-    noisy_state, noisy_motion = perturb_state(state, motion, StateNoise(joints=0.1, height=0.02, tilt=0.05),
+    noisy_state, noisy_motion, _ = perturb_state(state, motion, StateNoise(joints=0.1, height=0.02, tilt=0.05),
                                               generator=torch.Generator().manual_seed(0))
     offset = noisy_state[:, 9:] - state[:, 9:]
     assert 0.05 < float(offset.std()) < 0.15  # the joints moved by about the given std
@@ -373,6 +377,11 @@ def test_state_noise_perturbs_the_state_and_returns_to_the_true_motion_by_the_la
     # (up to the heading turn a tilt makes at second order)
     first = noisy_motion[:, 0, 9:] - motion[:, 0, 9:]
     torch.testing.assert_close(first, offset * (1 - 1 / motion.shape[1]), atol=1e-5, rtol=0)  # the offset decays
+    previous = data["previous"][:16]
+    moved_state, _, moved_previous = perturb_state(state, motion, StateNoise(joints=0.1, height=0.02),
+                                                   previous=previous, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(moved_previous[..., 2:] - moved_state[:, None, 2:], previous[..., 2:]
+                               - state[:, None, 2:], atol=1e-5, rtol=0)  # the frame before moves with the state
     from physiflow.losses.flow import perturbed_samples
 
     copy = perturbed_samples(data[:16], StateNoise(joints=0.1), seed=3)
@@ -392,9 +401,33 @@ def test_flow_matching_loss_trains_on_perturbed_states_only_in_training_mode(dat
     loss = FlowMatchingLoss(flow, state_noise=StateNoise(joints=0.3))
     seen = []
     original = flow.velocity
-    flow.velocity = lambda x, t, z, state: seen.append(state.clone()) or original(x, t, z, state)
+    flow.velocity = lambda x, t, z, state, previous: seen.append(state.clone()) or original(x, t, z, state, previous)
     batch = _batch(data)
     loss(batch)
     loss.eval()
     loss(batch)
     assert not torch.allclose(seen[0], batch["state"]) and torch.equal(seen[1], batch["state"])
+
+
+def test_a_motion_context_flow_reads_the_frame_before_its_state_and_keeps_it_through_a_checkpoint(data, tmp_path):
+    flow = MotionFlowMatcher(dataclasses.replace(TINY, context_frames=1))
+    flow.fit_normalizer(data)
+    z, state, previous = data["z_vl"][:4], data["state"][:4], data["previous"][:4]
+    torch.manual_seed(0)
+    chunk = flow.sample(z, state, previous)
+    assert chunk.shape == (4, 10, 38)
+    torch.manual_seed(0)
+    assert not torch.allclose(flow.sample(z, state, previous + 0.05), chunk)  # the velocity is an input
+    loaded = MotionFlowMatcher.load(flow.save(tmp_path / "flow.safetensors"))
+    assert loaded.config.context_frames == 1
+    torch.manual_seed(0)
+    torch.testing.assert_close(loaded.sample(z, state, previous), chunk)
+    assert torch.isfinite(FlowMatchingLoss(flow)(data[:8])["loss_flow"])
+    with pytest.raises(ValueError, match=r"previous must have shape \[4, 1, 38\]"):
+        flow.sample(z, state)
+    with pytest.raises(ValueError, match="previous given to a model without motion context"):
+        MotionFlowMatcher(TINY).sample(z, state, previous)
+    with pytest.raises(ValueError, match="context_frames must be 0 or 1"):
+        MotionGeneratorConfig(context_frames=2)
+    with pytest.raises(ValueError, match="needs the previous frames"):
+        MotionFlowMatcher(dataclasses.replace(TINY, context_frames=1)).fit_normalizer(data.exclude("previous"))

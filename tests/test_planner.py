@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from physiflow.modules.flow import MotionGeneratorConfig
 from physiflow.modules.hierarchy import HierarchyConfig, planning_anchor, rollout_chunks
 from physiflow.robot.conventions import matrix_to_rot6d, rot6d_to_matrix
 
@@ -59,13 +60,51 @@ def test_each_chunk_is_planned_with_its_own_latent():
         rollout_chunks(step_by_latent, start, z[:, :2], chunks=3)
 
 
+class _ConstantVelocityPlusLatent:
+    """A motion-context generator: each chunk continues the velocity of the frame before its state (``previous``)
+    and adds ``z[:, 0]`` m per frame to it along x (heading frame)."""
+
+    config = MotionGeneratorConfig(context_frames=1)
+
+    def __call__(self, z, state, previous):
+        step = (state[:, 0] - previous[:, 0, 0]) + z[:, 0]  # [B] m per frame
+        chunk = state[:, None].repeat(1, 10, 1)
+        chunk[..., 0] = state[:, None, 0] + step[:, None] * torch.arange(1, 11)
+        return chunk
+
+
+def test_a_motion_context_planner_reads_the_frame_before_its_anchor_through_the_hierarchy():
+    start = torch.cat([torch.zeros(1, 3), torch.tensor([[1.0, 0, 0, 0, 1, 0]]), torch.zeros(1, 29)], -1)
+    start[:, 2] = 0.79
+    frames = rollout_chunks(_ConstantVelocityPlusLatent(), start, torch.full((1, 256), 0.1), chunks=3)
+    # from rest (the frame before the first anchor is the start itself) 0.1 m/frame, then 0.2, then 0.3
+    expected = [0.1 * k for k in range(1, 6)] + [0.5 + 0.2 * k for k in range(1, 6)] + [1.5 + 0.3 * k
+                                                                                        for k in range(1, 6)]
+    assert frames[0, :, 0].tolist() == pytest.approx(expected, abs=1e-5)
+
+
+def test_the_frame_before_the_anchor_moves_with_the_anchor():
+    from physiflow.modules.chunking import world_to_frame
+    from physiflow.modules.hierarchy import anchor_previous
+
+    torch.manual_seed(0)
+    reference = _state([1.0, 2.0, 0.74], 0.3, 0.12, torch.rand(29))
+    previous = _state([0.98, 1.99, 0.75], 0.28, 0.1, torch.rand(29))
+    robot = _state([1.4, 1.7, 0.61], -0.9, -0.3, torch.rand(29))
+    torch.testing.assert_close(anchor_previous(previous, reference, reference), previous, atol=1e-5, rtol=0)
+    anchor = planning_anchor("reanchored", robot, reference)
+    moved = anchor_previous(previous, reference, anchor)
+    torch.testing.assert_close(world_to_frame(moved[:, None], anchor), world_to_frame(previous[:, None], reference),
+                               atol=1e-5, rtol=0)  # the same frame relative to its anchor as to the reference
+
+
 class _Generator:
     """A one-chunk generator: ``state + gain * z`` on every frame (gain 0 ignores its latent)."""
 
     def __init__(self, gain: float):
         self.gain = gain
 
-    def sample(self, z, state):
+    def sample(self, z, state, previous=None):
         return (state + self.gain * z)[:, None].repeat(1, 10, 1) + 0.01 * torch.randn(len(z), 10, 38)
 
 

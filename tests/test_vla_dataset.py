@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDict
 
 from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
+from physiflow.modules.chunking import heading_to_world
 
 
 @pytest.fixture(scope="module")
@@ -99,6 +100,13 @@ def test_an_episodes_motion_is_rebuilt_from_its_samples(tmp_path, config):
         windows, valid = clip.future_windows(10, frame="heading")
         np.testing.assert_allclose(windows[frames][valid[frames]], dataset.data["motion"][rows].numpy()[
             valid[frames]], atol=1e-4)
+    previous = dataset.previous_frames(2)  # the two frames before each sample's state, in its heading frame
+    for episode in dataset.episodes:
+        rows = dataset.episode_rows(episode["episode"])
+        frames = dataset.data["frame"][rows].numpy()
+        before = heading_to_world(previous[rows], dataset.data["state"][rows]).numpy()
+        back = np.maximum(frames[:, None] - np.array([1, 2]), 0)  # the first frame stands in before the start
+        np.testing.assert_allclose(before, dataset.episode_motion(episode["episode"]).state[back], atol=1e-4)
     with pytest.raises(ValueError, match="episode 7 is not in the dataset"):
         dataset.episode_motion(7)
 

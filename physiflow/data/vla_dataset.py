@@ -47,7 +47,7 @@ from physiflow.envs.scene_layout import (
     set_camera,
 )
 from physiflow.modules.checkpoint import read_json
-from physiflow.modules.chunking import ODOMETRY_DIM, heading_to_world, odometry
+from physiflow.modules.chunking import ODOMETRY_DIM, frames_before, heading_to_world, odometry
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
 from physiflow.robot.conventions import unpack_state
@@ -314,9 +314,25 @@ class VLADataset:
             valid[rows] = torch.as_tensor(inside)
         return uv, valid
 
+    def previous_frames(self, count: int = 1) -> torch.Tensor:
+        """``[N, count, 38]``: the ``count`` frames of the executed 50 Hz motion before each sample's state, in
+        the heading frame of that state, as ``motion`` is (:func:`~physiflow.modules.chunking.frames_before`).
+        A motion-context generator's ``previous`` input (:attr:`MotionGeneratorConfig.context_frames`)."""
+        out = torch.zeros(len(self), count, self.data["state"].shape[-1])
+        for e in self.episodes:
+            rows = self.episode_rows(e["episode"])
+            out[rows] = frames_before(self._episode_states(e["episode"]), self.data["frame"][rows], count)
+        return out
+
     def episode_motion(self, episode: int) -> MotionClip:
         """The 50 Hz motion the episode executed, rebuilt from its samples' world states and future windows
         (every frame lies in a sample's window while ``record_every <= horizon``)."""
+        s = unpack_state(self._episode_states(episode).double())
+        return MotionClip(1 / ControlConfig().control_dt, s.root_pos.numpy(), s.root_quat.numpy(),
+                          s.joint_pos.numpy())
+
+    def _episode_states(self, episode: int) -> torch.Tensor:
+        """The episode's executed world states ``[T, 38]`` at 50 Hz (see :meth:`episode_motion`)."""
         rows = self.episode_rows(episode)
         states, frames = self.data["state"][rows], self.data["frame"][rows].tolist()
         windows, valid = heading_to_world(self.data["motion"][rows], states), self.data["motion_mask"][rows]
@@ -329,6 +345,4 @@ class VLADataset:
         if not filled.all():
             raise ValueError(f"episode {episode} of {self.root}: frames {(~filled).nonzero().reshape(-1).tolist()[:5]}"
                              " lie in no sample's window (record_every > horizon)")
-        s = unpack_state(out.double())
-        return MotionClip(1 / ControlConfig().control_dt, s.root_pos.numpy(), s.root_quat.numpy(),
-                          s.joint_pos.numpy())
+        return out

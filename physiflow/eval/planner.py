@@ -61,7 +61,7 @@ def closed_loop_success(flow, dataset: VLADataset, latents: torch.Tensor, *, exe
     z = torch.stack([latents[torch.cat([r, r[-1:].expand(chunks - len(r))])] for r in rows])  # [E, chunks, D]
     starts = torch.stack([data["state"][r[0]] for r in rows])
     with torch.no_grad():
-        frames = rollout_chunks(flow.sample, starts, z, chunks=chunks, execute=execute, fuse=fuse, horizon=horizon)
+        frames = rollout_chunks(flow, starts, z, chunks=chunks, execute=execute, fuse=fuse, horizon=horizon)
     records = []
     for i, (episode, r) in enumerate(zip(episodes, rows, strict=True)):
         states = torch.cat([starts[i : i + 1], frames[i, : len(r) * execute]]).double()
@@ -83,15 +83,16 @@ def reference_quality(clip: MotionClip) -> dict[str, float]:
 
 @torch.no_grad()
 def z_sensitivity(flow, states: torch.Tensor, motion: torch.Tensor, mask: torch.Tensor, z: torch.Tensor, *,
-                  seed: int = 0) -> float:
-    """Chunk error (mean absolute, valid frames) from true ``states [N, 38]`` (heading frame) against the true
+                  previous: torch.Tensor | None = None, seed: int = 0) -> float:
+    """Chunk error (mean absolute, valid frames) from true ``states [N, 38]`` (heading frame; for a
+    motion-context flow with the true frames before them, ``previous [N, K, 38]``) against the true
     ``motion [N, H, 38]`` with the latents shuffled across samples, divided by the error with ``z [N, D]``
     itself; the same sampling noise in both."""
     shuffled = z[torch.randperm(len(z), generator=torch.Generator().manual_seed(seed))]
 
     def error(latents):
         torch.manual_seed(seed)
-        chunk = flow.sample(latents, states)
+        chunk = flow.sample(latents, states, previous)
         return float(((chunk - motion).abs().mean(-1) * mask).sum() / mask.sum().clamp(min=1))
 
     return error(shuffled) / error(z)
@@ -99,7 +100,7 @@ def z_sensitivity(flow, states: torch.Tensor, motion: torch.Tensor, mask: torch.
 
 @torch.no_grad()
 def z_follow(flow, intent, samples: TensorDict, states: torch.Tensor, z: torch.Tensor, *, execute: int,
-             seed: int = 0) -> float:
+             previous: torch.Tensor | None = None, seed: int = 0) -> float:
     """How the flow follows its latent: the change over a chunk's ``execute`` frames that swapping each sample's
     ``z [N, D]`` for another sample's makes in the flow's motion from ``states [N, 38]``, correlated (pooled over
     samples and the 38 dimensions) with the change the same swap makes in what the intent's decoder reads from
@@ -110,7 +111,7 @@ def z_follow(flow, intent, samples: TensorDict, states: torch.Tensor, z: torch.T
 
     def executed(latents):
         torch.manual_seed(seed)
-        return flow.sample(latents, states)[:, execute - 1]
+        return flow.sample(latents, states, previous)[:, execute - 1]
 
     def decoded(latents):
         return intent.destandardize(intent.decode(latents, text))[:, :execute].sum(dim=1)
@@ -148,8 +149,11 @@ def evaluate_planner(system, out: str | Path, *, episodes: int = 27, seed: int =
         result[f"posterior_{key}"] = float(np.mean([r[key] for r in result["episodes_posterior"]]))
     data = dataset.data
     states, motion, mask = data["state_heading"], data["motion"], data["motion_mask"].float()
-    result["z_sensitivity"] = z_sensitivity(flow, states, motion, mask, latents["posterior"], seed=seed)
+    context = flow.config.context_frames
+    previous = dataset.previous_frames(context) if context else None
+    result["z_sensitivity"] = z_sensitivity(flow, states, motion, mask, latents["posterior"], previous=previous,
+                                            seed=seed)
     result["z_follow"] = z_follow(flow, intent, samples, states, latents["posterior"], execute=hierarchy.execute,
-                                  seed=seed)
+                                  previous=previous, seed=seed)
     result["targets"] = {"ceiling_posterior": 0.9, "ceiling_posterior_min": 0.75, "z_sensitivity": 3.0}
     return result

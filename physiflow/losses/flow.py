@@ -42,11 +42,14 @@ class StateNoise:
 
 
 def perturb_state(state: torch.Tensor, motion: torch.Tensor, noise: StateNoise, *,
-                  generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(state [B, 38], motion [B, H, 38])`` in the state's heading frame, perturbed as :class:`StateNoise`
-    says; xy is left as it is, and both are re-expressed in the perturbed state's own heading frame (as a
-    planner's input always is)."""
+                  previous: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """``(state [B, 38], motion [B, H, 38], previous [B, K, 38] or None)`` in the state's heading frame, perturbed
+    as :class:`StateNoise` says; the frames before the state (``previous``, motion context) carry the state's
+    whole offset, so that the motion's velocity is left as it is; xy is left as it is, and everything is
+    re-expressed in the perturbed state's own heading frame (as a planner's input always is)."""
     batch, horizon = motion.shape[:2]
+    past = 0 if previous is None else previous.shape[1]
 
     def normal(*shape):
         return torch.randn(*shape, generator=generator, dtype=state.dtype).to(state.device)
@@ -56,26 +59,29 @@ def perturb_state(state: torch.Tensor, motion: torch.Tensor, noise: StateNoise, 
     tilt = torch.cat([noise.tilt * normal(batch, 2), torch.zeros(batch, 1, dtype=state.dtype,
                                                                  device=state.device)], -1) * rows
     decay = 1.0 - torch.arange(1, horizon + 1, dtype=state.dtype, device=state.device) / horizon  # [H]
-    weights = torch.cat([torch.ones(1, dtype=state.dtype, device=state.device), decay])[None, :, None]  # [1, 1+H, 1]
-    frames = torch.cat([state[:, None], motion], dim=1)  # [B, 1+H, 38]
+    weights = torch.cat([torch.ones(past + 1, dtype=state.dtype, device=state.device), decay])[None, :, None]
+    frames = torch.cat([*([] if previous is None else [previous]), state[:, None], motion], dim=1)  # [B, K+1+H, 38]
     turn = quat_to_matrix(axis_angle_to_quat(weights * tilt[:, None]))
     rotation = matrix_to_rot6d(turn @ rot6d_to_matrix(frames[..., 3:9]))
     out = torch.cat([frames[..., :2], frames[..., 2:3] + weights * height[:, None], rotation,
                      frames[..., 9:] + weights * joints[:, None]], dim=-1)
-    out = world_to_frame(out, out[:, 0])  # a tilt turns the heading at second order: back to the state's own
-    return out[:, 0], out[:, 1:]
+    out = world_to_frame(out, out[:, past])  # a tilt turns the heading at second order: back to the state's own
+    return out[:, past], out[:, past + 1 :], None if previous is None else out[:, :past]
 
 
 def perturbed_samples(data: TensorDictBase, noise: StateNoise, *, seed: int = 0) -> TensorDictBase:
     """A copy of motion-chunk samples (``"state" [N, 38]``, ``"motion" [N, H, 38]``) as a loss with ``noise``
     trains on them: what a generator's normaliser is fitted to (``fit_normalizer``), so that the corrections
     towards the true motion are standardised like the motion itself."""
-    state, motion = perturb_state(data["state"], data["motion"], noise, generator=torch.Generator().manual_seed(seed))
-    return data.clone().update({"state": state, "motion": motion})
+    state, motion, previous = perturb_state(data["state"], data["motion"], noise, previous=data.get("previous", None),
+                                            generator=torch.Generator().manual_seed(seed))
+    perturbed = {"state": state, "motion": motion, **({} if previous is None else {"previous": previous})}
+    return data.clone().update(perturbed)
 
 
 class MotionChunkLoss(LossModule):
-    """Shared keys: ``z_vl [B, 256]``, ``state [B, 38]``, ``motion [B, H, 38]``, ``motion_mask [B, H]``.
+    """Shared keys: ``z_vl [B, 256]``, ``state [B, 38]``, ``motion [B, H, 38]``, ``motion_mask [B, H]`` and, for
+    a model with motion context (``config.context_frames = K > 0``), ``previous [B, K, 38]``.
 
     ``state_noise``: a :class:`StateNoise` applied to every training batch (None: off)."""
 
@@ -87,6 +93,7 @@ class MotionChunkLoss(LossModule):
         state: str = "state"
         motion: str = "motion"
         motion_mask: str = "motion_mask"
+        previous: str = "previous"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -100,20 +107,24 @@ class MotionChunkLoss(LossModule):
 
     @property
     def in_keys(self) -> list:
-        """The input keys (after ``set_keys``); ``motion_mask`` is optional (all frames valid)."""
+        """The input keys (after ``set_keys``); ``motion_mask`` is optional (all frames valid); ``previous``
+        only for a model with motion context."""
         k = self.tensor_keys
-        return [k.z_vl, k.state, k.motion, k.motion_mask]
+        return [k.z_vl, k.state, k.motion, k.motion_mask, *([k.previous] if self.model.config.context_frames else [])]
 
     def _inputs(self, td: TensorDictBase):
+        """``(z, state, motion, mask, previous)`` of a batch (``previous`` None without motion context), with
+        the state noise applied in training."""
         k = self.tensor_keys
         motion = td.get(k.motion)
         mask = td.get(k.motion_mask, None)
         if mask is None:
             mask = torch.ones(motion.shape[:-1], dtype=torch.bool, device=motion.device)
         state = td.get(k.state)
+        previous = td.get(k.previous) if self.model.config.context_frames else None
         if self.training and self.state_noise is not None and self.state_noise.enabled:
-            state, motion = perturb_state(state, motion, self.state_noise)
-        return td.get(k.z_vl), state, motion, mask
+            state, motion, previous = perturb_state(state, motion, self.state_noise, previous=previous)
+        return td.get(k.z_vl), state, motion, mask, previous
 
 
 class FlowMatchingLoss(MotionChunkLoss):
@@ -131,13 +142,13 @@ class FlowMatchingLoss(MotionChunkLoss):
         self.time_distribution = torch.distributions.Beta(torch.tensor(alpha), torch.tensor(beta))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        z, state, motion, mask = self._inputs(tensordict)
+        z, state, motion, mask, previous = self._inputs(tensordict)
         m = self.model.normalize_motion(motion, state) * mask[..., None]  # padding frames carry no data: zero
         t = self.time_distribution.sample((m.shape[0],)).to(m)
         eps = self.model.prior_noise(torch.randn_like(m))
         path = self.model.path
         target = path.velocity_target(m, eps)
-        error = self.model.velocity(path.interpolate(m, eps, t), t, z, state) - target
+        error = self.model.velocity(path.interpolate(m, eps, t), t, z, state, previous) - target
         return TensorDict({"loss_flow": masked_mean_square(error, mask), "t_mean": t.mean().detach(),
                            "target_rms": target.detach().square().mean().sqrt()})
 
@@ -148,13 +159,13 @@ class DDPMLoss(MotionChunkLoss):
     out_keys = ("loss_ddpm",)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        z, state, motion, mask = self._inputs(tensordict)
+        z, state, motion, mask, previous = self._inputs(tensordict)
         m = self.model.normalize_motion(motion, state)
         k = torch.randint(0, self.model.diffusion_steps, (m.shape[0],), device=m.device)
         alpha_bar = self.model.alpha_bar[k][:, None, None]
         eps = torch.randn_like(m)
         x_k = alpha_bar.sqrt() * m + (1 - alpha_bar).sqrt() * eps
-        error = self.model.epsilon(x_k, k, z, state) - eps
+        error = self.model.epsilon(x_k, k, z, state, previous) - eps
         return TensorDict({"loss_ddpm": masked_mean_square(error, mask)})
 
 
@@ -164,6 +175,7 @@ class AutoregressiveLoss(MotionChunkLoss):
     out_keys = ("loss_ar",)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        z, state, motion, mask = self._inputs(tensordict)
-        error = self.model.predict_teacher_forced(z, state, motion) - self.model.normalize_motion(motion, state)
+        z, state, motion, mask, previous = self._inputs(tensordict)
+        error = (self.model.predict_teacher_forced(z, state, motion, previous)
+                 - self.model.normalize_motion(motion, state))
         return TensorDict({"loss_ar": masked_mean_square(error, mask)})

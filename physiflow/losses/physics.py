@@ -80,11 +80,12 @@ class PhysicsAwareFinetuneLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
         z, state, motion = tensordict.get(k.z_vl), tensordict.get(k.state), tensordict.get(k.motion)
+        previous = tensordict.get(k.previous) if self.flow.config.context_frames else None
         proprio = tensordict.get(k.proprio)
         mask = tensordict.get(k.motion_mask, None)
         mask = torch.ones(motion.shape[:-1], dtype=torch.bool, device=motion.device) if mask is None else mask
         mask = mask[:, : self.frames]
-        generated = self.flow.sample(z, state, steps=self.sample_steps)[:, : self.frames]
+        generated = self.flow.sample(z, state, previous, steps=self.sample_steps)[:, : self.frames]
         with torch.no_grad():
             target = self._actions(proprio, state, motion[:, : self.frames])
         error = self._actions(proprio, state, generated) - target

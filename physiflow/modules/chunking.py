@@ -42,6 +42,16 @@ def world_to_frame(frames: torch.Tensor, anchor_world: torch.Tensor) -> torch.Te
     return torch.cat([position, matrix_to_rot6d(rotation), frames[..., 9:]], dim=-1)
 
 
+def frames_before(states_world: torch.Tensor, frames: torch.Tensor, count: int) -> torch.Tensor:
+    """``[n, count, 38]``: the ``count`` states of ``states_world [T, 38]`` (one motion at 50 Hz) before each of
+    ``frames [n]`` (indices), newest first, in the heading frame of the state at that frame; the motion's first
+    state stands in for those before its start (the robot at rest). A motion-context generator's ``previous``."""
+    if count < 1:
+        raise ValueError(f"frames_before: count must be >= 1, got {count}")
+    back = (frames[:, None] - torch.arange(1, count + 1, device=frames.device)[None]).clamp_min(0)  # [n, count]
+    return world_to_frame(states_world[back], states_world[frames])
+
+
 ODOMETRY_DIM = 4
 
 

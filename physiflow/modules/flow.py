@@ -2,8 +2,11 @@
 
 Tokens ``[z_vl, s_t, m_1 ... m_H]`` (z_vl ``[B, 256]``, state s_t ``[B, 38]`` and motion frames ``[B, H, 38]``,
 all in the robot's heading frame: x, y relative to the robot, height absolute, orientation relative to
-its heading) are projected to the decoder width and processed by ``transformers.GemmaModel`` over
-``inputs_embeds``. Three generators share this backbone at the same size:
+its heading) — the paper's contract — or, with ``context_frames = K > 0``, ``[z_vl, s_t, p_1 ... p_K, m_1 ... m_H]``
+with the K frames before s_t (``previous [B, K, 38]``, newest first, same frame), so that the motion's velocity
+is an input instead of something the latent or the pose must imply. They are projected to the decoder width
+and processed by ``transformers.GemmaModel`` over ``inputs_embeds``. Three generators share this backbone at
+the same size:
 
 * :class:`MotionFlowMatcher` — conditional flow matching, bidirectional attention; a time embedding on
   the noisy motion tokens; the head outputs the velocity field of the motion tokens only; sampling
@@ -55,8 +58,14 @@ class MotionGeneratorConfig:
     # PriorGrad; fit_normalizer estimates it). `python -m physiflow.bench flow` compares the choices.
     noise_prior: str = "data"
     noise_prior_rank: int | None = 4  # "data" only: keep the top-k frame components exactly, flow inside them
+    # motion context: the frames before s_t as tokens after it (0: the paper's [z_vl, s_t, m]; 1: the frame
+    # before, i.e. the motion's velocity, which the hierarchy keeps as its previous reference frame)
+    context_frames: int = 0
 
     def __post_init__(self):
+        if self.context_frames not in (0, 1):
+            raise ValueError(f"context_frames must be 0 or 1 (the hierarchy keeps one previous reference frame), "
+                             f"got {self.context_frames}")
         if self.noise_prior not in ("white", "data"):
             raise ValueError(f"noise_prior must be 'white' or 'data', got {self.noise_prior!r}")
         if self.noise_prior_rank is not None and self.noise_prior != "data":
@@ -77,11 +86,17 @@ class MotionGeneratorConfig:
         return cls(hidden_size=1024, num_layers=18, num_heads=8, num_kv_heads=1, head_dim=256,
                    intermediate_size=4096, time_embed_dim=256, sample_steps=10)
 
+    @property
+    def prefix_length(self) -> int:
+        """Tokens before the motion: the latent, the state and the context frames."""
+        return 2 + self.context_frames
+
     def gemma(self, *, bidirectional: bool) -> GemmaConfig:
         return GemmaConfig(vocab_size=1, hidden_size=self.hidden_size, intermediate_size=self.intermediate_size,
                            num_hidden_layers=self.num_layers, num_attention_heads=self.num_heads,
                            num_key_value_heads=self.num_kv_heads, head_dim=self.head_dim,
-                           max_position_embeddings=self.horizon + 2, use_bidirectional_attention=bidirectional,
+                           max_position_embeddings=self.prefix_length + self.horizon,
+                           use_bidirectional_attention=bidirectional,
                            attn_implementation="sdpa", pad_token_id=None, bos_token_id=None, eos_token_id=None)
 
 
@@ -104,8 +119,11 @@ class FeatureNormalizer(nn.Module):
     """
 
     def __init__(self, dim: int = STATE_DIM, *, horizon: int = 10, relative: bool = False, std_floor: float = 1e-3,
-                 frame_noise: bool = False, noise_shrinkage: float = 0.02):
+                 frame_noise: bool = False, noise_shrinkage: float = 0.02, context: int = 0):
         super().__init__()
+        if context:  # only then: checkpoints without motion context keep their layout
+            self.register_buffer("context_mean", torch.zeros(context, dim))
+            self.register_buffer("context_std", torch.ones(context, dim))
         self.std_floor, self.relative, self.noise_shrinkage = std_floor, relative, noise_shrinkage
         motion_shape = (horizon, dim) if relative else (dim,)
         if frame_noise:  # only then: checkpoints of white-noise models keep their layout
@@ -117,11 +135,19 @@ class FeatureNormalizer(nn.Module):
         self.register_buffer("motion_std", torch.ones(motion_shape))
 
     @torch.no_grad()
-    def fit(self, states: torch.Tensor, motions: torch.Tensor, mask: torch.Tensor | None = None) -> None:
-        """Fit from states ``[N, 38]`` and motion windows ``[N, H, 38]`` (``mask [N, H]`` marks valid frames)."""
+    def fit(self, states: torch.Tensor, motions: torch.Tensor, mask: torch.Tensor | None = None,
+            previous: torch.Tensor | None = None) -> None:
+        """Fit from states ``[N, 38]`` and motion windows ``[N, H, 38]`` (``mask [N, H]`` marks valid frames)
+        and, for a normaliser with context, the frames before each state ``previous [N, K, 38]``."""
         mask = torch.ones(motions.shape[:2], dtype=torch.bool, device=motions.device) if mask is None else mask.bool()
         self.state_mean.copy_(states.mean(0))
         self.state_std.copy_(states.std(0).clamp_min(self.std_floor))
+        if hasattr(self, "context_mean"):
+            if previous is None:
+                raise ValueError("fit: this normaliser has motion context and needs the previous frames")
+            offsets = previous - states[:, None]
+            self.context_mean.copy_(offsets.mean(0))
+            self.context_std.copy_(offsets.std(0).clamp_min(self.std_floor))
         if not self.relative:
             frames = motions[mask]
             self.motion_mean.copy_(frames.mean(0))
@@ -183,6 +209,10 @@ class FeatureNormalizer(nn.Module):
     def state(self, s: torch.Tensor) -> torch.Tensor:
         return (s - self.state_mean) / self.state_std
 
+    def context(self, previous: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The frames before the state ``previous [B, K, 38]`` as normalised offsets from ``state [B, 38]``."""
+        return (previous - state[:, None] - self.context_mean) / self.context_std
+
     def motion(self, m: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """Physical frames ``m [B, K, 38]`` (K <= H) given the conditioning state ``[B, 38]`` -> normalised."""
         if self.relative:
@@ -234,9 +264,10 @@ class _GemmaMotionBackbone(nn.Module):
         d = config.hidden_size
         self.normalizer = FeatureNormalizer(config.state_dim, horizon=config.horizon,
                                             relative=config.motion_relative_to_state,
-                                            frame_noise=config.noise_prior == "data")
+                                            frame_noise=config.noise_prior == "data", context=config.context_frames)
         self.latent_proj = nn.Linear(config.latent_dim, d)
         self.state_proj = nn.Linear(config.state_dim, d)
+        self.context_proj = nn.Linear(config.state_dim, d) if config.context_frames else None
         self.motion_proj = nn.Linear(config.state_dim, d)
         time_dim = config.time_embed_dim
         self.time_mlp = nn.Sequential(nn.Linear(time_dim, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
@@ -248,10 +279,10 @@ class _GemmaMotionBackbone(nn.Module):
     @torch.no_grad()
     def fit_normalizer(self, data) -> None:
         """Standardisation statistics of the states and motion frames of ``data`` (a TensorDict with
-        ``"state" [N, 38]``, ``"motion" [N, H, 38]`` and optionally ``"motion_mask" [N, H]``), and for the data
-        noise prior its frame correlation."""
+        ``"state" [N, 38]``, ``"motion" [N, H, 38]``, optionally ``"motion_mask" [N, H]`` and, with motion
+        context, ``"previous" [N, K, 38]``), and for the data noise prior its frame correlation."""
         mask = data.get("motion_mask", None)
-        self.normalizer.fit(data["state"], data["motion"], mask)
+        self.normalizer.fit(data["state"], data["motion"], mask, data.get("previous", None))
         if self.config.noise_prior == "data":
             self.normalizer.fit_frame_noise(data["state"], data["motion"], mask, rank=self.config.noise_prior_rank)
 
@@ -260,9 +291,12 @@ class _GemmaMotionBackbone(nn.Module):
         model works in (the inverse of what sampling returns)."""
         return self.normalizer.motion(motion, state)
 
-    def prefix(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """``[B, 2, D]`` tokens of the latent and the (normalised) state."""
-        return torch.stack([self.latent_proj(z), self.state_proj(self.normalizer.state(state))], dim=1)
+    def prefix(self, z: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        """``[B, prefix_length, D]`` tokens of the latent, the (normalised) state and the context frames."""
+        tokens = torch.stack([self.latent_proj(z), self.state_proj(self.normalizer.state(state))], dim=1)
+        if self.context_proj is None:
+            return tokens
+        return torch.cat([tokens, self.context_proj(self.normalizer.context(previous, state))], dim=1)
 
     def motion_tokens(self, x: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
         tokens = self.motion_proj(x)
@@ -282,10 +316,16 @@ class _GemmaMotionBackbone(nn.Module):
         raw.setdefault("motion_relative_to_state", False)  # files from before the field held absolute frames
         raw.setdefault("noise_prior", "white")  # and those from before the noise prior, white noise
         raw.setdefault("noise_prior_rank", None)
+        raw.setdefault("context_frames", 0)  # and those from before motion context, the paper's tokens
         return load_weights(cls(config_from_dict(MotionGeneratorConfig, raw, source=path)), path).to(device).eval()
 
-    def as_module(self, *, in_keys=("z_vl", "state"), out_keys=("motion_chunk",)) -> TensorDictModule:
-        """This generator as a ``TensorDictModule`` (``forward(z_vl, state) -> chunk``)."""
+    def as_module(self, *, in_keys=None, out_keys=("motion_chunk",)) -> TensorDictModule:
+        """This generator as a ``TensorDictModule``: ``forward(z_vl, state) -> chunk``, or with motion context
+        ``forward(z_vl, state, previous)`` (default in_keys ``("z_vl", "state")`` plus ``"previous"``)."""
+        in_keys = in_keys or ("z_vl", "state", "previous")[: 2 + bool(self.config.context_frames)]
+        if len(in_keys) != 2 + bool(self.config.context_frames):
+            raise ValueError(f"as_module: in_keys {list(in_keys)} must name the latent, the state"
+                             + (" and the previous frames" if self.config.context_frames else ""))
         return TensorDictModule(self, in_keys=list(in_keys), out_keys=list(out_keys))
 
     def run(self, embeds: torch.Tensor, **kwargs):
@@ -308,11 +348,18 @@ class _GemmaMotionBackbone(nn.Module):
         return self.decoder.norm(hidden)
 
 
-def _check_inputs(z: torch.Tensor, state: torch.Tensor, config: MotionGeneratorConfig) -> None:
+def _check_inputs(z: torch.Tensor, state: torch.Tensor, config: MotionGeneratorConfig,
+                  previous: torch.Tensor | None = None) -> None:
     if z.dim() != 2 or z.shape[-1] != config.latent_dim:
         raise ValueError(f"z_vl must have shape [B, {config.latent_dim}], got {tuple(z.shape)}")
     if state.shape != (z.shape[0], config.state_dim):
         raise ValueError(f"state must have shape [{z.shape[0]}, {config.state_dim}], got {tuple(state.shape)}")
+    expected = (z.shape[0], config.context_frames, config.state_dim)
+    if config.context_frames and (previous is None or previous.shape != expected):
+        got = None if previous is None else tuple(previous.shape)
+        raise ValueError(f"previous must have shape {list(expected)} (the model has motion context), got {got}")
+    if not config.context_frames and previous is not None:
+        raise ValueError("previous given to a model without motion context (context_frames=0)")
 
 
 class MotionFlowMatcher(_GemmaMotionBackbone):
@@ -332,24 +379,26 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
         across frames (``"data"``)."""
         return self.normalizer.frame_noise(white) if self.config.noise_prior == "data" else white
 
-    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, z: torch.Tensor, state: torch.Tensor,
+                 previous: torch.Tensor | None = None) -> torch.Tensor:
         """Velocity field ``[B, H, 38]`` at normalised noisy motion ``x_t [B, H, 38]`` and times ``t [B]``."""
-        embeds = torch.cat([self.prefix(z, state), self.motion_tokens(x_t, t)], dim=1)
-        v = self.head(self.encode(embeds)[:, 2:])
+        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(x_t, t)], dim=1)
+        v = self.head(self.encode(embeds)[:, self.config.prefix_length :])
         return self.normalizer.project_frames(v) if self.config.noise_prior_rank is not None else v
 
-    def sample(self, z: torch.Tensor, state: torch.Tensor, *, steps: int | None = None, method: str = "euler",
-               noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
-               temperature: float | None = None) -> torch.Tensor:
+    def sample(self, z: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None, *,
+               steps: int | None = None, method: str = "euler", noise: torch.Tensor | None = None,
+               generator: torch.Generator | None = None, temperature: float | None = None) -> torch.Tensor:
         """Integrate dx/dt = v from t = 1 (Gaussian noise) to t = 0; returns the chunk in physical units.
 
         ``noise``: a white draw ``[B, H, 38]`` (drawn when not given), turned into the prior's noise by
         :meth:`prior_noise`. ``temperature`` (default ``config.sample_temperature``) scales the drawn noise
         (not a given ``noise``):
         below 1 the samples move towards the distribution's mode, as in Matcha-TTS's sampling temperature;
-        with an under-trained model this trades diversity for smoother chunks.
+        with an under-trained model this trades diversity for smoother chunks. ``previous [B, K, 38]``: the
+        frames before ``state`` (models with ``context_frames = K > 0`` only).
         """
-        _check_inputs(z, state, self.config)
+        _check_inputs(z, state, self.config, previous)
         if method not in ("euler", "heun"):
             raise ValueError(f"method must be 'euler' or 'heun', got {method!r}")
         temperature = self.config.sample_temperature if temperature is None else temperature
@@ -362,15 +411,15 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
         x = self.prior_noise(noise)
         dt = 1.0 / steps
         for t in self.path.sample_times(steps, z.shape[0], device=z.device, dtype=z.dtype):
-            v = self.velocity(x, t, z, state)
+            v = self.velocity(x, t, z, state, previous)
             if method == "heun":
-                v_next = self.velocity(self.path.euler_step(x, v, dt), t - dt, z, state)
+                v_next = self.velocity(self.path.euler_step(x, v, dt), t - dt, z, state, previous)
                 v = 0.5 * (v + v_next)
             x = self.path.euler_step(x, v, dt)
         return self.normalizer.motion_inverse(x, state)
 
-    def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        return self.sample(z_vl, state)
+    def forward(self, z_vl: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        return self.sample(z_vl, state, previous)
 
 
 def cosine_betas(steps: int, *, s: float = 0.008) -> torch.Tensor:
@@ -402,24 +451,25 @@ class MotionDDPM(_GemmaMotionBackbone):
         self.register_buffer("betas", betas)
         self.register_buffer("alpha_bar", torch.cumprod(1 - betas, 0))
 
-    def epsilon(self, x_k: torch.Tensor, k: torch.Tensor, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    def epsilon(self, x_k: torch.Tensor, k: torch.Tensor, z: torch.Tensor, state: torch.Tensor,
+                previous: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted noise ``[B, H, 38]`` at step ``k [B]`` (integer, 0 = least noisy)."""
         t = (k.float() + 1) / self.diffusion_steps
-        embeds = torch.cat([self.prefix(z, state), self.motion_tokens(x_k, t)], dim=1)
-        return self.head(self.encode(embeds)[:, 2:])
+        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(x_k, t)], dim=1)
+        return self.head(self.encode(embeds)[:, self.config.prefix_length :])
 
-    def sample(self, z: torch.Tensor, state: torch.Tensor, *, sampler: str = "ddpm", ddim_steps: int = 10,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(self, z: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None, *,
+               sampler: str = "ddpm", ddim_steps: int = 10, generator: torch.Generator | None = None) -> torch.Tensor:
         """Ancestral DDPM over all steps, or deterministic DDIM over ``ddim_steps``; physical units."""
-        _check_inputs(z, state, self.config)
+        _check_inputs(z, state, self.config, previous)
         shape = (z.shape[0], self.config.horizon, self.config.state_dim)
         x = torch.randn(shape, generator=generator, device=z.device, dtype=z.dtype)
         if sampler == "ddpm":
             for k in reversed(range(self.diffusion_steps)):
-                x = self._ancestral_step(x, k, z, state, generator)
+                x = self._ancestral_step(x, k, z, state, previous, generator)
         elif sampler == "ddim":
             for k, k_prev in self.ddim_schedule(ddim_steps):
-                x = self._ddim_step(x, k, k_prev, z, state)
+                x = self._ddim_step(x, k, k_prev, z, state, previous)
         else:
             raise ValueError(f"sampler must be 'ddpm' or 'ddim', got {sampler!r}")
         return self.normalizer.motion_inverse(x, state)
@@ -431,20 +481,20 @@ class MotionDDPM(_GemmaMotionBackbone):
         ks = torch.linspace(start, 0, ddim_steps).round().long().unique_consecutive().tolist()
         return list(zip(ks, [*ks[1:], -1], strict=True))
 
-    def _denoise(self, x, k: int, z, state) -> tuple[torch.Tensor, torch.Tensor]:
+    def _denoise(self, x, k: int, z, state, previous) -> tuple[torch.Tensor, torch.Tensor]:
         """``(x0, eps)`` at step ``k``: the clean chunk implied by the predicted noise, clamped, and the noise
         consistent with the clamped chunk (what DDIM steps with)."""
         alpha_bar = self.alpha_bar[k]
-        eps = self.epsilon(x, torch.full((z.shape[0],), k, device=z.device), z, state)
+        eps = self.epsilon(x, torch.full((z.shape[0],), k, device=z.device), z, state, previous)
         x0 = (x - torch.sqrt(1 - alpha_bar) * eps) / torch.sqrt(alpha_bar)
         if self.clip_x0 is None:
             return x0, eps
         x0 = x0.clamp(-self.clip_x0, self.clip_x0)
         return x0, (x - torch.sqrt(alpha_bar) * x0) / torch.sqrt(1 - alpha_bar)
 
-    def _ancestral_step(self, x, k: int, z, state, generator):
+    def _ancestral_step(self, x, k: int, z, state, previous, generator):
         """A sample of the posterior q(x_{k-1} | x_k, x0) (its mean at k = 0)."""
-        x0, _ = self._denoise(x, k, z, state)
+        x0, _ = self._denoise(x, k, z, state, previous)
         if k == 0:
             return x0
         beta, alpha_bar, prev = self.betas[k], self.alpha_bar[k], self.alpha_bar[k - 1]
@@ -453,13 +503,13 @@ class MotionDDPM(_GemmaMotionBackbone):
         noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
         return mean + torch.sqrt(variance) * noise
 
-    def _ddim_step(self, x, k: int, k_prev: int, z, state):
+    def _ddim_step(self, x, k: int, k_prev: int, z, state, previous):
         prev = self.alpha_bar[k_prev] if k_prev >= 0 else torch.ones((), device=x.device)
-        x0, eps = self._denoise(x, k, z, state)
+        x0, eps = self._denoise(x, k, z, state, previous)
         return torch.sqrt(prev) * x0 + torch.sqrt(1 - prev) * eps
 
-    def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        return self.sample(z_vl, state)
+    def forward(self, z_vl: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        return self.sample(z_vl, state, previous)
 
 
 class MotionAutoregressive(_GemmaMotionBackbone):
@@ -469,18 +519,19 @@ class MotionAutoregressive(_GemmaMotionBackbone):
     def __init__(self, config: MotionGeneratorConfig | None = None):
         super().__init__(config or MotionGeneratorConfig(), bidirectional=False, timed=False)
 
-    def predict_teacher_forced(self, z: torch.Tensor, state: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
+    def predict_teacher_forced(self, z: torch.Tensor, state: torch.Tensor, motion: torch.Tensor,
+                               previous: torch.Tensor | None = None) -> torch.Tensor:
         """Normalised predictions ``[B, H, 38]`` of every frame from the true previous frames (training)."""
         target = self.normalizer.motion(motion, state)
-        embeds = torch.cat([self.prefix(z, state), self.motion_tokens(target[:, :-1])], dim=1)
-        return self.head(self.run(embeds).last_hidden_state[:, 1:])
+        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(target[:, :-1])], dim=1)
+        return self.head(self.run(embeds).last_hidden_state[:, self.config.prefix_length - 1 :])
 
     @torch.no_grad()
-    def sample(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    def sample(self, z: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
         """Generate the chunk frame by frame with a KV cache; physical units."""
-        _check_inputs(z, state, self.config)
+        _check_inputs(z, state, self.config, previous)
         cache = DynamicCache(config=self.decoder.config)
-        out = self.run(self.prefix(z, state), cache=cache, use_cache=True)
+        out = self.run(self.prefix(z, state, previous), cache=cache, use_cache=True)
         frame = self.head(out.last_hidden_state[:, -1:])
         frames = [frame]
         for _ in range(self.config.horizon - 1):
@@ -489,5 +540,5 @@ class MotionAutoregressive(_GemmaMotionBackbone):
             frames.append(frame)
         return self.normalizer.motion_inverse(torch.cat(frames, dim=1), state)
 
-    def forward(self, z_vl: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        return self.sample(z_vl, state)
+    def forward(self, z_vl: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        return self.sample(z_vl, state, previous)

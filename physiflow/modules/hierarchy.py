@@ -79,6 +79,13 @@ def planning_anchor(rule: str, robot: torch.Tensor, reference: torch.Tensor) -> 
     return torch.cat([robot[:, :2], reference[:, 2:3], matrix_to_rot6d(rz @ rotation), reference[:, 9:]], dim=-1)
 
 
+def anchor_previous(previous: torch.Tensor, reference: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+    """The reference frame before ``reference [B, 38]`` (``previous [B, 38]``, world) moved with it onto the
+    planning ``anchor [B, 38]``: what a motion-context planner reads as the frame before its anchor (the
+    previous frame itself when the anchor is the reference)."""
+    return heading_to_world(world_to_frame(previous[:, None], reference), anchor)[:, 0]
+
+
 @dataclass(frozen=True)
 class HierarchyConfig:
     """Rates and sizes of the hierarchy."""
@@ -107,6 +114,7 @@ class HierarchyConfig:
 Z_VL = "z_vl"  # [b, D] the intent's output, the planner's and LeVERB controller's input
 PLAN = "plan"
 ANCHOR = (PLAN, "anchor")  # [b, 38] world state a new chunk starts from
+ANCHOR_PREVIOUS = (PLAN, "anchor_previous")  # [b, 38] world frame before the anchor (anchor_previous)
 CHUNK = (PLAN, "chunk")  # [b, H, 38] the planner's output, world frame
 ROBOT = (PLAN, "robot")  # [B, 38] measured state (world)
 PREVIOUS = (PLAN, "previous_reference")  # [B, 38] reference frame of the previous step (world)
@@ -115,7 +123,7 @@ TARGET = (PLAN, "target")  # [B, 38] reference frame of the next step (what the 
 HISTORY = (PLAN, "action_history")  # [B, history, 29] raw controller outputs, newest first
 RAW_ACTION = (PLAN, "raw_action")  # [B, 29] a controller's raw output (the tracker's residual), if it has one
 ACTION = "action"  # [B, A] a controller's action
-HIERARCHY_KEYS = (Z_VL, ANCHOR, CHUNK, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY)
+HIERARCHY_KEYS = (Z_VL, ANCHOR, ANCHOR_PREVIOUS, CHUNK, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY)
 
 
 def _environment_keys(*brains: TensorDictModuleBase) -> list:
@@ -140,18 +148,31 @@ inference_module>` (views and instruction -> ``"z_vl"``)."""
 
 
 # ----------------------------------------------------------------------------------------------- planners
+def _previous_in_anchor_frame(previous: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+    """``previous [B, 38]`` (world) -> ``[B, 1, 38]`` in the heading frame of ``anchor [B, 38]``."""
+    return world_to_frame(previous[:, None], anchor)
+
+
 class GeneratorPlanner(TensorDictSequential):
     """A motion generator (flow matching, DDPM, AR; or any ``generate(z_vl, state_heading) -> chunk_heading``)
     as the planner: ``("z_vl", ("plan", "anchor")) -> ("plan", "chunk")``. The generator runs in the anchor's
-    heading frame (its ``as_module``) and the chunk is placed in the world."""
+    heading frame (its ``as_module``) and the chunk is placed in the world. A generator with motion context
+    (``config.context_frames == 1``) also reads ``("plan", "anchor_previous")``, the frame before the anchor,
+    in the same heading frame."""
 
     def __init__(self, generator):
         heading_anchor, heading_chunk = (PLAN, "anchor_heading"), (PLAN, "chunk_heading")
-        keys = {"in_keys": (Z_VL, heading_anchor), "out_keys": (heading_chunk,)}
+        heading_previous = (PLAN, "previous_heading")
+        context = getattr(getattr(generator, "config", None), "context_frames", 0)
+        keys = {"in_keys": (Z_VL, heading_anchor, heading_previous)[: 2 + bool(context)],
+                "out_keys": (heading_chunk,)}
         generate = generator.as_module(**keys) if hasattr(generator, "as_module") else TensorDictModule(
             generator, in_keys=list(keys["in_keys"]), out_keys=list(keys["out_keys"]))
+        previous = [TensorDictModule(_previous_in_anchor_frame, in_keys=[ANCHOR_PREVIOUS, ANCHOR],
+                                     out_keys=[heading_previous])] if context else []
         super().__init__(
             TensorDictModule(world_to_heading_state, in_keys=[ANCHOR], out_keys=[heading_anchor]),
+            *previous,
             generate,
             TensorDictModule(heading_to_world, in_keys=[heading_chunk, ANCHOR], out_keys=[CHUNK]),
         )
@@ -370,8 +391,11 @@ class HierarchicalPolicy(TensorDictModuleBase):
         z = self._run("intent", self.intent, sub).get(Z_VL)
         state["z_vl"][rows] = z.to(state["z_vl"].dtype)
         if self.planner is not None:
-            anchor = planning_anchor(self.config.condition_on, robot[rows], state["reference"][rows])
-            chunk = self._run("planner", self.planner, sub.set(ANCHOR, anchor)).get(CHUNK)
+            reference = state["reference"][rows]
+            anchor = planning_anchor(self.config.condition_on, robot[rows], reference)
+            previous = anchor_previous(state["previous_reference"][rows], reference, anchor)
+            planned = self._run("planner", self.planner, sub.set(ANCHOR, anchor).set(ANCHOR_PREVIOUS, previous))
+            chunk = planned.get(CHUNK)
             leftover = state["chunk"][rows, self.config.execute :]
             started = state["step"][rows, 0] == 0
             fused = fuse_chunks(leftover, chunk, self.config.fuse)

@@ -160,10 +160,20 @@ def prior_latents(model: IntentCVAE, samples: TensorDictBase, *, batch_size: int
 def posterior_latents(model: IntentCVAE, samples: TensorDictBase, *, batch_size: int = 256) -> torch.Tensor:
     """The posterior mean ``[N, D]`` of every sample given its true future motion (what the CVAE's decoder
     reproduces the future from)."""
+    return prior_and_posterior_latents(model, samples, batch_size=batch_size)[1]
+
+
+@torch.no_grad()
+def prior_and_posterior_latents(model: IntentCVAE, samples: TensorDictBase, *,
+                                batch_size: int = 256) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(prior mean, posterior mean)``, each ``[N, D]``, of every sample in one pass (the posterior reads the
+    prior's mean)."""
     model.eval()
     motion_key = CVAECurriculumLoss.default_keys().motion
-    out = []
+    priors, posteriors = [], []
     for part in samples.split(batch_size):
         feature, _ = encode_samples(model, part)
-        out.append(model.posterior(feature, model.standardize(part[motion_key]), model.prior(feature)[0])[0])
-    return torch.cat(out)
+        prior = model.prior(feature)[0]
+        priors.append(prior)
+        posteriors.append(model.posterior(feature, model.standardize(part[motion_key]), prior)[0])
+    return torch.cat(priors), torch.cat(posteriors)

@@ -41,8 +41,8 @@ from physiflow.motion.tasks import NUM_TASKS
 from physiflow.trainers.flow import train_generator
 from physiflow.trainers.intent import (
     ViewAugmentation,
-    posterior_latents,
     prepare_samples,
+    prior_and_posterior_latents,
     prior_latents,
     train_intent,
 )
@@ -70,6 +70,7 @@ class SystemTrainingConfig:
     augment_shift_px: int = 0  # ViewAugmentation of the CVAE's training views (0 and 0.0: off)
     augment_brightness: float = 0.0
     flow_steps: int = 600
+    flow_context_frames: int = 0  # MotionGeneratorConfig.context_frames (0: the paper's [z_vl, s_t, m] tokens)
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
     flow_noise_joints: float = 0.02  # StateNoise of stages 3 and 4 (rad, m, rad; all 0 = off, the paper's)
     flow_noise_height: float = 0.01
@@ -126,28 +127,40 @@ def system_training_parser(description: str | None = None) -> argparse.ArgumentP
 
 def stage3_latents(intent: IntentCVAE, samples: TensorDictBase, which: str, *, seed: int = 0) -> torch.Tensor:
     """``z_vl [N, D]`` of every sample for stage 3 (see :data:`FLOW_LATENTS`)."""
-    if which == "posterior":
-        return posterior_latents(intent, samples)
-    prior = prior_latents(intent, samples).detach()
     if which == "prior":
-        return prior
-    posterior = posterior_latents(intent, samples)
+        return prior_latents(intent, samples).detach()
+    prior, posterior = prior_and_posterior_latents(intent, samples)
+    return choose_latents(which, prior, posterior, seed=seed)
+
+
+def choose_latents(which: str, prior: torch.Tensor, posterior: torch.Tensor, *, seed: int = 0) -> torch.Tensor:
+    """Stage 3's ``z_vl [N, D]`` from every sample's ``prior`` and ``posterior`` means (:data:`FLOW_LATENTS`;
+    ``"mix"``: each sample's one or the other at random, drawn from ``seed``)."""
+    if which not in FLOW_LATENTS:
+        raise ValueError(f"which must be one of {list(FLOW_LATENTS)}, got {which!r}")
+    if which != "mix":
+        return {"prior": prior, "posterior": posterior}[which].detach()
     pick = torch.rand(len(prior), generator=torch.Generator().manual_seed(seed)) < 0.5
-    return torch.where(pick[:, None], posterior, prior)
+    return torch.where(pick[:, None], posterior, prior).detach()
 
 
-def flow_dataset(dataset: VLADataset, z: torch.Tensor) -> TensorDict:
-    """Stage-3 samples ``(z_vl, state (heading), motion [H, 38], motion_mask, task_id)`` of a VLA dataset."""
+def flow_dataset(dataset: VLADataset, z: torch.Tensor, *, context_frames: int = 0) -> TensorDict:
+    """Stage-3 samples ``(z_vl, state (heading), motion [H, 38], motion_mask, task_id)`` of a VLA dataset, and
+    with ``context_frames = K > 0`` the frames before each state, ``previous [K, 38]``
+    (:meth:`VLADataset.previous_frames`)."""
     data = dataset.data
-    return TensorDict({"z_vl": z.detach(), "state": data["state_heading"].clone(), "motion": data["motion"].clone(),
-                       "motion_mask": data["motion_mask"].clone(), "task_id": data["task_id"].clone()},
-                      batch_size=[len(z)])
+    out = TensorDict({"z_vl": z.detach(), "state": data["state_heading"].clone(), "motion": data["motion"].clone(),
+                      "motion_mask": data["motion_mask"].clone(), "task_id": data["task_id"].clone()},
+                     batch_size=[len(z)])
+    return out.set("previous", dataset.previous_frames(context_frames)) if context_frames else out
 
 
-def stage4_samples(tracker: MotionTracker, dataset: VLADataset, z: torch.Tensor, *, episodes: int = 0) -> TensorDict:
+def stage4_samples(tracker: MotionTracker, dataset: VLADataset, z: torch.Tensor, *, episodes: int = 0,
+                   context_frames: int = 0) -> TensorDict:
     """Stage 4's samples on the dataset's own episodes: the tracker run in physics on each episode's motion
     (the first ``episodes`` of them, 0 = all), every recorded sample carrying the latent ``z [N, D]`` of the
-    dataset sample at the same episode and frame (per-sample latents, as stage 3 trained on)."""
+    dataset sample at the same episode and frame (per-sample latents, as stage 3 trained on) and, with
+    ``context_frames > 0``, that sample's frames before its state (``previous``)."""
     chosen = dataset.episodes[: episodes or None]
     motions = [SynthesizedMotion(dataset.episode_motion(e["episode"]), e["instruction"], dict(e["metadata"]))
                for e in chosen]
@@ -157,13 +170,15 @@ def stage4_samples(tracker: MotionTracker, dataset: VLADataset, z: torch.Tensor,
                                                                 strict=True))}
     index = [row[(chosen[m]["episode"], f)] for m, f in zip(rollouts["motion_index"].tolist(),
                                                              rollouts["frame"].tolist(), strict=True)]
-    return rollouts.set("z_vl", z[torch.as_tensor(index)].detach())
+    index = torch.as_tensor(index)
+    rollouts.set("z_vl", z[index].detach())
+    return rollouts.set("previous", dataset.previous_frames(context_frames)[index]) if context_frames else rollouts
 
 
 def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tuple[MotionFlowMatcher, list]:
     """Stage 3: a new flow model trained on ``data`` (:func:`flow_dataset`); ``(the model, its loss curve)``."""
-    flow = MotionFlowMatcher(MotionGeneratorConfig.paper_scale() if config.paper_scale_flow
-                             else MotionGeneratorConfig.compact())
+    sizes = MotionGeneratorConfig.paper_scale() if config.paper_scale_flow else MotionGeneratorConfig.compact()
+    flow = MotionFlowMatcher(dataclasses.replace(sizes, context_frames=config.flow_context_frames))
     noise = config.state_noise()
     flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
     loss = FlowMatchingLoss(flow, state_noise=noise)
@@ -239,10 +254,12 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
     if config.flow is not None and curriculum:
         flow = MotionFlowMatcher.load(config.flow)
     else:
-        flow, curves[f"flow_curve{suffix}"] = train_flow_stage(flow_dataset(dataset, z), config, logger, suffix)
+        data = flow_dataset(dataset, z, context_frames=config.flow_context_frames)
+        flow, curves[f"flow_curve{suffix}"] = train_flow_stage(data, config, logger, suffix)
     clock.lap(f"stage3_flow{suffix}")
     flow_no_stage4 = copy.deepcopy(flow)
-    stage4 = stage4_samples(tracker, dataset, z, episodes=config.finetune_episodes)
+    stage4 = stage4_samples(tracker, dataset, z, episodes=config.finetune_episodes,
+                            context_frames=flow.config.context_frames)
     curves[f"stage4_curve{suffix}"] = train_stage4(flow, tracker, stage4, config, logger)
     clock.lap(f"stage4_finetune{suffix}")
     return intent, flow.eval(), flow_no_stage4.eval(), curves
