@@ -30,7 +30,7 @@ from physiflow.eval.intent import held_out_sets
 from physiflow.eval.intent_metrics import intent_metrics
 from physiflow.modules.intent import VISION_TOWERS
 from physiflow.modules.tokenizer import load_tokenizer
-from physiflow.trainers.intent import ViewAugmentation, prepare_samples, train_intent
+from physiflow.trainers.intent import OdometryNoise, ViewAugmentation, prepare_samples, train_intent
 from physiflow.trainers.system import camera
 
 FIGURES = ("goal_probe_r2", "progress_probe_r2", "z_use_gap", "pointer_error")
@@ -53,7 +53,9 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
                              model_kw={"fusion_dim": args.fusion_dim, "vision_tower": args.vision_tower,
                                        "odometry": args.odometry, **camera(dataset)},
                              loss_kw={"free_bits": 0.02, "goal": 1.0, "pointer": args.pointer_weight}, seed=args.seed,
-                             augmentation=ViewAugmentation(brightness=0.15))
+                             augmentation=ViewAugmentation(brightness=0.15),
+                             odometry_noise=OdometryNoise(args.odometry_noise_xy, args.odometry_noise_heading,
+                                                          args.odometry_noise_time))
         if args.save:
             model.save(args.out / f"intent_{n}_layouts.safetensors")
         metrics = intent_metrics(model, test, gallery=probe)
@@ -86,6 +88,9 @@ if __name__ == "__main__":
     parser.add_argument("--odometry", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--save", action="store_true", help="write each model to OUT/intent_<N>_layouts.safetensors")
     parser.add_argument("--pointer-weight", type=float, default=0.0, help="CurriculumWeights.pointer (keypoints)")
+    parser.add_argument("--odometry-noise-xy", type=float, default=0.0, help="OdometryNoise.xy (m)")
+    parser.add_argument("--odometry-noise-heading", type=float, default=0.0, help="OdometryNoise.heading (rad)")
+    parser.add_argument("--odometry-noise-time", type=float, default=0.0, help="OdometryNoise.time_scale")
     parser.add_argument("--probe-episodes", type=int, default=90)
     parser.add_argument("--test-episodes", type=int, default=45)
     parser.add_argument("--workers", type=int, default=2)

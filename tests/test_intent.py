@@ -286,6 +286,22 @@ def test_view_augmentation_shifts_and_brightens_without_changing_colours():
         ViewAugmentation(shift_px=-1)
 
 
+def test_odometry_noise_perturbs_position_heading_and_time_by_the_given_sizes():
+    from physiflow.trainers.intent import OdometryNoise
+
+    odometry = torch.tensor([[1.0, -0.5, 0.3, 4.0]]).repeat(4000, 1)
+    out = OdometryNoise(xy=0.3, heading=0.2, time_scale=0.25)(odometry, torch.Generator().manual_seed(0))
+    assert out.shape == odometry.shape and torch.equal(odometry[0], torch.tensor([1.0, -0.5, 0.3, 4.0]))  # a copy
+    offset = out - odometry
+    assert offset[:, :2].std(0).tolist() == pytest.approx([0.3, 0.3], rel=0.1)
+    assert float(offset[:, 2].std()) == pytest.approx(0.2, rel=0.1)
+    assert float(out[:, 3].min()) >= 3.0 - 1e-5 and float(out[:, 3].max()) <= 5.0 + 1e-5  # 4 s, scaled 1 ± 0.25
+    assert float(out[:, 3].std()) == pytest.approx(4.0 * 0.25 / 3**0.5, rel=0.1)  # uniform on the scale
+    assert torch.equal(OdometryNoise()(odometry, torch.Generator()), odometry)
+    with pytest.raises(ValueError, match="OdometryNoise: xy and heading must be"):
+        OdometryNoise(time_scale=1.0)
+
+
 def test_train_intent_fits_statistics_augments_and_logs(tmp_path):
     from torchrl.record.loggers.csv import CSVLogger
 
@@ -310,6 +326,13 @@ def test_train_intent_fits_statistics_augments_and_logs(tmp_path):
                                atol=1e-7)
     logged = {p.stem for p in tmp_path.rglob("*.csv")}
     assert {"loss_recon", "loss_goal", "raw_kl"} <= logged
+    from physiflow.trainers.intent import OdometryNoise
+
+    with pytest.raises(ValueError, match="odometry_noise: the intent reads no odometry"):
+        train_intent(samples, steps=1, batch_size=4, image_size=32, progress=False,
+                     model_kw={"latent_dim": 16, "fusion_dim": 32, "fusion_layers": 1, "fusion_heads": 2,
+                               "text_config": TINY_TEXT, "vision_pool": 2, "odometry": False},
+                     odometry_noise=OdometryNoise(xy=0.1))
 
 
 def test_odometry_token_moves_the_prior_and_is_required_when_configured(tmp_path):

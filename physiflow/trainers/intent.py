@@ -98,6 +98,41 @@ class ViewAugmentation:
         return out.round().clamp(0, 255).to(torch.uint8)
 
 
+@dataclass(frozen=True)
+class OdometryNoise:
+    """Per-sample perturbation of the odometry input in stage 2 (``[B, 4]``: x, y in the start's heading frame,
+    the turned heading, the time; :func:`~physiflow.modules.chunking.odometry`): Gaussian offsets of ``xy`` m
+    and ``heading`` rad and a time scale drawn in ``1 ± time_scale``; the targets stay the true ones.
+
+    On the ground-truth motions the views and the odometry agree exactly, so the intent may read the goal from
+    the odometry, the time and the instruction instead of the views, and in closed loop, where the robot departs
+    from those motions, it then says where the goal would be on the ground-truth path. Odometry that is only
+    roughly right keeps the coarse progress and leaves the precise goal to the views. All zero: off."""
+
+    xy: float = 0.0
+    heading: float = 0.0
+    time_scale: float = 0.0
+
+    def __post_init__(self):
+        if self.xy < 0 or self.heading < 0 or not 0.0 <= self.time_scale < 1.0:
+            raise ValueError(f"OdometryNoise: xy and heading must be >= 0 and time_scale in [0, 1), got {self}")
+
+    @property
+    def active(self) -> bool:
+        return self.xy > 0 or self.heading > 0 or self.time_scale > 0
+
+    def __call__(self, odometry: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """``[B, 4]`` -> perturbed ``[B, 4]`` (a new tensor)."""
+        batch = odometry.shape[0]
+        noise = torch.randn(batch, 3, generator=generator)
+        scale = 1.0 + self.time_scale * (2 * torch.rand(batch, generator=generator) - 1)
+        out = odometry.clone()
+        out[:, :2] += self.xy * noise[:, :2].to(odometry)
+        out[:, 2] += self.heading * noise[:, 2].to(odometry)
+        out[:, 3] *= scale.to(odometry)
+        return out
+
+
 def split_by_episode(samples: TensorDictBase, val_episodes: set[int]) -> tuple[TensorDictBase, TensorDictBase]:
     """(training, validation) samples; validation = the samples of ``val_episodes``."""
     val = torch.tensor([int(e) in val_episodes for e in samples["episode"]])
@@ -107,11 +142,13 @@ def split_by_episode(samples: TensorDictBase, val_episodes: set[int]) -> tuple[T
 def train_intent(samples: TensorDictBase, *, steps: int, batch_size: int = 32, image_size: int = 64, siglip=None,
                  model_kw: dict | None = None, loss_kw: dict | None = None, seed: int = 0, lr: float = 3e-4,
                  progress: bool = True, logger: Logger | None = None, log_every: int = 50,
-                 augmentation: ViewAugmentation | None = None) -> IntentCVAE:
+                 augmentation: ViewAugmentation | None = None,
+                 odometry_noise: OdometryNoise | None = None) -> IntentCVAE:
     """An :class:`IntentCVAE` (tiny towers unless ``siglip`` names real weights) trained ``steps`` AdamW steps;
     the motion statistics are fitted on ``samples`` first, and the curriculum's phase 1 and warm-up take a
     third of the steps each. ``samples``: :func:`prepare_samples`' TensorDict. ``logger`` (a torchrl logger)
-    gets every ``loss_*``/``raw_*`` entry; ``augmentation`` is applied to the views of each batch."""
+    gets every ``loss_*``/``raw_*`` entry; ``augmentation`` is applied to the views of each batch and
+    ``odometry_noise`` to its odometry (:class:`OdometryNoise`; a model without odometry refuses it)."""
     torch.manual_seed(seed)
     model_kw = model_kw or {}
     towers = {} if siglip else tiny_towers(image_size)
@@ -125,6 +162,8 @@ def train_intent(samples: TensorDictBase, *, steps: int, batch_size: int = 32, i
     model.fit_motion_statistics(samples[keys.motion], samples.get("motion_mask", None))
     if config.odometry:
         model.fit_odometry_statistics(samples[keys.odometry])
+    elif odometry_noise is not None and odometry_noise.active:
+        raise ValueError("odometry_noise: the intent reads no odometry (IntentCVAEConfig.odometry=False)")
     optimizer = torch.optim.AdamW([p for p in loss.parameters() if p.requires_grad], lr=lr)
     generator = torch.Generator().manual_seed(seed)
     for step in tqdm(range(steps), desc="intent CVAE", disable=not progress):
@@ -132,6 +171,8 @@ def train_intent(samples: TensorDictBase, *, steps: int, batch_size: int = 32, i
         if augmentation is not None and augmentation.active:
             for view in (keys.ego, keys.exo):
                 batch[view] = augmentation(batch[view], generator)
+        if odometry_noise is not None and odometry_noise.active:
+            batch[keys.odometry] = odometry_noise(batch[keys.odometry], generator)
         out = curriculum_step(loss, optimizer, batch)
         if logger is not None and step % log_every == 0:
             for key, value in out.items():

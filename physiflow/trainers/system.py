@@ -40,6 +40,7 @@ from physiflow.motion.synth import SynthesizedMotion
 from physiflow.motion.tasks import NUM_TASKS
 from physiflow.trainers.flow import train_generator
 from physiflow.trainers.intent import (
+    OdometryNoise,
     ViewAugmentation,
     prepare_samples,
     prior_and_posterior_latents,
@@ -67,6 +68,9 @@ class SystemTrainingConfig:
     free_bits: float = 0.0  # CurriculumWeights.free_bits
     goal_weight: float = 0.0  # CurriculumWeights.goal
     pointer_weight: float = 0.0  # CurriculumWeights.pointer (the keypoint tower's ego keypoint on the named object)
+    odometry_noise_xy: float = 0.0  # OdometryNoise of stage 2 (m, rad, time scale; all 0: off)
+    odometry_noise_heading: float = 0.0
+    odometry_noise_time: float = 0.0
     augment_shift_px: int = 0  # ViewAugmentation of the CVAE's training views (0 and 0.0: off)
     augment_brightness: float = 0.0
     flow_steps: int = 600
@@ -247,7 +251,9 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
                                         "vision_pool": config.intent_vision_pool, "odometry": config.intent_odometry,
                                         "vision_tower": config.intent_vision_tower,
                                         **camera(dataset)}, logger=logger,
-                              augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness))
+                              augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness),
+                              odometry_noise=OdometryNoise(config.odometry_noise_xy, config.odometry_noise_heading,
+                                                           config.odometry_noise_time))
     clock.lap(f"stage2_intent{suffix}")
     z = stage3_latents(intent, samples, config.flow_latents, seed=config.seed)
     curves = {}
