@@ -78,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--intent", type=Path, required=True, help="the intent CVAE whose latents the flows use")
     parser.add_argument("--levers", type=parse_lever, nargs="*", default=[("prior", 1)])
     parser.add_argument("--flows", type=parse_flow, nargs="*", default=[], help="NAME=PATH rows of trained flows")
+    parser.add_argument("--context-dropout", type=float, default=0.0,
+                        help="MotionChunkLoss.context_dropout of the levers with context (row names get _drop<p>)")
     parser.add_argument("--steps", type=int, default=6000)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--episodes", type=int, default=54, help="held-out episodes (the nine tasks in turn)")
@@ -100,11 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.levers:
         prior, posterior = cached_latents(intent, dataset, args.out / "latents.safetensors")
     for latents, context in args.levers:
-        name = f"{latents}_ctx{context}"
+        dropout = args.context_dropout if context else 0.0
+        name = f"{latents}_ctx{context}" + (f"_drop{dropout:g}" if dropout else "")
         path = args.out / f"flow_{name}.safetensors"
         if not path.is_file():
             config = SystemTrainingConfig(flow_steps=args.steps, batch_size=args.batch_size,
-                                          flow_context_frames=context, flow_latents=latents)
+                                          flow_context_frames=context, flow_latents=latents,
+                                          flow_context_dropout=dropout)
             start = time.perf_counter()
             data = flow_dataset(dataset, choose_latents(latents, prior, posterior), context_frames=context)
             flow, curve = train_flow_stage(data, config, CSVLogger(exp_name=name, log_dir=str(args.out / "logs")))

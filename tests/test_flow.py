@@ -431,3 +431,22 @@ def test_a_motion_context_flow_reads_the_frame_before_its_state_and_keeps_it_thr
         MotionGeneratorConfig(context_frames=2)
     with pytest.raises(ValueError, match="needs the previous frames"):
         MotionFlowMatcher(dataclasses.replace(TINY, context_frames=1)).fit_normalizer(data.exclude("previous"))
+
+
+def test_context_dropout_puts_the_frame_before_at_the_state_in_training_only(data):
+    flow = MotionFlowMatcher(dataclasses.replace(TINY, context_frames=1))
+    flow.fit_normalizer(data)
+    loss = FlowMatchingLoss(flow, context_dropout=1.0)
+    seen = []
+    original = flow.velocity
+    flow.velocity = lambda x, t, z, state, previous: seen.append(previous.clone()) or original(x, t, z, state, previous)
+    batch = _batch(data)
+    loss(batch)
+    loss.eval()
+    loss(batch)
+    torch.testing.assert_close(seen[0], batch["state"][:, None])  # at rest: the state itself
+    torch.testing.assert_close(seen[1], batch["previous"])  # evaluation sees the true frame
+    with pytest.raises(ValueError, match="context_dropout needs a model with motion context"):
+        FlowMatchingLoss(MotionFlowMatcher(TINY), context_dropout=0.5)
+    with pytest.raises(ValueError, match=r"context_dropout must be in \[0, 1\]"):
+        FlowMatchingLoss(flow, context_dropout=1.5)

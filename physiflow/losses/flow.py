@@ -83,7 +83,9 @@ class MotionChunkLoss(LossModule):
     """Shared keys: ``z_vl [B, 256]``, ``state [B, 38]``, ``motion [B, H, 38]``, ``motion_mask [B, H]`` and, for
     a model with motion context (``config.context_frames = K > 0``), ``previous [B, K, 38]``.
 
-    ``state_noise``: a :class:`StateNoise` applied to every training batch (None: off)."""
+    ``state_noise``: a :class:`StateNoise` applied to every training batch (None: off). ``context_dropout``: the
+    share of training samples whose frame before the state is replaced by the state itself (at rest, as at an
+    episode's start), so that a motion-context model cannot rely on copying the velocity alone."""
 
     @dataclass
     class _AcceptedKeys:
@@ -100,10 +102,14 @@ class MotionChunkLoss(LossModule):
 
     out_keys: tuple[str, ...] = ()  # what forward returns (each subclass)
 
-    def __init__(self, model, *, state_noise: StateNoise | None = None):
+    def __init__(self, model, *, state_noise: StateNoise | None = None, context_dropout: float = 0.0):
         super().__init__()
+        if not 0.0 <= context_dropout <= 1.0:
+            raise ValueError(f"context_dropout must be in [0, 1], got {context_dropout}")
+        if context_dropout and not model.config.context_frames:
+            raise ValueError("context_dropout needs a model with motion context (context_frames > 0)")
         self.model = model
-        self.state_noise = state_noise
+        self.state_noise, self.context_dropout = state_noise, context_dropout
 
     @property
     def in_keys(self) -> list:
@@ -122,6 +128,9 @@ class MotionChunkLoss(LossModule):
             mask = torch.ones(motion.shape[:-1], dtype=torch.bool, device=motion.device)
         state = td.get(k.state)
         previous = td.get(k.previous) if self.model.config.context_frames else None
+        if self.training and self.context_dropout > 0:
+            rest = torch.rand(state.shape[0], device=state.device) < self.context_dropout
+            previous = torch.where(rest[:, None, None], state[:, None].expand_as(previous), previous)
         if self.training and self.state_noise is not None and self.state_noise.enabled:
             state, motion, previous = perturb_state(state, motion, self.state_noise, previous=previous)
         return td.get(k.z_vl), state, motion, mask, previous
@@ -137,8 +146,9 @@ class FlowMatchingLoss(MotionChunkLoss):
 
     out_keys = ("loss_flow", "t_mean", "target_rms")
 
-    def __init__(self, model, *, alpha: float = 1.5, beta: float = 1.0, state_noise: StateNoise | None = None):
-        super().__init__(model, state_noise=state_noise)
+    def __init__(self, model, *, alpha: float = 1.5, beta: float = 1.0, state_noise: StateNoise | None = None,
+                 context_dropout: float = 0.0):
+        super().__init__(model, state_noise=state_noise, context_dropout=context_dropout)
         self.time_distribution = torch.distributions.Beta(torch.tensor(alpha), torch.tensor(beta))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -75,6 +75,7 @@ class SystemTrainingConfig:
     augment_brightness: float = 0.0
     flow_steps: int = 600
     flow_context_frames: int = 0  # MotionGeneratorConfig.context_frames (0: the paper's [z_vl, s_t, m] tokens)
+    flow_context_dropout: float = 0.0  # MotionChunkLoss.context_dropout of stage 3 (context_frames > 0 only)
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
     flow_noise_joints: float = 0.02  # StateNoise of stages 3 and 4 (rad, m, rad; all 0 = off, the paper's)
     flow_noise_height: float = 0.01
@@ -185,7 +186,7 @@ def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tupl
     flow = MotionFlowMatcher(dataclasses.replace(sizes, context_frames=config.flow_context_frames))
     noise = config.state_noise()
     flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
-    loss = FlowMatchingLoss(flow, state_noise=noise)
+    loss = FlowMatchingLoss(flow, state_noise=noise, context_dropout=config.flow_context_dropout)
     curve = train_generator(loss, data, steps=config.flow_steps, batch_size=config.batch_size, seed=config.seed,
                             logger=logger, desc=f"flow{suffix}")
     return flow, curve
