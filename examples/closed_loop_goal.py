@@ -24,20 +24,12 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 from physiflow.envs import make_env
-from physiflow.modules.chunking import world_to_frame
 from physiflow.modules.hierarchy import STATE, Z_VL, hierarchical_env
 from physiflow.modules.system import PhysiFlowSystem
-from physiflow.motion.tasks import task_goal
+from physiflow.motion.tasks import goal_in_heading_frame, task_goal
+from physiflow.robot.conventions import quat_yaw, rot6d_to_quat
 
 EVERY = 25  # control steps between readings (0.5 s at 50 Hz)
-
-
-def goal_in_robot_frame(goal_xy: np.ndarray, robot: torch.Tensor) -> np.ndarray:
-    """The world point ``goal_xy [2]`` in the heading frame of the world state ``robot [38]``."""
-    point = torch.zeros(1, 1, robot.shape[-1], dtype=robot.dtype)
-    point[0, 0, :2] = torch.as_tensor(goal_xy[:2], dtype=robot.dtype)
-    point[0, 0, 3:9] = robot[3:9]
-    return world_to_frame(point, robot[None])[0, 0, :2].numpy()
 
 
 def run_task(system: PhysiFlowSystem, task: str, *, episodes: int, seed: int) -> dict:
@@ -55,11 +47,12 @@ def run_task(system: PhysiFlowSystem, task: str, *, episodes: int, seed: int) ->
         td = env.step(policy(td).set("_step", ~finished.reshape(-1, 1)))
         if step % EVERY == 0:
             robots = td["observation", "state"].reshape(episodes, -1)
+            headings = quat_yaw(rot6d_to_quat(robots[:, 3:9])).numpy()
             with torch.no_grad():
                 said = system.intent.goal_head(td["next", STATE, Z_VL].reshape(episodes, -1)).numpy()
             for i in torch.nonzero(~finished).reshape(-1).tolist():
-                true = goal_in_robot_frame(goals[i], robots[i])
                 xy = robots[i, :2].numpy()
+                true = goal_in_heading_frame(goals[i][:2], xy[None], headings[i : i + 1])[0]
                 readings[i].append({"t": step / 50, "true": true.tolist(), "said": said[i].tolist(),
                                     "off_path_m": float(np.linalg.norm(paths[i] - xy, axis=1).min()),
                                     "distance_m": float(np.linalg.norm(goals[i][:2] - xy))})

@@ -393,15 +393,25 @@ def test_state_noise_perturbs_the_state_and_returns_to_the_true_motion_by_the_la
         StateNoise(fraction=1.5)
 
 
+def _record_velocity_input(flow, name: str) -> list:
+    """Wrap ``flow.velocity`` so that each call appends a copy of its input ``name`` to the returned list."""
+    seen, original = [], flow.velocity
+
+    def recording(x, t, z, state, previous):
+        seen.append({"state": state, "previous": previous}[name].clone())
+        return original(x, t, z, state, previous)
+
+    flow.velocity = recording
+    return seen
+
+
 def test_flow_matching_loss_trains_on_perturbed_states_only_in_training_mode(data):
     from physiflow.losses.flow import StateNoise
 
     flow = MotionFlowMatcher(TINY)
     flow.fit_normalizer(data)
     loss = FlowMatchingLoss(flow, state_noise=StateNoise(joints=0.3))
-    seen = []
-    original = flow.velocity
-    flow.velocity = lambda x, t, z, state, previous: seen.append(state.clone()) or original(x, t, z, state, previous)
+    seen = _record_velocity_input(flow, "state")
     batch = _batch(data)
     loss(batch)
     loss.eval()
@@ -437,9 +447,7 @@ def test_context_dropout_puts_the_frame_before_at_the_state_in_training_only(dat
     flow = MotionFlowMatcher(dataclasses.replace(TINY, context_frames=1))
     flow.fit_normalizer(data)
     loss = FlowMatchingLoss(flow, context_dropout=1.0)
-    seen = []
-    original = flow.velocity
-    flow.velocity = lambda x, t, z, state, previous: seen.append(previous.clone()) or original(x, t, z, state, previous)
+    seen = _record_velocity_input(flow, "previous")
     batch = _batch(data)
     loss(batch)
     loss.eval()

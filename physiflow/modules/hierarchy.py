@@ -324,6 +324,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
                                 f"{type(brain).__name__}")
         self.intent, self.planner, self.controller = intent, planner, controller
         self.config = config or HierarchyConfig()
+        self._planner_reads_previous = planner is not None and ANCHOR_PREVIOUS in planner.in_keys
         self.action_key, self.profile = action_key, profile
         self.timings: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
@@ -393,9 +394,10 @@ class HierarchicalPolicy(TensorDictModuleBase):
         if self.planner is not None:
             reference = state["reference"][rows]
             anchor = planning_anchor(self.config.condition_on, robot[rows], reference)
-            previous = anchor_previous(state["previous_reference"][rows], reference, anchor)
-            planned = self._run("planner", self.planner, sub.set(ANCHOR, anchor).set(ANCHOR_PREVIOUS, previous))
-            chunk = planned.get(CHUNK)
+            sub.set(ANCHOR, anchor)
+            if self._planner_reads_previous:  # a motion-context planner
+                sub.set(ANCHOR_PREVIOUS, anchor_previous(state["previous_reference"][rows], reference, anchor))
+            chunk = self._run("planner", self.planner, sub).get(CHUNK)
             leftover = state["chunk"][rows, self.config.execute :]
             started = state["step"][rows, 0] == 0
             fused = fuse_chunks(leftover, chunk, self.config.fuse)
