@@ -51,7 +51,8 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
         count = int((samples["episode"] <= dataset.episodes[n - 1]["episode"]).sum())
         model = train_intent(samples[:count], steps=args.steps, batch_size=args.batch, image_size=views["image_size"],
                              model_kw={"fusion_dim": args.fusion_dim, "vision_tower": args.vision_tower,
-                                       "odometry": args.odometry, **camera(dataset)},
+                                       "odometry": args.odometry,
+                                       "ego_ground": args.ego_ground, **camera(dataset)},
                              loss_kw={"free_bits": 0.02, "goal": 1.0, "pointer": args.pointer_weight}, seed=args.seed,
                              augmentation=ViewAugmentation(brightness=0.15),
                              odometry_noise=OdometryNoise(args.odometry_noise_xy, args.odometry_noise_heading,
@@ -86,6 +87,8 @@ if __name__ == "__main__":
     parser.add_argument("--fusion-dim", type=int, default=128)
     parser.add_argument("--vision-tower", choices=VISION_TOWERS, default="keypoints")
     parser.add_argument("--odometry", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--ego-ground", action="store_true",
+                        help="IntentCVAEConfig.ego_ground: the ego keypoints' floor points through the known camera")
     parser.add_argument("--save", action="store_true", help="write each model to OUT/intent_<N>_layouts.safetensors")
     parser.add_argument("--pointer-weight", type=float, default=0.0, help="CurriculumWeights.pointer (keypoints)")
     parser.add_argument("--odometry-noise-xy", type=float, default=0.0, help="OdometryNoise.xy (m)")

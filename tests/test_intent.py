@@ -472,3 +472,56 @@ def test_pointer_term_pulls_the_first_ego_keypoint_onto_the_named_object():
     assert float(loss(td)["raw_pointer"]) == 0.0  # no object in view
     with pytest.raises(ValueError, match="pointer"):
         CVAECurriculumLoss(IntentCVAE(_config()), CurriculumWeights(pointer=1.0))
+
+
+def test_ego_ground_features_invert_the_camera_projection_onto_the_floor():
+    """Floor points in front of the G1's ego camera (pitched 30 degrees down, fovy 90), projected with the scenes'
+    own pinhole model, come back from their image positions: ground point x camera height = the point in the
+    heading frame, and the ray is a unit vector pointing at it."""
+    import math
+
+    import mujoco
+    import numpy as np
+
+    from physiflow.envs.scene_layout import image_coordinates, set_camera
+    from physiflow.modules.vision import HORIZON_MARGIN_DEG, ego_ground_features
+    from physiflow.robot.g1 import EGO_CAMERA, load_g1_model
+
+    model = load_g1_model()
+    set_camera(model, EGO_CAMERA, pitch_deg=30.0, fovy_deg=90.0)
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_camlight(model, data)
+    cam = model.camera(EGO_CAMERA).id
+    pos, mat = data.cam_xpos[cam], data.cam_xmat[cam]
+    rng = np.random.default_rng(0)
+    points = np.column_stack([pos[0] + rng.uniform(0.8, 4.0, 64), pos[1] + rng.uniform(-1.5, 1.5, 64), np.zeros(64)])
+    uv, depth = image_coordinates(points, pos, mat, 90.0)
+    inside = (np.abs(uv) <= 1).all(1) & (depth > 0)
+    assert inside.sum() > 20
+    features = ego_ground_features(torch.as_tensor(uv[inside]), pitch_deg=30.0, fovy_deg=90.0)
+    expected = points[inside, :2] - pos[:2]  # the upright G1 at the origin faces +x: the heading frame
+    np.testing.assert_allclose(features[:, 3:].numpy() * pos[2], expected, atol=1e-6)
+    ray = (points[inside] - pos) / np.linalg.norm(points[inside] - pos, axis=1, keepdims=True)
+    np.testing.assert_allclose(features[:, :3].numpy(), ray, atol=1e-6)
+    above = ego_ground_features(torch.tensor([[0.0, -1.0]]), pitch_deg=0.0, fovy_deg=90.0)  # 45 degrees up
+    assert torch.isfinite(above).all()
+    assert above[0, 3] == pytest.approx(1 / math.tan(math.radians(HORIZON_MARGIN_DEG)), rel=1e-5)
+    with pytest.raises(ValueError, match="uv"):
+        ego_ground_features(torch.zeros(3, 3), pitch_deg=30.0, fovy_deg=90.0)
+
+
+def test_ego_ground_token_moves_the_prior_with_the_ego_keypoints_and_needs_the_camera():
+    kw = {"vision_tower": "keypoints", "vision_config": {"channels": 8, "keypoints": 4}}
+    with pytest.raises(ValueError, match="ego_ground"):
+        IntentCVAEConfig(ego_ground=True, **kw)  # no camera
+    with pytest.raises(ValueError, match="ego_ground"):
+        IntentCVAEConfig(ego_ground=True, ego_pitch_deg=30.0, ego_fovy_deg=90.0)  # the SigLIP tower
+    model = IntentCVAE(_config(ego_ground=True, ego_pitch_deg=30.0, ego_fovy_deg=90.0, **kw)).eval()
+    td = _batch()
+    args = (td["pixels", "ego"], td["pixels", "exo"], td["input_ids"], td["attention_mask"])
+    with torch.no_grad():
+        with_ground = model.infer(*args)
+        model.ground_proj.weight.zero_()
+        without = model.infer(*args)
+    assert (with_ground - without).abs().max() > 1e-4

@@ -39,7 +39,7 @@ from transformers import SiglipTextConfig, SiglipTextModel, SiglipVisionConfig, 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.chunking import ODOMETRY_DIM
 from physiflow.modules.tokenizer import PAD
-from physiflow.modules.vision import KeypointTowerConfig, KeypointVisionTower
+from physiflow.modules.vision import GROUND_FEATURES, KeypointTowerConfig, KeypointVisionTower, ego_ground_features
 from physiflow.motion.tasks import NUM_TASKS
 
 DEFAULT_SIGLIP = "google/siglip-base-patch16-224"
@@ -75,6 +75,10 @@ class IntentCVAEConfig:
     # ours, not the paper's: the robot's odometry since the instruction (chunking.odometry) as one more fusion
     # token, so that the prior knows how far a turn or a walk has gone (False: the paper's views + text)
     odometry: bool = False
+    # ours: each ego keypoint's token also reads where its image position looks in the robot's heading frame
+    # through the known ego camera (vision.ego_ground_features: the ray and its floor point), so that "how far
+    # ahead and to the side" is a linear read-out (keypoint tower only; needs ego_pitch_deg and ego_fovy_deg)
+    ego_ground: bool = False
     motion_std_floor: float = 1e-4  # smallest standard deviation used to standardise an increment feature
     vision_config: dict = field(default_factory=dict)  # SiglipVisionConfig kwargs (tiny configs for tests)
     text_config: dict = field(default_factory=dict)
@@ -84,6 +88,9 @@ class IntentCVAEConfig:
             raise ValueError(f"vision_tower must be one of {list(VISION_TOWERS)}, got {self.vision_tower!r}")
         if self.vision_tower == "keypoints" and self.vision_pool != 1:
             raise ValueError(f"vision_pool={self.vision_pool}: the keypoint tower has no patch grid to pool (use 1)")
+        if self.ego_ground and (self.vision_tower != "keypoints" or None in (self.ego_pitch_deg, self.ego_fovy_deg)):
+            raise ValueError("ego_ground=True needs vision_tower='keypoints' and the ego camera's ego_pitch_deg and "
+                             f"ego_fovy_deg, got {self.vision_tower!r}, {self.ego_pitch_deg}, {self.ego_fovy_deg}")
 
 
 VISION_TOWERS = ("siglip", "keypoints")
@@ -189,6 +196,8 @@ class IntentCVAE(nn.Module):
             self.odometry_proj = _mlp(ODOMETRY_DIM, d, d)
             self.register_buffer("odometry_mean", torch.zeros(ODOMETRY_DIM))
             self.register_buffer("odometry_std", torch.ones(ODOMETRY_DIM))
+        if c.ego_ground:
+            self.ground_proj = nn.Linear(GROUND_FEATURES, d)
 
     @property
     def scene_views(self) -> dict:
@@ -245,6 +254,10 @@ class IntentCVAE(nn.Module):
         else:
             patches = self._pool(self.vision(pixel_values=images).last_hidden_state)
         tokens = self.vision_proj(patches) + self.view_embed[view]
+        if view == 0 and self.config.ego_ground:
+            c = self.config
+            tokens = tokens + self.ground_proj(ego_ground_features(keypoints, pitch_deg=c.ego_pitch_deg,
+                                                                   fovy_deg=c.ego_fovy_deg))
         return torch.where(has_images[:, None, None], tokens, self.no_image.expand_as(tokens)), keypoints
 
     def _pool(self, tokens: torch.Tensor) -> torch.Tensor:

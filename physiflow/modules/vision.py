@@ -13,6 +13,7 @@ Shapes: ``images [B, 3, S, S]`` float in [-1, 1], ``condition [B, C_text]`` -> t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -74,3 +75,32 @@ class KeypointVisionTower(nn.Module):
         positions = attention @ grid.T  # [B, K, 2]
         pooled = attention @ features.flatten(2).transpose(1, 2)  # [B, K, C]
         return torch.cat([positions, pooled], dim=-1)
+
+
+GROUND_FEATURES = 5
+"""Size of :func:`ego_ground_features`' output: the ray's direction (3) and its ground point (2)."""
+HORIZON_MARGIN_DEG = 5.0
+"""A ray that dips less than this below the horizon (or looks above it) gets the ground point of a ray that dips
+this much (about 11 camera heights away: beyond any of the scenes' rooms), so that the feature stays finite."""
+
+
+def ego_ground_features(uv: torch.Tensor, *, pitch_deg: float, fovy_deg: float) -> torch.Tensor:
+    """Where image positions of a body-mounted camera look, in the robot's heading frame (x forward, y left, z up;
+    the body upright): the inverse of :func:`~physiflow.envs.scene_layout.image_coordinates` for a camera pitched
+    ``pitch_deg`` down with vertical field of view ``fovy_deg`` (square image).
+
+    ``uv [..., 2]`` (x to the right, y down, in [-1, 1]) -> ``[..., 5]``: the unit ray ``(x, y, z)`` and the
+    point ``(x, y)`` where it meets a floor one camera height below the camera (scale by the camera's height over
+    a plane to get metres; see :data:`HORIZON_MARGIN_DEG` for rays near or above the horizon).
+    """
+    if uv.shape[-1] != 2:
+        raise ValueError(f"uv: expected [..., 2] image positions, got {tuple(uv.shape)}")
+    pitch, half = math.radians(pitch_deg), math.tan(math.radians(fovy_deg) / 2)
+    right, up = uv[..., 0] * half, -uv[..., 1] * half  # along the camera's right and up, one unit forward
+    forward = math.cos(pitch) + up * math.sin(pitch)
+    down = math.sin(pitch) - up * math.cos(pitch)
+    ray = torch.stack([forward, -right, -down], dim=-1)
+    ray = ray / ray.norm(dim=-1, keepdim=True)
+    flat = ray[..., :2].norm(dim=-1).clamp_min(1e-6)
+    dip = torch.maximum(-ray[..., 2], flat * math.tan(math.radians(HORIZON_MARGIN_DEG)))
+    return torch.cat([ray, ray[..., :2] / dip[..., None]], dim=-1)

@@ -65,6 +65,7 @@ class SystemTrainingConfig:
     intent_vision_pool: int = 1  # pool the patch grid before fusion (IntentCVAEConfig.vision_pool)
     intent_odometry: bool = True  # the intent reads the robot's odometry (IntentCVAEConfig.odometry; False: paper)
     intent_vision_tower: str = "siglip"  # IntentCVAEConfig.vision_tower: "siglip" (the paper's) or "keypoints"
+    intent_ego_ground: bool = False  # IntentCVAEConfig.ego_ground: the ego keypoints' floor points (keypoints only)
     free_bits: float = 0.0  # CurriculumWeights.free_bits
     goal_weight: float = 0.0  # CurriculumWeights.goal
     pointer_weight: float = 0.0  # CurriculumWeights.pointer (the keypoint tower's ego keypoint on the named object)
@@ -251,6 +252,7 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
                               model_kw={"fusion_dim": config.intent_fusion_dim,
                                         "vision_pool": config.intent_vision_pool, "odometry": config.intent_odometry,
                                         "vision_tower": config.intent_vision_tower,
+                                        "ego_ground": config.intent_ego_ground,
                                         **camera(dataset)}, logger=logger,
                               augmentation=ViewAugmentation(config.augment_shift_px, config.augment_brightness),
                               odometry_noise=OdometryNoise(config.odometry_noise_xy, config.odometry_noise_heading,
