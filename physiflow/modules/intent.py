@@ -4,7 +4,8 @@
   such as ``google/siglip-base-patch16-224`` or a local directory) or built from configs; frozen, with
   LoRA adapters (peft) on their attention projections unless ``use_lora=False``. ``vision_tower="keypoints"``
   replaces the vision tower by a :class:`~physiflow.modules.vision.KeypointVisionTower` trained from scratch
-  (instruction-conditioned spatial-softmax keypoints, for CPU-sized models without pretrained weights).
+  (instruction-conditioned spatial-softmax keypoints, for CPU-sized models without pretrained weights);
+  ``ego_ground=True`` adds to each ego keypoint's token its ray and floor point through the known ego camera.
 * A fusion transformer over ``[ego tokens, exo tokens, text tokens]`` (patch tokens optionally average-pooled
   ``vision_pool`` x ``vision_pool``) (a learned "no image" token stands in
   for language-only samples) gives a pooled vision-language feature.
