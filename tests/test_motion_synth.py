@@ -135,3 +135,27 @@ def test_the_task_registry_is_one_record_per_task_and_a_new_task_is_one_record_p
         "success"]
     with pytest.raises(ValueError, match="already has a synthesizer"):
         synthesizer("stand_still")(lambda rng, p: None)
+
+
+@pytest.mark.parametrize("task", ["navigation_short", "navigate_sit", "navigate_circle"])  # its three paths
+def test_path_wander_starts_walks_off_straight_ahead_and_still_reaches_the_goal(task):
+    """``path_wander_deg`` bends the walk's start within the spread (0 reproduces the default motion exactly);
+    the motion stays plausible and its task's predicate still passes; every task accepts it."""
+    import math
+
+    np.testing.assert_array_equal(synthesize(task, seed=3, path_wander_deg=0.0).clip.qpos,
+                                  synthesize(task, seed=3).clip.qpos)
+    bearings = []
+    for seed in SEEDS[:3]:
+        motion = synthesize(task, seed=seed, path_wander_deg=40.0)
+        assert check_motion(motion.clip, motion.metadata).passed, seed
+        assert evaluate_task(task, motion.clip, motion.metadata)["success"], seed
+        xy = motion.clip.root_pos[:, :2]
+        step = xy[np.argmax(np.linalg.norm(xy - xy[0], axis=1) > 0.3)] - xy[0]  # 0.3 m into the walk
+        bearings.append(math.degrees(math.atan2(step[1], step[0])))
+    assert max(abs(b) for b in bearings) <= 45.0
+    assert np.std(bearings) > 5.0  # the starts spread
+    synthesize("raise_arm", seed=0, path_wander_deg=40.0)  # no path: accepted, nothing to bend
+    for bad in (-1.0, 90.0):
+        with pytest.raises(ValueError, match="path_wander_deg"):
+            synthesize(task, seed=0, path_wander_deg=bad)

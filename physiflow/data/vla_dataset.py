@@ -49,6 +49,7 @@ from physiflow.envs.scene_layout import (
 from physiflow.modules.checkpoint import read_json
 from physiflow.modules.chunking import ODOMETRY_DIM, frames_before, heading_to_world, odometry
 from physiflow.motion.clip import MotionClip
+from physiflow.motion.synth import check_path_wander
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
 from physiflow.robot.conventions import unpack_state
 from physiflow.robot.g1 import EGO_CAMERA, load_g1_model
@@ -71,8 +72,10 @@ class VLADatasetConfig:
     extra_time: float = 0.5
     ego_pitch_deg: float | None = EGO_PITCH_DEG  # the scenes' ego camera (None: the G1 MJCF's mount)
     ego_fovy_deg: float | None = EGO_FOVY_DEG
+    path_wander_deg: float = 0.0  # SceneConfig.path_wander_deg: walks that do not start toward the goal
 
     def __post_init__(self):
+        check_path_wander(self.path_wander_deg)
         if self.episodes < 0:
             raise ValueError(f"episodes must be >= 0, got {self.episodes}")
         if self.ego_pitch_deg is not None:
@@ -125,7 +128,8 @@ def _episode(config: VLADatasetConfig, index: int, tracker=None) -> tuple[Tensor
     with_images = rng.rand() >= config.language_only_fraction
     env = make_dm_env("scene", seed=seed, scene_task=task, from_pixels=with_images, extra_time=config.extra_time,
                       mode="physics" if tracker is not None else "kinematic", image_size=config.image_size,
-                      ego_pitch_deg=config.ego_pitch_deg, ego_fovy_deg=config.ego_fovy_deg)
+                      ego_pitch_deg=config.ego_pitch_deg, ego_fovy_deg=config.ego_fovy_deg,
+                      path_wander_deg=config.path_wander_deg)
     timestep = env.reset()
     images, samples = [], []
     while not timestep.last():

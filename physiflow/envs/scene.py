@@ -38,7 +38,7 @@ from physiflow.envs.scene_layout import (
 )
 from physiflow.modules.chunking import ODOMETRY_DIM, odometry
 from physiflow.motion.clip import MotionClip
-from physiflow.motion.synth import SynthesisError, SynthesizedMotion, synthesize
+from physiflow.motion.synth import SynthesisError, SynthesizedMotion, check_path_wander, synthesize
 from physiflow.motion.tasks import TASKS, evaluate_task, task_id
 from physiflow.render import fast_renderer
 from physiflow.robot.conventions import STATE_DIM, pack_state, unpack_state
@@ -63,9 +63,13 @@ class SceneConfig(ControlConfig):
     # the ego camera, degrees down from the torso's horizontal and vertical field of view (None: the MJCF's mount)
     ego_pitch_deg: float | None = EGO_PITCH_DEG
     ego_fovy_deg: float | None = EGO_FOVY_DEG
+    # the synthesized walks to a goal start within this many degrees of straight ahead (synthesize's
+    # path_wander_deg; 0: straight ahead, the evaluation's motions); a training-data option
+    path_wander_deg: float = 0.0
 
     def __post_init__(self):
         super().__post_init__()
+        check_path_wander(self.path_wander_deg)
         if self.ego_pitch_deg is not None:
             check_camera_pitch(self.ego_pitch_deg)
         if self.ego_fovy_deg is not None:
@@ -90,7 +94,7 @@ class SceneTask(G1Task):
         return self.config.mode == "physics"
 
     def _synthesize(self, task: str, seed: int) -> SynthesizedMotion:
-        return synthesize(task, seed=seed)
+        return synthesize(task, seed=seed, path_wander_deg=self.config.path_wander_deg)
 
     # ----------------------------------------------------------------- episodes
     def _draw_motion(self, task: str, attempts: int = 10) -> SynthesizedMotion:

@@ -80,6 +80,20 @@ def _bezier(start: np.ndarray, heading: float, end: np.ndarray, n: int = 64) -> 
     return (1 - s) ** 2 * start + 2 * (1 - s) * s * control + s**2 * end
 
 
+def check_path_wander(degrees: float, *, name: str = "path_wander_deg") -> float:
+    """``degrees`` if it is a valid ``path_wander_deg`` (in [0, 90)), else a ``ValueError`` naming ``name``."""
+    if not 0.0 <= degrees < 90.0:
+        raise ValueError(f"{name} must lie in [0, 90) degrees, got {degrees!r}")
+    return degrees
+
+
+def _path_heading(rng, p) -> float:
+    """The heading (rad) a walk to a goal starts along: straight ahead (0), or with ``path_wander_deg`` a heading
+    drawn uniformly within that many degrees either side, so that mid-walk the goal is not always ahead."""
+    wander = check_path_wander(float(p.pop("path_wander_deg", 0.0)))
+    return math.radians(rng.uniform(-wander, wander)) if wander > 0 else 0.0
+
+
 def _face(builder: MotionBuilder, point: np.ndarray) -> None:
     c = builder.center
     builder.turn_in_place(_wrap(math.atan2(point[1] - c[1], point[0] - c[0]) - c[2]))
@@ -101,7 +115,7 @@ def _navigation(rng, p, distance: tuple[float, float], bearing_deg: float):
     stop = float(p.pop("stop_distance", rng.uniform(0.45, 0.7)))
     target = item - stop * item / np.linalg.norm(item)
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
-    b.walk_path(_bezier(np.zeros(2), 0.0, target), face_path=False)
+    b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), target), face_path=False)
     _face(b, item)
     b.idle(rng.uniform(0.4, 0.8))
     meta = {"item_position": item.tolist(), "target_position": target.tolist(), "stop_distance": stop}
@@ -128,7 +142,7 @@ def _navigate_sit(rng, p):
     seat_xy = np.asarray(p.pop("seat_position", chair_center), dtype=float)
     stand_xy = seat_xy + back * np.array([math.cos(chair_yaw), math.sin(chair_yaw)])
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
-    b.walk_path(_bezier(np.zeros(2), 0.0, stand_xy), face_path=False)
+    b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), stand_xy), face_path=False)
     b.turn_in_place(_wrap(chair_yaw - b.center[2]))
     b.sit_down(seat, seconds=rng.uniform(1.6, 2.4)).idle(rng.uniform(0.5, 1.0))
     meta = {"seat_position": seat_xy.tolist(), "seat_height": seat, "chair_yaw": chair_yaw,
@@ -145,7 +159,7 @@ def _navigate_circle(rng, p):
     start_angle = math.atan2(-item[1], -item[0])
     approach = item + radius * np.array([math.cos(start_angle), math.sin(start_angle)])
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
-    b.walk_path(_bezier(np.zeros(2), 0.0, approach), face_path=False)
+    b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), approach), face_path=False)
     b.turn_in_place(_wrap(start_angle + direction * math.pi / 2 - b.center[2]))
     angles = start_angle + direction * np.linspace(0.0, 2 * math.pi, 73)
     b.walk_path(item + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1), face_path=False)
@@ -218,7 +232,10 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
 
     ``params`` fix what would otherwise be randomised: gait fields of :class:`GaitParams`
     (``step_length``, ``pelvis_height``...), and per task e.g. ``item_position``, ``stop_distance``,
-    ``seat_height``, ``radius``, ``direction``, ``distance``, ``turn_angle``, ``side``, ``color``, ``item``.
+    ``seat_height``, ``radius``, ``direction``, ``distance``, ``turn_angle``, ``side``, ``color``, ``item``;
+    ``path_wander_deg`` (every task; default 0) lets the walks to a goal (the four navigation tasks) start along a
+    heading drawn within that many degrees of straight ahead (a training-data option: mid-walk the goal is then
+    not always ahead, so only the views can say where it is).
     Unknown parameters raise a ``ValueError``.
     """
     spec = task_spec(task)
@@ -228,6 +245,7 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     p = dict(params)
     words = {"color": str(p.pop("color", rng.choice(COLORS))), "item": str(p.pop("item", rng.choice(ITEMS)))}
     builder, meta = SYNTHESIZERS[task](rng, p)
+    p.pop("path_wander_deg", None)  # a task without a walk to a goal has no path to wander
     if p:
         raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
     clip, residual = builder.build(name=f"{task}_{seed}")
@@ -243,4 +261,4 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
 
 
 __all__ = ["COLORS", "ITEMS", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "SynthesisError",
-           "SynthesizedMotion", "synthesize", "synthesizer"]
+           "SynthesizedMotion", "check_path_wander", "synthesize", "synthesizer"]
