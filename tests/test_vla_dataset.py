@@ -142,6 +142,24 @@ def test_camera_settings_are_validated_and_recorded(tmp_path, config):
     assert dataset.scene_views == {"image_size": 32, "ego_pitch_deg": 20.0, "ego_fovy_deg": config.ego_fovy_deg}
 
 
+def test_wandering_paths_reach_the_episodes_and_bad_spreads_are_refused(tmp_path, config):
+    """``path_wander_deg`` is refused out of range before any rendering, recorded with the dataset, and the
+    episode's motion is the synthesizer's with that spread (the scene env passes it on)."""
+    from physiflow.motion import synthesize
+
+    for bad in (-5.0, 90.0):
+        with pytest.raises(ValueError, match="path_wander_deg"):
+            VLADatasetConfig(path_wander_deg=bad)
+    wander = VLADatasetConfig(**{**config.__dict__, "episodes": 1, "tasks": ("navigation_short",),
+                                 "path_wander_deg": 40.0})
+    dataset = generate_vla_dataset(tmp_path, wander, progress=False)
+    assert dataset.meta["config"]["path_wander_deg"] == 40.0
+    episode = dataset.episodes[0]
+    rebuilt = dataset.episode_motion(episode["episode"]).root_pos[:, :2]
+    expected = synthesize("navigation_short", seed=episode["metadata"]["seed"], path_wander_deg=40.0).clip
+    np.testing.assert_allclose(rebuilt[: len(expected.root_pos)], expected.root_pos[: len(rebuilt), :2], atol=1e-4)
+
+
 def test_ego_goal_pixels_project_the_named_object_into_each_samples_view(tmp_path):
     """Where the named object lies in each ego image (the pointer term's target): the pinhole projection from
     the sample's pose, inside the image where valid, invalid for language-only samples."""
