@@ -2,8 +2,9 @@
 
 Each lever trains a fresh stage-3 flow model on the same VLA dataset and the same intent's latents (computed once
 and cached under ``--out``), then runs ``python -m physiflow.eval planner``'s figures on the same held-out
-episodes (:func:`physiflow.eval.planner.evaluate_planner`). A lever is ``LATENTS:CONTEXT`` (``prior:1``: the
-prior's means, the frame before the state as a token); ``--flows NAME=PATH`` adds trained flow models as rows.
+episodes (:func:`physiflow.eval.planner.evaluate_planner`). A lever is ``LATENTS:CONTEXT[:STRIDE]`` (``prior:1``: the
+prior's means, the frame before the state as a token; ``prior:0:5``: the paper's tokens 5 frames apart, 1 s
+planned); ``--flows NAME=PATH`` adds trained flow models as rows.
 
     python examples/planner_levers.py --dataset outputs/vla_ego30 --intent INTENT.safetensors \
         --levers prior:1 mix:1 posterior:1 --flows baseline=FLOW.safetensors --out outputs/planner_levers
@@ -45,13 +46,15 @@ ROW_FIGURES = ("ceiling_prior", "ceiling_posterior", "ceiling_posterior_min", "z
                "posterior_penetrating_frames", "posterior_max_stance_slide_m")
 
 
-def parse_lever(text: str) -> tuple[str, int]:
-    """``"prior:1"`` -> ``("prior", 1)``; a clear error naming the lever otherwise."""
-    latents, _, context = text.partition(":")
-    if latents not in FLOW_LATENTS or context not in ("0", "1"):
-        raise argparse.ArgumentTypeError(f"lever {text!r}: expected LATENTS:CONTEXT with LATENTS one of "
-                                         f"{list(FLOW_LATENTS)} and CONTEXT 0 or 1")
-    return latents, int(context)
+def parse_lever(text: str) -> tuple[str, int, int]:
+    """``"prior:1"`` -> ``("prior", 1, 1)``, ``"prior:0:5"`` -> ``("prior", 0, 5)`` (latents, context frames,
+    frame stride); a clear error naming the lever otherwise."""
+    latents, context, *stride = text.split(":")
+    if latents not in FLOW_LATENTS or context not in ("0", "1") or len(stride) > 1 or not all(
+            k.isdigit() and int(k) >= 1 for k in stride):
+        raise argparse.ArgumentTypeError(f"lever {text!r}: expected LATENTS:CONTEXT[:STRIDE] with LATENTS one of "
+                                         f"{list(FLOW_LATENTS)}, CONTEXT 0 or 1 and STRIDE an integer >= 1")
+    return latents, int(context), int(stride[0]) if stride else 1
 
 
 def parse_flow(text: str) -> tuple[str, Path]:
@@ -76,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", type=Path, required=True, help="VLA dataset folder (stage 3's samples)")
     parser.add_argument("--intent", type=Path, required=True, help="the intent CVAE whose latents the flows use")
-    parser.add_argument("--levers", type=parse_lever, nargs="*", default=[("prior", 1)])
+    parser.add_argument("--levers", type=parse_lever, nargs="*", default=[("prior", 1, 1)],
+                        help="LATENTS:CONTEXT[:STRIDE] (STRIDE: MotionGeneratorConfig.frame_stride, default 1)")
     parser.add_argument("--flows", type=parse_flow, nargs="*", default=[], help="NAME=PATH rows of trained flows")
     parser.add_argument("--context-dropout", type=float, default=0.0,
                         help="MotionChunkLoss.context_dropout of the levers with context (row names get _drop<p>)")
@@ -101,16 +105,18 @@ def main(argv: list[str] | None = None) -> int:
         evaluate_row(report, name, path, intent, tracker, args)
     if args.levers:
         prior, posterior = cached_latents(intent, dataset, args.out / "latents.safetensors")
-    for latents, context in args.levers:
+    for latents, context, stride in args.levers:
         dropout = args.context_dropout if context else 0.0
-        name = f"{latents}_ctx{context}" + (f"_drop{dropout:g}" if dropout else "")
+        name = f"{latents}_ctx{context}" + (f"_drop{dropout:g}" if dropout else "") + (
+            f"_stride{stride}" if stride > 1 else "")
         path = args.out / f"flow_{name}.safetensors"
         if not path.is_file():
             config = SystemTrainingConfig(flow_steps=args.steps, batch_size=args.batch_size,
                                           flow_context_frames=context, flow_latents=latents,
-                                          flow_context_dropout=dropout)
+                                          flow_context_dropout=dropout, flow_frame_stride=stride, finetune_steps=0)
             start = time.perf_counter()
-            data = flow_dataset(dataset, choose_latents(latents, prior, posterior), context_frames=context)
+            data = flow_dataset(dataset, choose_latents(latents, prior, posterior), context_frames=context,
+                                frame_stride=stride)
             flow, curve = train_flow_stage(data, config, CSVLogger(exp_name=name, log_dir=str(args.out / "logs")))
             flow.save(path)
             report["rows"][name] = {"train_seconds": round(time.perf_counter() - start, 1),

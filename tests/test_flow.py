@@ -13,7 +13,7 @@ from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.envs.tracking import reference_features
 from physiflow.losses.flow import AutoregressiveLoss, DDPMLoss, FlowMatchingLoss
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
-from physiflow.modules.chunking import heading_to_world, world_to_heading_state
+from physiflow.modules.chunking import heading_to_world, interpolate_tokens, world_to_heading_state
 from physiflow.modules.flow import MotionAutoregressive, MotionDDPM, MotionFlowMatcher, MotionGeneratorConfig
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
@@ -458,3 +458,38 @@ def test_context_dropout_puts_the_frame_before_at_the_state_in_training_only(dat
         FlowMatchingLoss(MotionFlowMatcher(TINY), context_dropout=0.5)
     with pytest.raises(ValueError, match=r"context_dropout must be in \[0, 1\]"):
         FlowMatchingLoss(flow, context_dropout=1.5)
+
+
+def test_a_strided_flow_plans_a_longer_chunk_from_as_many_tokens_and_fills_in_the_frames_between(data, tmp_path):
+    motions = [synthesize("turn_left", seed=0), synthesize("raise_arm", seed=0)]
+    strided = motion_chunk_dataset(motions, stride=3, frame_stride=5)
+    windows, valid = motions[0].clip.future_windows(50, frame="heading")  # the tokens: frames 5, 10, ..., 50 ahead
+    first = strided[strided["episode"] == 0]
+    np.testing.assert_array_equal(first["motion_mask"].numpy(), valid[::3][: len(first)][:, 4::5])
+    np.testing.assert_allclose(first["motion"].numpy(), windows[::3][: len(first)][:, 4::5], atol=1e-5)
+    config = dataclasses.replace(TINY, frame_stride=5)
+    assert config.chunk_frames == 50
+    flow = MotionFlowMatcher(config)
+    flow.fit_normalizer(strided)
+    z, state = strided["z_vl"][:4], strided["state"][:4]
+    torch.manual_seed(0)
+    tokens = flow.sample(z, state)
+    torch.manual_seed(0)
+    chunk = flow(z, state)  # what the planner executes: the 50 Hz chunk
+    assert tokens.shape == (4, 10, 38) and chunk.shape == (4, 50, 38)
+    torch.testing.assert_close(chunk[:, 4::5], interpolate_tokens(tokens, state, 5)[:, 4::5])
+    torch.testing.assert_close(chunk[:, 4::5, 9:], tokens[:, :, 9:])  # the tokens are its every fifth frame
+    torch.testing.assert_close(chunk[:, 1, 9:], state[:, 9:] + 0.4 * (tokens[:, 0, 9:] - state[:, 9:]))  # between
+    halves = chunk[..., 3:9].reshape(4, 50, 2, 3)
+    torch.testing.assert_close(halves.norm(dim=-1), torch.ones(4, 50, 2))  # rotations stay orthonormal
+    assert torch.isfinite(FlowMatchingLoss(flow)(strided[:8])["loss_flow"])
+    loaded = MotionFlowMatcher.load(flow.save(tmp_path / "strided.safetensors"))
+    assert loaded.config.frame_stride == 5
+    torch.manual_seed(0)
+    torch.testing.assert_close(loaded(z, state), chunk)
+    assert interpolate_tokens(tokens, state, 1) is tokens
+    with pytest.raises(ValueError, match="frame_stride must be >= 1"):
+        MotionGeneratorConfig(frame_stride=0)
+    tracker = MotionTracker(TrackerConfig(student_dim=465 + 41, teacher_dim=8, hidden=(16,), anchor_observation="none"))
+    with pytest.raises(ValueError, match=r"flow: stage 4 needs consecutive motion frames \(frame_stride=1\)"):
+        PhysicsAwareFinetuneLoss(flow, tracker)

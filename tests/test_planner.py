@@ -144,6 +144,29 @@ def test_eval_planner_reports_the_ceilings_and_the_latent_figures(tiny_system_fo
     assert "ceiling_posterior" in capsys.readouterr().out
 
 
+def test_a_strided_planner_runs_through_the_hierarchy_and_the_planner_evaluation(make_tiny_brains, tmp_path):
+    import dataclasses
+
+    from physiflow.eval.__main__ import main
+    from physiflow.modules.flow import MotionFlowMatcher
+    from physiflow.modules.system import PhysiFlowSystem
+    from physiflow.trainers.system import SystemTrainingConfig
+
+    intent, flow, tracker = make_tiny_brains()
+    flow = MotionFlowMatcher(dataclasses.replace(flow.config, frame_stride=5))  # 10 tokens, 1 s planned
+    folder = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow).save(tmp_path / "system")
+    system = PhysiFlowSystem.load(folder)
+    assert system.hierarchy.horizon == 50 and system.flow.config.frame_stride == 5  # a plan holds the 50 Hz chunk
+    out = tmp_path / "planner.json"
+    assert main(["planner", "--system", str(folder), "--episodes", "1", "--tasks", "turn_left", "--workers", "1",
+                 "--out", str(tmp_path / "data"), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["horizon"] == 50 and result["z_sensitivity"] > 0 and math.isfinite(result["z_follow"])
+    with pytest.raises(ValueError, match="flow_frame_stride=5 needs finetune_steps=0"):
+        SystemTrainingConfig(flow_frame_stride=5)
+    SystemTrainingConfig(flow_frame_stride=5, finetune_steps=0)
+
+
 def test_eval_planner_refuses_bad_input_before_any_work(tiny_system_folder, tmp_path, capsys):
     from physiflow.eval.__main__ import main
 

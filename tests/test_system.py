@@ -319,7 +319,7 @@ def test_a_damaged_system_folder_is_refused_naming_the_file(system, tmp_path):
     payload["hierarchy"]["horizon"] = 12
     payload["hierarchy"]["execute"] = 5
     index.write_text(json.dumps(payload))
-    with pytest.raises(ValueError, match=r"flow\.horizon = 10 \(system\.json: 12\)"):
+    with pytest.raises(ValueError, match=r"flow\.chunk_frames = 10 \(system\.json: horizon 12\)"):
         PhysiFlowSystem.load(folder)
 
 

@@ -109,6 +109,20 @@ def test_an_episodes_motion_is_rebuilt_from_its_samples(tmp_path, config):
         np.testing.assert_allclose(before, dataset.episode_motion(episode["episode"]).state[back], atol=1e-4)
     with pytest.raises(ValueError, match="episode 7 is not in the dataset"):
         dataset.episode_motion(7)
+    motion, mask = dataset.motion_tokens(1)  # a consecutive generator's targets: the recorded windows
+    assert torch.equal(motion, dataset.data["motion"]) and torch.equal(mask, dataset.data["motion_mask"])
+    recomputed, valid = dataset.future_frames(10)
+    assert torch.equal(valid, mask)
+    torch.testing.assert_close(recomputed[valid], motion[valid], atol=1e-4, rtol=0)
+    tokens, valid = dataset.motion_tokens(5)  # a strided generator's: frames 5, 10, ..., 50 after each state
+    assert tokens.shape == motion.shape and valid.any() and not valid.all()  # the last second runs past the end
+    for episode in dataset.episodes:
+        rows = dataset.episode_rows(episode["episode"])
+        clip = dataset.episode_motion(episode["episode"])
+        windows, inside = clip.future_windows(50, frame="heading")
+        frames = dataset.data["frame"][rows].numpy()
+        np.testing.assert_array_equal(valid[rows].numpy(), inside[frames][:, 4::5])
+        np.testing.assert_allclose(tokens[rows].numpy(), windows[frames][:, 4::5], atol=1e-4)
 
 
 def test_odometry_of_the_samples_matches_the_scene_env(tmp_path, config):

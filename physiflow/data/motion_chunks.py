@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from physiflow.modules.chunking import frames_before
+from physiflow.modules.chunking import frames_after, frames_before
 from physiflow.motion.synth import SynthesizedMotion
 from physiflow.motion.tasks import NUM_TASKS, task_id
 
@@ -23,24 +23,25 @@ def task_latents(dim: int = 256, *, seed: int = 0) -> torch.Tensor:
 
 
 def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int = 10, stride: int = 5,
-                         latents: torch.Tensor | None = None) -> TensorDict:
+                         frame_stride: int = 1, latents: torch.Tensor | None = None) -> TensorDict:
     """Windows every ``stride`` frames of each motion: keys ``z_vl``, ``state`` (heading frame),
-    ``state_world``, ``motion`` ``[H, 38]`` (heading frame of s_t), ``motion_mask``, ``task_id``, ``episode``
+    ``state_world``, ``motion`` ``[H, 38]`` (heading frame of s_t: the frames ``frame_stride, 2 * frame_stride,
+    ...`` after it, a generator's tokens for its ``frame_stride``), ``motion_mask``, ``task_id``, ``episode``
     and ``previous`` ``[1, 38]`` (the frame before s_t, same frame: a motion-context generator's input)."""
     latents = task_latents() if latents is None else latents
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("state", "state_world", "motion", "mask", "task", "episode",
                                                     "previous")}
     for episode, motion in enumerate(motions):
         clip = motion.clip
-        windows, valid = clip.future_windows(horizon, frame="heading")
         frames = np.arange(0, clip.num_frames - 1, stride)
+        states = torch.as_tensor(clip.state, dtype=torch.float32)
+        windows, valid = frames_after(states, torch.as_tensor(frames), horizon, stride=frame_stride)
         parts["state"].append(clip.state_heading[frames])
         parts["state_world"].append(clip.state[frames])
-        parts["motion"].append(windows[frames])
-        parts["mask"].append(valid[frames])
+        parts["motion"].append(windows.numpy())
+        parts["mask"].append(valid.numpy())
         parts["task"].append(np.full(len(frames), task_id(motion.metadata["task"])))
         parts["episode"].append(np.full(len(frames), episode))
-        states = torch.as_tensor(clip.state, dtype=torch.float32)
         parts["previous"].append(frames_before(states, torch.as_tensor(frames), 1).numpy())
     task = torch.as_tensor(np.concatenate(parts["task"]))
     data = {

@@ -47,7 +47,7 @@ from physiflow.envs.scene_layout import (
     set_camera,
 )
 from physiflow.modules.checkpoint import read_json
-from physiflow.modules.chunking import ODOMETRY_DIM, frames_before, heading_to_world, odometry
+from physiflow.modules.chunking import ODOMETRY_DIM, frames_after, frames_before, heading_to_world, odometry
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.synth import check_path_wander
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
@@ -327,6 +327,27 @@ class VLADataset:
             rows = self.episode_rows(e["episode"])
             out[rows] = frames_before(self._episode_states(e["episode"]), self.data["frame"][rows], count)
         return out
+
+    def future_frames(self, count: int, *, stride: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(motion [N, count, 38], mask [N, count])``: the executed 50 Hz motion's frames ``stride, 2 * stride,
+        ..., count * stride`` after each sample's state, in its heading frame as ``motion`` is, and whether each
+        lies inside the episode (:func:`~physiflow.modules.chunking.frames_after`; ``stride = 1`` and
+        ``count = horizon``: ``motion`` and ``motion_mask`` themselves). A strided generator's targets
+        (:attr:`~physiflow.modules.flow.MotionGeneratorConfig.frame_stride`)."""
+        out = torch.zeros(len(self), count, self.data["state"].shape[-1])
+        valid = torch.zeros(len(self), count, dtype=torch.bool)
+        for e in self.episodes:
+            rows = self.episode_rows(e["episode"])
+            out[rows], valid[rows] = frames_after(self._episode_states(e["episode"]), self.data["frame"][rows], count,
+                                                  stride=stride)
+        return out, valid
+
+    def motion_tokens(self, stride: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        """A generator's targets ``(motion [N, H, 38], mask [N, H])`` for its ``frame_stride`` (H the dataset's
+        horizon): the recorded ``motion`` and ``motion_mask`` at stride 1, else :meth:`future_frames`."""
+        if stride == 1:
+            return self.data["motion"].clone(), self.data["motion_mask"].clone()
+        return self.future_frames(self.data["motion"].shape[1], stride=stride)
 
     def episode_motion(self, episode: int) -> MotionClip:
         """The 50 Hz motion the episode executed, rebuilt from its samples' world states and future windows

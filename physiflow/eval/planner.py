@@ -86,7 +86,8 @@ def z_sensitivity(flow, states: torch.Tensor, motion: torch.Tensor, mask: torch.
                   previous: torch.Tensor | None = None, seed: int = 0) -> float:
     """Chunk error (mean absolute, valid frames) from true ``states [N, 38]`` (heading frame; for a
     motion-context flow with the true frames before them, ``previous [N, K, 38]``) against the true
-    ``motion [N, H, 38]`` with the latents shuffled across samples, divided by the error with ``z [N, D]``
+    motion tokens ``[N, H, 38]`` (:meth:`VLADataset.motion_tokens`) with the latents shuffled across samples,
+    divided by the error with ``z [N, D]``
     itself; the same sampling noise in both."""
     shuffled = z[torch.randperm(len(z), generator=torch.Generator().manual_seed(seed))]
 
@@ -111,7 +112,7 @@ def z_follow(flow, intent, samples: TensorDict, states: torch.Tensor, z: torch.T
 
     def executed(latents):
         torch.manual_seed(seed)
-        return flow.sample(latents, states, previous)[:, execute - 1]
+        return flow(latents, states, previous)[:, execute - 1]  # the 50 Hz chunk
 
     def decoded(latents):
         return intent.destandardize(intent.decode(latents, text))[:, :execute].sum(dim=1)
@@ -148,7 +149,8 @@ def evaluate_planner(system, out: str | Path, *, episodes: int = 27, seed: int =
     for key in ("penetrating_frames", "max_stance_slide_m", "jerk_p99"):
         result[f"posterior_{key}"] = float(np.mean([r[key] for r in result["episodes_posterior"]]))
     data = dataset.data
-    states, motion, mask = data["state_heading"], data["motion"], data["motion_mask"].float()
+    motion, mask = dataset.motion_tokens(getattr(flow.config, "frame_stride", 1))
+    states, mask = data["state_heading"], mask.float()
     context = flow.config.context_frames
     previous = dataset.previous_frames(context) if context else None
     result["z_sensitivity"] = z_sensitivity(flow, states, motion, mask, latents["posterior"], previous=previous,

@@ -26,14 +26,15 @@ from physiflow.modules.system import PhysiFlowSystem
 
 
 class FlowSampler(nn.Module):
-    """The flow model's sampler with the noise as an input: ``(z, state, noise) -> chunk``."""
+    """The flow model's sampler with the noise as an input: ``(z, state, noise) -> chunk`` (the 50 Hz chunk,
+    :meth:`~physiflow.modules.flow.MotionFlowMatcher.chunk` of the sampled tokens)."""
 
     def __init__(self, flow: nn.Module, *, steps: int | None = None):
         super().__init__()
         self.flow, self.steps = flow, steps or flow.config.sample_steps
 
     def forward(self, z: torch.Tensor, state: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        return self.flow.sample(z, state, steps=self.steps, noise=noise)
+        return self.flow.chunk(self.flow.sample(z, state, steps=self.steps, noise=noise), state)
 
 
 class MeanAction(nn.Module):

@@ -45,6 +45,9 @@ class PhysicsAwareFinetuneLoss(LossModule):
     def __init__(self, flow, tracker: MotionTracker, *, flow_weight: float = 1.0, tracking_weight: float = 1.0,
                  sample_steps: int = 4, frames: int = 5, state_noise: StateNoise | None = None):
         super().__init__()
+        if getattr(flow.config, "frame_stride", 1) != 1:
+            raise ValueError(f"flow: stage 4 needs consecutive motion frames (frame_stride=1), the model has "
+                             f"frame_stride={flow.config.frame_stride}")
         self.flow = flow
         self.student = copy.deepcopy(tracker).requires_grad_(False).eval().deterministic_student()
         self.student_key = tracker.student_key

@@ -1,7 +1,8 @@
 """From 10 Hz motion chunks to a 50 Hz reference stream.
 
 A generator produces, at 10 Hz, a chunk of ``H = 10`` frames at 50 Hz in the heading frame of the state it
-was conditioned on. :func:`heading_to_world` places a chunk in the world; the hierarchy
+was conditioned on (a strided generator: ``H`` tokens ``stride`` frames apart, :func:`interpolate_tokens` fills
+in the 50 Hz frames between them). :func:`heading_to_world` places a chunk in the world; the hierarchy
 (:class:`~physiflow.modules.hierarchy.HierarchicalPolicy`) executes the first ``execute = 5`` frames of each
 chunk (the next chunk arrives after 5 frames), optionally fusing the overlapping frames of the previous chunk
 into the new one with linearly decaying weights (:func:`fuse_chunks`).
@@ -50,6 +51,38 @@ def frames_before(states_world: torch.Tensor, frames: torch.Tensor, count: int) 
         raise ValueError(f"frames_before: count must be >= 1, got {count}")
     back = (frames[:, None] - torch.arange(1, count + 1, device=frames.device)[None]).clamp_min(0)  # [n, count]
     return world_to_frame(states_world[back], states_world[frames])
+
+
+def frames_after(states_world: torch.Tensor, frames: torch.Tensor, count: int, *,
+                 stride: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(future [n, count, 38], valid [n, count])``: the states of ``states_world [T, 38]`` (one motion at 50 Hz)
+    ``stride, 2 * stride, ..., count * stride`` frames after each of ``frames [n]`` (indices), in the heading
+    frame of the state at that frame; past the motion's end zero and not ``valid`` (nothing padded silently).
+    With ``stride = 1`` the ``future_windows`` the VLA dataset records; a strided generator's targets
+    (:attr:`~physiflow.modules.flow.MotionGeneratorConfig.frame_stride`)."""
+    if count < 1 or stride < 1:
+        raise ValueError(f"frames_after: count and stride must be >= 1, got {count} and {stride}")
+    ahead = frames[:, None] + stride * torch.arange(1, count + 1, device=frames.device)[None]  # [n, count]
+    valid = ahead < states_world.shape[0]
+    future = world_to_frame(states_world[ahead.clamp_max(states_world.shape[0] - 1)], states_world[frames])
+    return torch.where(valid[..., None], future, torch.zeros_like(future)), valid
+
+
+def interpolate_tokens(tokens: torch.Tensor, state: torch.Tensor, stride: int) -> torch.Tensor:
+    """A strided generator's motion tokens ``[B, H, 38]`` (frames ``stride`` apart after ``state [B, 38]``, both
+    in one frame) -> the 50 Hz chunk ``[B, H * stride, 38]``: every frame between two tokens (and between the
+    state and the first token) linearly interpolated, the 6D rotations re-orthonormalised. ``stride = 1``
+    returns ``tokens``."""
+    if stride < 1:
+        raise ValueError(f"interpolate_tokens: stride must be >= 1, got {stride}")
+    if stride == 1:
+        return tokens
+    knots = torch.cat([state[:, None], tokens], dim=1)  # [B, H + 1, 38]
+    weight = torch.arange(1, stride + 1, dtype=tokens.dtype, device=tokens.device)[:, None] / stride  # [stride, 1]
+    frames = knots[:, :-1, None] + weight * (knots[:, 1:, None] - knots[:, :-1, None])  # [B, H, stride, 38]
+    frames = frames.reshape(tokens.shape[0], -1, tokens.shape[-1])
+    rotation = matrix_to_rot6d(rot6d_to_matrix(frames[..., 3:9]))
+    return torch.cat([frames[..., :3], rotation, frames[..., 9:]], dim=-1)
 
 
 ODOMETRY_DIM = 4

@@ -4,7 +4,9 @@ Tokens ``[z_vl, s_t, m_1 ... m_H]`` (z_vl ``[B, 256]``, state s_t ``[B, 38]`` an
 all in the robot's heading frame: x, y relative to the robot, height absolute, orientation relative to
 its heading) — the paper's contract — or, with ``context_frames = K > 0``, ``[z_vl, s_t, p_1 ... p_K, m_1 ... m_H]``
 with the K frames before s_t (``previous [B, K, 38]``, newest first, same frame), so that the motion's velocity
-is an input instead of something the latent or the pose must imply. They are projected to the decoder width
+is an input instead of something the latent or the pose must imply. With ``frame_stride = k > 1`` the motion
+tokens are the frames ``k, 2k, ..., Hk`` after s_t (a longer plan from as many tokens) and ``forward`` fills in
+the 50 Hz frames between them. They are projected to the decoder width
 and processed by ``transformers.GemmaModel`` over ``inputs_embeds``. Three generators share this backbone at
 the same size:
 
@@ -32,6 +34,7 @@ from torch import nn
 from transformers import DynamicCache, GemmaConfig, GemmaModel
 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.modules.chunking import interpolate_tokens
 from physiflow.robot.conventions import STATE_DIM
 
 
@@ -61,8 +64,14 @@ class MotionGeneratorConfig:
     # motion context: the frames before s_t as tokens after it (0: the paper's [z_vl, s_t, m]; 1: the frame
     # before, i.e. the motion's velocity, which the hierarchy keeps as its previous reference frame)
     context_frames: int = 0
+    # 50 Hz frames between motion tokens: 1 = the paper's H consecutive frames (0.2 s planned); 5 = tokens at 10 Hz
+    # (1 s planned), so that where the motion goes within a chunk depends on the intent and not on the pose alone.
+    # ``forward`` returns the 50 Hz chunk [H * frame_stride, 38] (interpolate_tokens); ``sample`` the tokens
+    frame_stride: int = 1
 
     def __post_init__(self):
+        if self.frame_stride < 1:
+            raise ValueError(f"frame_stride must be >= 1 (50 Hz frames between motion tokens), got {self.frame_stride}")
         if self.context_frames not in (0, 1):
             raise ValueError(f"context_frames must be 0 or 1 (the hierarchy keeps one previous reference frame), "
                              f"got {self.context_frames}")
@@ -85,6 +94,11 @@ class MotionGeneratorConfig:
     def paper_scale(cls) -> MotionGeneratorConfig:
         return cls(hidden_size=1024, num_layers=18, num_heads=8, num_kv_heads=1, head_dim=256,
                    intermediate_size=4096, time_embed_dim=256, sample_steps=10)
+
+    @property
+    def chunk_frames(self) -> int:
+        """50 Hz frames of the chunk ``forward`` returns: ``horizon * frame_stride``."""
+        return self.horizon * self.frame_stride
 
     @property
     def prefix_length(self) -> int:
@@ -317,6 +331,7 @@ class _GemmaMotionBackbone(nn.Module):
         raw.setdefault("noise_prior", "white")  # and those from before the noise prior, white noise
         raw.setdefault("noise_prior_rank", None)
         raw.setdefault("context_frames", 0)  # and those from before motion context, the paper's tokens
+        raw.setdefault("frame_stride", 1)  # and those from before strided tokens, consecutive frames
         return load_weights(cls(config_from_dict(MotionGeneratorConfig, raw, source=path)), path).to(device).eval()
 
     def as_module(self, *, in_keys=None, out_keys=("motion_chunk",)) -> TensorDictModule:
@@ -327,6 +342,17 @@ class _GemmaMotionBackbone(nn.Module):
             raise ValueError(f"as_module: in_keys {list(in_keys)} must name the latent, the state"
                              + (" and the previous frames" if self.config.context_frames else ""))
         return TensorDictModule(self, in_keys=list(in_keys), out_keys=list(out_keys))
+
+    def chunk(self, tokens: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The 50 Hz chunk ``[B, chunk_frames, 38]`` of sampled motion ``tokens [B, H, 38]`` after ``state [B, 38]``
+        (heading frame): the tokens themselves, or with ``frame_stride > 1`` the frames between them interpolated
+        (:func:`~physiflow.modules.chunking.interpolate_tokens`)."""
+        return interpolate_tokens(tokens, state, self.config.frame_stride)
+
+    def forward(self, z_vl: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
+        """The planner's call: ``z_vl [B, D]``, ``state [B, 38]`` (heading frame) -> the 50 Hz chunk
+        ``[B, chunk_frames, 38]`` (:meth:`chunk` of :meth:`sample`)."""
+        return self.chunk(self.sample(z_vl, state, previous), state)
 
     def run(self, embeds: torch.Tensor, **kwargs):
         return self.decoder(inputs_embeds=embeds, **kwargs)
@@ -363,7 +389,7 @@ def _check_inputs(z: torch.Tensor, state: torch.Tensor, config: MotionGeneratorC
 
 
 class MotionFlowMatcher(_GemmaMotionBackbone):
-    """Conditional flow matching over motion chunks; ``forward(z_vl, state) -> chunk [B, H, 38]``.
+    """Conditional flow matching over motion chunks; ``forward(z_vl, state) -> chunk [B, chunk_frames, 38]``.
 
     As a TensorDict module: ``flow.as_module(in_keys=("z_vl", "state"), out_keys=("motion_chunk",))``.
     """
@@ -417,9 +443,6 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
                 v = 0.5 * (v + v_next)
             x = self.path.euler_step(x, v, dt)
         return self.normalizer.motion_inverse(x, state)
-
-    def forward(self, z_vl: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
-        return self.sample(z_vl, state, previous)
 
 
 def cosine_betas(steps: int, *, s: float = 0.008) -> torch.Tensor:
@@ -508,9 +531,6 @@ class MotionDDPM(_GemmaMotionBackbone):
         x0, eps = self._denoise(x, k, z, state, previous)
         return torch.sqrt(prev) * x0 + torch.sqrt(1 - prev) * eps
 
-    def forward(self, z_vl: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
-        return self.sample(z_vl, state, previous)
-
 
 class MotionAutoregressive(_GemmaMotionBackbone):
     """Autoregressive baseline: causal Gemma; frame k is predicted from z, s_t and frames 1..k-1 (no noise:
@@ -539,6 +559,3 @@ class MotionAutoregressive(_GemmaMotionBackbone):
             frame = self.head(out.last_hidden_state[:, -1:])
             frames.append(frame)
         return self.normalizer.motion_inverse(torch.cat(frames, dim=1), state)
-
-    def forward(self, z_vl: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None) -> torch.Tensor:
-        return self.sample(z_vl, state, previous)

@@ -100,7 +100,8 @@ class PhysiFlowSystem:
         self.intent, self.tracker, self.flow = intent.eval(), tracker, flow
         self.flow_no_stage4, self.leverb = flow_no_stage4, leverb
         self.intent_no_curriculum, self.flow_no_curriculum = intent_no_curriculum, flow_no_curriculum
-        self.hierarchy = hierarchy or HierarchyConfig(latent_dim=intent.config.latent_dim)
+        chunk = {} if flow is None else {"horizon": flow.config.chunk_frames}  # the 50 Hz frames a plan holds
+        self.hierarchy = hierarchy or HierarchyConfig(latent_dim=intent.config.latent_dim, **chunk)
         self.siglip = siglip
         self.tokenizer = load_tokenizer(siglip)
 
@@ -200,9 +201,11 @@ def _check_brains_match(brains: dict, hierarchy: HierarchyConfig, source: Path) 
     wrong = []
     for name, brain in brains.items():
         config = getattr(brain, "config", None)
-        for field in ("latent_dim", "horizon"):
-            value = getattr(config, field, None)
+        # a generator's plan is its 50 Hz chunk (chunk_frames); another brain's horizon is its own window
+        sizes = {"latent_dim": "latent_dim", "horizon": "chunk_frames" if hasattr(config, "chunk_frames") else None}
+        for field, attribute in sizes.items():
+            value = getattr(config, attribute, None) if attribute else None
             if value is not None and value != getattr(hierarchy, field):
-                wrong.append(f"{name}.{field} = {value} (system.json: {getattr(hierarchy, field)})")
+                wrong.append(f"{name}.{attribute} = {value} (system.json: {field} {getattr(hierarchy, field)})")
     if wrong:
         raise ValueError(f"{source}: brains that do not match the system's hierarchy: {wrong}")

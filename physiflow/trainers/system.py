@@ -77,6 +77,7 @@ class SystemTrainingConfig:
     flow_steps: int = 600
     flow_context_frames: int = 0  # MotionGeneratorConfig.context_frames (0: the paper's [z_vl, s_t, m] tokens)
     flow_context_dropout: float = 0.0  # MotionChunkLoss.context_dropout of stage 3 (context_frames > 0 only)
+    flow_frame_stride: int = 1  # MotionGeneratorConfig.frame_stride (1: the paper's consecutive frames; 5: 1 s planned)
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
     flow_noise_joints: float = 0.02  # StateNoise of stages 3 and 4 (rad, m, rad; all 0 = off, the paper's)
     flow_noise_height: float = 0.01
@@ -100,6 +101,9 @@ class SystemTrainingConfig:
             raise ValueError(f"flow_latents must be one of {list(FLOW_LATENTS)}, got {self.flow_latents!r}")
         if self.finetune_episodes < 0:
             raise ValueError(f"finetune_episodes must be >= 0 (0 = every episode), got {self.finetune_episodes}")
+        if self.flow_frame_stride > 1 and self.finetune_steps > 0:
+            raise ValueError(f"flow_frame_stride={self.flow_frame_stride} needs finetune_steps=0: stage 4's tracking "
+                             "loss is built for consecutive frames (flow_frame_stride=1)")
         self.state_noise()  # validates the noise fields
 
     def state_noise(self) -> StateNoise:
@@ -150,14 +154,15 @@ def choose_latents(which: str, prior: torch.Tensor, posterior: torch.Tensor, *, 
     return torch.where(pick[:, None], posterior, prior).detach()
 
 
-def flow_dataset(dataset: VLADataset, z: torch.Tensor, *, context_frames: int = 0) -> TensorDict:
+def flow_dataset(dataset: VLADataset, z: torch.Tensor, *, context_frames: int = 0, frame_stride: int = 1) -> TensorDict:
     """Stage-3 samples ``(z_vl, state (heading), motion [H, 38], motion_mask, task_id)`` of a VLA dataset, and
     with ``context_frames = K > 0`` the frames before each state, ``previous [K, 38]``
-    (:meth:`VLADataset.previous_frames`)."""
+    (:meth:`VLADataset.previous_frames`). With ``frame_stride = k > 1`` the motion is the frames ``k, 2k, ...,
+    Hk`` after each state (:meth:`VLADataset.motion_tokens`), a strided generator's tokens."""
     data = dataset.data
-    out = TensorDict({"z_vl": z.detach(), "state": data["state_heading"].clone(), "motion": data["motion"].clone(),
-                      "motion_mask": data["motion_mask"].clone(), "task_id": data["task_id"].clone()},
-                     batch_size=[len(z)])
+    motion, mask = dataset.motion_tokens(frame_stride)
+    out = TensorDict({"z_vl": z.detach(), "state": data["state_heading"].clone(), "motion": motion,
+                      "motion_mask": mask, "task_id": data["task_id"].clone()}, batch_size=[len(z)])
     return out.set("previous", dataset.previous_frames(context_frames)) if context_frames else out
 
 
@@ -184,7 +189,8 @@ def stage4_samples(tracker: MotionTracker, dataset: VLADataset, z: torch.Tensor,
 def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tuple[MotionFlowMatcher, list]:
     """Stage 3: a new flow model trained on ``data`` (:func:`flow_dataset`); ``(the model, its loss curve)``."""
     sizes = MotionGeneratorConfig.paper_scale() if config.paper_scale_flow else MotionGeneratorConfig.compact()
-    flow = MotionFlowMatcher(dataclasses.replace(sizes, context_frames=config.flow_context_frames))
+    flow = MotionFlowMatcher(dataclasses.replace(sizes, context_frames=config.flow_context_frames,
+                                                 frame_stride=config.flow_frame_stride))
     noise = config.state_noise()
     flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
     loss = FlowMatchingLoss(flow, state_noise=noise, context_dropout=config.flow_context_dropout)
@@ -263,13 +269,15 @@ def train_stages_2_to_4(samples: TensorDictBase, dataset: VLADataset, tracker: M
     if config.flow is not None and curriculum:
         flow = MotionFlowMatcher.load(config.flow)
     else:
-        data = flow_dataset(dataset, z, context_frames=config.flow_context_frames)
+        data = flow_dataset(dataset, z, context_frames=config.flow_context_frames,
+                            frame_stride=config.flow_frame_stride)
         flow, curves[f"flow_curve{suffix}"] = train_flow_stage(data, config, logger, suffix)
     clock.lap(f"stage3_flow{suffix}")
     flow_no_stage4 = copy.deepcopy(flow)
-    stage4 = stage4_samples(tracker, dataset, z, episodes=config.finetune_episodes,
-                            context_frames=flow.config.context_frames)
-    curves[f"stage4_curve{suffix}"] = train_stage4(flow, tracker, stage4, config, logger)
+    if config.finetune_steps > 0:  # (0: no stage 4, and no tracker rollouts for it)
+        stage4 = stage4_samples(tracker, dataset, z, episodes=config.finetune_episodes,
+                                context_frames=flow.config.context_frames)
+        curves[f"stage4_curve{suffix}"] = train_stage4(flow, tracker, stage4, config, logger)
     clock.lap(f"stage4_finetune{suffix}")
     return intent, flow.eval(), flow_no_stage4.eval(), curves
 
