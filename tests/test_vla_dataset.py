@@ -56,6 +56,23 @@ def test_interrupted_runs_leave_complete_episodes_and_resume(tmp_path, config):
         VLADataset(tmp_path / "missing")
 
 
+def test_a_first_run_cut_off_after_one_episode_leaves_a_readable_dataset(tmp_path, config, monkeypatch):
+    import physiflow.data.vla_dataset as vla
+
+    real = vla._episode_results
+
+    def cut_off(*args, **kwargs):
+        yield next(iter(real(*args, **kwargs)))
+        raise KeyboardInterrupt  # the machine goes down before the second episode
+
+    monkeypatch.setattr(vla, "_episode_results", cut_off)
+    with pytest.raises(KeyboardInterrupt):
+        generate_vla_dataset(tmp_path, config, progress=False)
+    dataset = VLADataset(tmp_path)  # no run ever finished, and the summary is there
+    assert [e["episode"] for e in dataset.episodes] == [0] and dataset.meta["episodes"] == 1
+    assert dataset.scene_views["image_size"] == config.image_size and len(dataset.data) > 0
+
+
 def test_readers_share_one_memory_mapped_join_rebuilt_when_the_index_changes(tmp_path, config):
     from tensordict import MemoryMappedTensor
 

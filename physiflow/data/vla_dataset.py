@@ -204,13 +204,20 @@ def generate_vla_dataset(root: str | Path, config: VLADatasetConfig | None = Non
     done = {e["episode"] for e in index["episodes"]}
     todo = [i for i in range(config.episodes) if i not in done]
     start, frames = time.perf_counter(), 0
+    _write_meta(root, config, index, frames, 0.0, workers)  # readable from the start, and once interrupted
     results = _episode_results(root, config, todo, tracker, workers)
     for meta in tqdm(results, total=len(todo), desc="VLA episodes", disable=not progress):
         index["episodes"].append(meta)
         index["episodes"].sort(key=lambda e: e["episode"])
         _write_json(root / INDEX, index)
         frames += meta["samples"]
-    elapsed = time.perf_counter() - start
+        _write_meta(root, config, index, frames, time.perf_counter() - start, workers)
+    return VLADataset(root)
+
+
+def _write_meta(root: Path, config: VLADatasetConfig, index: dict, frames: int, elapsed: float, workers: int) -> None:
+    """``meta.json`` (atomic): the config, the counts of the episodes listed in ``index`` and this run's
+    throughput so far (``frames`` new samples in ``elapsed`` s)."""
     tasks = [e["task"] for e in index["episodes"]]
     _write_json(root / META, {"config": asdict(config), "episodes": len(index["episodes"]),
                               "samples": sum(e["samples"] for e in index["episodes"]),
@@ -218,7 +225,6 @@ def generate_vla_dataset(root: str | Path, config: VLADatasetConfig | None = Non
                               "task_mix": {t: tasks.count(t) for t in TASKS}, "versions": _versions(),
                               "last_run": {"new_samples": frames, "seconds": elapsed, "workers": workers,
                                            "samples_per_s": frames / elapsed if elapsed > 0 else None}})
-    return VLADataset(root)
 
 
 def _read_index(root: Path) -> dict:
