@@ -150,7 +150,7 @@ def test_a_strided_planner_runs_through_the_hierarchy_and_the_planner_evaluation
     from physiflow.eval.__main__ import main
     from physiflow.modules.flow import MotionFlowMatcher
     from physiflow.modules.system import PhysiFlowSystem
-    from physiflow.trainers.system import SystemTrainingConfig
+    from physiflow.trainers.system import SystemTrainingConfig, plot_training
 
     intent, flow, tracker = make_tiny_brains()
     flow = MotionFlowMatcher(dataclasses.replace(flow.config, frame_stride=5))  # 10 tokens, 1 s planned
@@ -165,6 +165,8 @@ def test_a_strided_planner_runs_through_the_hierarchy_and_the_planner_evaluation
     with pytest.raises(ValueError, match="flow_frame_stride=5 needs finetune_steps=0"):
         SystemTrainingConfig(flow_frame_stride=5)
     SystemTrainingConfig(flow_frame_stride=5, finetune_steps=0)
+    plot_training({"flow_curve": [1.0, 0.5]}, tmp_path / "training.png")  # no stage 4 (finetune_steps=0)
+    assert (tmp_path / "training.png").stat().st_size > 0
 
 
 def test_eval_planner_refuses_bad_input_before_any_work(tiny_system_folder, tmp_path, capsys):

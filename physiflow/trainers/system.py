@@ -327,7 +327,8 @@ def plot_training(report: dict, path: str | Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
-    flow, stage4 = report.get("flow_curve", []), report["stage4_curve"]  # no stage-3 curve for a reused flow
+    # no stage-3 curve for a reused flow, no stage-4 curve with finetune_steps=0
+    flow, stage4 = report.get("flow_curve", []), report.get("stage4_curve", [])
     ax[0].plot(flow, label="stage 3: flow matching")
     ax[0].plot(range(len(flow), len(flow) + len(stage4)), stage4, label="stage 4: flow + tracking")
     ax[0].set(xlabel="step", ylabel="loss", yscale="log")
