@@ -107,6 +107,8 @@ class _Generator:
     def sample(self, z, state, previous=None):
         return (state + self.gain * z)[:, None].repeat(1, 10, 1) + 0.01 * torch.randn(len(z), 10, 38)
 
+    __call__ = sample  # its 50 Hz chunk is its tokens (consecutive frames)
+
 
 def test_latent_sensitivity_is_one_for_a_planner_that_ignores_its_latent_and_more_for_one_that_copies_it():
     from physiflow.eval.planner import z_sensitivity
