@@ -20,6 +20,7 @@ pages instead of each holding a copy of every view.
 
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing
 import os
@@ -111,6 +112,7 @@ def _write_json(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+@functools.cache  # meta.json is rewritten after every episode; the installed versions do not change
 def _versions() -> dict[str, str | None]:
     out = {}
     for name in ("physiflow", "torch", "torchrl", "tensordict", "mujoco", "dm-control"):

@@ -202,9 +202,10 @@ def _check_brains_match(brains: dict, hierarchy: HierarchyConfig, source: Path) 
     for name, brain in brains.items():
         config = getattr(brain, "config", None)
         # a generator's plan is its 50 Hz chunk (chunk_frames); another brain's horizon is its own window
-        sizes = {"latent_dim": "latent_dim", "horizon": "chunk_frames" if hasattr(config, "chunk_frames") else None}
-        for field, attribute in sizes.items():
-            value = getattr(config, attribute, None) if attribute else None
+        generator = hasattr(config, "chunk_frames")
+        sizes = [("latent_dim", "latent_dim")] + ([("horizon", "chunk_frames")] if generator else [])
+        for field, attribute in sizes:
+            value = getattr(config, attribute, None)
             if value is not None and value != getattr(hierarchy, field):
                 wrong.append(f"{name}.{attribute} = {value} (system.json: {field} {getattr(hierarchy, field)})")
     if wrong:
