@@ -176,6 +176,45 @@ def test_rollouts_execute_the_first_frames_of_each_chunk_from_the_last_executed_
     torch.testing.assert_close(fused, weight * old + (1 - weight) * 0.5)
 
 
+def test_a_latent_function_is_read_before_every_chunk_from_the_state_it_starts_at():
+    def step_toward(z, state_heading):  # each chunk walks z's x metres per frame along the heading
+        chunk = state_heading[:, None].repeat(1, 10, 1)
+        chunk[..., 0] = z[:, :1] * torch.arange(1, 11, dtype=chunk.dtype)
+        return chunk
+
+    start = torch.zeros(1, 38)
+    start[:, 2], start[:, 3], start[:, 7] = 0.75, 1.0, 1.0
+    seen = []
+
+    def latent_of(state, chunk):  # walk to x = 1, read from where the robot is
+        seen.append((chunk, float(state[0, 0])))
+        return ((1.0 - state[:, :1]) / 10).expand(-1, 4)
+
+    x = rollout_chunks(step_toward, start, latent_of, chunks=3)[0, :, 0]
+    assert [c for c, _ in seen] == [0, 1, 2]
+    np.testing.assert_allclose([p for _, p in seen], [0.0, 0.5, 0.75], atol=1e-6)
+    torch.testing.assert_close(x[[4, 9, 14]], torch.tensor([0.5, 0.75, 0.875]))
+    fixed = rollout_chunks(step_toward, start, torch.full((1, 4), 0.1), chunks=3)
+    torch.testing.assert_close(rollout_chunks(step_toward, start, lambda s, c: torch.full((1, 4), 0.1), chunks=3),
+                               fixed)
+    with pytest.raises(ValueError, match="fuse"):
+        rollout_chunks(step_toward, start, latent_of, chunks=2, fuse=0.5)
+
+
+def test_oracle_chunks_carry_the_task_oracle_of_each_window_frame():
+    from physiflow.motion.tasks import ORACLE_DIM, task_oracle
+
+    motions = [synthesize("navigation_short", seed=1), synthesize("raise_arm", seed=0)]
+    oracle = motion_chunk_dataset(motions, stride=7, oracle=True)
+    assert oracle["z_vl"].shape == (len(oracle), ORACLE_DIM)
+    clip, first = motions[0].clip, oracle["episode"] == 0
+    frames = np.arange(0, clip.num_frames - 1, 7)
+    expected = task_oracle("navigation_short", motions[0].metadata, clip.root_pos[frames], clip.heading[frames])
+    np.testing.assert_allclose(oracle["z_vl"][first].numpy(), expected, atol=1e-6)
+    with pytest.raises(ValueError, match="latents"):
+        motion_chunk_dataset(motions, oracle=True, latents=torch.zeros(9, 4))
+
+
 def test_heading_frames_round_trip_and_rollout_shapes(data):
     world = heading_to_world(data["motion"][:4], data["state_world"][:4])
     clip = synthesize("turn_left", seed=0).clip

@@ -85,6 +85,28 @@ def test_task_goals_in_the_world_and_seen_from_the_robot():
                                                      np.array([np.pi / 2])), [[2.0, 0.0]], atol=1e-12)
 
 
+def test_task_oracle_holds_the_task_goal_side_and_chair_facing():
+    from physiflow.motion.tasks import NUM_TASKS, ORACLE_DIM, task_oracle
+
+    # a robot at (1, 1) facing +y: the target (1, 3) is 2 m ahead
+    nav = task_oracle("navigation_short", {"target_position": [1.0, 3.0]}, np.array([[1.0, 1.0]]),
+                      np.array([np.pi / 2]))
+    expected = np.zeros((1, ORACLE_DIM))
+    expected[0, 1], expected[0, NUM_TASKS : NUM_TASKS + 3] = 1.0, [2.0, 0.0, 1.0]
+    np.testing.assert_allclose(nav, expected, atol=1e-12)
+    arm = task_oracle("raise_arm", {"side": "right"}, np.zeros((2, 2)), np.zeros(2))
+    assert (arm[:, 8] == 1).all() and (arm[:, NUM_TASKS : NUM_TASKS + 3] == 0).all()
+    assert (arm[:, NUM_TASKS + 3] == -1).all()
+    circle = task_oracle("navigate_circle", {"item_position": [2.0, 0.0], "direction": -1}, np.zeros((1, 2)),
+                         np.zeros(1))
+    assert circle[0, NUM_TASKS + 3] == -1 and circle[0, NUM_TASKS] == 2.0
+    # a chair facing +x seen by a robot facing +y lies a quarter turn to its right
+    sit = task_oracle("navigate_sit", {"seat_position": [0.0, 1.0], "chair_yaw": 0.0}, np.zeros((1, 2)),
+                      np.array([np.pi / 2]))
+    np.testing.assert_allclose(sit[0, NUM_TASKS + 4 :], [0.0, -1.0], atol=1e-12)
+    np.testing.assert_allclose(sit[0, NUM_TASKS : NUM_TASKS + 2], [1.0, 0.0], atol=1e-12)
+
+
 def test_predicates_judge_what_the_instruction_names():
     """"turn left" and "walk forward" name no angle or distance: any turn or walk in the task's range succeeds;
     "turn around" succeeds either way round."""

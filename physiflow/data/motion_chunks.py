@@ -14,7 +14,7 @@ from tensordict import TensorDict
 
 from physiflow.modules.chunking import frames_after, frames_before
 from physiflow.motion.synth import SynthesizedMotion
-from physiflow.motion.tasks import NUM_TASKS, task_id
+from physiflow.motion.tasks import NUM_TASKS, task_id, task_oracle
 
 
 def task_latents(dim: int = 256, *, seed: int = 0) -> torch.Tensor:
@@ -23,14 +23,19 @@ def task_latents(dim: int = 256, *, seed: int = 0) -> torch.Tensor:
 
 
 def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int = 10, stride: int = 5,
-                         frame_stride: int = 1, latents: torch.Tensor | None = None) -> TensorDict:
-    """Windows every ``stride`` frames of each motion: keys ``z_vl``, ``state`` (heading frame),
+                         frame_stride: int = 1, latents: torch.Tensor | None = None,
+                         oracle: bool = False) -> TensorDict:
+    """Windows every ``stride`` frames of each motion: keys ``z_vl`` (``latents [NUM_TASKS, D]`` by task, by
+    default :func:`task_latents`; with ``oracle`` the :func:`~physiflow.motion.tasks.task_oracle` features of
+    each window's frame instead, ``[ORACLE_DIM]``), ``state`` (heading frame),
     ``state_world``, ``motion`` ``[H, 38]`` (heading frame of s_t: the frames ``frame_stride, 2 * frame_stride,
     ...`` after it, a generator's tokens for its ``frame_stride``), ``motion_mask``, ``task_id``, ``episode``
     and ``previous`` ``[1, 38]`` (the frame before s_t, same frame: a motion-context generator's input)."""
+    if oracle and latents is not None:
+        raise ValueError("latents: oracle features replace the per-task latents; pass one or the other")
     latents = task_latents() if latents is None else latents
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("state", "state_world", "motion", "mask", "task", "episode",
-                                                    "previous")}
+                                                    "previous", "oracle")}
     for episode, motion in enumerate(motions):
         clip = motion.clip
         frames = np.arange(0, clip.num_frames - 1, stride)
@@ -43,6 +48,9 @@ def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int =
         parts["task"].append(np.full(len(frames), task_id(motion.metadata["task"])))
         parts["episode"].append(np.full(len(frames), episode))
         parts["previous"].append(frames_before(states, torch.as_tensor(frames), 1).numpy())
+        if oracle:
+            parts["oracle"].append(task_oracle(motion.metadata["task"], motion.metadata, clip.root_pos[frames],
+                                               clip.heading[frames]))
     task = torch.as_tensor(np.concatenate(parts["task"]))
     data = {
         "state": torch.as_tensor(np.concatenate(parts["state"]), dtype=torch.float32),
@@ -51,7 +59,8 @@ def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int =
         "motion_mask": torch.as_tensor(np.concatenate(parts["mask"])),
         "task_id": task,
         "episode": torch.as_tensor(np.concatenate(parts["episode"])),
-        "z_vl": latents[task].float(),
+        "z_vl": (torch.as_tensor(np.concatenate(parts["oracle"]), dtype=torch.float32) if oracle
+                 else latents[task].float()),
         "previous": torch.as_tensor(np.concatenate(parts["previous"])),
     }
     return TensorDict(data, batch_size=[len(task)])

@@ -465,7 +465,13 @@ def rollout_chunks(generate, start_world: torch.Tensor, z: torch.Tensor, *, chun
     chunk_heading [B, horizon, 38]`` as the planner, each chunk conditioned on the last executed frame, the
     frames played back kinematically (:class:`KinematicController`). ``start_world [B, 38]``; ``z [B, D]`` (one
     latent throughout) or ``[B, chunks, D]`` (a latent per chunk); returns the executed world states
-    ``[B, chunks * execute, 38]``."""
+    ``[B, chunks * execute, 38]``.
+
+    ``z`` may also be a function ``z(state_world [B, 38], chunk) -> [B, D]``, the latent read afresh before each
+    chunk from the state it starts at (an intent that sees where the robot is; ``fuse`` must then be 0)."""
+    if callable(z):
+        return _rollout_with_feedback(generate, start_world, z, chunks=chunks, execute=execute, fuse=fuse,
+                                      horizon=horizon)
     batch, rows = start_world.shape[0], torch.arange(start_world.shape[0], device=start_world.device)
     per_chunk = z if z.dim() == 3 else z[:, None].expand(-1, chunks, -1)
     if per_chunk.shape[:2] != (batch, chunks):
@@ -482,3 +488,16 @@ def rollout_chunks(generate, start_world: torch.Tensor, z: torch.Tensor, *, chun
         chunk = min((step + 1) // execute, chunks - 1)
         td = td.get("next").update({config.state_key: frames[-1], "latent_index": rows * chunks + chunk})
     return torch.stack(frames, dim=1)
+
+
+def _rollout_with_feedback(generate, start_world: torch.Tensor, latent_of, *, chunks: int, execute: int,
+                           fuse: float, horizon: int) -> torch.Tensor:
+    if fuse != 0.0:
+        raise ValueError(f"fuse: a latent function starts every chunk afresh, so it needs fuse=0, got {fuse}")
+    state, executed = start_world, []
+    for chunk in range(chunks):
+        frames = rollout_chunks(generate, state, latent_of(state, chunk), chunks=1, execute=execute,
+                                horizon=horizon)
+        executed.append(frames)
+        state = frames[:, -1]
+    return torch.cat(executed, dim=1)

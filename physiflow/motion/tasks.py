@@ -245,3 +245,37 @@ def goal_in_heading_frame(goal: np.ndarray, root_pos: np.ndarray, heading: np.nd
 def evaluate_task(task: str, trajectory: MotionClip, metadata: Mapping[str, Any]) -> dict[str, float]:
     """Task-specific errors and a ``success`` flag for ``trajectory`` (see :data:`TOLERANCES`)."""
     return task_spec(task).predicate(trajectory, metadata)
+
+
+ORACLE_DIM = NUM_TASKS + 6
+"""Width of :func:`task_oracle`'s features."""
+
+
+def _oracle_sign(task: str, metadata: Mapping[str, Any]) -> float:
+    if task == "raise_arm":
+        return 1.0 if metadata["side"] == "left" else -1.0
+    return float(metadata["direction"]) if task == "navigate_circle" else 0.0
+
+
+def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """What a perfect intent knows at each frame, ``[T, ORACLE_DIM]`` from root positions ``[T, >=2]`` and
+    headings ``[T]`` (rad): the task (one-hot, :data:`TASKS` order), its goal point in the robot's heading frame
+    (:func:`task_goal`, :func:`goal_in_heading_frame`; zeros for a task without one) and whether it has one,
+    the side the instruction names (raise arm: +1 left, -1 right; circling: its direction; otherwise 0), and
+    the chair's facing in the heading frame (cos, sin; zeros without a chair).
+
+    A planner conditioned on these features, recomputed from where the robot is, shows what the planner can do
+    when the intent holds the goal exactly (``examples/planner_oracle.py``)."""
+    heading = np.asarray(heading, dtype=float)
+    features = np.zeros((len(heading), ORACLE_DIM))
+    features[:, task_id(task)] = 1.0
+    goal = task_goal(task, metadata)
+    if goal is not None:
+        features[:, NUM_TASKS : NUM_TASKS + 2] = goal_in_heading_frame(goal, np.asarray(root_pos), heading)
+        features[:, NUM_TASKS + 2] = 1.0
+    features[:, NUM_TASKS + 3] = _oracle_sign(task, metadata)
+    if task_spec(task).seated:
+        relative = float(metadata["chair_yaw"]) - heading
+        features[:, NUM_TASKS + 4] = np.cos(relative)
+        features[:, NUM_TASKS + 5] = np.sin(relative)
+    return features

@@ -1,0 +1,173 @@
+# %% [markdown]
+# # The planner with a perfect intent: which brain limits navigation?
+#
+# Swaps the intent for an oracle to decompose the nine-task failures. The flow model (stage 3's recipe) is
+# trained on synthesized task motions conditioned on :func:`physiflow.motion.tasks.task_oracle`: the task, its
+# goal point in the robot's heading frame, the instruction's side and the chair's facing. Those are what a perfect
+# intent would hold. On held-out motions the hierarchy then runs kinematically in closed loop (no scenes, no
+# tracker), and the task predicates judge the executed trajectory, as `eval tasks --modes kinematic` does. Rows:
+#
+# * `oracle_feedback`: the features are read again before every chunk from where the robot is (a perfect intent);
+# * `oracle_frozen`: the features of the first state, held for the whole episode (an intent that reads the goal
+#   once and never sees the robot move);
+# * `ground_truth`: the held-out motions themselves (the predicates' ceiling).
+#
+# If `oracle_feedback` succeeds where the shipped system fails, the planner is able and the latent's content (the
+# intent) limits. Where it fails too, the planner limits, given even the exact goal.
+#
+#     python examples/planner_oracle.py --out outputs/planner_oracle --seeds 80 --steps 6000
+
+# %%
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.record.loggers.csv import CSVLogger
+from tqdm import tqdm
+
+from physiflow.data.motion_chunks import motion_chunk_dataset
+from physiflow.envs.scene import SceneConfig
+from physiflow.eval.tasks import wilson_interval
+from physiflow.losses.flow import FlowMatchingLoss
+from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.hierarchy import rollout_chunks
+from physiflow.motion import TASKS, MotionClip, evaluate_task, synthesize
+from physiflow.motion.tasks import ORACLE_DIM, task_oracle
+from physiflow.robot.conventions import quat_yaw, unpack_state
+from physiflow.trainers.flow import train_generator
+from physiflow.trainers.system import SystemTrainingConfig
+
+HELD_OUT_SEED = 5_000  # above every synthesizer seed our training runs use
+EXECUTE = 5
+
+
+# %%
+def training_motions(seeds: int, wander_deg: float):
+    """``seeds`` motions per task; every other walk starts off the goal's direction (within ``wander_deg``), so
+    that turning toward a goal that is not ahead is in the data."""
+    return [synthesize(task, seed=s, path_wander_deg=wander_deg if s % 2 else 0.0)
+            for task in tqdm(TASKS, desc="synthesize") for s in range(seeds)]
+
+
+def train_oracle_flow(motions, *, steps: int, batch_size: int, logger) -> tuple[MotionFlowMatcher, list]:
+    """Stage 3's flow model and loss (:func:`physiflow.trainers.system.train_flow_stage`'s defaults) on the oracle
+    features instead of the intent's latents."""
+    data = motion_chunk_dataset(motions, stride=2, oracle=True)
+    stage3 = SystemTrainingConfig()
+    flow = MotionFlowMatcher(dataclasses.replace(MotionGeneratorConfig.compact(), latent_dim=ORACLE_DIM))
+    flow.fit_normalizer(data)
+    loss = FlowMatchingLoss(flow, state_noise=stage3.state_noise())
+    return flow, train_generator(loss, data, steps=steps, batch_size=batch_size, logger=logger, desc="oracle flow")
+
+
+# %%
+def oracle_of(motions):
+    """``latent_of(state_world [B, 38], chunk) -> [B, ORACLE_DIM]`` for the episodes of ``motions``."""
+    def latent_of(state: torch.Tensor, chunk: int) -> torch.Tensor:
+        s = unpack_state(state.double())
+        heading = quat_yaw(s.root_quat).numpy()
+        rows = [task_oracle(m.metadata["task"], m.metadata, s.root_pos[i : i + 1].numpy(), heading[i : i + 1])
+                for i, m in enumerate(motions)]
+        return torch.as_tensor(np.concatenate(rows), dtype=state.dtype)
+    return latent_of
+
+
+def frozen(latent_of, start: torch.Tensor):
+    z = latent_of(start, 0)
+    return lambda state, chunk: z
+
+
+def judge(motions, states: torch.Tensor | None) -> list[dict]:
+    """One record per motion: its task's predicate on the executed world states ``[B, T, 38]`` (``None``: on the
+    motions themselves)."""
+    records = []
+    for i, motion in enumerate(motions):
+        if states is None:
+            clip = motion.clip
+        else:
+            s = unpack_state(states[i].double())
+            clip = MotionClip(50.0, s.root_pos.numpy(), s.root_quat.numpy(), s.joint_pos.numpy())
+        result = evaluate_task(motion.metadata["task"], clip, motion.metadata)
+        records.append({"task": motion.metadata["task"], "seed": motion.metadata["seed"],
+                        "success": bool(result["success"]),
+                        **{k: float(v) for k, v in result.items() if k != "success"}})
+    return records
+
+
+def summarize(records: list[dict]) -> dict:
+    per_task = {}
+    for task in TASKS:
+        rows = [r for r in records if r["task"] == task]
+        wins = sum(r["success"] for r in rows)
+        errors = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k not in ("task", "seed", "success")}
+        per_task[task] = {"success": wins / len(rows), "interval": wilson_interval(wins, len(rows)), **errors}
+    return {"success": float(np.mean([t["success"] for t in per_task.values()])), "per_task": per_task}
+
+
+def evaluate(flow, held_out, *, seed: int) -> dict:
+    # each episode as long as a scene episode of its motion (the motion plus the scene's extra time)
+    lengths = [m.clip.num_frames - 1 + round(SceneConfig().extra_time / SceneConfig().control_dt) for m in held_out]
+    chunks = math.ceil(max(lengths) / EXECUTE)
+    start = torch.as_tensor(np.stack([m.clip.state[0] for m in held_out]), dtype=torch.float32)
+    latent_of = oracle_of(held_out)
+    rows = {"ground_truth": judge(held_out, None)}
+    for name, z in (("oracle_feedback", latent_of), ("oracle_frozen", frozen(latent_of, start))):
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            executed = rollout_chunks(flow.sample, start, z, chunks=chunks, execute=EXECUTE,
+                                      horizon=flow.config.horizon)
+        rows[name] = judge(held_out, [torch.cat([start[i : i + 1], executed[i, :n]]) for i, n in enumerate(lengths)])
+    return {name: {**summarize(records), "records": records} for name, records in rows.items()}
+
+
+def markdown(report: dict) -> str:
+    names = list(report["rows"])
+    lines = ["| task | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for task in TASKS:
+        lines.append(f"| {task} | " + " | ".join(f"{report['rows'][n]['per_task'][task]['success']:.2f}"
+                                                 for n in names) + " |")
+    lines.append("| **mean** | " + " | ".join(f"**{report['rows'][n]['success']:.3f}**" for n in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# %%
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--out", type=Path, default=Path("outputs/planner_oracle"))
+    parser.add_argument("--seeds", type=int, default=80, help="training motions per task")
+    parser.add_argument("--held-out", type=int, default=10, help="held-out motions per task")
+    parser.add_argument("--steps", type=int, default=6000)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--wander-deg", type=float, default=40.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--flow", type=Path, help="evaluate this oracle flow instead of training one")
+    args = parser.parse_args(argv)
+    for name in ("seeds", "held_out", "steps", "batch_size"):
+        if getattr(args, name) <= 0:
+            parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    if args.flow is None:
+        logger = CSVLogger(exp_name="oracle_flow", log_dir=str(args.out / "logs"))
+        flow, _ = train_oracle_flow(training_motions(args.seeds, args.wander_deg), steps=args.steps,
+                                    batch_size=args.batch_size, logger=logger)
+        flow.save(args.out / "oracle_flow.safetensors")
+    else:
+        flow = MotionFlowMatcher.load(args.flow)
+    held_out = [synthesize(task, seed=HELD_OUT_SEED + i) for task in TASKS for i in range(args.held_out)]
+    report = {"command": vars(args) | {"out": str(args.out), "flow": str(args.flow)},
+              "rows": evaluate(flow.eval(), held_out, seed=args.seed)}
+    (args.out / "planner_oracle.json").write_text(json.dumps(report, indent=2))
+    (args.out / "planner_oracle.md").write_text(markdown(report))
+    print(markdown(report))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
