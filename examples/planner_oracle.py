@@ -12,10 +12,16 @@
 #   once and never sees the robot move);
 # * `ground_truth`: the held-out motions themselves (the predicates' ceiling).
 #
+# Each oracle row comes per classifier-free guidance scale (`--guidance`, for a flow trained with
+# `--latent-dropout`), with `z_sensitivity` (one chunk's error from true states with the features shuffled across
+# samples, divided by the error with their own: 1 for a planner that ignores them). `--frame-stride 5` plans 1 s.
+#
 # If `oracle_feedback` succeeds where the shipped system fails, the planner is able and the latent's content (the
 # intent) limits. Where it fails too, the planner limits, given even the exact goal.
 #
-#     python examples/planner_oracle.py --out outputs/planner_oracle --seeds 80 --steps 6000
+#     python examples/planner_oracle.py --out outputs/planner_oracle --seeds 120 --steps 6000
+#     python examples/planner_oracle.py --out outputs/planner_oracle_cfg --seeds 120 --steps 6000 \
+#         --latent-dropout 0.2 --guidance 1 3
 
 # %%
 from __future__ import annotations
@@ -33,6 +39,7 @@ from tqdm import tqdm
 
 from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.envs.scene import SceneConfig
+from physiflow.eval.planner import z_sensitivity
 from physiflow.eval.tasks import wilson_interval
 from physiflow.losses.flow import FlowMatchingLoss
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
@@ -55,14 +62,16 @@ def training_motions(seeds: int, wander_deg: float):
             for task in tqdm(TASKS, desc="synthesize") for s in range(seeds)]
 
 
-def train_oracle_flow(motions, *, steps: int, batch_size: int, logger) -> tuple[MotionFlowMatcher, list]:
+def train_oracle_flow(motions, *, steps: int, batch_size: int, logger, frame_stride: int = 1,
+                      latent_dropout: float = 0.0) -> tuple[MotionFlowMatcher, list]:
     """Stage 3's flow model and loss (:func:`physiflow.trainers.system.train_flow_stage`'s defaults) on the oracle
     features instead of the intent's latents."""
-    data = motion_chunk_dataset(motions, stride=2, oracle=True)
+    data = motion_chunk_dataset(motions, stride=2, oracle=True, frame_stride=frame_stride)
     stage3 = SystemTrainingConfig()
-    flow = MotionFlowMatcher(dataclasses.replace(MotionGeneratorConfig.compact(), latent_dim=ORACLE_DIM))
+    flow = MotionFlowMatcher(dataclasses.replace(MotionGeneratorConfig.compact(), latent_dim=ORACLE_DIM,
+                                                 frame_stride=frame_stride))
     flow.fit_normalizer(data)
-    loss = FlowMatchingLoss(flow, state_noise=stage3.state_noise())
+    loss = FlowMatchingLoss(flow, state_noise=stage3.state_noise(), latent_dropout=latent_dropout)
     return flow, train_generator(loss, data, steps=steps, batch_size=batch_size, logger=logger, desc="oracle flow")
 
 
@@ -110,20 +119,27 @@ def summarize(records: list[dict]) -> dict:
     return {"success": float(np.mean([t["success"] for t in per_task.values()])), "per_task": per_task}
 
 
-def evaluate(flow, held_out, *, seed: int) -> dict:
+def evaluate(flow, held_out, *, seed: int, guidance: list[float]) -> dict:
     # each episode as long as a scene episode of its motion (the motion plus the scene's extra time)
     lengths = [m.clip.num_frames - 1 + round(SceneConfig().extra_time / SceneConfig().control_dt) for m in held_out]
     chunks = math.ceil(max(lengths) / EXECUTE)
     start = torch.as_tensor(np.stack([m.clip.state[0] for m in held_out]), dtype=torch.float32)
     latent_of = oracle_of(held_out)
-    rows = {"ground_truth": judge(held_out, None)}
-    for name, z in (("oracle_feedback", latent_of), ("oracle_frozen", frozen(latent_of, start))):
-        torch.manual_seed(seed)
-        with torch.no_grad():
-            executed = rollout_chunks(flow.sample, start, z, chunks=chunks, execute=EXECUTE,
-                                      horizon=flow.config.horizon)
-        rows[name] = judge(held_out, [torch.cat([start[i : i + 1], executed[i, :n]]) for i, n in enumerate(lengths)])
-    return {name: {**summarize(records), "records": records} for name, records in rows.items()}
+    chunk_data = motion_chunk_dataset(held_out, stride=10, oracle=True, frame_stride=flow.config.frame_stride)
+    report = {"ground_truth": {**summarize(judge(held_out, None))}}
+    for w in guidance:
+        flow.config = dataclasses.replace(flow.config, guidance_scale=w)
+        sensitivity = z_sensitivity(flow, chunk_data["state"], chunk_data["motion"], chunk_data["motion_mask"],
+                                    chunk_data["z_vl"], seed=seed)
+        for name, z in (("oracle_feedback", latent_of), ("oracle_frozen", frozen(latent_of, start))):
+            torch.manual_seed(seed)
+            with torch.no_grad():
+                executed = rollout_chunks(flow, start, z, chunks=chunks, execute=EXECUTE,
+                                          horizon=flow.config.chunk_frames)
+            records = judge(held_out, [torch.cat([start[i : i + 1], executed[i, :n]]) for i, n in enumerate(lengths)])
+            report[f"{name}_w{w:g}"] = {**summarize(records), "guidance": w, "z_sensitivity": sensitivity,
+                                        "records": records}
+    return report
 
 
 def markdown(report: dict) -> str:
@@ -133,6 +149,8 @@ def markdown(report: dict) -> str:
         lines.append(f"| {task} | " + " | ".join(f"{report['rows'][n]['per_task'][task]['success']:.2f}"
                                                  for n in names) + " |")
     lines.append("| **mean** | " + " | ".join(f"**{report['rows'][n]['success']:.3f}**" for n in names) + " |")
+    lines.append("| z_sensitivity | " + " | ".join(f"{report['rows'][n].get('z_sensitivity', float('nan')):.2f}"
+                                                  for n in names) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -146,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--wander-deg", type=float, default=40.0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frame-stride", type=int, default=1, help="MotionGeneratorConfig.frame_stride")
+    parser.add_argument("--latent-dropout", type=float, default=0.0, help="FlowMatchingLoss.latent_dropout")
+    parser.add_argument("--guidance", type=float, nargs="+", default=[1.0], help="guidance scales to evaluate")
     parser.add_argument("--flow", type=Path, help="evaluate this oracle flow instead of training one")
     args = parser.parse_args(argv)
     for name in ("seeds", "held_out", "steps", "batch_size"):
@@ -156,13 +177,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.flow is None:
         logger = CSVLogger(exp_name="oracle_flow", log_dir=str(args.out / "logs"))
         flow, _ = train_oracle_flow(training_motions(args.seeds, args.wander_deg), steps=args.steps,
-                                    batch_size=args.batch_size, logger=logger)
+                                    batch_size=args.batch_size, logger=logger, frame_stride=args.frame_stride,
+                                    latent_dropout=args.latent_dropout)
         flow.save(args.out / "oracle_flow.safetensors")
     else:
         flow = MotionFlowMatcher.load(args.flow)
     held_out = [synthesize(task, seed=HELD_OUT_SEED + i) for task in TASKS for i in range(args.held_out)]
     report = {"command": vars(args) | {"out": str(args.out), "flow": str(args.flow)},
-              "rows": evaluate(flow.eval(), held_out, seed=args.seed)}
+              "rows": evaluate(flow.eval(), held_out, seed=args.seed, guidance=args.guidance)}
     (args.out / "planner_oracle.json").write_text(json.dumps(report, indent=2))
     (args.out / "planner_oracle.md").write_text(markdown(report))
     print(markdown(report))

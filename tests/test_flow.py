@@ -532,3 +532,42 @@ def test_a_strided_flow_plans_a_longer_chunk_from_as_many_tokens_and_fills_in_th
     tracker = MotionTracker(TrackerConfig(student_dim=465 + 41, teacher_dim=8, hidden=(16,), anchor_observation="none"))
     with pytest.raises(ValueError, match=r"flow: stage 4 needs consecutive motion frames \(frame_stride=1\)"):
         PhysicsAwareFinetuneLoss(flow, tracker)
+
+
+def test_latent_dropout_trains_on_the_null_latent_and_guidance_extrapolates_from_it(data, tmp_path):
+    flow = MotionFlowMatcher(TINY)
+    flow.fit_normalizer(data)
+    seen = []
+    velocity = flow.velocity
+
+    def spy(x_t, t, z, state, previous=None):
+        seen.append(z.clone())
+        return velocity(x_t, t, z, state, previous)
+
+    flow.velocity = spy
+    loss = FlowMatchingLoss(flow, latent_dropout=1.0)
+    loss(_batch(data))
+    assert (seen[-1] == 0).all()  # training: every latent dropped
+    loss.eval()
+    loss(_batch(data))
+    torch.testing.assert_close(seen[-1], _batch(data)["z_vl"])  # evaluation: the latents as given
+    del flow.velocity
+    batch = _batch(data, 4)
+    x, t = torch.randn(4, TINY.horizon, 38), torch.full((4,), 0.5)
+    with torch.no_grad():
+        conditional = flow.velocity(x, t, batch["z_vl"], batch["state"])
+        null = flow.velocity(x, t, torch.zeros_like(batch["z_vl"]), batch["state"])
+        guided = flow.guided_velocity(x, t, batch["z_vl"], batch["state"], guidance=3.0)
+        torch.testing.assert_close(guided, null + 3.0 * (conditional - null), atol=1e-5, rtol=1e-4)
+        noise = torch.randn(4, TINY.horizon, 38)
+        unguided = flow.sample(batch["z_vl"], batch["state"], noise=noise, guidance=0.0)
+        torch.testing.assert_close(unguided, flow.sample(torch.zeros_like(batch["z_vl"]), batch["state"], noise=noise),
+                                   atol=1e-5, rtol=1e-4)
+    guided_config = dataclasses.replace(TINY, guidance_scale=2.5)
+    saved = MotionFlowMatcher(guided_config)
+    saved.fit_normalizer(data)
+    assert MotionFlowMatcher.load(saved.save(tmp_path / "guided.safetensors")).config.guidance_scale == 2.5
+    with pytest.raises(ValueError, match="guidance_scale"):
+        dataclasses.replace(TINY, guidance_scale=-1.0)
+    with pytest.raises(ValueError, match="latent_dropout"):
+        FlowMatchingLoss(flow, latent_dropout=1.5)

@@ -85,7 +85,9 @@ class MotionChunkLoss(LossModule):
 
     ``state_noise``: a :class:`StateNoise` applied to every training batch (None: off). ``context_dropout``: the
     share of training samples whose frame before the state is replaced by the state itself (at rest, as at an
-    episode's start), so that a motion-context model cannot rely on copying the velocity alone."""
+    episode's start), so that a motion-context model cannot rely on copying the velocity alone.
+    ``latent_dropout``: the share of training samples whose latent is replaced by zeros, the null latent that
+    classifier-free guidance contrasts with (``MotionGeneratorConfig.guidance_scale``)."""
 
     @dataclass
     class _AcceptedKeys:
@@ -102,14 +104,16 @@ class MotionChunkLoss(LossModule):
 
     out_keys: tuple[str, ...] = ()  # what forward returns (each subclass)
 
-    def __init__(self, model, *, state_noise: StateNoise | None = None, context_dropout: float = 0.0):
+    def __init__(self, model, *, state_noise: StateNoise | None = None, context_dropout: float = 0.0,
+                 latent_dropout: float = 0.0):
         super().__init__()
-        if not 0.0 <= context_dropout <= 1.0:
-            raise ValueError(f"context_dropout must be in [0, 1], got {context_dropout}")
+        for name, share in (("context_dropout", context_dropout), ("latent_dropout", latent_dropout)):
+            if not 0.0 <= share <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {share}")
         if context_dropout and not model.config.context_frames:
             raise ValueError("context_dropout needs a model with motion context (context_frames > 0)")
         self.model = model
-        self.state_noise, self.context_dropout = state_noise, context_dropout
+        self.state_noise, self.context_dropout, self.latent_dropout = state_noise, context_dropout, latent_dropout
 
     @property
     def in_keys(self) -> list:
@@ -133,7 +137,11 @@ class MotionChunkLoss(LossModule):
             previous = torch.where(rest[:, None, None], state[:, None].expand_as(previous), previous)
         if self.training and self.state_noise is not None and self.state_noise.enabled:
             state, motion, previous = perturb_state(state, motion, self.state_noise, previous=previous)
-        return td.get(k.z_vl), state, motion, mask, previous
+        z = td.get(k.z_vl)
+        if self.training and self.latent_dropout > 0:
+            dropped = torch.rand(z.shape[0], device=z.device) < self.latent_dropout
+            z = torch.where(dropped[:, None], torch.zeros_like(z), z)
+        return z, state, motion, mask, previous
 
 
 class FlowMatchingLoss(MotionChunkLoss):
@@ -147,8 +155,9 @@ class FlowMatchingLoss(MotionChunkLoss):
     out_keys = ("loss_flow", "t_mean", "target_rms")
 
     def __init__(self, model, *, alpha: float = 1.5, beta: float = 1.0, state_noise: StateNoise | None = None,
-                 context_dropout: float = 0.0):
-        super().__init__(model, state_noise=state_noise, context_dropout=context_dropout)
+                 context_dropout: float = 0.0, latent_dropout: float = 0.0):
+        super().__init__(model, state_noise=state_noise, context_dropout=context_dropout,
+                         latent_dropout=latent_dropout)
         self.time_distribution = torch.distributions.Beta(torch.tensor(alpha), torch.tensor(beta))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

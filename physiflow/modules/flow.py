@@ -55,6 +55,9 @@ class MotionGeneratorConfig:
     time_embed_dim: int = 64
     sample_steps: int = 5  # default ODE steps (flow matching)
     sample_temperature: float = 1.0  # scale of the initial noise: 1 = the learned distribution, < 1 = nearer its mode
+    # classifier-free guidance (flow matching): velocity v(0) + w (v(z) - v(0)) against the null latent z = 0, for
+    # a model trained with MotionChunkLoss(latent_dropout > 0); 1 = the conditional model alone (no extra pass)
+    guidance_scale: float = 1.0
     motion_relative_to_state: bool = True  # frames as offsets from s_t, per-frame standardised (FeatureNormalizer)
     # flow matching's noise (DDPM and AR sample white noise whatever this says): "white" N(0, I) as in the
     # paper, or "data": correlated across frames like the normalised data (a data-dependent prior as in
@@ -79,6 +82,8 @@ class MotionGeneratorConfig:
             raise ValueError(f"noise_prior must be 'white' or 'data', got {self.noise_prior!r}")
         if self.noise_prior_rank is not None and self.noise_prior != "data":
             raise ValueError("noise_prior_rank needs noise_prior='data'")
+        if self.guidance_scale < 0:
+            raise ValueError(f"guidance_scale must be >= 0 (1: no guidance), got {self.guidance_scale}")
         if self.noise_prior_rank is not None and not 1 <= self.noise_prior_rank <= self.horizon:
             raise ValueError(f"noise_prior_rank must be in [1, horizon={self.horizon}], got {self.noise_prior_rank}")
 
@@ -332,6 +337,7 @@ class _GemmaMotionBackbone(nn.Module):
         raw.setdefault("noise_prior_rank", None)
         raw.setdefault("context_frames", 0)  # and those from before motion context, the paper's tokens
         raw.setdefault("frame_stride", 1)  # and those from before strided tokens, consecutive frames
+        raw.setdefault("guidance_scale", 1.0)  # and those from before guidance, the conditional model alone
         return load_weights(cls(config_from_dict(MotionGeneratorConfig, raw, source=path)), path).to(device).eval()
 
     def as_module(self, *, in_keys=None, out_keys=("motion_chunk",)) -> TensorDictModule:
@@ -412,10 +418,24 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
         v = self.head(self.encode(embeds)[:, self.config.prefix_length :])
         return self.normalizer.project_frames(v) if self.config.noise_prior_rank is not None else v
 
+    def guided_velocity(self, x_t: torch.Tensor, t: torch.Tensor, z: torch.Tensor, state: torch.Tensor,
+                        previous: torch.Tensor | None = None, *, guidance: float = 1.0) -> torch.Tensor:
+        """:meth:`velocity` with classifier-free guidance ``v(0) + guidance * (v(z) - v(0))`` (one batched pass
+        over both latents; ``guidance = 1``: :meth:`velocity` itself)."""
+        if guidance == 1.0:
+            return self.velocity(x_t, t, z, state, previous)
+        both = self.velocity(x_t.repeat(2, 1, 1), t.repeat(2), torch.cat([z, torch.zeros_like(z)]),
+                             state.repeat(2, 1), None if previous is None else previous.repeat(2, 1, 1))
+        conditional, null = both.chunk(2)
+        return null + guidance * (conditional - null)
+
     def sample(self, z: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None, *,
                steps: int | None = None, method: str = "euler", noise: torch.Tensor | None = None,
-               generator: torch.Generator | None = None, temperature: float | None = None) -> torch.Tensor:
+               generator: torch.Generator | None = None, temperature: float | None = None,
+               guidance: float | None = None) -> torch.Tensor:
         """Integrate dx/dt = v from t = 1 (Gaussian noise) to t = 0; returns the chunk in physical units.
+
+        ``guidance`` (default ``config.guidance_scale``): classifier-free guidance (:meth:`guided_velocity`).
 
         ``noise``: a white draw ``[B, H, 38]`` (drawn when not given), turned into the prior's noise by
         :meth:`prior_noise`. ``temperature`` (default ``config.sample_temperature``) scales the drawn noise
@@ -430,6 +450,9 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
         temperature = self.config.sample_temperature if temperature is None else temperature
         if temperature < 0:
             raise ValueError(f"temperature must be >= 0, got {temperature}")
+        guidance = self.config.guidance_scale if guidance is None else guidance
+        if guidance < 0:
+            raise ValueError(f"guidance must be >= 0 (1: no guidance), got {guidance}")
         steps = steps or self.config.sample_steps
         shape = (z.shape[0], self.config.horizon, self.config.state_dim)
         if noise is None:
@@ -437,9 +460,10 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
         x = self.prior_noise(noise)
         dt = 1.0 / steps
         for t in self.path.sample_times(steps, z.shape[0], device=z.device, dtype=z.dtype):
-            v = self.velocity(x, t, z, state, previous)
+            v = self.guided_velocity(x, t, z, state, previous, guidance=guidance)
             if method == "heun":
-                v_next = self.velocity(self.path.euler_step(x, v, dt), t - dt, z, state, previous)
+                v_next = self.guided_velocity(self.path.euler_step(x, v, dt), t - dt, z, state, previous,
+                                              guidance=guidance)
                 v = 0.5 * (v + v_next)
             x = self.path.euler_step(x, v, dt)
         return self.normalizer.motion_inverse(x, state)
