@@ -215,3 +215,18 @@ def test_latent_following_is_zero_for_a_planner_that_ignores_its_latent_and_one_
     ignoring = z_follow(_Generator(0.0), _StubIntent(), samples, states, z, execute=5)
     following = z_follow(_Generator(1.0), _StubIntent(), samples, states, z, execute=5)
     assert abs(ignoring) < 0.1 and following > 0.99
+
+
+def test_stage3_trains_a_guided_flow_on_dropped_latents_and_refuses_bad_shares():
+    from physiflow.data.motion_chunks import motion_chunk_dataset
+    from physiflow.motion import synthesize
+    from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
+
+    data = motion_chunk_dataset([synthesize("turn_left", seed=0)], stride=5)
+    flow, curve = train_flow_stage(data, SystemTrainingConfig(flow_steps=2, batch_size=4, flow_guidance=2.0,
+                                                              flow_latent_dropout=0.3), None)
+    assert flow.config.guidance_scale == 2.0 and len(curve) == 2
+    with pytest.raises(ValueError, match="flow_latent_dropout"):
+        SystemTrainingConfig(flow_latent_dropout=1.2)
+    with pytest.raises(ValueError, match="flow_guidance"):
+        SystemTrainingConfig(flow_guidance=-0.5)

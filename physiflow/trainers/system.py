@@ -78,6 +78,8 @@ class SystemTrainingConfig:
     flow_context_frames: int = 0  # MotionGeneratorConfig.context_frames (0: the paper's [z_vl, s_t, m] tokens)
     flow_context_dropout: float = 0.0  # MotionChunkLoss.context_dropout of stage 3 (context_frames > 0 only)
     flow_frame_stride: int = 1  # MotionGeneratorConfig.frame_stride (1: the paper's consecutive frames; 5: 1 s planned)
+    flow_latent_dropout: float = 0.0  # MotionChunkLoss.latent_dropout of stage 3 (the null latent guidance uses)
+    flow_guidance: float = 1.0  # MotionGeneratorConfig.guidance_scale (1: the conditional model alone)
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
     flow_noise_joints: float = 0.02  # StateNoise of stages 3 and 4 (rad, m, rad; all 0 = off, the paper's)
     flow_noise_height: float = 0.01
@@ -104,6 +106,10 @@ class SystemTrainingConfig:
         if self.flow_frame_stride > 1 and self.finetune_steps > 0:
             raise ValueError(f"flow_frame_stride={self.flow_frame_stride} needs finetune_steps=0: stage 4's tracking "
                              "loss is built for consecutive frames (flow_frame_stride=1)")
+        if not 0.0 <= self.flow_latent_dropout <= 1.0:
+            raise ValueError(f"flow_latent_dropout must be in [0, 1], got {self.flow_latent_dropout}")
+        if self.flow_guidance < 0:
+            raise ValueError(f"flow_guidance must be >= 0 (1: no guidance), got {self.flow_guidance}")
         self.state_noise()  # validates the noise fields
 
     def state_noise(self) -> StateNoise:
@@ -190,10 +196,12 @@ def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tupl
     """Stage 3: a new flow model trained on ``data`` (:func:`flow_dataset`); ``(the model, its loss curve)``."""
     sizes = MotionGeneratorConfig.paper_scale() if config.paper_scale_flow else MotionGeneratorConfig.compact()
     flow = MotionFlowMatcher(dataclasses.replace(sizes, context_frames=config.flow_context_frames,
-                                                 frame_stride=config.flow_frame_stride))
+                                                 frame_stride=config.flow_frame_stride,
+                                                 guidance_scale=config.flow_guidance))
     noise = config.state_noise()
     flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
-    loss = FlowMatchingLoss(flow, state_noise=noise, context_dropout=config.flow_context_dropout)
+    loss = FlowMatchingLoss(flow, state_noise=noise, context_dropout=config.flow_context_dropout,
+                            latent_dropout=config.flow_latent_dropout)
     curve = train_generator(loss, data, steps=config.flow_steps, batch_size=config.batch_size, seed=config.seed,
                             logger=logger, desc=f"flow{suffix}")
     return flow, curve
