@@ -41,14 +41,12 @@ from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.envs.scene import SceneConfig
 from physiflow.eval.planner import z_sensitivity
 from physiflow.eval.tasks import wilson_interval
-from physiflow.losses.flow import FlowMatchingLoss
-from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.motion import TASKS, MotionClip, evaluate_task, synthesize
-from physiflow.motion.tasks import ORACLE_DIM, task_oracle
+from physiflow.motion.tasks import task_oracle
 from physiflow.robot.conventions import quat_yaw, unpack_state
-from physiflow.trainers.flow import train_generator
-from physiflow.trainers.system import SystemTrainingConfig
+from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
 
 HELD_OUT_SEED = 5_000  # above every synthesizer seed our training runs use
 EXECUTE = 5
@@ -64,15 +62,12 @@ def training_motions(seeds: int, wander_deg: float):
 
 def train_oracle_flow(motions, *, steps: int, batch_size: int, logger, frame_stride: int = 1,
                       latent_dropout: float = 0.0) -> tuple[MotionFlowMatcher, list]:
-    """Stage 3's flow model and loss (:func:`physiflow.trainers.system.train_flow_stage`'s defaults) on the oracle
-    features instead of the intent's latents."""
+    """Stage 3 (:func:`~physiflow.trainers.system.train_flow_stage`, its default recipe) on the oracle features
+    instead of the intent's latents."""
     data = motion_chunk_dataset(motions, stride=2, oracle=True, frame_stride=frame_stride)
-    stage3 = SystemTrainingConfig()
-    flow = MotionFlowMatcher(dataclasses.replace(MotionGeneratorConfig.compact(), latent_dim=ORACLE_DIM,
-                                                 frame_stride=frame_stride))
-    flow.fit_normalizer(data)
-    loss = FlowMatchingLoss(flow, state_noise=stage3.state_noise(), latent_dropout=latent_dropout)
-    return flow, train_generator(loss, data, steps=steps, batch_size=batch_size, logger=logger, desc="oracle flow")
+    config = SystemTrainingConfig(flow_steps=steps, batch_size=batch_size, flow_frame_stride=frame_stride,
+                                  flow_latent_dropout=latent_dropout, finetune_steps=0)
+    return train_flow_stage(data, config, logger)
 
 
 # %%

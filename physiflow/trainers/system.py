@@ -193,9 +193,11 @@ def stage4_samples(tracker: MotionTracker, dataset: VLADataset, z: torch.Tensor,
 
 
 def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tuple[MotionFlowMatcher, list]:
-    """Stage 3: a new flow model trained on ``data`` (:func:`flow_dataset`); ``(the model, its loss curve)``."""
+    """Stage 3: a new flow model trained on ``data`` (:func:`flow_dataset`, or any motion-chunk data: the model's
+    latent width is that of ``data["z_vl"]``); ``(the model, its loss curve)``."""
     sizes = MotionGeneratorConfig.paper_scale() if config.paper_scale_flow else MotionGeneratorConfig.compact()
-    flow = MotionFlowMatcher(dataclasses.replace(sizes, context_frames=config.flow_context_frames,
+    flow = MotionFlowMatcher(dataclasses.replace(sizes, latent_dim=data["z_vl"].shape[-1],
+                                                 context_frames=config.flow_context_frames,
                                                  frame_stride=config.flow_frame_stride,
                                                  guidance_scale=config.flow_guidance))
     noise = config.state_noise()
