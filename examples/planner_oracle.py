@@ -39,11 +39,11 @@ from tqdm import tqdm
 
 from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.envs.scene import SceneConfig
-from physiflow.eval.planner import z_sensitivity
+from physiflow.eval.planner import executed_clip, z_sensitivity
 from physiflow.eval.tasks import wilson_interval
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import rollout_chunks
-from physiflow.motion import TASKS, MotionClip, evaluate_task, synthesize
+from physiflow.motion import TASKS, evaluate_task, synthesize
 from physiflow.motion.tasks import task_oracle
 from physiflow.robot.conventions import quat_yaw, unpack_state
 from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
@@ -92,11 +92,7 @@ def judge(motions, states: torch.Tensor | None) -> list[dict]:
     motions themselves)."""
     records = []
     for i, motion in enumerate(motions):
-        if states is None:
-            clip = motion.clip
-        else:
-            s = unpack_state(states[i].double())
-            clip = MotionClip(50.0, s.root_pos.numpy(), s.root_quat.numpy(), s.joint_pos.numpy())
+        clip = motion.clip if states is None else executed_clip(states[i])
         result = evaluate_task(motion.metadata["task"], clip, motion.metadata)
         records.append({"task": motion.metadata["task"], "seed": motion.metadata["seed"],
                         "success": bool(result["success"]),
@@ -116,12 +112,12 @@ def summarize(records: list[dict]) -> dict:
 
 def evaluate(flow, held_out, *, seed: int, guidance: list[float]) -> dict:
     # each episode as long as a scene episode of its motion (the motion plus the scene's extra time)
-    lengths = [m.clip.num_frames - 1 + round(SceneConfig().extra_time / SceneConfig().control_dt) for m in held_out]
+    lengths = [SceneConfig().episode_steps(m.clip.num_frames) for m in held_out]
     chunks = math.ceil(max(lengths) / EXECUTE)
     start = torch.as_tensor(np.stack([m.clip.state[0] for m in held_out]), dtype=torch.float32)
     latent_of = oracle_of(held_out)
     chunk_data = motion_chunk_dataset(held_out, stride=10, oracle=True, frame_stride=flow.config.frame_stride)
-    report = {"ground_truth": {**summarize(judge(held_out, None))}}
+    report = {"ground_truth": summarize(judge(held_out, None))}
     for w in guidance:
         flow.config = dataclasses.replace(flow.config, guidance_scale=w)
         sensitivity = z_sensitivity(flow, chunk_data["state"], chunk_data["motion"], chunk_data["motion_mask"],

@@ -230,3 +230,23 @@ def test_stage3_trains_a_guided_flow_on_dropped_latents_and_refuses_bad_shares()
         SystemTrainingConfig(flow_latent_dropout=1.2)
     with pytest.raises(ValueError, match="flow_guidance"):
         SystemTrainingConfig(flow_guidance=-0.5)
+
+
+def test_the_oracle_example_trains_and_judges_the_planner_with_a_perfect_intent(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "planner_oracle.py"
+    spec = importlib.util.spec_from_file_location("planner_oracle", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    assert example.main(["--out", str(tmp_path), "--seeds", "1", "--held-out", "1", "--steps", "2",
+                         "--guidance", "1", "2"]) == 0
+    rows = json.loads((tmp_path / "planner_oracle.json").read_text())["rows"]
+    assert set(rows) == {"ground_truth", "oracle_feedback_w1", "oracle_frozen_w1", "oracle_feedback_w2",
+                         "oracle_frozen_w2"}
+    assert rows["ground_truth"]["success"] == 1.0  # the synthesizer's motions pass their own predicates
+    for name in set(rows) - {"ground_truth"}:
+        assert 0.0 <= rows[name]["success"] <= 1.0 and rows[name]["z_sensitivity"] > 0
+        assert len(rows[name]["records"]) == 9
+    assert (tmp_path / "oracle_flow.safetensors").is_file() and (tmp_path / "planner_oracle.md").is_file()

@@ -79,6 +79,11 @@ class SceneConfig(ControlConfig):
         if self.mode not in ("physics", "kinematic"):
             raise ValueError(f"mode must be 'physics' or 'kinematic', got {self.mode!r}")
 
+    def episode_steps(self, motion_frames: int) -> int:
+        """Control steps of an episode of a motion of ``motion_frames`` frames at the control rate: the motion,
+        then ``extra_time`` more before the episode is truncated."""
+        return motion_frames - 1 + round(self.extra_time / self.control_dt)
+
 
 class SceneTask(G1Task):
     """The nine-task scene; see the module docstring."""
@@ -120,7 +125,7 @@ class SceneTask(G1Task):
                                     num_exo=cfg.num_exo)
         apply_layout(physics.model.ptr, self.layout)
         self.step_index = 0
-        self.limit = clip.num_frames - 1 + round(cfg.extra_time / cfg.control_dt)
+        self.limit = cfg.episode_steps(clip.num_frames)
         physics.set_state(clip.qpos[0], np.zeros(physics.model.nv))
         self._qpos = [physics.data.qpos[:36].copy()]
         self.success = False

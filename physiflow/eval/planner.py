@@ -64,13 +64,17 @@ def closed_loop_success(flow, dataset: VLADataset, latents: torch.Tensor, *, exe
         frames = rollout_chunks(flow, starts, z, chunks=chunks, execute=execute, fuse=fuse, horizon=horizon)
     records = []
     for i, (episode, r) in enumerate(zip(episodes, rows, strict=True)):
-        states = torch.cat([starts[i : i + 1], frames[i, : len(r) * execute]]).double()
-        s = unpack_state(states)
-        clip = MotionClip(50.0, s.root_pos.numpy(), s.root_quat.numpy(), s.joint_pos.numpy())
+        clip = executed_clip(torch.cat([starts[i : i + 1], frames[i, : len(r) * execute]]))
         result = evaluate_task(episode["task"], clip, episode["metadata"])
         records.append({"episode": episode["episode"], "task": episode["task"], "success": bool(result["success"]),
                         **{k: float(v) for k, v in result.items() if k != "success"}, **reference_quality(clip)})
     return records
+
+
+def executed_clip(states: torch.Tensor) -> MotionClip:
+    """The 50 Hz trajectory of executed world states ``[T, 38]``, as the task predicates judge it."""
+    s = unpack_state(states.double())
+    return MotionClip(50.0, s.root_pos.numpy(), s.root_quat.numpy(), s.joint_pos.numpy())
 
 
 def reference_quality(clip: MotionClip) -> dict[str, float]:
