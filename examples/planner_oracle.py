@@ -10,6 +10,8 @@
 # * `oracle_feedback`: the features are read again before every chunk from where the robot is (a perfect intent);
 # * `oracle_frozen`: the features of the first state, held for the whole episode (an intent that reads the goal
 #   once and never sees the robot move);
+# * `oracle_feedback_goal{E}m` (`--goal-error E ...`): read every chunk, but with each goal E metres off in a
+#   direction drawn per episode: how well the intent has to place the goal;
 # * `ground_truth`: the held-out motions themselves (the predicates' ceiling).
 #
 # Each oracle row comes per classifier-free guidance scale (`--guidance`, for a flow trained with
@@ -71,12 +73,17 @@ def train_oracle_flow(motions, *, steps: int, batch_size: int, logger, frame_str
 
 
 # %%
-def oracle_of(motions):
-    """``latent_of(state_world [B, 38], chunk) -> [B, ORACLE_DIM]`` for the episodes of ``motions``."""
+def oracle_of(motions, *, goal_error: float = 0.0, seed: int = 0):
+    """``latent_of(state_world [B, 38], chunk) -> [B, ORACLE_DIM]`` for the episodes of ``motions``, each goal
+    placed ``goal_error`` (m) off in a direction drawn per episode (an intent that mislocates it by that much)."""
+    bearing = np.random.default_rng(seed).uniform(0.0, 2 * np.pi, len(motions))
+    offsets = goal_error * np.stack([np.cos(bearing), np.sin(bearing)], axis=1)
+
     def latent_of(state: torch.Tensor, chunk: int) -> torch.Tensor:
         s = unpack_state(state.double())
         heading = quat_yaw(s.root_quat).numpy()
-        rows = [task_oracle(m.metadata["task"], m.metadata, s.root_pos[i : i + 1].numpy(), heading[i : i + 1])
+        rows = [task_oracle(m.metadata["task"], m.metadata, s.root_pos[i : i + 1].numpy(), heading[i : i + 1],
+                            goal_offset=offsets[i])
                 for i, m in enumerate(motions)]
         return torch.as_tensor(np.concatenate(rows), dtype=state.dtype)
     return latent_of
@@ -110,7 +117,7 @@ def summarize(records: list[dict]) -> dict:
     return {"success": float(np.mean([t["success"] for t in per_task.values()])), "per_task": per_task}
 
 
-def evaluate(flow, held_out, *, seed: int, guidance: list[float]) -> dict:
+def evaluate(flow, held_out, *, seed: int, guidance: list[float], goal_errors: list[float]) -> dict:
     # each episode as long as a scene episode of its motion (the motion plus the scene's extra time)
     lengths = [SceneConfig().episode_steps(m.clip.num_frames) for m in held_out]
     chunks = math.ceil(max(lengths) / EXECUTE)
@@ -122,7 +129,10 @@ def evaluate(flow, held_out, *, seed: int, guidance: list[float]) -> dict:
         flow.config = dataclasses.replace(flow.config, guidance_scale=w)
         sensitivity = z_sensitivity(flow, chunk_data["state"], chunk_data["motion"], chunk_data["motion_mask"],
                                     chunk_data["z_vl"], seed=seed)
-        for name, z in (("oracle_feedback", latent_of), ("oracle_frozen", frozen(latent_of, start))):
+        rows = [("oracle_feedback", latent_of), ("oracle_frozen", frozen(latent_of, start))]
+        rows += [(f"oracle_feedback_goal{e:g}m", oracle_of(held_out, goal_error=e, seed=seed))
+                 for e in goal_errors if e > 0]
+        for name, z in rows:
             torch.manual_seed(seed)
             with torch.no_grad():
                 executed = rollout_chunks(flow, start, z, chunks=chunks, execute=EXECUTE,
@@ -159,10 +169,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--latent-dropout", type=float, default=0.0, help="FlowMatchingLoss.latent_dropout")
     parser.add_argument("--guidance", type=float, nargs="+", default=[1.0], help="guidance scales to evaluate")
     parser.add_argument("--flow", type=Path, help="evaluate this oracle flow instead of training one")
+    parser.add_argument("--goal-error", type=float, nargs="*", default=[],
+                        help="also run oracle_feedback with each goal this far off (m), in a direction per episode")
     args = parser.parse_args(argv)
     for name in ("seeds", "held_out", "steps", "batch_size"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if any(e < 0 for e in args.goal_error):
+        parser.error(f"--goal-error must be >= 0, got {args.goal_error}")
     args.out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
     if args.flow is None:
@@ -175,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         flow = MotionFlowMatcher.load(args.flow)
     held_out = [synthesize(task, seed=HELD_OUT_SEED + i) for task in TASKS for i in range(args.held_out)]
     report = {"command": vars(args) | {"out": str(args.out), "flow": str(args.flow)},
-              "rows": evaluate(flow.eval(), held_out, seed=args.seed, guidance=args.guidance)}
+              "rows": evaluate(flow.eval(), held_out, seed=args.seed, guidance=args.guidance,
+                               goal_errors=args.goal_error)}
     (args.out / "planner_oracle.json").write_text(json.dumps(report, indent=2))
     (args.out / "planner_oracle.md").write_text(markdown(report))
     print(markdown(report))

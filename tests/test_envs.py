@@ -11,6 +11,7 @@ from torchrl.envs.utils import check_env_specs
 from physiflow.envs import NO_RANDOMIZATION, DomainRandomization, make_dm_env, make_env
 from physiflow.envs.randomization import NominalModel
 from physiflow.motion import synthesize
+from physiflow.motion.kinematics import SEAT_SETBACK
 
 
 @pytest.fixture(scope="module")
@@ -196,7 +197,10 @@ def test_scene_layout_matches_the_metadata():
     env.reset()
     meta, model = env.task.motion.metadata, env.physics.model.ptr
     seat = model.body("chair0").id
-    np.testing.assert_allclose(model.body_pos[seat, :2], meta["seat_position"], atol=1e-9)
+    facing = np.array([np.cos(meta["chair_yaw"]), np.sin(meta["chair_yaw"])])
+    # the pelvis sits on the seat's front half: the chair's centre stands SEAT_SETBACK behind that point
+    np.testing.assert_allclose(model.body_pos[seat, :2], np.asarray(meta["seat_position"]) - SEAT_SETBACK * facing,
+                               atol=1e-9)
     env.physics.forward()
     seat_geom = model.geom("chair0_seat").id
     top = env.physics.data.geom_xpos[seat_geom, 2] + model.geom_size[seat_geom, 2]

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from physiflow.motion import TASKS, MotionClip, check_motion, evaluate_task, synthesize
+from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET, center_of_mass
 from physiflow.motion.quality import QualityLimits
+from physiflow.motion.synth.builder import MotionBuilder
 
 SEEDS = range(6)
 
@@ -94,6 +96,10 @@ def test_task_oracle_holds_the_task_goal_side_and_chair_facing():
     expected = np.zeros((1, ORACLE_DIM))
     expected[0, 1], expected[0, NUM_TASKS : NUM_TASKS + 3] = 1.0, [2.0, 0.0, 1.0]
     np.testing.assert_allclose(nav, expected, atol=1e-12)
+    # the goal placed 1 m further along +y (ahead) and 0.5 m along -x (to the robot's left)
+    off = task_oracle("navigation_short", {"target_position": [1.0, 3.0]}, np.array([[1.0, 1.0]]),
+                      np.array([np.pi / 2]), goal_offset=np.array([-0.5, 1.0]))
+    np.testing.assert_allclose(off[0, NUM_TASKS : NUM_TASKS + 2], [3.0, 0.5], atol=1e-12)
     arm = task_oracle("raise_arm", {"side": "right"}, np.zeros((2, 2)), np.zeros(2))
     assert (arm[:, 8] == 1).all() and (arm[:, NUM_TASKS : NUM_TASKS + 3] == 0).all()
     assert (arm[:, NUM_TASKS + 3] == -1).all()
@@ -181,3 +187,24 @@ def test_path_wander_starts_walks_off_straight_ahead_and_still_reaches_the_goal(
     for bad in (-1.0, 90.0):
         with pytest.raises(ValueError, match="path_wander_deg"):
             synthesize(task, seed=0, path_wander_deg=bad)
+
+
+@pytest.mark.parametrize("seat_height", [0.3, 0.4])
+def test_sitting_down_and_standing_up_keep_the_centre_of_mass_over_the_feet_off_the_seat(seat_height):
+    """A pelvis off the seat is carried by the feet alone: its centre of mass has to be above the soles, 2 cm
+    inside the heel, or no controller can follow the motion (quasi-static: the transfers are slow)."""
+    sitting = MotionBuilder().idle(0.2).sit_down(seat_height)
+    standing = MotionBuilder(seated_height=seat_height).idle(0.2).stand_up()
+    for builder in (sitting, standing):
+        clip, residual = builder.build()
+        assert residual < 1e-3
+        com = center_of_mass(clip.root_pos, clip.root_quat, clip.joint_pos)
+        soles = clip.sole_points  # [T, 2, 4, 3]; the motions face +x
+        off_seat = clip.root_pos[:, 2] > seat_height + PELVIS_SEAT_OFFSET + 0.01
+        assert off_seat.sum() > 20
+        heel, toe = soles[..., 0].min(axis=(1, 2)), soles[..., 0].max(axis=(1, 2))
+        assert np.all(com[off_seat, 0] > heel[off_seat] + 0.02)
+        assert np.all(com[off_seat, 0] < toe[off_seat])
+    # the relaxed seated pose has the centre of mass behind the heels: rising from it straight would fall back
+    seated = standing.build()[0]
+    assert center_of_mass(seated.root_pos[:1], seated.root_quat[:1], seated.joint_pos[:1])[0, 0] < heel[0]

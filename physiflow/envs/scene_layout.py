@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from physiflow.motion.clip import Seat
+from physiflow.motion.kinematics import SEAT_SETBACK
 from physiflow.motion.synth import ITEMS
 from physiflow.motion.tasks import task_spec
 from physiflow.robot.g1 import EGO_CAMERA
@@ -178,9 +179,11 @@ SEAT_BODY = "chair0"  # the chair a seated task's motion sits on
 
 
 def seat_pose(seat: Seat) -> tuple[np.ndarray, float]:
-    """Where the chair body goes for ``seat``: ``(position [3], yaw)``, lowered into the floor so that the
-    top of its seat is at the seat's height."""
-    return np.array([seat.x, seat.y, seat.height - CHAIR_SEAT_HEIGHT]), seat.yaw
+    """Where the chair body goes for ``seat``: ``(position [3], yaw)``, :data:`SEAT_SETBACK` behind the point
+    where the pelvis sits, lowered into the floor so that the top of its seat is at the seat's height."""
+    x = seat.x - SEAT_SETBACK * np.cos(seat.yaw)
+    y = seat.y - SEAT_SETBACK * np.sin(seat.yaw)
+    return np.array([x, y, seat.height - CHAIR_SEAT_HEIGHT]), seat.yaw
 
 
 def add_seat(spec: mujoco.MjSpec) -> None:

@@ -92,7 +92,8 @@ def _linear_velocity(x: np.ndarray, dt: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Seat:
-    """The seat a motion sits on or stands up from: its centre ``(x, y)`` (m, world), the height of its
+    """The seat a motion sits on or stands up from: the point ``(x, y)`` (m, world) where the pelvis sits (the
+    chair stands :data:`~physiflow.motion.kinematics.SEAT_SETBACK` behind it), the height of its
     top (m) and the yaw the chair faces (rad)."""
 
     x: float

@@ -14,6 +14,10 @@ from physiflow.robot.g1 import G1_BODY_NAMES, load_g1_model
 FOOT_GEOMS = ("left_foot", "right_foot")
 PELVIS_SEAT_OFFSET = 0.15
 """Height of the pelvis origin above a seat when seated upright (the underside of the pelvis box)."""
+SEAT_SETBACK = 0.12
+"""How far (m) behind the point where the pelvis sits (a motion's seat position) the chair's centre stands: the
+pelvis sits on the front half of the seat, so that the feet can stand just in front of its edge while the
+weight moves between the seat and the feet."""
 
 
 @functools.cache
@@ -45,3 +49,17 @@ def sole_points(body_pos: np.ndarray, body_quat: np.ndarray) -> np.ndarray:
     pos = torch.as_tensor(body_pos[:, bodies, None, :])  # [T, 2, 1, 3]
     quat = torch.as_tensor(body_quat[:, bodies, None, :])
     return (pos + quat_apply(quat, torch.as_tensor(corners, dtype=pos.dtype))).numpy()
+
+
+def center_of_mass(root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray) -> np.ndarray:
+    """Whole-body centre of mass ``[T, 3]`` (world) of the built-in G1 at each frame's root position ``[T, 3]``,
+    root orientation ``[T, 4]`` (wxyz) and joint angles ``[T, 29]``."""
+    model = shared_model()
+    data = mujoco.MjData(model)
+    com = np.empty((len(root_pos), 3))
+    for t, frame in enumerate(np.concatenate([root_pos, root_quat, joint_pos], axis=1)):
+        data.qpos[:] = frame
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        com[t] = data.subtree_com[0]
+    return com

@@ -257,12 +257,15 @@ def _oracle_sign(task: str, metadata: Mapping[str, Any]) -> float:
     return float(metadata["direction"]) if task == "navigate_circle" else 0.0
 
 
-def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, heading: np.ndarray, *,
+                goal_offset: np.ndarray | None = None) -> np.ndarray:
     """What a perfect intent knows at each frame, ``[T, ORACLE_DIM]`` from root positions ``[T, >=2]`` and
     headings ``[T]`` (rad): the task (one-hot, :data:`TASKS` order), its goal point in the robot's heading frame
     (:func:`task_goal`, :func:`goal_in_heading_frame`; zeros for a task without one) and whether it has one,
     the side the instruction names (raise arm: +1 left, -1 right; circling: its direction; otherwise 0), and
     the chair's facing in the heading frame (cos, sin; zeros without a chair).
+
+    ``goal_offset [2]`` (m, world) moves the goal: an intent that places it that far off.
 
     A planner conditioned on these features, recomputed from where the robot is, shows what the planner can do
     when the intent holds the goal exactly (``examples/planner_oracle.py``)."""
@@ -271,6 +274,7 @@ def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, he
     features[:, task_id(task)] = 1.0
     goal = task_goal(task, metadata)
     if goal is not None:
+        goal = goal if goal_offset is None else goal + np.asarray(goal_offset, dtype=float)
         features[:, NUM_TASKS : NUM_TASKS + 2] = goal_in_heading_frame(goal, np.asarray(root_pos), heading)
         features[:, NUM_TASKS + 2] = 1.0
     features[:, NUM_TASKS + 3] = _oracle_sign(task, metadata)

@@ -18,7 +18,7 @@ import numpy as np
 
 from physiflow.motion.clip import MotionClip, Seat
 from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET
-from physiflow.motion.synth.builder import GaitParams, MotionBuilder, seat_back_offset
+from physiflow.motion.synth.builder import SEAT_TRANSFER_BACK, GaitParams, MotionBuilder
 from physiflow.motion.tasks import (
     TASKS,
     TURN_LEFT_RANGE_DEG,
@@ -138,9 +138,8 @@ def _navigate_sit(rng, p):
     seat = float(p.pop("seat_height", rng.uniform(0.3, 0.4)))
     # the chair faces back toward the start, give or take 50 degrees
     chair_yaw = float(p.pop("chair_yaw", _wrap(bearing + math.pi + math.radians(rng.uniform(-50, 50)))))
-    back = seat_back_offset(seat)
     seat_xy = np.asarray(p.pop("seat_position", chair_center), dtype=float)
-    stand_xy = seat_xy + back * np.array([math.cos(chair_yaw), math.sin(chair_yaw)])
+    stand_xy = seat_xy + SEAT_TRANSFER_BACK * np.array([math.cos(chair_yaw), math.sin(chair_yaw)])
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), stand_xy), face_path=False)
     b.turn_in_place(_wrap(chair_yaw - b.center[2]))

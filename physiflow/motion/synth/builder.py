@@ -25,6 +25,16 @@ from physiflow.robot.conventions import quat_mul, yaw_to_quat
 from physiflow.robot.g1 import G1_JOINT_NAMES, stand_qpos
 
 FPS = 50.0
+SEAT_TRANSFER_BACK = 0.12
+"""How far (m) the seated pelvis is behind the feet centre while the weight moves between the seat and the feet:
+from the relaxed seated pose (:func:`seat_back_offset`) the centre of mass would be behind the heels, a motion no
+controller can follow, so the feet step back first (standing up) or forward after (sitting down)."""
+SEAT_TRANSFER_LEAN = 0.6
+"""Pelvis pitch (rad, forward) when the weight leaves or reaches the seat."""
+SEATED_PITCH = 0.1
+"""Pelvis pitch (rad) when seated upright."""
+SEATED_STEP_CLEARANCE = 0.03
+"""Apex height (m) of a foot stepping while seated."""
 FOOT_Z = 0.035
 """Height of the ankle-roll link origin above the ground when the foot is flat (sole at z = 0)."""
 UPPER_BODY = np.array([i for i, j in enumerate(G1_JOINT_NAMES) if not any(k in j for k in ("hip", "knee", "ankle"))])
@@ -94,7 +104,7 @@ class MotionBuilder:
         if seated_height is None:
             pelvis = np.array([x, y, self.stand_height, 0.0, yaw])
         else:
-            pelvis = self._seated_pelvis(center, seated_height)
+            pelvis = self._seated_pelvis(center, seated_height, seat_back_offset(seated_height))
         self._append(pelvis[None], feet[None], self.upper_rest[None])
 
     # ----------------------------------------------------------------- state
@@ -242,13 +252,13 @@ class MotionBuilder:
         upper[:, right] = self.upper[right] - self.gait.arm_swing * separation
         return upper
 
-    def _seated_pelvis(self, center: np.ndarray, seat_height: float) -> np.ndarray:
+    def _seated_pelvis(self, center: np.ndarray, seat_height: float, back: float) -> np.ndarray:
+        """The seated pelvis target ``back`` (m) behind the feet centre ``center`` (x, y, yaw)."""
         x, y, yaw = center
-        back = seat_back_offset(seat_height)
-        return np.array([x - back * math.cos(yaw), y - back * math.sin(yaw), seat_height + PELVIS_SEAT_OFFSET, 0.1,
-                         yaw])
+        return np.array([x - back * math.cos(yaw), y - back * math.sin(yaw), seat_height + PELVIS_SEAT_OFFSET,
+                         SEATED_PITCH, yaw])
 
-    def _pelvis_transition(self, target: np.ndarray, seconds: float, lean: float) -> MotionBuilder:
+    def _pelvis_transition(self, target: np.ndarray, seconds: float, lean: float = 0.0) -> MotionBuilder:
         t = self._frames(seconds)
         s = min_jerk(t / t[-1])
         start = self.pelvis
@@ -260,14 +270,39 @@ class MotionBuilder:
         self._append(pelvis, np.repeat(self.feet[None], n, 0), np.repeat(self.upper[None], n, 0))
         return self
 
-    def sit_down(self, seat_height: float, *, seconds: float = 2.0, lean: float = 0.35) -> MotionBuilder:
-        """Lower the pelvis backwards onto a seat of ``seat_height`` (m) behind the feet."""
-        return self._pelvis_transition(self._seated_pelvis(self.center, seat_height), seconds, lean)
+    def _step_feet_seated(self, distance: float, *, seconds_per_foot: float = 0.5) -> MotionBuilder:
+        """Seated, move each foot in turn ``distance`` (m) along the heading (negative: back under the seat)."""
+        yaw = self.center[2]
+        shift = distance * np.array([math.cos(yaw), math.sin(yaw)])
+        t = self._frames(seconds_per_foot)
+        s = t / t[-1]
+        n = len(t)
+        for foot in range(2):
+            feet = np.repeat(self.feet[None], n, 0)
+            feet[:, foot, :2] += min_jerk(s)[:, None] * shift
+            feet[:, foot, 2] = SEATED_STEP_CLEARANCE * np.sin(np.pi * s) ** 2
+            self._append(np.repeat(self.pelvis[None], n, 0), feet, np.repeat(self.upper[None], n, 0))
+        return self
 
-    def stand_up(self, *, seconds: float = 2.0, lean: float = 0.35) -> MotionBuilder:
-        """Rise from sitting to standing over the feet."""
+    def sit_down(self, seat_height: float, *, seconds: float = 2.0) -> MotionBuilder:
+        """Sit on a seat of ``seat_height`` (m) :data:`SEAT_TRANSFER_BACK` behind the feet as a person does:
+        lower the pelvis onto it leaning over the feet, so that the centre of mass stays above them until the
+        pelvis is on the seat (two thirds of ``seconds``), sit up, then step the feet forward to the relaxed
+        seated pose (:func:`seat_back_offset`)."""
+        seated = self._seated_pelvis(self.center, seat_height, SEAT_TRANSFER_BACK)
+        self._pelvis_transition(np.append(seated[:3], [SEAT_TRANSFER_LEAN, seated[4]]), seconds * 2 / 3)
+        self._pelvis_transition(seated, seconds / 3)
+        return self._step_feet_seated(seat_back_offset(seat_height) - SEAT_TRANSFER_BACK)
+
+    def stand_up(self, *, seconds: float = 2.0) -> MotionBuilder:
+        """Rise from sitting as a person does: step the feet back to :data:`SEAT_TRANSFER_BACK` in front of the
+        pelvis, lean over them (a third of ``seconds``), then rise with the centre of mass above the feet."""
         x, y, yaw = self.center
-        return self._pelvis_transition(np.array([x, y, self.stand_height, 0.0, yaw]), seconds, lean)
+        pelvis = self.pelvis
+        self._step_feet_seated(SEAT_TRANSFER_BACK - math.hypot(pelvis[0] - x, pelvis[1] - y))
+        self._pelvis_transition(np.append(pelvis[:3], [SEAT_TRANSFER_LEAN, pelvis[4]]), seconds / 3)
+        x, y, yaw = self.center
+        return self._pelvis_transition(np.array([x, y, self.stand_height, 0.0, yaw]), seconds * 2 / 3)
 
     def move_arm(self, side: str, pose: dict[str, float], *, seconds: float) -> MotionBuilder:
         """Move one arm's joints (``{"shoulder_pitch": -2.7, ...}``) with a minimum-jerk profile."""
