@@ -37,7 +37,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from torchrl.record.loggers.csv import CSVLogger
-from tqdm import tqdm
 
 from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.envs.scene import SceneConfig
@@ -48,28 +47,11 @@ from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.motion import TASKS, evaluate_task, synthesize
 from physiflow.motion.tasks import task_oracle
 from physiflow.robot.conventions import quat_yaw, unpack_state
-from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
+from physiflow.trainers.readout import oracle_flow_stage, synthesized_task_motions
+from physiflow.trainers.system import SystemTrainingConfig
 
 HELD_OUT_SEED = 5_000  # above every synthesizer seed our training runs use
 EXECUTE = 5
-
-
-# %%
-def training_motions(seeds: int, wander_deg: float):
-    """``seeds`` motions per task; every other walk starts off the goal's direction (within ``wander_deg``), so
-    that turning toward a goal that is not ahead is in the data."""
-    return [synthesize(task, seed=s, path_wander_deg=wander_deg if s % 2 else 0.0)
-            for task in tqdm(TASKS, desc="synthesize") for s in range(seeds)]
-
-
-def train_oracle_flow(motions, *, steps: int, batch_size: int, logger, frame_stride: int = 1,
-                      latent_dropout: float = 0.0) -> tuple[MotionFlowMatcher, list]:
-    """Stage 3 (:func:`~physiflow.trainers.system.train_flow_stage`, its default recipe) on the oracle features
-    instead of the intent's latents."""
-    data = motion_chunk_dataset(motions, stride=2, oracle=True, frame_stride=frame_stride)
-    config = SystemTrainingConfig(flow_steps=steps, batch_size=batch_size, flow_frame_stride=frame_stride,
-                                  flow_latent_dropout=latent_dropout, finetune_steps=0)
-    return train_flow_stage(data, config, logger)
 
 
 # %%
@@ -181,9 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(args.seed)
     if args.flow is None:
         logger = CSVLogger(exp_name="oracle_flow", log_dir=str(args.out / "logs"))
-        flow, _ = train_oracle_flow(training_motions(args.seeds, args.wander_deg), steps=args.steps,
-                                    batch_size=args.batch_size, logger=logger, frame_stride=args.frame_stride,
-                                    latent_dropout=args.latent_dropout)
+        config = SystemTrainingConfig(flow_steps=args.steps, batch_size=args.batch_size,
+                                      flow_frame_stride=args.frame_stride, flow_latent_dropout=args.latent_dropout,
+                                      finetune_steps=0)
+        motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg)
+        flow, _ = oracle_flow_stage(motions, config, logger)
         flow.save(args.out / "oracle_flow.safetensors")
     else:
         flow = MotionFlowMatcher.load(args.flow)

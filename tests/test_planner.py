@@ -241,10 +241,10 @@ def test_the_oracle_example_trains_and_judges_the_planner_with_a_perfect_intent(
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     assert example.main(["--out", str(tmp_path), "--seeds", "1", "--held-out", "1", "--steps", "2",
-                         "--guidance", "1", "2"]) == 0
+                         "--guidance", "1", "2", "--goal-error", "0.5"]) == 0
     rows = json.loads((tmp_path / "planner_oracle.json").read_text())["rows"]
     assert set(rows) == {"ground_truth", "oracle_feedback_w1", "oracle_frozen_w1", "oracle_feedback_w2",
-                         "oracle_frozen_w2"}
+                         "oracle_frozen_w2", "oracle_feedback_goal0.5m_w1", "oracle_feedback_goal0.5m_w2"}
     assert rows["ground_truth"]["success"] == 1.0  # the synthesizer's motions pass their own predicates
     for name in set(rows) - {"ground_truth"}:
         assert 0.0 <= rows[name]["success"] <= 1.0 and rows[name]["z_sensitivity"] > 0

@@ -9,6 +9,7 @@ from tensordict import TensorDict
 
 from physiflow.data.vla_dataset import VLADataset, VLADatasetConfig, generate_vla_dataset
 from physiflow.modules.chunking import heading_to_world
+from physiflow.motion.tasks import NUM_TASKS, ORACLE_GOAL
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +41,13 @@ def test_generates_records_at_10hz_with_future_motion(tmp_path, config):
             angle = e["metadata"]["turn_angle"]
             np.testing.assert_allclose(data["goal"][rows][0], [np.cos(angle), np.sin(angle)], atol=1e-5)
             np.testing.assert_allclose(data["goal"][rows][-1], [1.0, 0.0], atol=0.05)
+    # the oracle features: the stored goal at each sample; at the start, the first sample's for the whole episode
+    oracle, at_start = dataset.oracle(), dataset.oracle(at_start=True)
+    np.testing.assert_allclose(oracle[:, ORACLE_GOAL].numpy(), data["goal"].numpy(), atol=1e-5)
+    assert torch.equal(oracle[:, :NUM_TASKS].argmax(-1), data["task_id"])
+    for e in dataset.episodes:
+        rows = dataset.episode_rows(e["episode"])
+        torch.testing.assert_close(at_start[rows], oracle[rows[:1]].expand(len(rows), -1))
 
 
 def test_interrupted_runs_leave_complete_episodes_and_resume(tmp_path, config):

@@ -51,8 +51,8 @@ from physiflow.modules.checkpoint import read_json
 from physiflow.modules.chunking import ODOMETRY_DIM, frames_after, frames_before, heading_to_world, odometry
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.synth import check_path_wander
-from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_goal, task_id
-from physiflow.robot.conventions import unpack_state
+from physiflow.motion.tasks import ORACLE_DIM, TASKS, goal_in_heading_frame, task_goal, task_id, task_oracle
+from physiflow.robot.conventions import quat_yaw, unpack_state
 from physiflow.robot.g1 import EGO_CAMERA, load_g1_model
 
 INDEX, META, CONSOLIDATED = "index.json", "meta.json", "consolidated"
@@ -303,6 +303,18 @@ class VLADataset:
             if frames[0] != 0:
                 raise ValueError(f"episode {e['episode']} of {self.root} has no sample at its start (frame 0)")
             out[rows] = odometry(self.data["state"][rows].double(), frames.double() * dt).float()
+        return out
+
+    def oracle(self, *, at_start: bool = False) -> torch.Tensor:
+        """``[N, ORACLE_DIM]``: what a perfect intent holds at each sample (:func:`~physiflow.motion.tasks.task_oracle`
+        of its episode's task and metadata at the sample's pose), in :attr:`data`'s order; with ``at_start``, at
+        its episode's first sample (the goal where the instruction was given)."""
+        out = torch.zeros(len(self), ORACLE_DIM)
+        for e in self.episodes:
+            rows = self.episode_rows(e["episode"])
+            s = unpack_state(self.data["state"][rows[:1] if at_start else rows].double())
+            features = task_oracle(e["task"], e["metadata"], s.root_pos.numpy(), quat_yaw(s.root_quat).numpy())
+            out[rows] = torch.as_tensor(features, dtype=torch.float32)
         return out
 
     def ego_goal_pixels(self) -> tuple[torch.Tensor, torch.Tensor]:

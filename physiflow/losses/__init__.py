@@ -8,6 +8,6 @@ _HOMES = {
     "CVAECurriculumLoss": "intent", "CurriculumWeights": "intent",
     "MotionChunkLoss": "flow", "FlowMatchingLoss": "flow", "DDPMLoss": "flow", "AutoregressiveLoss": "flow",
     "StateNoise": "flow", "perturb_state": "flow", "perturbed_samples": "flow",
-    "PhysicsAwareFinetuneLoss": "physics", "LatentVerbBCLoss": "leverb",
+    "PhysicsAwareFinetuneLoss": "physics", "LatentVerbBCLoss": "leverb", "TaskReadoutLoss": "readout",
 }  # fmt: skip
 __getattr__, __all__ = lazy_exports("physiflow.losses", _HOMES)

@@ -11,7 +11,7 @@ _HOMES = {
     "IntentCVAE": "intent", "IntentCVAEConfig": "intent", "IntentPrior": "intent",
     "MotionFlowMatcher": "flow", "MotionDDPM": "flow", "MotionAutoregressive": "flow",
     "MotionGeneratorConfig": "flow", "FlowPath": "flow",
-    "LatentVerbPolicy": "leverb",
+    "LatentVerbPolicy": "leverb", "TaskReadout": "readout", "TaskReadoutConfig": "readout",
     "HierarchicalPolicy": "hierarchy", "HierarchyConfig": "hierarchy", "hierarchical_env": "hierarchy",
     "PhysiFlowSystem": "system", "GroundTruthSystem": "system",
 }  # fmt: skip

@@ -9,6 +9,11 @@ Variants (what the nine-task evaluation compares):
 * ``"ground_truth_motion"`` — the scene's own motion instead of the flow model (an upper bound);
 * ``"leverb"`` — the LeVERB-style baseline: ``z_vl`` + proprioception straight to joint targets.
 
+A system with a ``readout`` (:class:`~physiflow.modules.readout.TaskReadout`) plans on the intent's latent read out
+in the task oracle's layout instead of ``z_vl`` itself: its flow models are trained on those features
+(:func:`~physiflow.trainers.readout.oracle_flow_stage`), its hierarchy's ``latent_dim`` is theirs, and it has no
+LeVERB-style baseline (that one reads ``z_vl``).
+
 Modes (how the motion reaches the robot): ``"kinematic"`` (played back, no dynamics: tests semantics),
 ``"open_loop"`` (the frames' joints straight to the PD servos), ``"physics"`` (closed loop through the
 student tracker; the LeVERB baseline always acts itself, so it has only this mode).
@@ -38,6 +43,7 @@ from physiflow.modules.hierarchy import (
 )
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbPolicy
+from physiflow.modules.readout import TaskReadout
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
 
@@ -47,7 +53,7 @@ SYSTEM_FILE = "system.json"
 BRAIN_FILES = {"intent": "intent_cvae.safetensors", "tracker": "tracker.safetensors", "flow": "flow.safetensors",
                "flow_no_stage4": "flow_no_stage4.safetensors", "leverb": "leverb.safetensors",
                "intent_no_curriculum": "intent_cvae_no_curriculum.safetensors",
-               "flow_no_curriculum": "flow_no_curriculum.safetensors"}
+               "flow_no_curriculum": "flow_no_curriculum.safetensors", "readout": "task_readout.safetensors"}
 
 
 def scene_mode(mode: str) -> str:
@@ -96,14 +102,27 @@ class PhysiFlowSystem:
     def __init__(self, *, intent: IntentCVAE, tracker: MotionTracker, flow: MotionFlowMatcher | None = None,
                  flow_no_stage4: MotionFlowMatcher | None = None, leverb: LatentVerbPolicy | None = None,
                  intent_no_curriculum: IntentCVAE | None = None, flow_no_curriculum: MotionFlowMatcher | None = None,
-                 hierarchy: HierarchyConfig | None = None, siglip: str | None = None):
+                 readout: TaskReadout | None = None, hierarchy: HierarchyConfig | None = None,
+                 siglip: str | None = None):
+        if readout is not None and (leverb is not None or intent_no_curriculum is not None):
+            raise ValueError("a system with a readout plans on its features: it takes no leverb (which reads z_vl) "
+                             "and no intent_no_curriculum (the readout is fitted on one intent)")
+        if readout is not None and readout.config.intent_dim != intent.config.latent_dim:
+            raise ValueError(f"readout reads {readout.config.intent_dim}-d latents, the intent writes "
+                             f"{intent.config.latent_dim}")
         self.intent, self.tracker, self.flow = intent.eval(), tracker, flow
+        self.readout = None if readout is None else readout.eval()
         self.flow_no_stage4, self.leverb = flow_no_stage4, leverb
         self.intent_no_curriculum, self.flow_no_curriculum = intent_no_curriculum, flow_no_curriculum
         chunk = {} if flow is None else {"horizon": flow.config.chunk_frames}  # the 50 Hz frames a plan holds
-        self.hierarchy = hierarchy or HierarchyConfig(latent_dim=intent.config.latent_dim, **chunk)
+        self.hierarchy = hierarchy or HierarchyConfig(latent_dim=self.planning_latent_dim, **chunk)
         self.siglip = siglip
         self.tokenizer = load_tokenizer(siglip)
+
+    @property
+    def planning_latent_dim(self) -> int:
+        """Width of what the intent hands the planner: ``z_vl``, or the readout's features."""
+        return self.intent.config.latent_dim if self.readout is None else self.readout.out_dim
 
     @property
     def image_size(self) -> int:
@@ -132,7 +151,8 @@ class PhysiFlowSystem:
             raise ValueError(f"variant {variant!r} cannot run in mode {mode!r} with this system")
         hierarchy = hierarchy or self.hierarchy
         cvae = self.intent_no_curriculum if variant == "no_curriculum" else self.intent
-        intent = cvae.inference_module(tokenizer=self.tokenizer)
+        intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
+                  else self.readout.inference_module(cvae, tokenizer=self.tokenizer))
         if variant == "leverb":
             return HierarchicalPolicy(intent=intent, planner=None, controller=LatentVerbController(self.leverb),
                                       config=hierarchy, profile=profile, action_key=action_key)
@@ -192,7 +212,8 @@ class PhysiFlowSystem:
 
 _LOADERS = {"intent": IntentCVAE.load, "tracker": MotionTracker.load, "flow": MotionFlowMatcher.load,
             "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load,
-            "intent_no_curriculum": IntentCVAE.load, "flow_no_curriculum": MotionFlowMatcher.load}
+            "intent_no_curriculum": IntentCVAE.load, "flow_no_curriculum": MotionFlowMatcher.load,
+            "readout": TaskReadout.load}
 """How each brain of a system folder loads (by its ``system.json`` name)."""
 
 
@@ -200,6 +221,8 @@ def _check_brains_match(brains: dict, hierarchy: HierarchyConfig, source: Path) 
     """Refuse brains whose sizes disagree with the hierarchy that ``source`` (``system.json``) declares."""
     wrong = []
     for name, brain in brains.items():
+        if name.startswith("intent") and "readout" in brains:  # the planner reads the readout's features
+            continue
         config = getattr(brain, "config", None)
         # a generator's plan is its 50 Hz chunk (chunk_frames); another brain's horizon is its own window
         generator = hasattr(config, "chunk_frames")

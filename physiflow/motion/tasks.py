@@ -249,6 +249,14 @@ def evaluate_task(task: str, trajectory: MotionClip, metadata: Mapping[str, Any]
 
 ORACLE_DIM = NUM_TASKS + 6
 """Width of :func:`task_oracle`'s features."""
+ORACLE_GOAL, ORACLE_HAS_GOAL, ORACLE_SIDE = slice(NUM_TASKS, NUM_TASKS + 2), NUM_TASKS + 2, NUM_TASKS + 3
+ORACLE_FACING = slice(NUM_TASKS + 4, NUM_TASKS + 6)
+"""Where :func:`task_oracle`'s features hold the goal, whether there is one, the side and the chair's facing
+(the task's one-hot comes first)."""
+
+
+ORACLE_SIDED = ("raise_arm", "navigate_circle")
+"""The tasks whose :func:`task_oracle` features hold a side (the arm named; the circling direction)."""
 
 
 def _oracle_sign(task: str, metadata: Mapping[str, Any]) -> float:
@@ -275,11 +283,10 @@ def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, he
     goal = task_goal(task, metadata)
     if goal is not None:
         goal = goal if goal_offset is None else goal + np.asarray(goal_offset, dtype=float)
-        features[:, NUM_TASKS : NUM_TASKS + 2] = goal_in_heading_frame(goal, np.asarray(root_pos), heading)
-        features[:, NUM_TASKS + 2] = 1.0
-    features[:, NUM_TASKS + 3] = _oracle_sign(task, metadata)
+        features[:, ORACLE_GOAL] = goal_in_heading_frame(goal, np.asarray(root_pos), heading)
+        features[:, ORACLE_HAS_GOAL] = 1.0
+    features[:, ORACLE_SIDE] = _oracle_sign(task, metadata)
     if task_spec(task).seated:
         relative = float(metadata["chair_yaw"]) - heading
-        features[:, NUM_TASKS + 4] = np.cos(relative)
-        features[:, NUM_TASKS + 5] = np.sin(relative)
+        features[:, ORACLE_FACING] = np.stack([np.cos(relative), np.sin(relative)], axis=1)
     return features

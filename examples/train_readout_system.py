@@ -1,0 +1,94 @@
+# %% [markdown]
+# # A system that plans on the task oracle's features, read out of its intent
+#
+# The decomposition (`examples/planner_oracle.py`) showed that a flow model conditioned on
+# `physiflow.motion.tasks.task_oracle` (the task, its goal in the robot's heading frame, the instruction's side and
+# the chair's facing) walks to goals and turns by the amount asked, where one conditioned on the 256-d `z_vl` does
+# not. This script builds the system that uses it (see `physiflow.modules.readout`):
+#
+# 1. the intent (a system's, or `--intent`) runs on a VLA dataset's samples; a `TaskReadout` is fitted from its
+#    prior means to the oracle features of each episode's start (`fit_task_readout`, held-out episodes reported);
+# 2. the flow model is stage 3's recipe on the oracle features of synthesized motions (`--flow`: one trained by
+#    `examples/planner_oracle.py`; otherwise trained here, `oracle_flow_stage`);
+# 3. intent + readout + flow + the tracker are saved as a system folder, for `python -m physiflow.eval tasks
+#    --system OUT/system`.
+#
+#     python examples/train_readout_system.py --dataset outputs/vla_readout --out outputs/readout_system \
+#         --flow outputs/planner_oracle/oracle_flow.safetensors
+
+# %%
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from torchrl.record.loggers.csv import CSVLogger
+
+from physiflow.data.vla_dataset import VLADataset
+from physiflow.modules.flow import MotionFlowMatcher
+from physiflow.modules.hierarchy import HierarchyConfig
+from physiflow.modules.intent import IntentCVAE
+from physiflow.modules.system import PhysiFlowSystem
+from physiflow.modules.tracker import MotionTracker
+from physiflow.trainers.intent import prepare_samples, prior_latents
+from physiflow.trainers.readout import fit_task_readout, oracle_flow_stage, synthesized_task_motions
+from physiflow.trainers.system import SystemTrainingConfig
+
+
+# %%
+def fit_readout(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, steps: int, logger):
+    """The readout from ``intent``'s prior means on ``dataset`` to its episodes' start features, and its report."""
+    if dataset.scene_views != intent.scene_views:
+        raise ValueError(f"the dataset's views {dataset.scene_views} are not the intent's {intent.scene_views}")
+    samples = prepare_samples(dataset, tokenizer)
+    z = prior_latents(intent, samples)
+    return fit_task_readout(z, dataset.oracle(at_start=True), samples["episode"], steps=steps, logger=logger)
+
+
+def planner(args, logger) -> MotionFlowMatcher:
+    if args.flow is not None:
+        return MotionFlowMatcher.load(args.flow)
+    config = SystemTrainingConfig(flow_steps=args.flow_steps, batch_size=64, finetune_steps=0)
+    flow, _ = oracle_flow_stage(synthesized_task_motions(args.seeds), config, logger)
+    return flow.eval()
+
+
+# %%
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--dataset", type=Path, required=True, help="a VLA dataset in the intent's views")
+    parser.add_argument("--out", type=Path, default=Path("outputs/readout_system"))
+    parser.add_argument("--base", type=Path, help="the system whose intent and tracker are used (default: shipped)")
+    parser.add_argument("--intent", type=Path, help="this intent instead of the base system's")
+    parser.add_argument("--tracker", type=Path, help="this tracker instead of the base system's")
+    parser.add_argument("--flow", type=Path, help="an oracle flow model (examples/planner_oracle.py)")
+    parser.add_argument("--seeds", type=int, default=120, help="synthesized motions per task (no --flow)")
+    parser.add_argument("--flow-steps", type=int, default=6000)
+    parser.add_argument("--readout-steps", type=int, default=3000)
+    args = parser.parse_args(argv)
+    base = PhysiFlowSystem.load(args.base)
+    intent = IntentCVAE.load(args.intent) if args.intent else base.intent
+    tracker = MotionTracker.load(args.tracker) if args.tracker else base.tracker
+    logger = CSVLogger(exp_name="readout_system", log_dir=str(args.out / "logs"))
+    start = time.perf_counter()
+    torch.manual_seed(0)
+    readout, report = fit_readout(intent, VLADataset(args.dataset), base.tokenizer, steps=args.readout_steps,
+                                  logger=logger)
+    print(json.dumps(report))
+    flow = planner(args, logger)
+    hierarchy = HierarchyConfig(latent_dim=readout.out_dim, horizon=flow.config.chunk_frames,
+                                condition_on=base.hierarchy.condition_on)
+    system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, hierarchy=hierarchy,
+                             siglip=base.siglip)
+    system.save(args.out / "system")
+    report = {"command": {k: str(v) for k, v in vars(args).items()}, "readout": report,
+              "seconds": time.perf_counter() - start}
+    (args.out / "report.json").write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,145 @@
+"""``TaskReadout``: the intent's latent read out in the task oracle's layout, a structured planning latent.
+
+The planner's decomposition (``examples/planner_oracle.py``) showed that a flow model conditioned on
+:func:`~physiflow.motion.tasks.task_oracle`'s features (the task, its goal in the robot's heading frame, the side
+the instruction names, the chair's facing) follows them in closed loop, where one conditioned on the intent's
+256-d ``z_vl`` does not. A ``TaskReadout`` maps the intent's prior mean ``z_vl [B, D]`` to those features
+``[B, ORACLE_DIM]``: the planner is then trained on the exact features of synthesized motions
+(:func:`~physiflow.trainers.readout.oracle_flow_stage`) and runs on the intent's estimate of them.
+
+The readout estimates the goal and the chair's facing in the frame where the instruction was given (the robot's
+heading frame at the episode's start), which do not change over an episode, and carries them into the current
+heading frame with the robot's odometry (:func:`~physiflow.modules.chunking.odometry`: what it knows of its own
+progress), as a robot dead-reckons a goal it has seen. The planner's goal therefore follows the robot exactly;
+what the views must supply is where the goal was at the start.
+
+:meth:`TaskReadout.features` writes each estimate where the oracle does: the predicted task as a one-hot, its goal
+only for a task with one (with the flag), the side only for a sided task (its sign) and the chair's facing (a unit
+vector) only for a seated task, so that the planner meets the layout it was trained on. The paper's contract
+(``z_vl`` straight to the planner) stays the default of a system without a readout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
+from physiflow.modules.chunking import ODOMETRY_DIM
+from physiflow.motion.tasks import (
+    NUM_TASKS,
+    ORACLE_DIM,
+    ORACLE_FACING,
+    ORACLE_GOAL,
+    ORACLE_HAS_GOAL,
+    ORACLE_SIDE,
+    ORACLE_SIDED,
+    TASKS,
+    task_spec,
+)
+
+
+@dataclass
+class TaskReadoutConfig:
+    """Sizes: the intent's latent width (``intent_dim``) and the hidden width of the shared trunk."""
+
+    intent_dim: int = 256
+    hidden_dim: int = 128
+
+    def __post_init__(self):
+        for name in ("intent_dim", "hidden_dim"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"TaskReadoutConfig.{name} must be > 0, got {getattr(self, name)}")
+
+
+def _task_masks() -> dict[str, torch.Tensor]:
+    """Per task (``[NUM_TASKS]`` floats): whether its oracle holds a goal, a side, a chair's facing."""
+    return {"goal": torch.tensor([float(task_spec(t).goal is not None) for t in TASKS]),
+            "side": torch.tensor([float(t in ORACLE_SIDED) for t in TASKS]),
+            "facing": torch.tensor([float(task_spec(t).seated) for t in TASKS])}
+
+
+class TaskReadout(nn.Module):
+    """``z_vl [B, intent_dim]`` -> task logits ``[B, NUM_TASKS]``, goal ``[B, 2]`` (m), side ``[B]`` and chair
+    facing ``[B, 2]`` (cos, sin), goal and facing in the start's heading frame (:meth:`forward`); with the
+    odometry, the oracle layout in the current heading frame ``[B, ORACLE_DIM]`` (:meth:`features`)."""
+
+    def __init__(self, config: TaskReadoutConfig | None = None):
+        super().__init__()
+        self.config = c = config or TaskReadoutConfig()
+        self.trunk = nn.Sequential(nn.Linear(c.intent_dim, c.hidden_dim), nn.SiLU(),
+                                   nn.Linear(c.hidden_dim, c.hidden_dim), nn.SiLU())
+        self.heads = nn.Linear(c.hidden_dim, NUM_TASKS + 5)  # task logits, goal (2), side, facing (2)
+        for name, mask in _task_masks().items():
+            self.register_buffer(f"{name}_mask", mask, persistent=False)
+
+    @property
+    def out_dim(self) -> int:
+        """Width of :meth:`features` (the planner's latent)."""
+        return ORACLE_DIM
+
+    def forward(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
+        if z.ndim != 2 or z.shape[1] != self.config.intent_dim:
+            raise ValueError(f"z: expected [B, {self.config.intent_dim}] intent latents, got {tuple(z.shape)}")
+        out = self.heads(self.trunk(z))
+        return {"task_logits": out[:, :NUM_TASKS], "goal": out[:, NUM_TASKS : NUM_TASKS + 2],
+                "side": out[:, NUM_TASKS + 2], "facing": out[:, NUM_TASKS + 3 :]}
+
+    def features(self, z: torch.Tensor, odometry: torch.Tensor) -> torch.Tensor:
+        """The estimates in :func:`~physiflow.motion.tasks.task_oracle`'s layout ``[B, ORACLE_DIM]``, seen from
+        where ``odometry [B, 4]`` says the robot is (see the module docstring)."""
+        if odometry.shape != (len(z), ODOMETRY_DIM):
+            raise ValueError(f"odometry: expected [{len(z)}, {ODOMETRY_DIM}], got {tuple(odometry.shape)}")
+        out = start_to_current(self(z), odometry.to(z.dtype))
+        task = out["task_logits"].argmax(dim=-1)
+        features = torch.zeros(len(z), ORACLE_DIM, dtype=z.dtype, device=z.device)
+        features[:, :NUM_TASKS] = F.one_hot(task, NUM_TASKS).to(z.dtype)
+        has_goal, sided, seated = (getattr(self, f"{n}_mask")[task].to(z.dtype) for n in ("goal", "side", "facing"))
+        features[:, ORACLE_GOAL] = out["goal"] * has_goal[:, None]
+        features[:, ORACLE_HAS_GOAL] = has_goal
+        features[:, ORACLE_SIDE] = torch.sign(out["side"]) * sided
+        features[:, ORACLE_FACING] = F.normalize(out["facing"], dim=-1) * seated[:, None]
+        return features
+
+    def inference_module(self, intent, *, tokenizer=None, out_keys=("z_vl",)) -> TensorDictModule:
+        """The intent's 10 Hz path followed by the readout as a ``TensorDictModule`` (the keys of
+        ``intent.inference_module``) writing the planner's latent ``[B, ORACLE_DIM]``."""
+        if not intent.config.odometry:
+            raise ValueError("the readout carries its estimates with the robot's odometry: the intent must read it "
+                             "(IntentCVAEConfig.odometry=True)")
+        prior = intent.inference_module(tokenizer=tokenizer)
+        return TensorDictModule(_ReadPrior(prior.module, self), in_keys=list(prior.in_keys), out_keys=list(out_keys))
+
+    def save(self, path: str | Path) -> Path:
+        return save_checkpoint(self, path, kind="TaskReadout", config=dataclasses.asdict(self.config))
+
+    @classmethod
+    def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> TaskReadout:
+        config, _ = read_checkpoint_config(path, kind="TaskReadout")
+        return load_weights(cls(config_from_dict(TaskReadoutConfig, config, source=path)), path).to(device).eval()
+
+
+class _ReadPrior(nn.Module):
+    def __init__(self, prior: nn.Module, readout: TaskReadout):
+        super().__init__()
+        self.prior, self.readout = prior, readout
+
+    def forward(self, ego, exo, texts, odometry) -> torch.Tensor:
+        return self.readout.features(self.prior(ego, exo, texts, odometry), odometry)
+
+
+def start_to_current(estimates: dict[str, torch.Tensor], odometry: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``estimates``' goal ``[B, 2]`` and facing ``[B, 2]`` moved from the start's heading frame into the current
+    one, by ``odometry [B, 4]`` (x, y since the start in its heading frame, heading turned, time)."""
+    c, s = torch.cos(odometry[:, 2]), torch.sin(odometry[:, 2])
+
+    def rotate(v: torch.Tensor) -> torch.Tensor:  # into a frame turned by the odometry's heading
+        return torch.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], dim=-1)
+
+    return estimates | {"goal": rotate(estimates["goal"] - odometry[:, :2]), "facing": rotate(estimates["facing"])}

@@ -1,0 +1,167 @@
+"""The task readout: the intent's latent in the task oracle's layout, carried by odometry; its loss, its fit and
+a system that plans on it."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG
+from physiflow.losses.readout import TaskReadoutLoss
+from physiflow.modules.hierarchy import hierarchical_env, hierarchical_scene_env
+from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, start_to_current
+from physiflow.modules.system import PhysiFlowSystem
+from physiflow.motion.tasks import (
+    NUM_TASKS,
+    ORACLE_DIM,
+    ORACLE_FACING,
+    ORACLE_GOAL,
+    ORACLE_HAS_GOAL,
+    ORACLE_SIDE,
+    task_id,
+    task_oracle,
+)
+from physiflow.trainers.readout import fit_task_readout
+
+LATENT = 16
+
+
+def _fixed_readout(task: str, goal, side: float, facing) -> TaskReadout:
+    """A readout that says the same for every latent: its trunk is zero, its heads' bias holds the answer."""
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8))
+    with torch.no_grad():
+        readout.heads.weight.zero_()
+        bias = torch.zeros(NUM_TASKS + 5)
+        bias[task_id(task)] = 5.0
+        bias[NUM_TASKS : NUM_TASKS + 2] = torch.tensor(goal)
+        bias[NUM_TASKS + 2] = side
+        bias[NUM_TASKS + 3 :] = torch.tensor(facing)
+        readout.heads.bias.copy_(bias)
+    return readout.eval()
+
+
+def test_estimates_move_from_the_start_frame_into_the_current_one_by_the_odometry():
+    # the robot walked 1 m ahead and turned left a quarter turn: a goal at (1, 2) of the start is 2 m ahead of
+    # it, and a chair that faced ahead at the start faces its right
+    estimates = {"goal": torch.tensor([[1.0, 2.0]]), "facing": torch.tensor([[1.0, 0.0]])}
+    odometry = torch.tensor([[1.0, 0.0, math.pi / 2, 3.0]])
+    moved = start_to_current(estimates, odometry)
+    torch.testing.assert_close(moved["goal"], torch.tensor([[2.0, 0.0]]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(moved["facing"], torch.tensor([[0.0, -1.0]]), atol=1e-6, rtol=0)
+    # the same as the oracle computes from the world poses: start at the origin facing +x, now at (1, 0) facing +y
+    oracle = task_oracle("navigation_short", {"target_position": [1.0, 2.0]}, np.array([[1.0, 0.0]]),
+                         np.array([math.pi / 2]))
+    np.testing.assert_allclose(moved["goal"].numpy(), oracle[:, ORACLE_GOAL], atol=1e-6)
+
+
+def test_features_hold_each_estimate_only_where_the_task_has_it():
+    odometry = torch.zeros(3, 4)
+    z = torch.randn(3, 4)
+    nav = _fixed_readout("navigation_short", [2.0, 1.0], 0.7, [3.0, 4.0]).features(z, odometry)
+    expected = np.zeros(ORACLE_DIM)
+    expected[task_id("navigation_short")], expected[ORACLE_GOAL], expected[ORACLE_HAS_GOAL] = 1.0, [2.0, 1.0], 1.0
+    np.testing.assert_allclose(nav.detach().numpy(), np.repeat(expected[None], 3, 0), atol=1e-6)
+    arm = _fixed_readout("raise_arm", [2.0, 1.0], -0.3, [3.0, 4.0]).features(z, odometry)
+    assert (arm[:, ORACLE_GOAL] == 0).all() and (arm[:, ORACLE_HAS_GOAL] == 0).all()
+    assert (arm[:, ORACLE_SIDE] == -1).all() and (arm[:, ORACLE_FACING] == 0).all()
+    sit = _fixed_readout("navigate_sit", [2.0, 1.0], 0.5, [3.0, 4.0]).features(z, odometry)
+    torch.testing.assert_close(sit[:, ORACLE_FACING], torch.tensor([[0.6, 0.8]]).expand(3, 2))
+    assert (sit[:, ORACLE_SIDE] == 0).all()
+    with pytest.raises(ValueError, match="odometry"):
+        _fixed_readout("turn_left", [0.0, 1.5], 0.0, [1.0, 0.0]).features(z, torch.zeros(3, 3))
+    with pytest.raises(ValueError, match=r"\[B, 4\]"):
+        _fixed_readout("turn_left", [0.0, 1.5], 0.0, [1.0, 0.0])(torch.zeros(3, 5))
+
+
+def test_the_loss_trains_each_head_only_on_the_samples_whose_task_has_it():
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8))
+    oracle = torch.as_tensor(np.concatenate([task_oracle("raise_arm", {"side": "left"}, np.zeros((2, 2)), np.zeros(2)),
+                                             task_oracle("turn_left", {"turn_angle": 1.5}, np.zeros((2, 2)),
+                                                         np.zeros(2))]), dtype=torch.float32)
+    loss = TaskReadoutLoss(readout)
+    loss.set_keys(z_vl="latent")
+    assert loss.in_keys == ["latent", "oracle"]
+    out = loss(TensorDict({"latent": torch.randn(4, 4), "oracle": oracle}, [4]))
+    assert set(out.keys()) == set(loss.out_keys)
+    assert not out["task_accuracy"].requires_grad and not out["goal_error_m"].requires_grad
+    arm_only = loss(TensorDict({"latent": torch.randn(2, 4), "oracle": oracle[:2]}, [2]))
+    assert arm_only["loss_goal"] == 0 and arm_only["loss_facing"] == 0 and arm_only["loss_side"] > 0
+
+
+def test_a_fitted_readout_recovers_features_the_latents_hold():
+    generator = torch.Generator().manual_seed(0)
+    tasks = torch.randint(NUM_TASKS, (2000,), generator=generator)
+    oracle = torch.zeros(2000, ORACLE_DIM)
+    oracle[torch.arange(2000), tasks] = 1.0
+    oracle[:, ORACLE_GOAL] = torch.rand(2000, 2, generator=generator) * 4 - 2
+    z = torch.cat([oracle, torch.randn(2000, 4, generator=generator)], dim=1) @ torch.randn(ORACLE_DIM + 4, 24,
+                                                                                          generator=generator)
+    readout, report = fit_task_readout(z, oracle, torch.arange(2000) // 10, steps=1500)
+    assert report["val_task_accuracy"] > 0.95 and report["val_goal_error_m"] < 0.3, report
+    assert report["val_episodes"] == 40
+    assert (readout(z[:20])["task_logits"].argmax(-1) == tasks[:20]).float().mean() > 0.9
+    with pytest.raises(ValueError, match="lengths"):
+        fit_task_readout(z, oracle[:10], torch.arange(2000))
+
+
+@pytest.fixture(scope="module")
+def readout_system(make_tiny_brains) -> PhysiFlowSystem:
+    from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+
+    intent, flow, tracker = make_tiny_brains(LATENT, odometry=True, ego_pitch_deg=EGO_PITCH_DEG,
+                                             ego_fovy_deg=EGO_FOVY_DEG)
+    torch.manual_seed(0)
+    flow = MotionFlowMatcher(MotionGeneratorConfig(**{**flow.config.__dict__, "latent_dim": ORACLE_DIM}))
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=LATENT, hidden_dim=8))
+    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, readout=readout)
+
+
+def test_a_system_with_a_readout_plans_on_its_features_and_round_trips(readout_system, tmp_path):
+    assert readout_system.hierarchy.latent_dim == ORACLE_DIM
+    loaded = PhysiFlowSystem.load(readout_system.save(tmp_path / "system"))
+    assert (tmp_path / "system" / "task_readout.safetensors").is_file()
+    for system in (readout_system, loaded):
+        policy = system.policy("physiflow", "kinematic")
+        env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=32,
+                                                      scene_task="turn_left", seed=1).base_env, policy)
+        torch.manual_seed(0)
+        td = env.rollout(6, policy)
+        env.close()
+        z = td["next", "hierarchy", "z_vl"]
+        assert z.shape[-1] == ORACLE_DIM and torch.all(z[..., :NUM_TASKS].sum(-1) == 1)
+    assert not readout_system.available("leverb", "physics")
+    with pytest.raises(ValueError, match="reads 8-d latents, the intent writes 16"):
+        PhysiFlowSystem(intent=readout_system.intent, tracker=readout_system.tracker, flow=readout_system.flow,
+                        readout=TaskReadout(TaskReadoutConfig(intent_dim=8)))
+
+
+def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_oracle_flow(readout_system, tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from physiflow.data.vla_dataset import VLADatasetConfig, generate_vla_dataset
+
+    base = readout_system.save(tmp_path / "base")
+    views = readout_system.intent.scene_views
+    generate_vla_dataset(tmp_path / "data", VLADatasetConfig(episodes=2, image_size=views["image_size"],
+                                                             ego_pitch_deg=views["ego_pitch_deg"],
+                                                             ego_fovy_deg=views["ego_fovy_deg"], extra_time=0.0,
+                                                             tasks=("turn_left", "raise_arm")), progress=False)
+    path = Path(__file__).resolve().parents[1] / "examples" / "train_readout_system.py"
+    spec = importlib.util.spec_from_file_location("train_readout_system", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    assert example.main(["--dataset", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--base", str(base),
+                         "--flow", str(base / "flow.safetensors"), "--readout-steps", "5"]) == 0
+    system = PhysiFlowSystem.load(tmp_path / "out" / "system")
+    assert system.readout is not None and system.hierarchy.latent_dim == ORACLE_DIM
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert 0 <= report["readout"]["val_task_accuracy"] <= 1 and report["readout"]["val_episodes"] == 1
+    wrong = VLADatasetConfig(episodes=1, image_size=48, extra_time=0.0, tasks=("turn_left",))
+    generate_vla_dataset(tmp_path / "wrong", wrong, progress=False)
+    with pytest.raises(ValueError, match="views"):
+        example.main(["--dataset", str(tmp_path / "wrong"), "--out", str(tmp_path / "out2"), "--base", str(base),
+                      "--flow", str(base / "flow.safetensors")])
