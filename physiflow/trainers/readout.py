@@ -69,4 +69,18 @@ def fit_task_readout(z: torch.Tensor, oracle: torch.Tensor, episode: torch.Tenso
     with torch.no_grad():
         report = {f"{split}_{metric}": float(loss(part)[metric]) for split, part in (("train", train), ("val", val))
                   for metric in ("task_accuracy", "goal_error_m")}
+        report["val_per_task"] = _per_task(loss, val)
     return readout, report | {"train_samples": len(train), "val_samples": len(val), "val_episodes": len(held)}
+
+
+def _per_task(loss: TaskReadoutLoss, data: TensorDict) -> dict[str, dict[str, float]]:
+    """``task_accuracy`` and ``goal_error_m`` of the samples of each task in ``data``."""
+    task = data["oracle"][:, : len(TASKS)].argmax(dim=-1)
+    out = {}
+    for i, name in enumerate(TASKS):
+        part = data[task == i]
+        if len(part):
+            metrics = loss(part)
+            out[name] = {"task_accuracy": float(metrics["task_accuracy"]), "samples": len(part),
+                         **({"goal_error_m": float(metrics["goal_error_m"])} if loss.readout.goal_mask[i] else {})}
+    return out
