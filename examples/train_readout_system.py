@@ -10,8 +10,8 @@
 #    prior means to the oracle features of each episode's start (`fit_task_readout`, held-out episodes reported);
 # 2. the flow model is stage 3's recipe on the oracle features of synthesized motions (`--flow`: one trained by
 #    `examples/planner_oracle.py`; otherwise trained here, `oracle_flow_stage`);
-# 3. intent + readout + flow + the tracker are saved as a system folder, for `python -m physiflow.eval tasks
-#    --system OUT/system`.
+# 3. intent + readout + flow + the tracker (and the base's LeVERB-style baseline when its intent is kept) are saved
+#    as a system folder, for `python -m physiflow.eval tasks --system OUT/system`.
 #
 #     python examples/train_readout_system.py --dataset outputs/vla_readout --out outputs/readout_system \
 #         --flow outputs/planner_oracle/oracle_flow.safetensors
@@ -81,8 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     flow = planner(args, logger)
     hierarchy = HierarchyConfig(latent_dim=readout.out_dim, horizon=flow.config.chunk_frames,
                                 condition_on=base.hierarchy.condition_on)
-    system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, hierarchy=hierarchy,
-                             siglip=base.siglip)
+    leverb = base.leverb if args.intent is None else None  # the base's baseline reads the base's intent
+    system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, leverb=leverb,
+                             hierarchy=hierarchy, siglip=base.siglip)
     system.save(args.out / "system")
     report = {"command": {k: str(v) for k, v in vars(args).items()}, "readout": report,
               "seconds": time.perf_counter() - start}

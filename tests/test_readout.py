@@ -11,6 +11,7 @@ from tensordict import TensorDict
 from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG
 from physiflow.losses.readout import TaskReadoutLoss
 from physiflow.modules.hierarchy import hierarchical_env, hierarchical_scene_env
+from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
 from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, start_to_current
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.motion.tasks import (
@@ -101,6 +102,8 @@ def test_a_fitted_readout_recovers_features_the_latents_hold():
     readout, report = fit_task_readout(z, oracle, torch.arange(2000) // 10, steps=1500)
     assert report["val_task_accuracy"] > 0.95 and report["val_goal_error_m"] < 0.3, report
     assert report["val_episodes"] == 40
+    per_task = report["val_per_task"]
+    assert "goal_error_m" in per_task["turn_left"] and "goal_error_m" not in per_task["raise_arm"]
     assert (readout(z[:20])["task_logits"].argmax(-1) == tasks[:20]).float().mean() > 0.9
     with pytest.raises(ValueError, match="lengths"):
         fit_task_readout(z, oracle[:10], torch.arange(2000))
@@ -115,7 +118,9 @@ def readout_system(make_tiny_brains) -> PhysiFlowSystem:
     torch.manual_seed(0)
     flow = MotionFlowMatcher(MotionGeneratorConfig(**{**flow.config.__dict__, "latent_dim": ORACLE_DIM}))
     readout = TaskReadout(TaskReadoutConfig(intent_dim=LATENT, hidden_dim=8))
-    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, readout=readout)
+    leverb = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(32,)))
+    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, readout=readout,
+                           leverb=leverb)
 
 
 def test_a_system_with_a_readout_plans_on_its_features_and_round_trips(readout_system, tmp_path):
@@ -131,7 +136,9 @@ def test_a_system_with_a_readout_plans_on_its_features_and_round_trips(readout_s
         env.close()
         z = td["next", "hierarchy", "z_vl"]
         assert z.shape[-1] == ORACLE_DIM and torch.all(z[..., :NUM_TASKS].sum(-1) == 1)
-    assert not readout_system.available("leverb", "physics")
+    # the LeVERB-style baseline still reads z_vl itself
+    leverb = loaded.policy("leverb", "physics")
+    assert leverb.config.latent_dim == LATENT and loaded.policy("physiflow", "physics").config.latent_dim == ORACLE_DIM
     with pytest.raises(ValueError, match="reads 8-d latents, the intent writes 16"):
         PhysiFlowSystem(intent=readout_system.intent, tracker=readout_system.tracker, flow=readout_system.flow,
                         readout=TaskReadout(TaskReadoutConfig(intent_dim=8)))

@@ -11,8 +11,8 @@ Variants (what the nine-task evaluation compares):
 
 A system with a ``readout`` (:class:`~physiflow.modules.readout.TaskReadout`) plans on the intent's latent read out
 in the task oracle's layout instead of ``z_vl`` itself: its flow models are trained on those features
-(:func:`~physiflow.trainers.readout.oracle_flow_stage`), its hierarchy's ``latent_dim`` is theirs, and it has no
-LeVERB-style baseline (that one reads ``z_vl``).
+(:func:`~physiflow.trainers.readout.oracle_flow_stage`) and its hierarchy's ``latent_dim`` is theirs; its
+LeVERB-style baseline still reads ``z_vl`` (its policy's hierarchy takes the intent's width).
 
 Modes (how the motion reaches the robot): ``"kinematic"`` (played back, no dynamics: tests semantics),
 ``"open_loop"`` (the frames' joints straight to the PD servos), ``"physics"`` (closed loop through the
@@ -104,9 +104,9 @@ class PhysiFlowSystem:
                  intent_no_curriculum: IntentCVAE | None = None, flow_no_curriculum: MotionFlowMatcher | None = None,
                  readout: TaskReadout | None = None, hierarchy: HierarchyConfig | None = None,
                  siglip: str | None = None):
-        if readout is not None and (leverb is not None or intent_no_curriculum is not None):
-            raise ValueError("a system with a readout plans on its features: it takes no leverb (which reads z_vl) "
-                             "and no intent_no_curriculum (the readout is fitted on one intent)")
+        if readout is not None and intent_no_curriculum is not None:
+            raise ValueError("a system with a readout takes no intent_no_curriculum (the readout is fitted on one "
+                             "intent)")
         if readout is not None and readout.config.intent_dim != intent.config.latent_dim:
             raise ValueError(f"readout reads {readout.config.intent_dim}-d latents, the intent writes "
                              f"{intent.config.latent_dim}")
@@ -151,11 +151,13 @@ class PhysiFlowSystem:
             raise ValueError(f"variant {variant!r} cannot run in mode {mode!r} with this system")
         hierarchy = hierarchy or self.hierarchy
         cvae = self.intent_no_curriculum if variant == "no_curriculum" else self.intent
+        if variant == "leverb":  # reads z_vl itself, with or without a readout
+            return HierarchicalPolicy(intent=cvae.inference_module(tokenizer=self.tokenizer), planner=None,
+                                      controller=LatentVerbController(self.leverb), profile=profile,
+                                      config=dataclasses.replace(hierarchy, latent_dim=cvae.config.latent_dim),
+                                      action_key=action_key)
         intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
                   else self.readout.inference_module(cvae, tokenizer=self.tokenizer))
-        if variant == "leverb":
-            return HierarchicalPolicy(intent=intent, planner=None, controller=LatentVerbController(self.leverb),
-                                      config=hierarchy, profile=profile, action_key=action_key)
         planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
                    "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
@@ -221,7 +223,7 @@ def _check_brains_match(brains: dict, hierarchy: HierarchyConfig, source: Path) 
     """Refuse brains whose sizes disagree with the hierarchy that ``source`` (``system.json``) declares."""
     wrong = []
     for name, brain in brains.items():
-        if name.startswith("intent") and "readout" in brains:  # the planner reads the readout's features
+        if name in ("intent", "leverb") and "readout" in brains:  # they read z_vl; the planner, the readout
             continue
         config = getattr(brain, "config", None)
         # a generator's plan is its 50 Hz chunk (chunk_frames); another brain's horizon is its own window
