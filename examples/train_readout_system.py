@@ -7,7 +7,8 @@
 # not. This script builds the system that uses it (see `physiflow.modules.readout`):
 #
 # 1. the intent (a system's, or `--intent`) runs on a VLA dataset's samples; a `TaskReadout` is fitted from its
-#    prior means to the oracle features of each episode's start (`fit_task_readout`, held-out episodes reported);
+#    fused feature (`--source feature`, the default) or its prior mean (`--source z_vl`) to the oracle features of
+#    each episode's start (`fit_task_readout`, held-out episodes reported per task);
 # 2. the flow model is stage 3's recipe on the oracle features of synthesized motions (`--flow`: one trained by
 #    `examples/planner_oracle.py`; otherwise trained here, `oracle_flow_stage`);
 # 3. intent + readout + flow + the tracker (and the base's LeVERB-style baseline when its intent is kept) are saved
@@ -30,22 +31,26 @@ from torchrl.record.loggers.csv import CSVLogger
 from physiflow.data.vla_dataset import VLADataset
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import HierarchyConfig
-from physiflow.modules.intent import IntentCVAE
+from physiflow.modules.intent import INTENT_OUTPUTS, IntentCVAE
+from physiflow.modules.readout import TaskReadoutConfig
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.modules.tracker import MotionTracker
-from physiflow.trainers.intent import prepare_samples, prior_latents
-from physiflow.trainers.readout import fit_task_readout, oracle_flow_stage, synthesized_task_motions
+from physiflow.trainers.intent import prepare_samples
+from physiflow.trainers.readout import fit_task_readout, intent_outputs, oracle_flow_stage, synthesized_task_motions
 from physiflow.trainers.system import SystemTrainingConfig
 
 
 # %%
-def fit_readout(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, steps: int, logger):
-    """The readout from ``intent``'s prior means on ``dataset`` to its episodes' start features, and its report."""
+def fit_readout(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, source: str, steps: int, logger):
+    """The readout from what ``intent`` computes (``source``) on ``dataset`` to its episodes' start features, and
+    its report."""
     if dataset.scene_views != intent.scene_views:
         raise ValueError(f"the dataset's views {dataset.scene_views} are not the intent's {intent.scene_views}")
     samples = prepare_samples(dataset, tokenizer)
-    z = prior_latents(intent, samples)
-    return fit_task_readout(z, dataset.oracle(at_start=True), samples["episode"], steps=steps, logger=logger)
+    z = intent_outputs(intent, samples, source)
+    config = TaskReadoutConfig(intent_dim=z.shape[1], source=source)
+    return fit_task_readout(z, dataset.oracle(at_start=True), samples["episode"], steps=steps, config=config,
+                            logger=logger)
 
 
 def planner(args, logger) -> MotionFlowMatcher:
@@ -68,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=120, help="synthesized motions per task (no --flow)")
     parser.add_argument("--flow-steps", type=int, default=6000)
     parser.add_argument("--readout-steps", type=int, default=3000)
+    parser.add_argument("--source", default="feature", choices=INTENT_OUTPUTS,
+                        help="what the readout reads of the intent (TaskReadoutConfig.source)")
     args = parser.parse_args(argv)
     base = PhysiFlowSystem.load(args.base)
     intent = IntentCVAE.load(args.intent) if args.intent else base.intent
@@ -75,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     logger = CSVLogger(exp_name="readout_system", log_dir=str(args.out / "logs"))
     start = time.perf_counter()
     torch.manual_seed(0)
-    readout, report = fit_readout(intent, VLADataset(args.dataset), base.tokenizer, steps=args.readout_steps,
-                                  logger=logger)
+    readout, report = fit_readout(intent, VLADataset(args.dataset), base.tokenizer, source=args.source,
+                                  steps=args.readout_steps, logger=logger)
     print(json.dumps(report))
     flow = planner(args, logger)
     hierarchy = HierarchyConfig(latent_dim=readout.out_dim, horizon=flow.config.chunk_frames,

@@ -117,7 +117,7 @@ def readout_system(make_tiny_brains) -> PhysiFlowSystem:
                                              ego_fovy_deg=EGO_FOVY_DEG)
     torch.manual_seed(0)
     flow = MotionFlowMatcher(MotionGeneratorConfig(**{**flow.config.__dict__, "latent_dim": ORACLE_DIM}))
-    readout = TaskReadout(TaskReadoutConfig(intent_dim=LATENT, hidden_dim=8))
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=intent.config.fusion_dim, hidden_dim=8, source="feature"))
     leverb = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(32,)))
     return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, readout=readout,
                            leverb=leverb)
@@ -139,9 +139,12 @@ def test_a_system_with_a_readout_plans_on_its_features_and_round_trips(readout_s
     # the LeVERB-style baseline still reads z_vl itself
     leverb = loaded.policy("leverb", "physics")
     assert leverb.config.latent_dim == LATENT and loaded.policy("physiflow", "physics").config.latent_dim == ORACLE_DIM
-    with pytest.raises(ValueError, match="reads 8-d latents, the intent writes 16"):
-        PhysiFlowSystem(intent=readout_system.intent, tracker=readout_system.tracker, flow=readout_system.flow,
-                        readout=TaskReadout(TaskReadoutConfig(intent_dim=8)))
+    for source, width in (("feature", 32), ("z_vl", LATENT)):
+        with pytest.raises(ValueError, match=f"reads the intent's 8-d {source}, the intent's is {width}-d"):
+            PhysiFlowSystem(intent=readout_system.intent, tracker=readout_system.tracker, flow=readout_system.flow,
+                            readout=TaskReadout(TaskReadoutConfig(intent_dim=8, source=source)))
+    with pytest.raises(ValueError, match="source must be one of"):
+        TaskReadoutConfig(source="keypoints")
 
 
 def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_oracle_flow(readout_system, tmp_path):

@@ -388,19 +388,27 @@ def _tower_config(tower: nn.Module) -> dict:
     return {k: v for k, v in config.to_diff_dict().items() if k in known and k not in skip}
 
 
+INTENT_OUTPUTS = ("z_vl", "feature")
+"""What :class:`IntentPrior` returns: the prior mean ``z_vl [B, latent_dim]``, or the fused vision-language feature
+``[B, fusion_dim]`` the prior is computed from."""
+
+
 class IntentPrior(nn.Module):
-    """The prior path of an :class:`IntentCVAE` on raw inputs: ``(ego, exo, texts) -> z_vl [B, latent]``.
+    """The prior path of an :class:`IntentCVAE` on raw inputs: ``(ego, exo, texts) -> z_vl [B, latent]`` (or, with
+    ``output="feature"``, its fused feature, :data:`INTENT_OUTPUTS`).
 
     ``ego``/``exo``: uint8 ``[B, H, W, 3]`` (resized to the model's image size); ``texts``: a list of ``B``
     instructions (or a tensordict ``NonTensorStack``), tokenised by ``tokenizer`` (default: the built-in
     word tokenizer; pass :func:`~physiflow.modules.tokenizer.load_tokenizer` of a SigLIP id for real weights).
     """
 
-    def __init__(self, model: IntentCVAE, *, tokenizer=None):
+    def __init__(self, model: IntentCVAE, *, tokenizer=None, output: str = "z_vl"):
         super().__init__()
         from physiflow.modules.tokenizer import load_tokenizer
 
-        self.model = model
+        if output not in INTENT_OUTPUTS:
+            raise ValueError(f"output must be one of {list(INTENT_OUTPUTS)}, got {output!r}")
+        self.model, self.output = model, output
         self.tokenizer = tokenizer or load_tokenizer(None)
 
     def forward(self, ego: torch.Tensor, exo: torch.Tensor, texts, odometry: torch.Tensor | None = None
@@ -412,4 +420,6 @@ class IntentPrior(nn.Module):
         views = ((ego, "pixels/ego"), (exo, "pixels/exo"))
         images = [preprocess_images(x.to(device), size=size, key=k) for x, k in views]
         odometry = None if odometry is None else odometry.to(device)
+        if self.output == "feature":
+            return self.model.encode(*images, tokens["input_ids"], tokens["attention_mask"], odometry=odometry)[0]
         return self.model.infer(*images, tokens["input_ids"], tokens["attention_mask"], odometry)

@@ -3,22 +3,24 @@
 * :func:`oracle_flow_stage`: stage 3's recipe (:func:`~physiflow.trainers.system.train_flow_stage`) on synthesized
   task motions conditioned on :func:`~physiflow.motion.tasks.task_oracle` instead of the intent's latents: no views
   are rendered, so it trains in minutes on any number of motions.
-* :func:`fit_task_readout`: the readout from a trained intent's prior means on a VLA dataset's samples to their
-  oracle features (:meth:`~physiflow.data.vla_dataset.VLADataset.oracle`), judged on held-out episodes.
+* :func:`fit_task_readout`: the readout from a trained intent's outputs (:func:`intent_outputs`) on a VLA dataset's
+  samples to their oracle features (:meth:`~physiflow.data.vla_dataset.VLADataset.oracle`), judged on held-out episodes.
 """
 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
 from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.losses.common import total_loss
 from physiflow.losses.readout import TaskReadoutLoss
 from physiflow.modules.flow import MotionFlowMatcher
+from physiflow.modules.intent import INTENT_OUTPUTS, IntentCVAE
 from physiflow.modules.readout import TaskReadout, TaskReadoutConfig
 from physiflow.motion import TASKS, synthesize
+from physiflow.trainers.intent import encode_samples, prior_latents
 from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
 
 
@@ -36,12 +38,25 @@ def oracle_flow_stage(motions, config: SystemTrainingConfig, logger) -> tuple[Mo
     return train_flow_stage(data, config, logger)
 
 
+@torch.no_grad()
+def intent_outputs(intent: IntentCVAE, samples: TensorDictBase, source: str, *, batch_size: int = 256) -> torch.Tensor:
+    """What a readout with ``source`` (:data:`~physiflow.modules.intent.INTENT_OUTPUTS`) reads of ``intent`` on
+    ``samples`` (:func:`~physiflow.trainers.intent.prepare_samples`): ``[N, width]``."""
+    if source == "z_vl":
+        return prior_latents(intent, samples, batch_size=batch_size)
+    if source != "feature":
+        raise ValueError(f"source must be one of {list(INTENT_OUTPUTS)}, got {source!r}")
+    intent.eval()
+    return torch.cat([encode_samples(intent, part)[0] for part in samples.split(batch_size)])
+
+
 def fit_task_readout(z: torch.Tensor, oracle: torch.Tensor, episode: torch.Tensor, *, steps: int = 3000,
                      batch_size: int = 256, lr: float = 1e-3, val_fraction: float = 0.2, seed: int = 0,
                      config: TaskReadoutConfig | None = None, logger=None) -> tuple[TaskReadout, dict]:
-    """Fit a :class:`TaskReadout` on latents ``z [N, D]`` and their oracle features ``oracle [N, ORACLE_DIM]``;
-    a ``val_fraction`` of the episodes (``episode [N]``) is held out. Returns the readout and its report: the
-    held-out ``task_accuracy`` and ``goal_error_m`` (with the training ones and the sample counts)."""
+    """Fit a :class:`TaskReadout` (``config``; default: sized for ``z``) on intent outputs ``z [N, D]``
+    (:func:`intent_outputs`) and their oracle features ``oracle [N, ORACLE_DIM]``; a ``val_fraction`` of the
+    episodes (``episode [N]``) is held out. Returns the readout and its report: the held-out ``task_accuracy`` and
+    ``goal_error_m``, overall and per task (with the training ones and the sample counts)."""
     if not (len(z) == len(oracle) == len(episode)):
         raise ValueError(f"z, oracle and episode have different lengths {len(z)}, {len(oracle)}, {len(episode)}")
     if not 0 < val_fraction < 1:
