@@ -7,8 +7,8 @@
 # not. This script builds the system that uses it (see `physiflow.modules.readout`):
 #
 # 1. the intent (a system's, or `--intent`) runs on a VLA dataset's samples; a `TaskReadout` is fitted from its
-#    fused feature (`--source feature`, the default) or its prior mean (`--source z_vl`) to the oracle features of
-#    each episode's start (`fit_task_readout`, held-out episodes reported per task);
+#    outputs (`--inputs`: by default its fused feature, ego keypoints and odometry; `z_vl` for its prior mean) to
+#    the oracle features of each episode's start (`fit_task_readout`, held-out episodes reported per task);
 # 2. the flow model is stage 3's recipe on the oracle features of synthesized motions (`--flow`: one trained by
 #    `examples/planner_oracle.py`; otherwise trained here, `oracle_flow_stage`);
 # 3. intent + readout + flow + the tracker (and the base's LeVERB-style baseline when its intent is kept) are saved
@@ -41,14 +41,14 @@ from physiflow.trainers.system import SystemTrainingConfig
 
 
 # %%
-def fit_readout(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, source: str, steps: int, logger):
-    """The readout from what ``intent`` computes (``source``) on ``dataset`` to its episodes' start features, and
+def fit_readout(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, inputs: tuple[str, ...], steps: int, logger):
+    """The readout from what ``intent`` computes (``inputs``) on ``dataset`` to its episodes' start features, and
     its report."""
     if dataset.scene_views != intent.scene_views:
         raise ValueError(f"the dataset's views {dataset.scene_views} are not the intent's {intent.scene_views}")
     samples = prepare_samples(dataset, tokenizer)
-    z = intent_outputs(intent, samples, source)
-    config = TaskReadoutConfig(intent_dim=z.shape[1], source=source)
+    z = intent_outputs(intent, samples, inputs)
+    config = TaskReadoutConfig(intent_dim=z.shape[1], inputs=inputs)
     return fit_task_readout(z, dataset.oracle(at_start=True), samples["episode"], steps=steps, config=config,
                             logger=logger)
 
@@ -73,8 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=120, help="synthesized motions per task (no --flow)")
     parser.add_argument("--flow-steps", type=int, default=6000)
     parser.add_argument("--readout-steps", type=int, default=3000)
-    parser.add_argument("--source", default="feature", choices=INTENT_OUTPUTS,
-                        help="what the readout reads of the intent (TaskReadoutConfig.source)")
+    parser.add_argument("--inputs", nargs="+", default=list(TaskReadoutConfig.inputs), choices=INTENT_OUTPUTS,
+                        help="what the readout reads of the intent (TaskReadoutConfig.inputs)")
     args = parser.parse_args(argv)
     base = PhysiFlowSystem.load(args.base)
     intent = IntentCVAE.load(args.intent) if args.intent else base.intent
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     logger = CSVLogger(exp_name="readout_system", log_dir=str(args.out / "logs"))
     start = time.perf_counter()
     torch.manual_seed(0)
-    readout, report = fit_readout(intent, VLADataset(args.dataset), base.tokenizer, source=args.source,
+    readout, report = fit_readout(intent, VLADataset(args.dataset), base.tokenizer, inputs=tuple(args.inputs),
                                   steps=args.readout_steps, logger=logger)
     print(json.dumps(report))
     flow = planner(args, logger)

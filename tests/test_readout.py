@@ -117,7 +117,8 @@ def readout_system(make_tiny_brains) -> PhysiFlowSystem:
                                              ego_fovy_deg=EGO_FOVY_DEG)
     torch.manual_seed(0)
     flow = MotionFlowMatcher(MotionGeneratorConfig(**{**flow.config.__dict__, "latent_dim": ORACLE_DIM}))
-    readout = TaskReadout(TaskReadoutConfig(intent_dim=intent.config.fusion_dim, hidden_dim=8, source="feature"))
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=intent.config.fusion_dim + 4, hidden_dim=8,
+                                            inputs=("feature", "odometry")))
     leverb = LatentVerbPolicy(LatentVerbConfig(latent_dim=LATENT, hidden=(32,)))
     return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, flow_no_stage4=flow, readout=readout,
                            leverb=leverb)
@@ -139,12 +140,14 @@ def test_a_system_with_a_readout_plans_on_its_features_and_round_trips(readout_s
     # the LeVERB-style baseline still reads z_vl itself
     leverb = loaded.policy("leverb", "physics")
     assert leverb.config.latent_dim == LATENT and loaded.policy("physiflow", "physics").config.latent_dim == ORACLE_DIM
-    for source, width in (("feature", 32), ("z_vl", LATENT)):
-        with pytest.raises(ValueError, match=f"reads the intent's 8-d {source}, the intent's is {width}-d"):
+    for inputs, width in ((("feature",), 32), (("z_vl", "odometry"), LATENT + 4)):
+        with pytest.raises(ValueError, match=rf"reads 8 numbers of the intent's .*, which are {width}"):
             PhysiFlowSystem(intent=readout_system.intent, tracker=readout_system.tracker, flow=readout_system.flow,
-                            readout=TaskReadout(TaskReadoutConfig(intent_dim=8, source=source)))
-    with pytest.raises(ValueError, match="source must be one of"):
-        TaskReadoutConfig(source="keypoints")
+                            readout=TaskReadout(TaskReadoutConfig(intent_dim=8, inputs=inputs)))
+    with pytest.raises(ValueError, match="the intent's vision tower is 'siglip'"):
+        TaskReadoutConfig(inputs=("keypoints",)).width_of(readout_system.intent)
+    with pytest.raises(ValueError, match="inputs must be distinct names"):
+        TaskReadoutConfig(inputs=("pixels",))
 
 
 def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_oracle_flow(readout_system, tmp_path):
@@ -165,7 +168,8 @@ def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_ora
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     assert example.main(["--dataset", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--base", str(base),
-                         "--flow", str(base / "flow.safetensors"), "--readout-steps", "5"]) == 0
+                         "--flow", str(base / "flow.safetensors"), "--readout-steps", "5", "--inputs", "feature",
+                         "odometry"]) == 0
     system = PhysiFlowSystem.load(tmp_path / "out" / "system")
     assert system.readout is not None and system.hierarchy.latent_dim == ORACLE_DIM
     report = json.loads((tmp_path / "out" / "report.json").read_text())

@@ -388,31 +388,31 @@ def _tower_config(tower: nn.Module) -> dict:
     return {k: v for k, v in config.to_diff_dict().items() if k in known and k not in skip}
 
 
-INTENT_OUTPUTS = ("z_vl", "feature")
-"""What :class:`IntentPrior` returns: the prior mean ``z_vl [B, latent_dim]``, or the fused vision-language feature
-``[B, fusion_dim]`` the prior is computed from."""
+INTENT_OUTPUTS = ("z_vl", "feature", "keypoints", "odometry")
+"""What :meth:`IntentPrior.outputs` returns: the prior mean ``z_vl [B, latent_dim]``, the fused vision-language
+feature ``[B, fusion_dim]`` the prior is computed from, the ego view's keypoint positions ``[B, 2K]`` (the keypoint
+tower only) and the odometry ``[B, 4]`` it read."""
 
 
 class IntentPrior(nn.Module):
-    """The prior path of an :class:`IntentCVAE` on raw inputs: ``(ego, exo, texts) -> z_vl [B, latent]`` (or, with
-    ``output="feature"``, its fused feature, :data:`INTENT_OUTPUTS`).
+    """The prior path of an :class:`IntentCVAE` on raw inputs: ``(ego, exo, texts) -> z_vl [B, latent]``.
 
     ``ego``/``exo``: uint8 ``[B, H, W, 3]`` (resized to the model's image size); ``texts``: a list of ``B``
     instructions (or a tensordict ``NonTensorStack``), tokenised by ``tokenizer`` (default: the built-in
     word tokenizer; pass :func:`~physiflow.modules.tokenizer.load_tokenizer` of a SigLIP id for real weights).
     """
 
-    def __init__(self, model: IntentCVAE, *, tokenizer=None, output: str = "z_vl"):
+    def __init__(self, model: IntentCVAE, *, tokenizer=None):
         super().__init__()
         from physiflow.modules.tokenizer import load_tokenizer
 
-        if output not in INTENT_OUTPUTS:
-            raise ValueError(f"output must be one of {list(INTENT_OUTPUTS)}, got {output!r}")
-        self.model, self.output = model, output
+        self.model = model
         self.tokenizer = tokenizer or load_tokenizer(None)
 
-    def forward(self, ego: torch.Tensor, exo: torch.Tensor, texts, odometry: torch.Tensor | None = None
-                ) -> torch.Tensor:
+    def outputs(self, ego: torch.Tensor, exo: torch.Tensor, texts, odometry: torch.Tensor | None = None
+                ) -> dict[str, torch.Tensor | None]:
+        """Everything the path computes, by :data:`INTENT_OUTPUTS` name (``keypoints`` is ``None`` without the
+        keypoint tower)."""
         texts = texts.tolist() if hasattr(texts, "tolist") else list(texts)
         size = self.model.config.image_size
         device = next(self.model.parameters()).device
@@ -420,6 +420,11 @@ class IntentPrior(nn.Module):
         views = ((ego, "pixels/ego"), (exo, "pixels/exo"))
         images = [preprocess_images(x.to(device), size=size, key=k) for x, k in views]
         odometry = None if odometry is None else odometry.to(device)
-        if self.output == "feature":
-            return self.model.encode(*images, tokens["input_ids"], tokens["attention_mask"], odometry=odometry)[0]
-        return self.model.infer(*images, tokens["input_ids"], tokens["attention_mask"], odometry)
+        fused, _, keypoints = self.model.encode_with_keypoints(*images, tokens["input_ids"], tokens["attention_mask"],
+                                                               odometry=odometry)
+        return {"z_vl": self.model.prior(fused)[0], "feature": fused, "odometry": odometry,
+                "keypoints": None if keypoints is None else keypoints.flatten(1)}
+
+    def forward(self, ego: torch.Tensor, exo: torch.Tensor, texts, odometry: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        return self.outputs(ego, exo, texts, odometry)["z_vl"]

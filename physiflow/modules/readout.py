@@ -4,9 +4,10 @@ The planner's decomposition (``examples/planner_oracle.py``) showed that a flow 
 :func:`~physiflow.motion.tasks.task_oracle`'s features (the task, its goal in the robot's heading frame, the side
 the instruction names, the chair's facing) follows them in closed loop, where one conditioned on the intent's
 256-d ``z_vl`` does not. A ``TaskReadout`` maps what the intent computes (by default the fused vision-language
-feature its prior reads, which holds more of the goal than the prior mean ``z_vl``; :class:`TaskReadoutConfig`)
-to those features ``[B, ORACLE_DIM]``: the planner is then trained on the exact features of synthesized motions
-(:func:`~physiflow.trainers.readout.oracle_flow_stage`) and runs on the intent's estimate of them.
+feature its prior reads, the ego keypoints and the odometry, which hold more of the goal than the prior mean
+``z_vl``; :class:`TaskReadoutConfig`) to those features ``[B, ORACLE_DIM]``: the planner is then trained on the
+exact features of synthesized motions (:func:`~physiflow.trainers.readout.oracle_flow_stage`) and runs on the
+intent's estimate of them.
 
 The readout estimates the goal and the chair's facing in the frame where the instruction was given (the robot's
 heading frame at the episode's start), which do not change over an episode, and carries them into the current
@@ -33,7 +34,7 @@ from torch import nn
 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.chunking import ODOMETRY_DIM
-from physiflow.modules.intent import INTENT_OUTPUTS, IntentPrior
+from physiflow.modules.intent import INTENT_OUTPUTS
 from physiflow.motion.tasks import (
     NUM_TASKS,
     ORACLE_DIM,
@@ -49,24 +50,35 @@ from physiflow.motion.tasks import (
 
 @dataclass
 class TaskReadoutConfig:
-    """What the readout reads of the intent (``source``, :data:`~physiflow.modules.intent.INTENT_OUTPUTS`: its prior
-    mean ``"z_vl"``, or the fused ``"feature"`` the prior is computed from) and its width (``intent_dim``), and the
-    hidden width of the shared trunk."""
+    """What the readout reads of the intent (``inputs``, concatenated in this order, from
+    :data:`~physiflow.modules.intent.INTENT_OUTPUTS`: its prior mean ``"z_vl"``, the fused ``"feature"`` the prior is
+    computed from, the ego ``"keypoints"`` of the keypoint tower, the ``"odometry"``) and their total width
+    (``intent_dim``, :meth:`width_of`), and the hidden width of the shared trunk."""
 
-    intent_dim: int = 128
+    intent_dim: int = 164
     hidden_dim: int = 128
-    source: str = "feature"
+    inputs: tuple[str, ...] = ("feature", "keypoints", "odometry")
 
     def __post_init__(self):
         for name in ("intent_dim", "hidden_dim"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TaskReadoutConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.source not in INTENT_OUTPUTS:
-            raise ValueError(f"TaskReadoutConfig.source must be one of {list(INTENT_OUTPUTS)}, got {self.source!r}")
+        self.inputs = tuple(self.inputs)
+        unknown = [n for n in self.inputs if n not in INTENT_OUTPUTS]
+        if unknown or not self.inputs or len(set(self.inputs)) != len(self.inputs):
+            raise ValueError(f"TaskReadoutConfig.inputs must be distinct names of {list(INTENT_OUTPUTS)}, got "
+                             f"{list(self.inputs)}")
 
     def width_of(self, intent) -> int:
-        """The width of what ``intent`` (an :class:`~physiflow.modules.intent.IntentCVAE`) gives this readout."""
-        return intent.config.latent_dim if self.source == "z_vl" else intent.config.fusion_dim
+        """The width of what ``intent`` (an :class:`~physiflow.modules.intent.IntentCVAE`) gives this readout; a
+        ``ValueError`` if it has no keypoints to give."""
+        if "keypoints" in self.inputs and intent.config.vision_tower != "keypoints":
+            raise ValueError(f"the readout reads keypoints; the intent's vision tower is "
+                             f"{intent.config.vision_tower!r}")
+        widths = {"z_vl": intent.config.latent_dim, "feature": intent.config.fusion_dim,
+                  "odometry": ODOMETRY_DIM,
+                  "keypoints": 2 * intent.vision.config.keypoints if "keypoints" in self.inputs else 0}
+        return sum(widths[name] for name in self.inputs)
 
 
 def _task_masks() -> dict[str, torch.Tensor]:
@@ -97,8 +109,8 @@ class TaskReadout(nn.Module):
 
     def forward(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
         if z.ndim != 2 or z.shape[1] != self.config.intent_dim:
-            raise ValueError(f"z: expected [B, {self.config.intent_dim}] intent {self.config.source}, got "
-                             f"{tuple(z.shape)}")
+            raise ValueError(f"z: expected [B, {self.config.intent_dim}] intent outputs {list(self.config.inputs)}, "
+                             f"got {tuple(z.shape)}")
         out = self.heads(self.trunk(z))
         return {"task_logits": out[:, :NUM_TASKS], "goal": out[:, NUM_TASKS : NUM_TASKS + 2],
                 "side": out[:, NUM_TASKS + 2], "facing": out[:, NUM_TASKS + 3 :]}
@@ -125,9 +137,8 @@ class TaskReadout(nn.Module):
         if not intent.config.odometry:
             raise ValueError("the readout carries its estimates with the robot's odometry: the intent must read it "
                              "(IntentCVAEConfig.odometry=True)")
-        prior = IntentPrior(intent, tokenizer=tokenizer, output=self.config.source)
-        in_keys = intent.inference_module(tokenizer=tokenizer).in_keys
-        return TensorDictModule(_ReadPrior(prior, self), in_keys=list(in_keys), out_keys=list(out_keys))
+        prior = intent.inference_module(tokenizer=tokenizer)
+        return TensorDictModule(_ReadPrior(prior.module, self), in_keys=list(prior.in_keys), out_keys=list(out_keys))
 
     def save(self, path: str | Path) -> Path:
         return save_checkpoint(self, path, kind="TaskReadout", config=dataclasses.asdict(self.config))
@@ -144,7 +155,8 @@ class _ReadPrior(nn.Module):
         self.prior, self.readout = prior, readout
 
     def forward(self, ego, exo, texts, odometry) -> torch.Tensor:
-        return self.readout.features(self.prior(ego, exo, texts, odometry), odometry)
+        outputs = self.prior.outputs(ego, exo, texts, odometry)
+        return self.readout.features(torch.cat([outputs[n] for n in self.readout.config.inputs], -1), odometry)
 
 
 def start_to_current(estimates: dict[str, torch.Tensor], odometry: torch.Tensor) -> dict[str, torch.Tensor]:

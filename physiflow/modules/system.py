@@ -108,8 +108,8 @@ class PhysiFlowSystem:
             raise ValueError("a system with a readout takes no intent_no_curriculum (the readout is fitted on one "
                              "intent)")
         if readout is not None and readout.config.intent_dim != readout.config.width_of(intent):
-            raise ValueError(f"readout reads the intent's {readout.config.intent_dim}-d {readout.config.source}, the "
-                             f"intent's is {readout.config.width_of(intent)}-d")
+            raise ValueError(f"readout reads {readout.config.intent_dim} numbers of the intent's "
+                             f"{list(readout.config.inputs)}, which are {readout.config.width_of(intent)}")
         self.intent, self.tracker, self.flow = intent.eval(), tracker, flow
         self.readout = None if readout is None else readout.eval()
         self.flow_no_stage4, self.leverb = flow_no_stage4, leverb

@@ -17,10 +17,10 @@ from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.losses.common import total_loss
 from physiflow.losses.readout import TaskReadoutLoss
 from physiflow.modules.flow import MotionFlowMatcher
-from physiflow.modules.intent import INTENT_OUTPUTS, IntentCVAE
+from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.readout import TaskReadout, TaskReadoutConfig
 from physiflow.motion import TASKS, synthesize
-from physiflow.trainers.intent import encode_samples, prior_latents
+from physiflow.trainers.intent import encode_samples
 from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
 
 
@@ -39,15 +39,21 @@ def oracle_flow_stage(motions, config: SystemTrainingConfig, logger) -> tuple[Mo
 
 
 @torch.no_grad()
-def intent_outputs(intent: IntentCVAE, samples: TensorDictBase, source: str, *, batch_size: int = 256) -> torch.Tensor:
-    """What a readout with ``source`` (:data:`~physiflow.modules.intent.INTENT_OUTPUTS`) reads of ``intent`` on
-    ``samples`` (:func:`~physiflow.trainers.intent.prepare_samples`): ``[N, width]``."""
-    if source == "z_vl":
-        return prior_latents(intent, samples, batch_size=batch_size)
-    if source != "feature":
-        raise ValueError(f"source must be one of {list(INTENT_OUTPUTS)}, got {source!r}")
+def intent_outputs(intent: IntentCVAE, samples: TensorDictBase, inputs: tuple[str, ...], *,
+                   batch_size: int = 256) -> torch.Tensor:
+    """What a readout with ``inputs`` (:class:`~physiflow.modules.readout.TaskReadoutConfig`) reads of ``intent``
+    on ``samples`` (:func:`~physiflow.trainers.intent.prepare_samples`), concatenated: ``[N, width]``."""
+    TaskReadoutConfig(inputs=inputs)  # names checked before any work
     intent.eval()
-    return torch.cat([encode_samples(intent, part)[0] for part in samples.split(batch_size)])
+    rows = []
+    for part in samples.split(batch_size):
+        fused, _, keypoints = encode_samples(intent, part, keypoints=True)
+        if "keypoints" in inputs and keypoints is None:
+            raise ValueError("inputs name keypoints; the intent's vision tower has none")
+        outputs = {"z_vl": intent.prior(fused)[0], "feature": fused, "odometry": part["odometry"],
+                   "keypoints": None if keypoints is None else keypoints.flatten(1)}
+        rows.append(torch.cat([outputs[name] for name in inputs], dim=-1))
+    return torch.cat(rows)
 
 
 def fit_task_readout(z: torch.Tensor, oracle: torch.Tensor, episode: torch.Tensor, *, steps: int = 3000,
