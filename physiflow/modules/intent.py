@@ -333,6 +333,13 @@ class IntentCVAE(nn.Module):
         return self.discriminator(GradientReversal.apply(z, reversal)).squeeze(-1)
 
     # ----------------------------------------------------------------- paths
+    def named_outputs(self, fused: torch.Tensor, keypoints: torch.Tensor | None, odometry: torch.Tensor | None
+                      ) -> dict[str, torch.Tensor | None]:
+        """The :data:`INTENT_OUTPUTS` of an encoding (:meth:`encode_with_keypoints`'s fused feature and keypoints
+        ``[B, K, 2]``, and the odometry it read)."""
+        return {"z_vl": self.prior(fused)[0], "feature": fused, "odometry": odometry,
+                "keypoints": None if keypoints is None else keypoints.flatten(1)}
+
     def infer(self, ego, exo, input_ids, attention_mask, odometry=None, *, sample: bool = False) -> torch.Tensor:
         """The 10 Hz inference path (prior only): ``z_vl [B, latent]`` (the prior mean unless ``sample``)."""
         feature, _ = self.encode(ego, exo, input_ids, attention_mask, odometry=odometry)
@@ -422,8 +429,7 @@ class IntentPrior(nn.Module):
         odometry = None if odometry is None else odometry.to(device)
         fused, _, keypoints = self.model.encode_with_keypoints(*images, tokens["input_ids"], tokens["attention_mask"],
                                                                odometry=odometry)
-        return {"z_vl": self.model.prior(fused)[0], "feature": fused, "odometry": odometry,
-                "keypoints": None if keypoints is None else keypoints.flatten(1)}
+        return self.model.named_outputs(fused, keypoints, odometry)
 
     def forward(self, ego: torch.Tensor, exo: torch.Tensor, texts, odometry: torch.Tensor | None = None
                 ) -> torch.Tensor:

@@ -89,9 +89,10 @@ def _task_masks() -> dict[str, torch.Tensor]:
 
 
 class TaskReadout(nn.Module):
-    """``z_vl [B, intent_dim]`` -> task logits ``[B, NUM_TASKS]``, goal ``[B, 2]`` (m), side ``[B]`` and chair
-    facing ``[B, 2]`` (cos, sin), goal and facing in the start's heading frame (:meth:`forward`); with the
-    odometry, the oracle layout in the current heading frame ``[B, ORACLE_DIM]`` (:meth:`features`)."""
+    """The intent's outputs ``[B, intent_dim]`` (``config.inputs``, concatenated) -> task logits ``[B, NUM_TASKS]``,
+    goal ``[B, 2]`` (m), side ``[B]`` and chair facing ``[B, 2]`` (cos, sin), goal and facing in the start's heading
+    frame (:meth:`forward`); with the odometry, the oracle layout in the current heading frame
+    ``[B, ORACLE_DIM]`` (:meth:`features`)."""
 
     def __init__(self, config: TaskReadoutConfig | None = None):
         super().__init__()

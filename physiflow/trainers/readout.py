@@ -50,8 +50,7 @@ def intent_outputs(intent: IntentCVAE, samples: TensorDictBase, inputs: tuple[st
         fused, _, keypoints = encode_samples(intent, part, keypoints=True)
         if "keypoints" in inputs and keypoints is None:
             raise ValueError("inputs name keypoints; the intent's vision tower has none")
-        outputs = {"z_vl": intent.prior(fused)[0], "feature": fused, "odometry": part["odometry"],
-                   "keypoints": None if keypoints is None else keypoints.flatten(1)}
+        outputs = intent.named_outputs(fused, keypoints, part["odometry"])
         rows.append(torch.cat([outputs[name] for name in inputs], dim=-1))
     return torch.cat(rows)
 

@@ -258,14 +258,13 @@ class MotionBuilder:
         return np.array([x - back * math.cos(yaw), y - back * math.sin(yaw), seat_height + PELVIS_SEAT_OFFSET,
                          SEATED_PITCH, yaw])
 
-    def _pelvis_transition(self, target: np.ndarray, seconds: float, lean: float = 0.0) -> MotionBuilder:
+    def _pelvis_transition(self, target: np.ndarray, seconds: float) -> MotionBuilder:
         t = self._frames(seconds)
         s = min_jerk(t / t[-1])
         start = self.pelvis
         target = target.copy()
         target[4] = start[4] + _wrap(target[4] - start[4])  # yaw the short way round
         pelvis = start[None] + (target - start)[None] * s[:, None]
-        pelvis[:, 3] += lean * np.sin(np.pi * s)
         n = len(t)
         self._append(pelvis, np.repeat(self.feet[None], n, 0), np.repeat(self.upper[None], n, 0))
         return self
