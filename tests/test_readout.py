@@ -146,6 +146,10 @@ def test_a_system_with_a_readout_plans_on_its_features_and_round_trips(readout_s
                             readout=TaskReadout(TaskReadoutConfig(intent_dim=8, inputs=inputs)))
     with pytest.raises(ValueError, match="the intent's vision tower is 'siglip'"):
         TaskReadoutConfig(inputs=("keypoints",)).width_of(readout_system.intent)
+    from physiflow.eval.planner import evaluate_planner
+
+    with pytest.raises(ValueError, match="plans on a task readout"):
+        evaluate_planner(readout_system, tmp_path / "planner")
     with pytest.raises(ValueError, match="inputs must be distinct names"):
         TaskReadoutConfig(inputs=("pixels",))
 

@@ -132,6 +132,9 @@ def evaluate_planner(system, out: str | Path, *, episodes: int = 27, seed: int =
     with a flow model) on ``episodes`` held-out episodes of ``tasks`` (cached under ``out``)."""
     if system.flow is None:
         raise ValueError("the system has no flow model: the planner evaluation needs one")
+    if system.readout is not None:
+        raise ValueError("the system plans on a task readout, not on z_vl: the planner evaluation feeds the flow "
+                         "model the intent's posterior and prior latents (judge it with `eval tasks`)")
     intent, flow, hierarchy = system.intent, system.flow, system.hierarchy
     views = intent.scene_views
     dataset = held_out_episodes(Path(out) / f"planner_{views_tag(views)}_seed{seed}", episodes=episodes, seed=seed,
