@@ -8,7 +8,8 @@
 #
 # 1. the intent (a system's, or `--intent`) runs on a VLA dataset's samples; a `TaskReadout` is fitted from its
 #    outputs (`--inputs`: by default its fused feature, ego keypoints and odometry; `z_vl` for its prior mean) to
-#    the oracle features of each episode's start (`fit_task_readout`, held-out episodes reported per task);
+#    the oracle features of each sample (`--goal-frame start`: of its episode's start; `fit_task_readout`,
+#    held-out episodes reported per task);
 # 2. the flow model is stage 3's recipe on the oracle features of synthesized motions (`--flow`: one trained by
 #    `examples/planner_oracle.py`; otherwise trained here, `oracle_flow_stage`);
 # 3. intent + readout + flow + the tracker (and the base's LeVERB-style baseline when its intent is kept) are saved
@@ -32,7 +33,7 @@ from physiflow.data.vla_dataset import VLADataset
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import HierarchyConfig
 from physiflow.modules.intent import INTENT_OUTPUTS, IntentCVAE
-from physiflow.modules.readout import TaskReadoutConfig
+from physiflow.modules.readout import GOAL_FRAMES, TaskReadoutConfig
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.modules.tracker import MotionTracker
 from physiflow.trainers.intent import prepare_samples
@@ -41,16 +42,17 @@ from physiflow.trainers.system import SystemTrainingConfig
 
 
 # %%
-def fit_readout(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, inputs: tuple[str, ...], steps: int, logger):
-    """The readout from what ``intent`` computes (``inputs``) on ``dataset`` to its episodes' start features, and
-    its report."""
+def fit_readout(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, inputs: tuple[str, ...], goal_frame: str,
+                steps: int, logger):
+    """The readout from what ``intent`` computes (``inputs``) on ``dataset`` to the oracle features in
+    ``goal_frame`` (:class:`TaskReadoutConfig`), and its report."""
     if dataset.scene_views != intent.scene_views:
         raise ValueError(f"the dataset's views {dataset.scene_views} are not the intent's {intent.scene_views}")
     samples = prepare_samples(dataset, tokenizer)
     z = intent_outputs(intent, samples, inputs)
-    config = TaskReadoutConfig(intent_dim=z.shape[1], inputs=inputs)
-    return fit_task_readout(z, dataset.oracle(at_start=True), samples["episode"], steps=steps, config=config,
-                            logger=logger)
+    config = TaskReadoutConfig(intent_dim=z.shape[1], inputs=inputs, goal_frame=goal_frame)
+    return fit_task_readout(z, dataset.oracle(at_start=config.targets_at_start), samples["episode"], steps=steps,
+                            config=config, logger=logger)
 
 
 def planner(args, logger) -> MotionFlowMatcher:
@@ -75,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--readout-steps", type=int, default=3000)
     parser.add_argument("--inputs", nargs="+", default=list(TaskReadoutConfig.inputs), choices=INTENT_OUTPUTS,
                         help="what the readout reads of the intent (TaskReadoutConfig.inputs)")
+    parser.add_argument("--goal-frame", default=TaskReadoutConfig.goal_frame, choices=GOAL_FRAMES,
+                        help="where the readout estimates the goal (TaskReadoutConfig.goal_frame)")
     args = parser.parse_args(argv)
     base = PhysiFlowSystem.load(args.base)
     intent = IntentCVAE.load(args.intent) if args.intent else base.intent
@@ -83,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     torch.manual_seed(0)
     readout, report = fit_readout(intent, VLADataset(args.dataset), base.tokenizer, inputs=tuple(args.inputs),
-                                  steps=args.readout_steps, logger=logger)
+                                  goal_frame=args.goal_frame, steps=args.readout_steps, logger=logger)
     print(json.dumps(report))
     flow = planner(args, logger)
     hierarchy = HierarchyConfig(latent_dim=readout.out_dim, horizon=flow.config.chunk_frames,

@@ -29,9 +29,9 @@ from physiflow.trainers.readout import fit_task_readout
 LATENT = 16
 
 
-def _fixed_readout(task: str, goal, side: float, facing) -> TaskReadout:
+def _fixed_readout(task: str, goal, side: float, facing, *, goal_frame: str = "current") -> TaskReadout:
     """A readout that says the same for every latent: its trunk is zero, its heads' bias holds the answer."""
-    readout = TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8))
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8, goal_frame=goal_frame))
     with torch.no_grad():
         readout.heads.weight.zero_()
         bias = torch.zeros(NUM_TASKS + 5)
@@ -55,6 +55,25 @@ def test_estimates_move_from_the_start_frame_into_the_current_one_by_the_odometr
     oracle = task_oracle("navigation_short", {"target_position": [1.0, 2.0]}, np.array([[1.0, 0.0]]),
                          np.array([math.pi / 2]))
     np.testing.assert_allclose(moved["goal"].numpy(), oracle[:, ORACLE_GOAL], atol=1e-6)
+
+
+def test_a_start_frame_readout_carries_its_goal_by_the_odometry_and_a_current_frame_one_reads_it_as_seen(tmp_path):
+    odometry = torch.tensor([[1.0, 0.0, math.pi / 2, 3.0]])  # as above: 1 m ahead, a quarter turn left
+    z = torch.randn(1, 4)
+    start = _fixed_readout("navigation_short", [1.0, 2.0], 0.0, [1.0, 0.0], goal_frame="start")
+    torch.testing.assert_close(start.features(z, odometry)[:, ORACLE_GOAL], torch.tensor([[2.0, 0.0]]), atol=1e-6,
+                               rtol=0)
+    current = _fixed_readout("navigation_short", [1.0, 2.0], 0.0, [1.0, 0.0])
+    torch.testing.assert_close(current.features(z, odometry)[:, ORACLE_GOAL], torch.tensor([[1.0, 2.0]]))
+    assert not current.config.targets_at_start and start.config.targets_at_start
+    # a readout saved before goal_frame existed estimated in the start frame, and loads as one
+    from physiflow.modules.checkpoint import save_checkpoint
+
+    legacy = {"intent_dim": 4, "hidden_dim": 8, "inputs": ["feature"]}
+    save_checkpoint(start, tmp_path / "legacy.safetensors", kind="TaskReadout", config=legacy)
+    assert TaskReadout.load(tmp_path / "legacy.safetensors").config.goal_frame == "start"
+    with pytest.raises(ValueError, match="goal_frame must be one of"):
+        TaskReadoutConfig(goal_frame="world")
 
 
 def test_features_hold_each_estimate_only_where_the_task_has_it():
@@ -176,6 +195,7 @@ def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_ora
                          "odometry"]) == 0
     system = PhysiFlowSystem.load(tmp_path / "out" / "system")
     assert system.readout is not None and system.hierarchy.latent_dim == ORACLE_DIM
+    assert system.readout.config.goal_frame == "current"
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert 0 <= report["readout"]["val_task_accuracy"] <= 1 and report["readout"]["val_episodes"] == 1
     wrong = VLADatasetConfig(episodes=1, image_size=48, extra_time=0.0, tasks=("turn_left",))

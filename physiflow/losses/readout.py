@@ -24,8 +24,8 @@ class TaskReadoutLoss(LossModule):
     ``goal_error_m`` (mean distance of the goal estimate on the samples with a goal).
 
     Keys (``set_keys``): ``z_vl`` ``[B, D]`` (the intent's prior means) and ``oracle`` ``[B, ORACLE_DIM]`` (the
-    :func:`~physiflow.motion.tasks.task_oracle` features of their episode's start, the task's one-hot first: what
-    the readout estimates, :mod:`physiflow.modules.readout`).
+    :func:`~physiflow.motion.tasks.task_oracle` features in the readout's ``goal_frame``: of each sample, or of its
+    episode's start; the task's one-hot first: what the readout estimates, :mod:`physiflow.modules.readout`).
     """
 
     @dataclass

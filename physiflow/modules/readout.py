@@ -9,11 +9,15 @@ feature its prior reads, the ego keypoints and the odometry, which hold more of 
 exact features of synthesized motions (:func:`~physiflow.trainers.readout.oracle_flow_stage`) and runs on the
 intent's estimate of them.
 
-The readout estimates the goal and the chair's facing in the frame where the instruction was given (the robot's
-heading frame at the episode's start), which do not change over an episode, and carries them into the current
-heading frame with the robot's odometry (:func:`~physiflow.modules.chunking.odometry`: what it knows of its own
-progress), as a robot dead-reckons a goal it has seen. The planner's goal therefore follows the robot exactly;
-what the views must supply is where the goal was at the start.
+Where the readout estimates the goal and the chair's facing is :attr:`TaskReadoutConfig.goal_frame`:
+* ``"current"`` (the default): in the robot's current heading frame, where its views see them. The estimate is
+  made afresh every tick from what the robot sees now, so it sharpens as the robot nears the goal, as a robot
+  servoing on its camera does.
+* ``"start"``: in the frame where the instruction was given (the robot's heading frame at the episode's start),
+  which does not change over an episode. The readout carries it into the current heading frame with the robot's
+  odometry (:func:`~physiflow.modules.chunking.odometry`: what it knows of its own progress), as a robot
+  dead-reckons a goal it has seen. The planner's goal then follows the robot exactly, and the views must supply
+  where the goal was at the start.
 
 :meth:`TaskReadout.features` writes each estimate where the oracle does: the predicted task as a one-hot, its goal
 only for a task with one (with the flag), the side only for a sided task (its sign) and the chair's facing (a unit
@@ -47,19 +51,31 @@ from physiflow.motion.tasks import (
     task_spec,
 )
 
+GOAL_FRAMES = ("current", "start")  # TaskReadoutConfig.goal_frame: the robot's heading frame now, or at the start
+
 
 @dataclass
 class TaskReadoutConfig:
     """What the readout reads of the intent (``inputs``, concatenated in this order, from
     :data:`~physiflow.modules.intent.INTENT_OUTPUTS`: its prior mean ``"z_vl"``, the fused ``"feature"`` the prior is
     computed from, the ego ``"keypoints"`` of the keypoint tower, the ``"odometry"``) and their total width
-    (``intent_dim``, :meth:`width_of`), and the hidden width of the shared trunk."""
+    (``intent_dim``, :meth:`width_of`), the hidden width of the shared trunk, and the frame of the goal and facing
+    estimates (``goal_frame``, :data:`GOAL_FRAMES`; see the module docstring)."""
+
+    @property
+    def targets_at_start(self) -> bool:
+        """Whether the readout is trained on the oracle features of its episode's start
+        (:meth:`~physiflow.data.vla_dataset.VLADataset.oracle`'s ``at_start``) rather than of each sample."""
+        return self.goal_frame == "start"
 
     intent_dim: int = 164
     hidden_dim: int = 128
     inputs: tuple[str, ...] = ("feature", "keypoints", "odometry")
+    goal_frame: str = "current"
 
     def __post_init__(self):
+        if self.goal_frame not in GOAL_FRAMES:
+            raise ValueError(f"TaskReadoutConfig.goal_frame must be one of {GOAL_FRAMES}, got {self.goal_frame!r}")
         for name in ("intent_dim", "hidden_dim"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TaskReadoutConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -90,8 +106,8 @@ def _task_masks() -> dict[str, torch.Tensor]:
 
 class TaskReadout(nn.Module):
     """The intent's outputs ``[B, intent_dim]`` (``config.inputs``, concatenated) -> task logits ``[B, NUM_TASKS]``,
-    goal ``[B, 2]`` (m), side ``[B]`` and chair facing ``[B, 2]`` (cos, sin), goal and facing in the start's heading
-    frame (:meth:`forward`); with the odometry, the oracle layout in the current heading frame
+    goal ``[B, 2]`` (m), side ``[B]`` and chair facing ``[B, 2]`` (cos, sin), goal and facing in
+    ``config.goal_frame`` (:meth:`forward`); with the odometry, the oracle layout in the current heading frame
     ``[B, ORACLE_DIM]`` (:meth:`features`)."""
 
     def __init__(self, config: TaskReadoutConfig | None = None):
@@ -121,7 +137,9 @@ class TaskReadout(nn.Module):
         where ``odometry [B, 4]`` says the robot is (see the module docstring)."""
         if odometry.shape != (len(z), ODOMETRY_DIM):
             raise ValueError(f"odometry: expected [{len(z)}, {ODOMETRY_DIM}], got {tuple(odometry.shape)}")
-        out = start_to_current(self(z), odometry.to(z.dtype))
+        out = self(z)
+        if self.config.goal_frame == "start":
+            out = start_to_current(out, odometry.to(z.dtype))
         task = out["task_logits"].argmax(dim=-1)
         features = torch.zeros(len(z), ORACLE_DIM, dtype=z.dtype, device=z.device)
         features[:, :NUM_TASKS] = F.one_hot(task, NUM_TASKS).to(z.dtype)
@@ -147,6 +165,7 @@ class TaskReadout(nn.Module):
     @classmethod
     def load(cls, path: str | Path, *, device: str | torch.device = "cpu") -> TaskReadout:
         config, _ = read_checkpoint_config(path, kind="TaskReadout")
+        config.setdefault("goal_frame", "start")  # readouts saved before the field existed estimated at the start
         return load_weights(cls(config_from_dict(TaskReadoutConfig, config, source=path)), path).to(device).eval()
 
 
