@@ -12,8 +12,10 @@
 #    held-out episodes reported per task);
 # 2. the flow model is stage 3's recipe on the oracle features of synthesized motions (`--flow`: one trained by
 #    `examples/planner_oracle.py`; otherwise trained here, `oracle_flow_stage`);
-# 3. intent + readout + flow + the tracker (and the base's LeVERB-style baseline when its intent is kept) are saved
-#    as a system folder, for `python -m physiflow.eval tasks --system OUT/system`.
+# 3. intent + readout + flow + the tracker are saved as a system folder, for
+#    `python -m physiflow.eval tasks --system OUT/system`, with a LeVERB-style baseline on its intent's `z_vl`:
+#    trained here by DAgger through its tracker with `--leverb-iterations N`; otherwise the base's, when its intent
+#    is kept.
 #
 #     python examples/train_readout_system.py --dataset outputs/vla_readout --out outputs/readout_system \
 #         --flow outputs/planner_oracle/oracle_flow.safetensors
@@ -38,7 +40,7 @@ from physiflow.modules.system import PhysiFlowSystem
 from physiflow.modules.tracker import MotionTracker
 from physiflow.trainers.intent import prepare_samples
 from physiflow.trainers.readout import fit_task_readout, intent_outputs, oracle_flow_stage, synthesized_task_motions
-from physiflow.trainers.system import SystemTrainingConfig
+from physiflow.trainers.system import SystemTrainingConfig, train_leverb
 
 
 # %%
@@ -77,6 +79,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--readout-steps", type=int, default=3000)
     parser.add_argument("--inputs", nargs="+", default=list(TaskReadoutConfig.inputs), choices=INTENT_OUTPUTS,
                         help="what the readout reads of the intent (TaskReadoutConfig.inputs)")
+    parser.add_argument("--leverb-iterations", type=int, default=0,
+                        help="DAgger iterations of the LeVERB-style baseline on this system (0: the base's, if kept)")
+    parser.add_argument("--leverb-frames", type=int, default=SystemTrainingConfig.leverb_frames,
+                        help="frames collected per DAgger iteration")
     parser.add_argument("--goal-frame", default=TaskReadoutConfig.goal_frame, choices=GOAL_FRAMES,
                         help="where the readout estimates the goal (TaskReadoutConfig.goal_frame)")
     args = parser.parse_args(argv)
@@ -95,9 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     leverb = base.leverb if args.intent is None else None  # the base's baseline reads the base's intent
     system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, leverb=leverb,
                              hierarchy=hierarchy, siglip=base.siglip)
+    report = {"command": {k: str(v) for k, v in vars(args).items()}, "readout": report}
+    if args.leverb_iterations > 0:
+        config = SystemTrainingConfig(leverb_iterations=args.leverb_iterations, leverb_frames=args.leverb_frames)
+        system.leverb, report["leverb_dagger"] = train_leverb(system, config)
     system.save(args.out / "system")
-    report = {"command": {k: str(v) for k, v in vars(args).items()}, "readout": report,
-              "seconds": time.perf_counter() - start}
+    report["seconds"] = time.perf_counter() - start
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     return 0
 

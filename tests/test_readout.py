@@ -192,11 +192,15 @@ def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_ora
     spec.loader.exec_module(example)
     assert example.main(["--dataset", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--base", str(base),
                          "--flow", str(base / "flow.safetensors"), "--readout-steps", "5", "--inputs", "feature",
-                         "odometry"]) == 0
+                         "odometry", "--intent", str(base / "intent_cvae.safetensors"), "--leverb-iterations", "1",
+                         "--leverb-frames", "8"]) == 0
     system = PhysiFlowSystem.load(tmp_path / "out" / "system")
     assert system.readout is not None and system.hierarchy.latent_dim == ORACLE_DIM
     assert system.readout.config.goal_frame == "current"
+    # its own LeVERB-style baseline, on the intent's z_vl, trained by DAgger through its tracker
+    assert system.leverb.config.latent_dim == system.intent.config.latent_dim
     report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["leverb_dagger"][0]["frames"] == 8
     assert 0 <= report["readout"]["val_task_accuracy"] <= 1 and report["readout"]["val_episodes"] == 1
     wrong = VLADatasetConfig(episodes=1, image_size=48, extra_time=0.0, tasks=("turn_left",))
     generate_vla_dataset(tmp_path / "wrong", wrong, progress=False)

@@ -219,10 +219,11 @@ def train_stage4(flow: MotionFlowMatcher, tracker: MotionTracker, samples: Tenso
 
 def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple[LatentVerbPolicy, list[dict]]:
     """The LeVERB-style baseline by DAgger from the ground-truth-motion tracker in the scenes: ``(the trained
-    policy, the DAgger history)``; ``system`` is left as it is."""
+    policy, the DAgger history)``; ``system`` is left as it is. The baseline reads the intent's ``z_vl``, also in a
+    system whose planner reads a task readout."""
     expert_cfg = HierarchyConfig(latent_dim=system.hierarchy.latent_dim, state_root="expert")
     expert = system.policy("ground_truth_motion", "physics", hierarchy=expert_cfg, action_key="expert_action")
-    net = LatentVerbPolicy(LatentVerbConfig(latent_dim=system.hierarchy.latent_dim))
+    net = LatentVerbPolicy(LatentVerbConfig(latent_dim=system.intent.config.latent_dim))
     with_learner = copy.copy(system)  # the same brains plus the learner, to build its policy
     with_learner.leverb = net
     learner = with_learner.policy("leverb", "physics")
