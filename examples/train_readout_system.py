@@ -25,8 +25,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless views for the baseline's DAgger, set before mujoco loads
 
 import torch
 from torchrl.record.loggers.csv import CSVLogger
