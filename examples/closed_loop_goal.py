@@ -2,22 +2,27 @@
 
 The intent's `goal_probe_r2` is measured on views along the ground-truth motion. This runs the system itself
 (kinematic mode: the planner's motion is played back exactly) in the scenes of a navigation task and reads, every
-0.5 s, the goal head of the latent the hierarchy planned with (``IntentCVAE.goal_head``, the goal in the robot's
-heading frame) beside the true goal in the same frame, and how far the robot is from the ground-truth path.
+0.5 s, the goal the latent the hierarchy planned with holds (the intent's goal head, ``IntentCVAE.goal_head``; for
+a system with a task readout, the goal of its features), in the robot's heading frame, beside the true goal in the
+same frame, and how far the robot is from the ground-truth path.
 
     python examples/closed_loop_goal.py --system DIR --tasks navigation_long navigate_sit --episodes 4 \
         --json outputs/closed_loop_goal.json
 
 Figures per task: ``goal_error_m`` (mean distance between the goal head and the true goal over the episode),
 ``lateral_error_m`` (its sideways part), ``final_distance_m`` (robot to goal at the end) and, for comparison,
-``goal_error_start_m`` (the first second, before the robot has moved off the ground-truth path).
+``goal_error_start_m`` (the first second, before the robot has moved off the ground-truth path) and
+``goal_error_near_m`` (within 1 m of the goal, where the walk has to stop).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless views, set before torchrl loads mujoco
 
 import numpy as np
 import torch
@@ -26,10 +31,19 @@ from torchrl.envs.utils import step_mdp
 from physiflow.envs import make_env
 from physiflow.modules.hierarchy import STATE, Z_VL, hierarchical_env
 from physiflow.modules.system import PhysiFlowSystem
-from physiflow.motion.tasks import goal_in_heading_frame, task_goal
+from physiflow.motion.tasks import ORACLE_GOAL, goal_in_heading_frame, task_goal
 from physiflow.robot.conventions import quat_yaw, rot6d_to_quat
 
 EVERY = 25  # control steps between readings (0.5 s at 50 Hz)
+NEAR_M = 1.0  # goal_error_near_m: readings this close to the goal
+
+
+def said_goal(system: PhysiFlowSystem, z: torch.Tensor) -> np.ndarray:
+    """The goal ``[B, 2]`` (robot heading frame) that the planning latents ``z [B, D]`` hold."""
+    if system.readout is not None:
+        return z[:, ORACLE_GOAL].numpy()
+    with torch.no_grad():
+        return system.intent.goal_head(z).numpy()
 
 
 def run_task(system: PhysiFlowSystem, task: str, *, episodes: int, seed: int) -> dict:
@@ -48,8 +62,7 @@ def run_task(system: PhysiFlowSystem, task: str, *, episodes: int, seed: int) ->
         if step % EVERY == 0:
             robots = td["observation", "state"].reshape(episodes, -1)
             headings = quat_yaw(rot6d_to_quat(robots[:, 3:9])).numpy()
-            with torch.no_grad():
-                said = system.intent.goal_head(td["next", STATE, Z_VL].reshape(episodes, -1)).numpy()
+            said = said_goal(system, td["next", STATE, Z_VL].reshape(episodes, -1))
             for i in torch.nonzero(~finished).reshape(-1).tolist():
                 xy = robots[i, :2].numpy()
                 true = goal_in_heading_frame(goals[i][:2], xy[None], headings[i : i + 1])[0]
@@ -69,9 +82,11 @@ def summarize(readings: list[list[dict]]) -> dict:
 
     every = [r for episode in readings for r in episode]
     start = [r for r in every if r["t"] < 1.0]
+    near = [r for r in every if r["distance_m"] < NEAR_M]
     return {"goal_error_m": float(np.mean([error(r) for r in every])),
             "lateral_error_m": float(np.mean([abs(r["said"][1] - r["true"][1]) for r in every])),
             "goal_error_start_m": float(np.mean([error(r) for r in start])),
+            "goal_error_near_m": float(np.mean([error(r) for r in near])) if near else float("nan"),
             "final_distance_m": float(np.mean([episode[-1]["distance_m"] for episode in readings])),
             "final_off_path_m": float(np.mean([episode[-1]["off_path_m"] for episode in readings])),
             "readings": readings}
