@@ -41,23 +41,56 @@ from physiflow.modules.intent import INTENT_OUTPUTS, IntentCVAE
 from physiflow.modules.readout import GOAL_FRAMES, TaskReadoutConfig
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.modules.tracker import MotionTracker
+from physiflow.motion import TASKS
 from physiflow.trainers.intent import prepare_samples
-from physiflow.trainers.readout import fit_task_readout, intent_outputs, oracle_flow_stage, synthesized_task_motions
+from physiflow.trainers.readout import (
+    closed_loop_readout_samples,
+    evaluate_readout,
+    fit_task_readout,
+    intent_outputs,
+    oracle_flow_stage,
+    readout_targets,
+    synthesized_task_motions,
+)
 from physiflow.trainers.system import SystemTrainingConfig, train_leverb
+
+DAGGER_TASKS = ("navigation_long", "navigation_short", "navigate_sit", "navigate_circle")  # walks to a seen goal
+DAGGER_SEED = 10_000  # scene seeds of the DAgger rounds, far from the evaluation's
 
 
 # %%
-def fit_readout(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, inputs: tuple[str, ...], goal_frame: str,
-                steps: int, logger):
-    """The readout from what ``intent`` computes (``inputs``) on ``dataset`` to the oracle features in
-    ``goal_frame`` (:class:`TaskReadoutConfig`), and its report."""
+def dataset_readout_samples(intent: IntentCVAE, dataset: VLADataset, tokenizer, *, inputs: tuple[str, ...],
+                            goal_frame: str) -> dict[str, torch.Tensor]:
+    """What ``intent`` computes (``inputs``) on ``dataset``'s samples (``z``), their targets in ``goal_frame``
+    (``oracle``, :func:`readout_targets`) and episodes."""
     if dataset.scene_views != intent.scene_views:
         raise ValueError(f"the dataset's views {dataset.scene_views} are not the intent's {intent.scene_views}")
     samples = prepare_samples(dataset, tokenizer)
-    z = intent_outputs(intent, samples, inputs)
-    config = TaskReadoutConfig(intent_dim=z.shape[1], inputs=inputs, goal_frame=goal_frame)
-    return fit_task_readout(z, dataset.oracle(at_start=config.targets_at_start), samples["episode"], steps=steps,
-                            config=config, logger=logger)
+    return {"z": intent_outputs(intent, samples, inputs), "episode": samples["episode"],
+            "oracle": readout_targets(dataset.oracle(), dataset.oracle(at_start=True), goal_frame)}
+
+
+def fit(data: dict[str, torch.Tensor], args, logger):
+    config = TaskReadoutConfig(intent_dim=data["z"].shape[1], inputs=tuple(args.inputs), goal_frame=args.goal_frame)
+    torch.manual_seed(0)
+    return fit_task_readout(data["z"], data["oracle"], data["episode"], steps=args.readout_steps, config=config,
+                            logger=logger)
+
+
+def readout_dagger(system: PhysiFlowSystem, data: dict[str, torch.Tensor], args, logger) -> list[dict]:
+    """``args.readout_dagger`` rounds: the system drives new scenes, its readout is judged on what it met there and
+    refitted on everything met so far (in place); one record per round."""
+    history = []
+    for round_ in range(args.readout_dagger):
+        met = closed_loop_readout_samples(system, tasks=tuple(args.dagger_tasks), episodes=args.dagger_episodes,
+                                          seed=DAGGER_SEED + 1000 * round_)
+        figures = evaluate_readout(system.readout, met["z"], met["oracle"])
+        met["episode"] = met["episode"] + int(data["episode"].max()) + 1
+        data = {k: torch.cat([data[k], met[k]]) for k in data}
+        system.readout, fit_report = fit(data, args, logger)
+        history.append({"round": round_, "samples_met": len(met["z"]), "closed_loop": figures, "refit": fit_report})
+        print(json.dumps({"round": round_, "closed_loop_goal_error_m": figures["goal_error_m"]}), flush=True)
+    return history
 
 
 def planner(args, logger) -> MotionFlowMatcher:
@@ -86,6 +119,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="DAgger iterations of the LeVERB-style baseline on this system (0: the base's, if kept)")
     parser.add_argument("--leverb-frames", type=int, default=SystemTrainingConfig.leverb_frames,
                         help="frames collected per DAgger iteration")
+    parser.add_argument("--readout-dagger", type=int, default=0,
+                        help="DAgger rounds of the readout: the system drives new scenes, the readout is refitted")
+    parser.add_argument("--dagger-episodes", type=int, default=8, help="scenes per task and DAgger round")
+    parser.add_argument("--dagger-tasks", nargs="+", default=list(DAGGER_TASKS), choices=TASKS)
     parser.add_argument("--goal-frame", default=TaskReadoutConfig.goal_frame, choices=GOAL_FRAMES,
                         help="where the readout estimates the goal (TaskReadoutConfig.goal_frame)")
     args = parser.parse_args(argv)
@@ -94,9 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     tracker = MotionTracker.load(args.tracker) if args.tracker else base.tracker
     logger = CSVLogger(exp_name="readout_system", log_dir=str(args.out / "logs"))
     start = time.perf_counter()
-    torch.manual_seed(0)
-    readout, report = fit_readout(intent, VLADataset(args.dataset), base.tokenizer, inputs=tuple(args.inputs),
-                                  goal_frame=args.goal_frame, steps=args.readout_steps, logger=logger)
+    data = dataset_readout_samples(intent, VLADataset(args.dataset), base.tokenizer, inputs=tuple(args.inputs),
+                                   goal_frame=args.goal_frame)
+    readout, report = fit(data, args, logger)
     print(json.dumps(report))
     flow = planner(args, logger)
     hierarchy = HierarchyConfig(latent_dim=readout.out_dim, horizon=flow.config.chunk_frames,
@@ -104,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     leverb = base.leverb if args.intent is None else None  # the base's baseline reads the base's intent
     system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, leverb=leverb,
                              hierarchy=hierarchy, siglip=base.siglip)
-    report = {"command": {k: str(v) for k, v in vars(args).items()}, "readout": report}
+    report = {"command": {k: str(v) for k, v in vars(args).items()}, "readout": report,
+              "readout_dagger": readout_dagger(system, data, args, logger)}
     if args.leverb_iterations > 0:
         config = SystemTrainingConfig(leverb_iterations=args.leverb_iterations, leverb_frames=args.leverb_frames)
         system.leverb, report["leverb_dagger"] = train_leverb(system, config)

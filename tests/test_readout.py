@@ -12,7 +12,7 @@ from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG
 from physiflow.losses.readout import TaskReadoutLoss
 from physiflow.modules.hierarchy import hierarchical_env, hierarchical_scene_env
 from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
-from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, start_to_current
+from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, current_frame_tasks, start_to_current
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.motion.tasks import (
     NUM_TASKS,
@@ -21,15 +21,16 @@ from physiflow.motion.tasks import (
     ORACLE_GOAL,
     ORACLE_HAS_GOAL,
     ORACLE_SIDE,
+    TASKS,
     task_id,
     task_oracle,
 )
-from physiflow.trainers.readout import fit_task_readout
+from physiflow.trainers.readout import closed_loop_readout_samples, fit_task_readout, readout_targets
 
 LATENT = 16
 
 
-def _fixed_readout(task: str, goal, side: float, facing, *, goal_frame: str = "current") -> TaskReadout:
+def _fixed_readout(task: str, goal, side: float, facing, *, goal_frame: str = "seen") -> TaskReadout:
     """A readout that says the same for every latent: its trunk is zero, its heads' bias holds the answer."""
     readout = TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8, goal_frame=goal_frame))
     with torch.no_grad():
@@ -57,20 +58,27 @@ def test_estimates_move_from_the_start_frame_into_the_current_one_by_the_odometr
     np.testing.assert_allclose(moved["goal"].numpy(), oracle[:, ORACLE_GOAL], atol=1e-6)
 
 
-def test_a_start_frame_readout_carries_its_goal_by_the_odometry_and_a_current_frame_one_reads_it_as_seen(tmp_path):
+def test_each_task_is_estimated_where_it_is_seen_or_carried_from_the_start_by_the_odometry(tmp_path):
     odometry = torch.tensor([[1.0, 0.0, math.pi / 2, 3.0]])  # as above: 1 m ahead, a quarter turn left
     z = torch.randn(1, 4)
-    start = _fixed_readout("navigation_short", [1.0, 2.0], 0.0, [1.0, 0.0], goal_frame="start")
-    torch.testing.assert_close(start.features(z, odometry)[:, ORACLE_GOAL], torch.tensor([[2.0, 0.0]]), atol=1e-6,
-                               rtol=0)
-    current = _fixed_readout("navigation_short", [1.0, 2.0], 0.0, [1.0, 0.0])
-    torch.testing.assert_close(current.features(z, odometry)[:, ORACLE_GOAL], torch.tensor([[1.0, 2.0]]))
-    assert not current.config.targets_at_start and start.config.targets_at_start
+    moved, as_seen = torch.tensor([[2.0, 0.0]]), torch.tensor([[1.0, 2.0]])
+    for task, frame, expected in (("navigation_short", "start", moved), ("navigation_short", "current", as_seen),
+                                  ("navigation_short", "seen", as_seen), ("turn_left", "seen", moved),
+                                  ("turn_left", "current", as_seen)):
+        readout = _fixed_readout(task, [1.0, 2.0], 0.0, [1.0, 0.0], goal_frame=frame)
+        torch.testing.assert_close(readout.features(z, odometry)[:, ORACLE_GOAL], expected, atol=1e-6, rtol=0)
+    # "seen": the walks to an item or a chair in the current frame, the rest (turns, a distance, standing up) not
+    assert [TASKS[i] for i in current_frame_tasks("seen").nonzero()[:, 0]] == [
+        "navigation_long", "navigation_short", "navigate_sit", "navigate_circle"]
+    at_sample, at_start = torch.zeros(2, ORACLE_DIM), torch.ones(2, ORACLE_DIM)
+    at_sample[0, task_id("navigate_sit")], at_sample[1, task_id("stand_up")] = 1.0, 1.0
+    targets = readout_targets(at_sample, at_start, "seen")
+    assert torch.equal(targets[0], at_sample[0]) and torch.equal(targets[1], at_start[1])
     # a readout saved before goal_frame existed estimated in the start frame, and loads as one
     from physiflow.modules.checkpoint import save_checkpoint
 
     legacy = {"intent_dim": 4, "hidden_dim": 8, "inputs": ["feature"]}
-    save_checkpoint(start, tmp_path / "legacy.safetensors", kind="TaskReadout", config=legacy)
+    save_checkpoint(readout, tmp_path / "legacy.safetensors", kind="TaskReadout", config=legacy)
     assert TaskReadout.load(tmp_path / "legacy.safetensors").config.goal_frame == "start"
     with pytest.raises(ValueError, match="goal_frame must be one of"):
         TaskReadoutConfig(goal_frame="world")
@@ -173,6 +181,21 @@ def test_a_system_with_a_readout_plans_on_its_features_and_round_trips(readout_s
         TaskReadoutConfig(inputs=("pixels",))
 
 
+def test_closed_loop_samples_pair_what_the_intent_saw_with_the_goal_where_the_robot_was(readout_system):
+    met = closed_loop_readout_samples(readout_system, tasks=("navigation_short", "turn_left"), episodes=1, seed=3,
+                                      every=25, progress=False)
+    z, oracle, episode = met["z"], met["oracle"], met["episode"]
+    assert z.shape == (len(oracle), readout_system.readout.config.intent_dim) and set(episode.tolist()) == {0, 1}
+    assert torch.all(oracle[episode == 0, task_id("navigation_short")] == 1)
+    # the walk's goal is read where the robot is (it moves as the robot walks), the turn's where it started
+    walk, turn = oracle[episode == 0][:, ORACLE_GOAL], oracle[episode == 1][:, ORACLE_GOAL]
+    assert len(walk) > 2 and (walk[-1] - walk[0]).norm() > 0.05
+    assert torch.equal(turn, turn[:1].expand_as(turn))
+    with pytest.raises(ValueError, match="no readout"):
+        closed_loop_readout_samples(PhysiFlowSystem(intent=readout_system.intent, tracker=readout_system.tracker,
+                                                    flow=readout_system.flow), tasks=("turn_left",), episodes=1, seed=0)
+
+
 def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_oracle_flow(readout_system, tmp_path):
     import importlib.util
     import json
@@ -193,14 +216,18 @@ def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_ora
     assert example.main(["--dataset", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--base", str(base),
                          "--flow", str(base / "flow.safetensors"), "--readout-steps", "5", "--inputs", "feature",
                          "odometry", "--intent", str(base / "intent_cvae.safetensors"), "--leverb-iterations", "1",
-                         "--leverb-frames", "8"]) == 0
+                         "--leverb-frames", "8", "--readout-dagger", "1", "--dagger-episodes", "1", "--dagger-tasks",
+                         "turn_left"]) == 0
     system = PhysiFlowSystem.load(tmp_path / "out" / "system")
     assert system.readout is not None and system.hierarchy.latent_dim == ORACLE_DIM
-    assert system.readout.config.goal_frame == "current"
+    assert system.readout.config.goal_frame == "seen"
     # its own LeVERB-style baseline, on the intent's z_vl, trained by DAgger through its tracker
     assert system.leverb.config.latent_dim == system.intent.config.latent_dim
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["leverb_dagger"][0]["frames"] == 8
+    dagger = report["readout_dagger"][0]
+    assert dagger["samples_met"] > 0 and 0 <= dagger["closed_loop"]["task_accuracy"] <= 1
+    assert dagger["refit"]["train_samples"] + dagger["refit"]["val_samples"] > dagger["samples_met"]
     assert 0 <= report["readout"]["val_task_accuracy"] <= 1 and report["readout"]["val_episodes"] == 1
     wrong = VLADatasetConfig(episodes=1, image_size=48, extra_time=0.0, tasks=("turn_left",))
     generate_vla_dataset(tmp_path / "wrong", wrong, progress=False)

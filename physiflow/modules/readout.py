@@ -9,15 +9,17 @@ feature its prior reads, the ego keypoints and the odometry, which hold more of 
 exact features of synthesized motions (:func:`~physiflow.trainers.readout.oracle_flow_stage`) and runs on the
 intent's estimate of them.
 
-Where the readout estimates the goal and the chair's facing is :attr:`TaskReadoutConfig.goal_frame`:
-* ``"current"`` (the default): in the robot's current heading frame, where its views see them. The estimate is
-  made afresh every tick from what the robot sees now, so it sharpens as the robot nears the goal, as a robot
-  servoing on its camera does.
-* ``"start"``: in the frame where the instruction was given (the robot's heading frame at the episode's start),
-  which does not change over an episode. The readout carries it into the current heading frame with the robot's
+Where the readout estimates the goal and the chair's facing is :attr:`TaskReadoutConfig.goal_frame`, per task
+(:func:`current_frame_tasks`):
+* in the robot's **current** heading frame, where its views see them. The estimate is made afresh every tick from
+  what the robot sees now, so it sharpens as the robot nears the goal, as a robot servoing on its camera does;
+* in the **start** frame, where the instruction was given (the robot's heading frame at the episode's start), which
+  does not change over an episode. The readout carries it into the current heading frame with the robot's
   odometry (:func:`~physiflow.modules.chunking.odometry`: what it knows of its own progress), as a robot
-  dead-reckons a goal it has seen. The planner's goal then follows the robot exactly, and the views must supply
-  where the goal was at the start.
+  dead-reckons a goal it has seen. The planner's goal then follows the robot exactly.
+``"seen"`` (the default) takes the current frame for a task whose goal is an object in the scene (an item, the
+chair to walk to) and the start frame for one whose goal the instruction defines (a turn, a distance to walk, the
+chair behind a seated robot); ``"current"`` and ``"start"`` take one frame for every task.
 
 :meth:`TaskReadout.features` writes each estimate where the oracle does: the predicted task as a one-hot, its goal
 only for a task with one (with the flag), the side only for a sided task (its sign) and the chair's facing (a unit
@@ -51,7 +53,16 @@ from physiflow.motion.tasks import (
     task_spec,
 )
 
-GOAL_FRAMES = ("current", "start")  # TaskReadoutConfig.goal_frame: the robot's heading frame now, or at the start
+GOAL_FRAMES = ("seen", "current", "start")  # TaskReadoutConfig.goal_frame (module docstring)
+
+
+def current_frame_tasks(goal_frame: str) -> torch.Tensor:
+    """``[NUM_TASKS]`` bool: the tasks whose goal and facing a readout with ``goal_frame`` estimates in the robot's
+    current heading frame (the others in the start frame; see the module docstring)."""
+    if goal_frame not in GOAL_FRAMES:
+        raise ValueError(f"goal_frame must be one of {GOAL_FRAMES}, got {goal_frame!r}")
+    return torch.tensor([goal_frame == "current" or (goal_frame == "seen" and bool(task_spec(t).props)
+                                                     and task_spec(t).progress == "distance") for t in TASKS])
 
 
 @dataclass
@@ -62,16 +73,11 @@ class TaskReadoutConfig:
     (``intent_dim``, :meth:`width_of`), the hidden width of the shared trunk, and the frame of the goal and facing
     estimates (``goal_frame``, :data:`GOAL_FRAMES`; see the module docstring)."""
 
-    @property
-    def targets_at_start(self) -> bool:
-        """Whether the readout is trained on the oracle features of its episode's start
-        (:meth:`~physiflow.data.vla_dataset.VLADataset.oracle`'s ``at_start``) rather than of each sample."""
-        return self.goal_frame == "start"
 
     intent_dim: int = 164
     hidden_dim: int = 128
     inputs: tuple[str, ...] = ("feature", "keypoints", "odometry")
-    goal_frame: str = "current"
+    goal_frame: str = "seen"
 
     def __post_init__(self):
         if self.goal_frame not in GOAL_FRAMES:
@@ -118,6 +124,7 @@ class TaskReadout(nn.Module):
         self.heads = nn.Linear(c.hidden_dim, NUM_TASKS + 5)  # task logits, goal (2), side, facing (2)
         for name, mask in _task_masks().items():
             self.register_buffer(f"{name}_mask", mask, persistent=False)
+        self.register_buffer("current_frame_mask", current_frame_tasks(c.goal_frame), persistent=False)
 
     @property
     def out_dim(self) -> int:
@@ -137,10 +144,11 @@ class TaskReadout(nn.Module):
         where ``odometry [B, 4]`` says the robot is (see the module docstring)."""
         if odometry.shape != (len(z), ODOMETRY_DIM):
             raise ValueError(f"odometry: expected [{len(z)}, {ODOMETRY_DIM}], got {tuple(odometry.shape)}")
-        out = self(z)
-        if self.config.goal_frame == "start":
-            out = start_to_current(out, odometry.to(z.dtype))
-        task = out["task_logits"].argmax(dim=-1)
+        raw = self(z)
+        task = raw["task_logits"].argmax(dim=-1)
+        moved = start_to_current(raw, odometry.to(z.dtype))
+        current = self.current_frame_mask[task][:, None]
+        out = raw | {k: torch.where(current, raw[k], moved[k]) for k in ("goal", "facing")}
         features = torch.zeros(len(z), ORACLE_DIM, dtype=z.dtype, device=z.device)
         features[:, :NUM_TASKS] = F.one_hot(task, NUM_TASKS).to(z.dtype)
         has_goal, sided, seated = (getattr(self, f"{n}_mask")[task].to(z.dtype) for n in ("goal", "side", "facing"))

@@ -4,11 +4,15 @@
   task motions conditioned on :func:`~physiflow.motion.tasks.task_oracle` instead of the intent's latents: no views
   are rendered, so it trains in minutes on any number of motions.
 * :func:`fit_task_readout`: the readout from a trained intent's outputs (:func:`intent_outputs`) on a VLA dataset's
-  samples to their oracle features (:meth:`~physiflow.data.vla_dataset.VLADataset.oracle`), judged on held-out episodes.
+  samples to their oracle features (:meth:`~physiflow.data.vla_dataset.VLADataset.oracle`, in the readout's frames:
+  :func:`readout_targets`), judged on held-out episodes.
+* :func:`closed_loop_readout_samples`: the same inputs and targets where the system itself drives (DAgger for the
+  readout: the views a robot meets once it leaves the ground-truth path).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
@@ -18,8 +22,10 @@ from physiflow.losses.common import total_loss
 from physiflow.losses.readout import TaskReadoutLoss
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.intent import IntentCVAE
-from physiflow.modules.readout import TaskReadout, TaskReadoutConfig
+from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, current_frame_tasks
 from physiflow.motion import TASKS, synthesize
+from physiflow.motion.tasks import NUM_TASKS, task_oracle
+from physiflow.robot.conventions import quat_yaw, rot6d_to_quat
 from physiflow.trainers.intent import encode_samples
 from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
 
@@ -55,6 +61,67 @@ def intent_outputs(intent: IntentCVAE, samples: TensorDictBase, inputs: tuple[st
     return torch.cat(rows)
 
 
+def readout_targets(at_sample: torch.Tensor, at_start: torch.Tensor, goal_frame: str) -> torch.Tensor:
+    """What a readout with ``goal_frame`` is trained on, ``[N, ORACLE_DIM]``: the oracle features at each sample
+    (``at_sample``) for the tasks it estimates in the current frame, at its episode's start (``at_start``) for the
+    others (:func:`~physiflow.modules.readout.current_frame_tasks`)."""
+    if at_sample.shape != at_start.shape:
+        raise ValueError(f"at_sample and at_start differ in shape: {tuple(at_sample.shape)}, {tuple(at_start.shape)}")
+    current = current_frame_tasks(goal_frame)[at_sample[:, :NUM_TASKS].argmax(dim=-1)]
+    return torch.where(current[:, None], at_sample, at_start)
+
+
+@torch.no_grad()
+def closed_loop_readout_samples(system, *, tasks: tuple[str, ...], episodes: int, seed: int, every: int = 5,
+                                mode: str = "kinematic", progress: bool = True) -> dict[str, torch.Tensor]:
+    """DAgger data for the readout of ``system`` (a :class:`~physiflow.modules.system.PhysiFlowSystem` with one):
+    the system drives ``episodes`` scenes of each task in ``mode`` (scene seeds from ``seed``), and every
+    ``every`` control steps the intent's outputs that the readout reads are recorded with the readout's targets
+    where the robot is (:func:`readout_targets`: the oracle at its pose, or at the episode's start).
+
+    Returns ``z [N, intent_dim]``, ``oracle [N, ORACLE_DIM]`` and ``episode [N]`` (0 ... for the episodes run)."""
+    from torchrl.envs.utils import step_mdp
+
+    from physiflow.envs import make_env
+    from physiflow.modules.hierarchy import hierarchical_env
+    from physiflow.modules.intent import INTENT_IN_KEYS, IntentPrior
+
+    if system.readout is None:
+        raise ValueError("system has no readout to collect samples for")
+    prior, inputs = IntentPrior(system.intent, tokenizer=system.tokenizer).eval(), system.readout.config.inputs
+    policy = system.policy("physiflow", mode)
+    rows: dict[str, list[torch.Tensor]] = {"z": [], "oracle": [], "episode": []}
+    for t, task in enumerate(tqdm(tasks, desc="readout DAgger", disable=not progress)):
+        env = hierarchical_env(make_env("scene", num_envs=episodes, scene_task=task, mode=mode, from_pixels=True,
+                                        **system.scene_views, seed=seed), policy)
+        td = env.reset()
+        metadata = [e.task.motion.metadata for e in env.base_env.envs]
+        start, finished, step = None, torch.zeros(episodes, dtype=torch.bool), 0
+        while not finished.all():
+            if step % every == 0:
+                at_pose = _oracle_at(task, metadata, td["observation", "state"].reshape(episodes, -1))
+                start = at_pose if start is None else start
+                outputs = prior.outputs(*(td[k] for k in INTENT_IN_KEYS))
+                live = ~finished
+                rows["z"].append(torch.cat([outputs[n] for n in inputs], dim=-1)[live])
+                rows["oracle"].append(readout_targets(at_pose, start, system.readout.config.goal_frame)[live])
+                rows["episode"].append(torch.arange(episodes)[live] + t * episodes)
+            td = env.step(policy(td).set("_step", ~finished.reshape(-1, 1)))
+            finished |= td["next", "done"].reshape(-1).cpu()
+            td = step_mdp(td)
+            step += 1
+        env.close()
+    return {k: torch.cat(v) for k, v in rows.items()}
+
+
+def _oracle_at(task: str, metadata: list, robots: torch.Tensor) -> torch.Tensor:
+    """The oracle features ``[B, ORACLE_DIM]`` of ``task`` at the robots' world states ``[B, 38]``."""
+    heading = quat_yaw(rot6d_to_quat(robots[:, 3:9].double())).numpy()
+    xy = robots[:, :2].double().numpy()
+    rows = [task_oracle(task, m, xy[i : i + 1], heading[i : i + 1])[0] for i, m in enumerate(metadata)]
+    return torch.as_tensor(np.stack(rows), dtype=torch.float32)
+
+
 def fit_task_readout(z: torch.Tensor, oracle: torch.Tensor, episode: torch.Tensor, *, steps: int = 3000,
                      batch_size: int = 256, lr: float = 1e-3, val_fraction: float = 0.2, seed: int = 0,
                      config: TaskReadoutConfig | None = None, logger=None) -> tuple[TaskReadout, dict]:
@@ -84,23 +151,31 @@ def fit_task_readout(z: torch.Tensor, oracle: torch.Tensor, episode: torch.Tenso
         optimizer.step()
         if logger is not None and step % 100 == 0:
             for key, value in out.items():
-                logger.log_scalar(f"readout_{key}", float(value), step=step)
+                logger.log_scalar(f"readout_{key}", float(value.detach()), step=step)
     readout.eval()
-    with torch.no_grad():
-        report = {f"{split}_{metric}": float(loss(part)[metric]) for split, part in (("train", train), ("val", val))
-                  for metric in ("task_accuracy", "goal_error_m")}
-        report["val_per_task"] = _per_task(loss, val)
-    return readout, report | {"train_samples": len(train), "val_samples": len(val), "val_episodes": len(held)}
+    train_figures = evaluate_readout(readout, train["z_vl"], train["oracle"])
+    val_figures = evaluate_readout(readout, val["z_vl"], val["oracle"])
+    report = {f"{split}_{metric}": figures[metric] for split, figures in (("train", train_figures),
+                                                                        ("val", val_figures))
+              for metric in ("task_accuracy", "goal_error_m")}
+    return readout, report | {"val_per_task": val_figures["per_task"], "train_samples": len(train),
+                              "val_samples": len(val), "val_episodes": len(held)}
 
 
-def _per_task(loss: TaskReadoutLoss, data: TensorDict) -> dict[str, dict[str, float]]:
-    """``task_accuracy`` and ``goal_error_m`` of the samples of each task in ``data``."""
-    task = data["oracle"][:, : len(TASKS)].argmax(dim=-1)
-    out = {}
+@torch.no_grad()
+def evaluate_readout(readout: TaskReadout, z: torch.Tensor, oracle: torch.Tensor) -> dict:
+    """``task_accuracy`` and ``goal_error_m`` of ``readout`` on intent outputs ``z [N, D]`` against their targets
+    ``oracle [N, ORACLE_DIM]``, overall and ``per_task`` (with each task's sample count)."""
+    loss = TaskReadoutLoss(readout)
+    data = TensorDict({"z_vl": z.float(), "oracle": oracle.float()}, batch_size=[len(z)])
+    metrics = loss(data)
+    task = oracle[:, :NUM_TASKS].argmax(dim=-1)
+    per_task = {}
     for i, name in enumerate(TASKS):
         part = data[task == i]
         if len(part):
-            metrics = loss(part)
-            out[name] = {"task_accuracy": float(metrics["task_accuracy"]), "samples": len(part),
-                         **({"goal_error_m": float(metrics["goal_error_m"])} if loss.readout.goal_mask[i] else {})}
-    return out
+            figures = loss(part)
+            per_task[name] = {"task_accuracy": float(figures["task_accuracy"]), "samples": len(part),
+                              **({"goal_error_m": float(figures["goal_error_m"])} if readout.goal_mask[i] else {})}
+    return {"task_accuracy": float(metrics["task_accuracy"]), "goal_error_m": float(metrics["goal_error_m"]),
+            "per_task": per_task}
