@@ -373,6 +373,20 @@ def goal_object_point(metadata: dict) -> np.ndarray | None:
     return None
 
 
+def ego_camera_poses(model: mujoco.MjModel, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ego camera's world position ``[N, 3]`` and orientation ``[N, 3, 3]`` (MuJoCo's ``cam_xmat``: columns
+    right, up, backward) with the robot at each ``qpos [N, >=36]`` (root position, wxyz quaternion, joints)."""
+    qpos = np.atleast_2d(qpos)
+    data, camera = mujoco.MjData(model), model.camera(EGO_CAMERA).id
+    pos, mat = np.zeros((len(qpos), 3)), np.zeros((len(qpos), 3, 3))
+    for i, q in enumerate(qpos):
+        data.qpos[: len(q)] = q
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
+        pos[i], mat[i] = data.cam_xpos[camera], data.cam_xmat[camera].reshape(3, 3)
+    return pos, mat
+
+
 def ego_image_points(model: mujoco.MjModel, qpos: np.ndarray, points: np.ndarray) -> tuple[np.ndarray,
                                                                                            np.ndarray]:
     """Where each world point ``points [N, 3]`` lies in the ego camera's square image with the robot at the
@@ -381,16 +395,35 @@ def ego_image_points(model: mujoco.MjModel, qpos: np.ndarray, points: np.ndarray
     qpos, points = np.atleast_2d(qpos), np.atleast_2d(points)
     if len(qpos) != len(points):
         raise ValueError(f"qpos and points: one point per pose, got {len(qpos)} poses and {len(points)} points")
-    data, camera = mujoco.MjData(model), model.camera(EGO_CAMERA).id
-    fovy = float(model.cam_fovy[camera])
+    fovy = float(model.cam_fovy[model.camera(EGO_CAMERA).id])
     uv, inside = np.zeros((len(qpos), 2)), np.zeros(len(qpos), dtype=bool)
-    for i, (q, point) in enumerate(zip(qpos, points, strict=True)):
-        data.qpos[: len(q)] = q
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_camlight(model, data)
-        projected, depth = image_coordinates(point[None], data.cam_xpos[camera], data.cam_xmat[camera], fovy)
+    for i, (cam_pos, cam_mat, point) in enumerate(zip(*ego_camera_poses(model, qpos), points, strict=True)):
+        projected, depth = image_coordinates(point[None], cam_pos, cam_mat, fovy)
         uv[i], inside[i] = projected[0], _within_image(projected, depth)[0]
     return uv, inside
+
+
+MAX_POINTED_RANGE_M = 8.0
+""":func:`image_point_on_plane` keeps a ray that meets its plane farther than this (or never) at this range: beyond
+any of the scenes' rooms."""
+
+
+def image_point_on_plane(uv: np.ndarray, cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float,
+                         height: np.ndarray | float, aspect: float = 1.0) -> np.ndarray:
+    """The inverse of :func:`image_coordinates` for points at a known height: where the rays through image positions
+    ``uv [N, 2]`` of cameras at ``cam_pos [N, 3]`` with orientations ``cam_mat [N, 3, 3]`` meet the horizontal plane
+    ``z = height`` (m; a scalar or ``[N]``), ``[N, 3]`` world points (see :data:`MAX_POINTED_RANGE_M`)."""
+    uv, cam_pos, cam_mat = np.atleast_2d(uv), np.atleast_2d(cam_pos), np.asarray(cam_mat).reshape(-1, 3, 3)
+    half = math.tan(math.radians(fovy_deg) / 2)
+    local = np.stack([uv[:, 0] * aspect * half, -uv[:, 1] * half, -np.ones(len(uv))], axis=1)
+    ray = np.einsum("nij,nj->ni", cam_mat, local)
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    drop = np.broadcast_to(np.asarray(height, dtype=float), (len(uv),)) - cam_pos[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        distance = np.where(ray[:, 2] * drop > 0, drop / ray[:, 2], np.inf)
+    flat = np.linalg.norm(ray[:, :2], axis=1).clip(1e-9)
+    distance = np.minimum(distance, MAX_POINTED_RANGE_M / flat)
+    return cam_pos + distance[:, None] * ray
 
 
 def ego_view_contains(model: mujoco.MjModel, qpos: np.ndarray, point: np.ndarray) -> bool:

@@ -41,6 +41,8 @@ from torch import nn
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.chunking import ODOMETRY_DIM
 from physiflow.modules.intent import INTENT_OUTPUTS
+from physiflow.modules.pointer import GoalPointer
+from physiflow.motion.synth import STOP_DISTANCE_RANGE_M, STOPS_SHORT_OF_ITEM, navigation_target
 from physiflow.motion.tasks import (
     NUM_TASKS,
     ORACLE_DIM,
@@ -61,8 +63,8 @@ def current_frame_tasks(goal_frame: str) -> torch.Tensor:
     current heading frame (the others in the start frame; see the module docstring)."""
     if goal_frame not in GOAL_FRAMES:
         raise ValueError(f"goal_frame must be one of {GOAL_FRAMES}, got {goal_frame!r}")
-    return torch.tensor([goal_frame == "current" or (goal_frame == "seen" and bool(task_spec(t).props)
-                                                     and task_spec(t).progress == "distance") for t in TASKS])
+    return torch.tensor([goal_frame == "current" or (goal_frame == "seen" and task_spec(t).walks_to_object)
+                         for t in TASKS])
 
 
 @dataclass
@@ -125,6 +127,8 @@ class TaskReadout(nn.Module):
         for name, mask in _task_masks().items():
             self.register_buffer(f"{name}_mask", mask, persistent=False)
         self.register_buffer("current_frame_mask", current_frame_tasks(c.goal_frame), persistent=False)
+        self.register_buffer("pointed_mask", torch.tensor([task_spec(t).walks_to_object for t in TASKS]),
+                             persistent=False)
 
     @property
     def out_dim(self) -> int:
@@ -139,9 +143,13 @@ class TaskReadout(nn.Module):
         return {"task_logits": out[:, :NUM_TASKS], "goal": out[:, NUM_TASKS : NUM_TASKS + 2],
                 "side": out[:, NUM_TASKS + 2], "facing": out[:, NUM_TASKS + 3 :]}
 
-    def features(self, z: torch.Tensor, odometry: torch.Tensor) -> torch.Tensor:
+    def features(self, z: torch.Tensor, odometry: torch.Tensor, pointed: dict[str, torch.Tensor] | None = None
+                 ) -> torch.Tensor:
         """The estimates in :func:`~physiflow.motion.tasks.task_oracle`'s layout ``[B, ORACLE_DIM]``, seen from
-        where ``odometry [B, 4]`` says the robot is (see the module docstring)."""
+        where ``odometry [B, 4]`` says the robot is (see the module docstring). ``pointed``: a
+        :class:`~physiflow.modules.pointer.GoalPointer`'s ``"place" [B, 2]`` of the named object in the current
+        heading frame and ``"visible" [B]``: where it sees the object, the goal of a walk to an object comes from
+        it (:func:`goal_from_place`) instead of the readout's estimate."""
         if odometry.shape != (len(z), ODOMETRY_DIM):
             raise ValueError(f"odometry: expected [{len(z)}, {ODOMETRY_DIM}], got {tuple(odometry.shape)}")
         raw = self(z)
@@ -149,6 +157,10 @@ class TaskReadout(nn.Module):
         moved = start_to_current(raw, odometry.to(z.dtype))
         current = self.current_frame_mask[task][:, None]
         out = raw | {k: torch.where(current, raw[k], moved[k]) for k in ("goal", "facing")}
+        if pointed is not None:
+            use = (self.pointed_mask[task] & pointed["visible"].to(torch.bool))[:, None]
+            out["goal"] = torch.where(use, goal_from_place(task, pointed["place"].to(z.dtype), odometry.to(z.dtype)),
+                                      out["goal"])
         features = torch.zeros(len(z), ORACLE_DIM, dtype=z.dtype, device=z.device)
         features[:, :NUM_TASKS] = F.one_hot(task, NUM_TASKS).to(z.dtype)
         has_goal, sided, seated = (getattr(self, f"{n}_mask")[task].to(z.dtype) for n in ("goal", "side", "facing"))
@@ -158,14 +170,18 @@ class TaskReadout(nn.Module):
         features[:, ORACLE_FACING] = F.normalize(out["facing"], dim=-1) * seated[:, None]
         return features
 
-    def inference_module(self, intent, *, tokenizer=None, out_keys=("z_vl",)) -> TensorDictModule:
+    def inference_module(self, intent, *, tokenizer=None, out_keys=("z_vl",), pointer=None,
+                         state_key=("observation", "state")) -> TensorDictModule:
         """The intent's 10 Hz path followed by the readout as a ``TensorDictModule`` (the keys of
-        ``intent.inference_module``) writing the planner's latent ``[B, ORACLE_DIM]``."""
+        ``intent.inference_module``) writing the planner's latent ``[B, ORACLE_DIM]``. With a ``pointer``
+        (:class:`~physiflow.modules.pointer.GoalPointer`) it also reads the robot's state at ``state_key``, and
+        the goals of the walks to an object come from the pointer where it sees the object (:meth:`features`)."""
         if not intent.config.odometry:
             raise ValueError("the readout carries its estimates with the robot's odometry: the intent must read it "
                              "(IntentCVAEConfig.odometry=True)")
         prior = intent.inference_module(tokenizer=tokenizer)
-        return TensorDictModule(_ReadPrior(prior.module, self), in_keys=list(prior.in_keys), out_keys=list(out_keys))
+        in_keys = list(prior.in_keys) + ([state_key] if pointer is not None else [])
+        return TensorDictModule(_ReadPrior(prior.module, self, pointer), in_keys=in_keys, out_keys=list(out_keys))
 
     def save(self, path: str | Path) -> Path:
         return save_checkpoint(self, path, kind="TaskReadout", config=dataclasses.asdict(self.config))
@@ -178,13 +194,34 @@ class TaskReadout(nn.Module):
 
 
 class _ReadPrior(nn.Module):
-    def __init__(self, prior: nn.Module, readout: TaskReadout):
+    def __init__(self, prior: nn.Module, readout: TaskReadout, pointer: GoalPointer | None = None):
         super().__init__()
-        self.prior, self.readout = prior, readout
+        self.prior, self.readout, self.pointer = prior, readout, pointer
 
-    def forward(self, ego, exo, texts, odometry) -> torch.Tensor:
+    def forward(self, ego, exo, texts, odometry, state=None) -> torch.Tensor:
         outputs = self.prior.outputs(ego, exo, texts, odometry)
-        return self.readout.features(torch.cat([outputs[n] for n in self.readout.config.inputs], -1), odometry)
+        z = torch.cat([outputs[n] for n in self.readout.config.inputs], -1)
+        pointed = None
+        if self.pointer is not None:
+            task = self.readout(z)["task_logits"].argmax(dim=-1)
+            pointed = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
+        return self.readout.features(z, odometry, pointed)
+
+
+def goal_from_place(task: torch.Tensor, place: torch.Tensor, odometry: torch.Tensor) -> torch.Tensor:
+    """``[B, 2]`` the goal (in the current heading frame) of the walks to an object (task ids ``[B]``) from the
+    object's ``place [B, 2]`` there: the object itself (the chair's seat, the item to circle), or for a walk that
+    stops short of its item (:data:`~physiflow.motion.synth.STOPS_SHORT_OF_ITEM`) the point the middle of the
+    stop distances short of it on the line from the start (:func:`~physiflow.motion.synth.navigation_target`),
+    found through the ``odometry [B, 4]``."""
+    c, s = torch.cos(odometry[:, 2]), torch.sin(odometry[:, 2])
+    item = odometry[:, :2] + torch.stack([c * place[:, 0] - s * place[:, 1], s * place[:, 0] + c * place[:, 1]], -1)
+    stop = float(sum(STOP_DISTANCE_RANGE_M)) / 2
+    target = torch.as_tensor(navigation_target(item.detach().cpu().numpy(), stop), dtype=place.dtype,
+                             device=place.device)
+    moved = start_to_current({"goal": target, "facing": torch.zeros_like(target)}, odometry)["goal"]
+    short = torch.tensor([TASKS[int(t)] in STOPS_SHORT_OF_ITEM for t in task], device=place.device)
+    return torch.where(short[:, None], moved, place)
 
 
 def start_to_current(estimates: dict[str, torch.Tensor], odometry: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -12,7 +12,10 @@ Variants (what the nine-task evaluation compares):
 A system with a ``readout`` (:class:`~physiflow.modules.readout.TaskReadout`) plans on the intent's latent read out
 in the task oracle's layout instead of ``z_vl`` itself: its flow models are trained on those features
 (:func:`~physiflow.trainers.readout.oracle_flow_stage`) and its hierarchy's ``latent_dim`` is theirs; its
-LeVERB-style baseline still reads ``z_vl`` (its policy's hierarchy takes the intent's width).
+LeVERB-style baseline still reads ``z_vl`` (its policy's hierarchy takes the intent's width). A system with a readout
+may also have a ``pointer`` (:class:`~physiflow.modules.pointer.GoalPointer`): the goals of the walks to an object
+then come from where it sees the object
+(:meth:`TaskReadout.features <physiflow.modules.readout.TaskReadout.features>`).
 
 Modes (how the motion reaches the robot): ``"kinematic"`` (played back, no dynamics: tests semantics),
 ``"open_loop"`` (the frames' joints straight to the PD servos), ``"physics"`` (closed loop through the
@@ -43,6 +46,7 @@ from physiflow.modules.hierarchy import (
 )
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbPolicy
+from physiflow.modules.pointer import GoalPointer
 from physiflow.modules.readout import TaskReadout
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
@@ -53,7 +57,8 @@ SYSTEM_FILE = "system.json"
 BRAIN_FILES = {"intent": "intent_cvae.safetensors", "tracker": "tracker.safetensors", "flow": "flow.safetensors",
                "flow_no_stage4": "flow_no_stage4.safetensors", "leverb": "leverb.safetensors",
                "intent_no_curriculum": "intent_cvae_no_curriculum.safetensors",
-               "flow_no_curriculum": "flow_no_curriculum.safetensors", "readout": "task_readout.safetensors"}
+               "flow_no_curriculum": "flow_no_curriculum.safetensors", "readout": "task_readout.safetensors",
+               "pointer": "goal_pointer.safetensors"}
 
 
 def scene_mode(mode: str) -> str:
@@ -102,8 +107,8 @@ class PhysiFlowSystem:
     def __init__(self, *, intent: IntentCVAE, tracker: MotionTracker, flow: MotionFlowMatcher | None = None,
                  flow_no_stage4: MotionFlowMatcher | None = None, leverb: LatentVerbPolicy | None = None,
                  intent_no_curriculum: IntentCVAE | None = None, flow_no_curriculum: MotionFlowMatcher | None = None,
-                 readout: TaskReadout | None = None, hierarchy: HierarchyConfig | None = None,
-                 siglip: str | None = None):
+                 readout: TaskReadout | None = None, pointer: GoalPointer | None = None,
+                 hierarchy: HierarchyConfig | None = None, siglip: str | None = None):
         if readout is not None and intent_no_curriculum is not None:
             raise ValueError("a system with a readout takes no intent_no_curriculum (the readout is fitted on one "
                              "intent)")
@@ -111,7 +116,10 @@ class PhysiFlowSystem:
             raise ValueError(f"readout reads {readout.config.intent_dim} numbers of the intent's "
                              f"{list(readout.config.inputs)}, which are {readout.config.width_of(intent)}")
         self.intent, self.tracker, self.flow = intent.eval(), tracker, flow
+        if pointer is not None and readout is None:
+            raise ValueError("a pointer gives the readout's goals: a system with a pointer needs a readout")
         self.readout = None if readout is None else readout.eval()
+        self.pointer = None if pointer is None else pointer.eval()
         self.flow_no_stage4, self.leverb = flow_no_stage4, leverb
         self.intent_no_curriculum, self.flow_no_curriculum = intent_no_curriculum, flow_no_curriculum
         chunk = {} if flow is None else {"horizon": flow.config.chunk_frames}  # the 50 Hz frames a plan holds
@@ -157,7 +165,8 @@ class PhysiFlowSystem:
                                       config=dataclasses.replace(hierarchy, latent_dim=cvae.config.latent_dim),
                                       action_key=action_key)
         intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
-                  else self.readout.inference_module(cvae, tokenizer=self.tokenizer))
+                  else self.readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
+                                                     state_key=hierarchy.state_key))
         planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
                    "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
@@ -215,7 +224,7 @@ class PhysiFlowSystem:
 _LOADERS = {"intent": IntentCVAE.load, "tracker": MotionTracker.load, "flow": MotionFlowMatcher.load,
             "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load,
             "intent_no_curriculum": IntentCVAE.load, "flow_no_curriculum": MotionFlowMatcher.load,
-            "readout": TaskReadout.load}
+            "readout": TaskReadout.load, "pointer": GoalPointer.load}
 """How each brain of a system folder loads (by its ``system.json`` name)."""
 
 
@@ -223,7 +232,8 @@ def _check_brains_match(brains: dict, hierarchy: HierarchyConfig, source: Path) 
     """Refuse brains whose sizes disagree with the hierarchy that ``source`` (``system.json``) declares."""
     wrong = []
     for name, brain in brains.items():
-        if name in ("intent", "leverb") and "readout" in brains:  # they read z_vl; the planner, the readout
+        # the intent and the baseline read z_vl, the planner the readout's features; the pointer has no latent
+        if name == "pointer" or (name in ("intent", "leverb") and "readout" in brains):
             continue
         config = getattr(brain, "config", None)
         # a generator's plan is its 50 Hz chunk (chunk_frames); another brain's horizon is its own window

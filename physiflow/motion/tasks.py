@@ -163,6 +163,11 @@ class TaskSpec:
         """Whether the task's motion sits on or stands up from a chair."""
         return "chair" in self.props
 
+    @property
+    def walks_to_object(self) -> bool:
+        """Whether the task is a walk to an object in the scene (the item or chair its instruction names)."""
+        return bool(self.props) and self.progress == "distance"
+
 
 PROGRESS_KINDS = ("distance", "turn", None)
 
@@ -235,9 +240,9 @@ def task_goal(task: str, metadata: Mapping[str, Any]) -> np.ndarray | None:
 
 
 def goal_in_heading_frame(goal: np.ndarray, root_pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """The world point ``goal [2]`` seen from each frame's robot: ``[T, 2]`` in its heading frame (x forward,
-    y left), from root positions ``[T, >=2]`` and headings ``[T]`` (rad)."""
-    rel = np.asarray(goal, dtype=float)[None, :] - root_pos[:, :2]
+    """The world point ``goal [2]`` (or one per frame, ``[T, 2]``) seen from each frame's robot: ``[T, 2]`` in its
+    heading frame (x forward, y left), from root positions ``[T, >=2]`` and headings ``[T]`` (rad)."""
+    rel = np.asarray(goal, dtype=float) - root_pos[:, :2]
     c, s = np.cos(heading), np.sin(heading)
     return np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]], axis=1)
 

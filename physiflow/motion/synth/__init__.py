@@ -31,6 +31,21 @@ from physiflow.motion.tasks import (
 ITEMS = ("box", "ball", "bottle", "cone", "plant", "lamp", "bucket", "backpack")
 COLORS = ("red", "green", "blue", "yellow", "orange", "purple", "white", "black")
 MAX_IK_RESIDUAL = 1e-3
+STOP_DISTANCE_RANGE_M = (0.45, 0.7)
+"""How far short of its item a walk to an item stops (drawn uniformly)."""
+SEAT_HEIGHT_RANGE_M = (0.3, 0.4)
+"""The seats' heights (drawn uniformly)."""
+
+
+STOPS_SHORT_OF_ITEM = ("navigation_long", "navigation_short")
+"""The tasks whose walk ends at :func:`navigation_target` of their item (the others that walk to an object end at
+it: the chair's seat, the item to circle)."""
+
+
+def navigation_target(item: np.ndarray, stop_distance: float) -> np.ndarray:
+    """Where a walk from the origin to ``item [..., 2]`` ends: ``stop_distance`` (m) short of it, on the line."""
+    item = np.asarray(item, dtype=float)
+    return item - stop_distance * item / np.linalg.norm(item, axis=-1, keepdims=True)
 
 
 @dataclass
@@ -112,8 +127,8 @@ def _polar(rng, distance: tuple[float, float], bearing_deg: float) -> tuple[np.n
 def _navigation(rng, p, distance: tuple[float, float], bearing_deg: float):
     item, _d, _ = _polar(rng, distance, bearing_deg)
     item = np.asarray(p.pop("item_position", item), dtype=float)
-    stop = float(p.pop("stop_distance", rng.uniform(0.45, 0.7)))
-    target = item - stop * item / np.linalg.norm(item)
+    stop = float(p.pop("stop_distance", rng.uniform(*STOP_DISTANCE_RANGE_M)))
+    target = navigation_target(item, stop)
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), target), face_path=False)
     _face(b, item)
@@ -135,7 +150,7 @@ def _nav_short(rng, p):
 @synthesizer("navigate_sit")
 def _navigate_sit(rng, p):
     chair_center, _d, bearing = _polar(rng, (1.5, 4.0), 45.0)
-    seat = float(p.pop("seat_height", rng.uniform(0.3, 0.4)))
+    seat = float(p.pop("seat_height", rng.uniform(*SEAT_HEIGHT_RANGE_M)))
     # the chair faces back toward the start, give or take 50 degrees
     chair_yaw = float(p.pop("chair_yaw", _wrap(bearing + math.pi + math.radians(rng.uniform(-50, 50)))))
     seat_xy = np.asarray(p.pop("seat_position", chair_center), dtype=float)
@@ -171,7 +186,7 @@ def _navigate_circle(rng, p):
 
 @synthesizer("stand_up")
 def _stand_up(rng, p):
-    seat = float(p.pop("seat_height", rng.uniform(0.3, 0.4)))
+    seat = float(p.pop("seat_height", rng.uniform(*SEAT_HEIGHT_RANGE_M)))
     b = MotionBuilder(seated_height=seat, gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.5, 1.0))
     seat_xy = b.pelvis[:2].copy()
     b.stand_up(seconds=rng.uniform(1.6, 2.4)).idle(rng.uniform(0.5, 1.0))
@@ -226,6 +241,37 @@ class SynthesisError(RuntimeError):
     """A seed whose motion the synthesizer cannot build within tolerance (rare; the caller skips the seed)."""
 
 
+@dataclass
+class PlannedMotion:
+    """A task motion before its leg IK (:func:`plan_motion`): the builder holding its per-frame targets, the
+    instruction and the metadata (all of :class:`SynthesizedMotion`'s but ``duration``)."""
+
+    builder: MotionBuilder
+    instruction: str
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+def plan_motion(task: str, *, seed: int, **params: Any) -> PlannedMotion:
+    """Everything :func:`synthesize` draws for ``task`` and ``seed`` (same ``params``), without solving the
+    leg IK: the scene's layout, the instruction and the pelvis path (:attr:`MotionBuilder.pelvis_path`) are
+    known without it. Unknown parameters raise a ``ValueError``."""
+    spec = task_spec(task)
+    if task not in SYNTHESIZERS:
+        raise ValueError(f"task {task!r} has no registered synthesizer (physiflow.motion.synth.synthesizer)")
+    rng = np.random.default_rng([seed, spec.task_id])
+    p = dict(params)
+    words = {"color": str(p.pop("color", rng.choice(COLORS))), "item": str(p.pop("item", rng.choice(ITEMS)))}
+    builder, meta = SYNTHESIZERS[task](rng, p)
+    p.pop("path_wander_deg", None)  # a task without a walk to a goal has no path to wander
+    if p:
+        raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
+    words["side"] = meta.get("side", "")
+    meta.update(task=task, seed=seed, stand_height=builder.stand_height,
+                color=words["color"], item="chair" if spec.seated else words["item"],
+                pelvis_seat_offset=PELVIS_SEAT_OFFSET)
+    return PlannedMotion(builder, instruction_for(task, rng, **words), meta)
+
+
 def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     """Synthesize one motion of ``task`` (one of :data:`TASKS`) from ``seed``.
 
@@ -237,27 +283,16 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     not always ahead, so only the views can say where it is).
     Unknown parameters raise a ``ValueError``.
     """
-    spec = task_spec(task)
-    if task not in SYNTHESIZERS:
-        raise ValueError(f"task {task!r} has no registered synthesizer (physiflow.motion.synth.synthesizer)")
-    rng = np.random.default_rng([seed, spec.task_id])
-    p = dict(params)
-    words = {"color": str(p.pop("color", rng.choice(COLORS))), "item": str(p.pop("item", rng.choice(ITEMS)))}
-    builder, meta = SYNTHESIZERS[task](rng, p)
-    p.pop("path_wander_deg", None)  # a task without a walk to a goal has no path to wander
-    if p:
-        raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
-    clip, residual = builder.build(name=f"{task}_{seed}")
+    planned = plan_motion(task, seed=seed, **params)
+    clip, residual = planned.builder.build(name=f"{task}_{seed}")
     if residual > MAX_IK_RESIDUAL:
         raise SynthesisError(f"{task} seed {seed}: leg IK residual {residual:.2e} exceeds {MAX_IK_RESIDUAL}")
-    words["side"] = meta.get("side", "")
-    meta.update(task=task, seed=seed, duration=clip.duration, stand_height=builder.stand_height,
-                color=words["color"], item="chair" if spec.seated else words["item"],
-                pelvis_seat_offset=PELVIS_SEAT_OFFSET)
-    if spec.seated:
+    meta = planned.metadata | {"duration": clip.duration}
+    if task_spec(task).seated:
         clip = dataclasses.replace(clip, seat=Seat.of_metadata(meta))
-    return SynthesizedMotion(clip, instruction_for(task, rng, **words), meta)
+    return SynthesizedMotion(clip, planned.instruction, meta)
 
 
-__all__ = ["COLORS", "ITEMS", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "SynthesisError",
-           "SynthesizedMotion", "check_path_wander", "synthesize", "synthesizer"]
+__all__ = ["COLORS", "ITEMS", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "PlannedMotion", "SynthesisError",
+           "SynthesizedMotion", "check_path_wander", "navigation_target", "plan_motion", "synthesize",
+           "synthesizer"]

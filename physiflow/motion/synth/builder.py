@@ -128,6 +128,11 @@ class MotionBuilder:
         return self._upper[-1][-1]
 
     @property
+    def pelvis_path(self) -> np.ndarray:
+        """Every pelvis target so far, ``[T, 5]`` (x, y, z, pitch, yaw) at 50 Hz."""
+        return np.concatenate(self._pelvis)
+
+    @property
     def center(self) -> np.ndarray:
         """Centre pose (x, y, yaw) between the feet."""
         left, right = self.feet

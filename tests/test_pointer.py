@@ -1,0 +1,190 @@
+"""The goal pointer: views of many scenes with the named object's image position, the geometry from an image
+position to a place in the room, the pointer's training, and a readout system whose walks take their goal from it."""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from physiflow.data.pointer_views import POINTED_TASKS, PointerViews, PointerViewsConfig, generate_pointer_views
+from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG, image_coordinates, image_point_on_plane
+from physiflow.modules.hierarchy import hierarchical_env, hierarchical_scene_env
+from physiflow.modules.pointer import GoalPointer, GoalPointerConfig
+from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, goal_from_place
+from physiflow.modules.system import PhysiFlowSystem
+from physiflow.motion.synth import navigation_target, plan_motion, synthesize
+from physiflow.motion.tasks import ORACLE_DIM, ORACLE_GOAL, TASKS, task_id, task_oracle
+from physiflow.trainers.pointer import evaluate_goal_pointer, pointer_loss, train_goal_pointer, view_states
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def views(tmp_path_factory) -> PointerViews:
+    root = tmp_path_factory.mktemp("pointer") / "views"
+    generate_pointer_views(root, PointerViewsConfig(scenes=4, views_per_scene=8, image_size=SIZE), progress=False)
+    return PointerViews(root)
+
+
+def test_a_planned_motion_is_the_synthesized_one_before_its_leg_ik():
+    for task in ("navigation_long", "navigate_sit", "raise_arm"):
+        planned, full = plan_motion(task, seed=5), synthesize(task, seed=5)
+        assert planned.instruction == full.instruction
+        assert planned.metadata == {k: v for k, v in full.metadata.items() if k != "duration"}
+        path = planned.builder.pelvis_path
+        assert path.shape == (full.clip.num_frames, 5)
+        np.testing.assert_allclose(path[:, :2], full.clip.root_pos[:, :2], atol=1e-6)
+    meta = synthesize("navigation_short", seed=2).metadata
+    np.testing.assert_allclose(navigation_target(np.array(meta["item_position"]), meta["stop_distance"]),
+                               meta["target_position"], atol=1e-9)
+
+
+def test_a_point_at_a_known_height_is_found_again_from_its_image_position():
+    rng = np.random.default_rng(0)
+    cam_pos = np.array([[0.1, -0.2, 1.2]] * 50)
+    pitch = math.radians(30.0)  # a camera looking along +x, pitched down: columns right, up, backward
+    right, up = np.array([0.0, -1.0, 0.0]), np.array([math.sin(pitch), 0.0, math.cos(pitch)])
+    back = np.cross(right, up)
+    cam_mat = np.repeat(np.stack([right, up, back], axis=1)[None], 50, 0)
+    points = np.column_stack([rng.uniform(1.0, 5.0, 50), rng.uniform(-2, 2, 50), np.full(50, 0.15)])
+    uv = np.stack([image_coordinates(p[None], cam_pos[0], cam_mat[0], 90.0)[0][0] for p in points])
+    np.testing.assert_allclose(image_point_on_plane(uv, cam_pos, cam_mat, 90.0, 0.15), points, atol=1e-9)
+    # a ray that never comes down to the plane stays at the range limit, ahead
+    far = image_point_on_plane(np.array([[0.0, -1.0]]), cam_pos[:1], cam_mat[:1], 90.0, 0.15)
+    assert far[0, 0] > 7.0 and np.isfinite(far).all()
+
+
+def test_pointer_views_label_the_named_object_and_are_written_whole(views, tmp_path):
+    data = views.data
+    assert len(views) == 32 and data["ego"].shape == (32, SIZE, SIZE, 3) and data["ego"].dtype == torch.uint8
+    assert set(TASKS[int(t)] for t in data["task_id"]) == set(POINTED_TASKS)
+    visible = data["visible"]
+    assert 0 < int(visible.sum()) < 32 and torch.all(data["uv"][visible].abs() <= 1)
+    assert len(views.instructions) == 32 and "the" in views.instructions[0]
+    # the pointer's geometry finds the object where the label says it is, from the true image position
+    located = GoalPointer(GoalPointerConfig(image_size=SIZE)).locate(data["uv"][visible], view_states(views)[visible],
+                                                                     data["task_id"][visible])
+    items = torch.tensor([TASKS[int(t)] != "navigate_sit" for t in data["task_id"][visible]])
+    torch.testing.assert_close(located[items], data["goal"][visible][items], atol=1e-4, rtol=0)
+    with pytest.raises(FileExistsError, match="already exists"):
+        generate_pointer_views(views.root, PointerViewsConfig(scenes=1), progress=False)
+    assert not list(views.root.parent.glob(".*partial"))
+    with pytest.raises(ValueError, match="tasks"):
+        PointerViewsConfig(tasks=("turn_left",))
+    with pytest.raises(FileNotFoundError, match="no pointer views"):
+        PointerViews(tmp_path)
+
+
+def test_the_pointer_reads_an_instruction_and_a_view_and_round_trips(views, tmp_path):
+    pointer = GoalPointer(GoalPointerConfig(channels=8, embed_dim=8, image_size=SIZE))
+    out = pointer(views.data["ego"][:3], pointer.tokenizer(views.instructions[:3])["input_ids"])
+    assert out["uv"].shape == (3, 2) and out["visible_logit"].shape == (3,)
+    with pytest.raises(ValueError, match="input_ids"):
+        pointer(views.data["ego"][:3], torch.zeros(2, 4, dtype=torch.long))
+    loaded = GoalPointer.load(pointer.save(tmp_path / "p.safetensors"))
+    pointed = loaded.point(views.data["ego"][:3], views.instructions[:3], view_states(views)[:3],
+                           views.data["task_id"][:3])
+    assert pointed["place"].shape == (3, 2) and pointed["visible"].dtype == torch.bool
+    torch.testing.assert_close(loaded(views.data["ego"][:3], loaded.tokenizer(views.instructions[:3])["input_ids"]),
+                               out)
+
+
+def test_training_brings_the_pointer_onto_the_objects_of_its_views(views):
+    torch.manual_seed(0)
+    before = GoalPointer(GoalPointerConfig(channels=8, embed_dim=8, image_size=SIZE))
+    from physiflow.trainers.pointer import PointerTrainingConfig, view_tokens
+
+    def loss(pointer):
+        with torch.no_grad():
+            return float(pointer_loss(pointer, views.data["ego"], view_tokens(views), views.data["uv"],
+                                      views.data["visible"], visibility_weight=0.1)["loss_pointer"])
+
+    trained = train_goal_pointer(views, config=PointerTrainingConfig(steps=150, batch_size=16, lr=3e-3),
+                                 pointer_config=GoalPointerConfig(channels=8, embed_dim=8), progress=False)
+    assert trained.config.image_size == SIZE and trained.config.ego_fovy_deg == views.config.ego_fovy_deg
+    assert loss(trained) < 0.5 * loss(before)
+    report = evaluate_goal_pointer(trained, views)
+    assert report["visible"] == int(views.data["visible"].sum())
+    assert report["place_error_m"]["n"] == report["visible"] and report["place_error_m"]["median"] >= 0
+    assert set(report["place_error_m_by_task"]) <= set(POINTED_TASKS) and 0 <= report["visibility_accuracy"] <= 1
+
+
+def test_a_walk_takes_its_goal_short_of_the_pointed_item_and_a_circle_the_item_itself():
+    item_world, start = np.array([3.0, 1.0]), np.zeros(2)
+    robot, heading = np.array([[1.0, 0.5]]), np.array([0.4])  # where the robot is now, since the start
+    place = torch.tensor(task_oracle("navigate_circle", {"item_position": item_world.tolist(), "radius": 0.8,
+                                                         "direction": 1}, robot, heading)[:, ORACLE_GOAL])
+    odometry = torch.tensor([[1.0, 0.5, 0.4, 2.0]])
+    walk = goal_from_place(torch.tensor([task_id("navigation_long")]), place.float(), odometry)
+    target = navigation_target(item_world - start, 0.575)
+    expected = task_oracle("navigation_long", {"target_position": target.tolist()}, robot, heading)[:, ORACLE_GOAL]
+    np.testing.assert_allclose(walk.numpy(), expected, atol=1e-5)
+    circle = goal_from_place(torch.tensor([task_id("navigate_circle")]), place.float(), odometry)
+    torch.testing.assert_close(circle, place.float())
+
+
+def test_the_readout_takes_the_pointed_goal_only_for_a_walk_to_an_object_it_sees():
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8)).eval()
+    with torch.no_grad():
+        readout.heads.weight.zero_()
+        readout.heads.bias.zero_()
+        readout.heads.bias[task_id("navigate_circle")] = 5.0
+    z, odometry = torch.zeros(2, 4), torch.zeros(2, 4)
+    pointed = {"place": torch.tensor([[2.0, 1.0], [2.0, 1.0]]), "visible": torch.tensor([True, False])}
+    features = readout.features(z, odometry, pointed)
+    assert features.shape == (2, ORACLE_DIM) and torch.all(features[:, task_id("navigate_circle")] == 1)
+    torch.testing.assert_close(features[0, ORACLE_GOAL], torch.tensor([2.0, 1.0]))
+    torch.testing.assert_close(features[1, ORACLE_GOAL], torch.zeros(2))  # not seen: the readout's own
+    with torch.no_grad():
+        readout.heads.bias[task_id("navigate_circle")] = 0.0
+        readout.heads.bias[task_id("turn_left")] = 5.0
+    torch.testing.assert_close(readout.features(z, odometry, pointed)[:, ORACLE_GOAL], torch.zeros(2, 2))
+
+
+@pytest.fixture(scope="module")
+def pointer_system(make_tiny_brains) -> PhysiFlowSystem:
+    from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+
+    intent, flow, tracker = make_tiny_brains(16, odometry=True, ego_pitch_deg=EGO_PITCH_DEG, ego_fovy_deg=EGO_FOVY_DEG)
+    torch.manual_seed(0)
+    flow = MotionFlowMatcher(MotionGeneratorConfig(**{**flow.config.__dict__, "latent_dim": ORACLE_DIM}))
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=intent.config.fusion_dim + 4, hidden_dim=8,
+                                            inputs=("feature", "odometry")))
+    pointer = GoalPointer(GoalPointerConfig(channels=8, embed_dim=8, image_size=SIZE))
+    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, pointer=pointer)
+
+
+def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, tmp_path):
+    loaded = PhysiFlowSystem.load(pointer_system.save(tmp_path / "system"))
+    assert (tmp_path / "system" / "goal_pointer.safetensors").is_file() and loaded.pointer is not None
+    policy = loaded.policy("physiflow", "kinematic")
+    assert ("observation", "state") in policy.intent.in_keys
+    env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
+                                                  scene_task="navigation_short", seed=1).base_env, policy)
+    td = env.rollout(6, policy)
+    env.close()
+    assert td["next", "hierarchy", "z_vl"].shape[-1] == ORACLE_DIM
+    with pytest.raises(ValueError, match="needs a readout"):
+        PhysiFlowSystem(intent=pointer_system.intent, tracker=pointer_system.tracker, flow=pointer_system.flow,
+                        pointer=pointer_system.pointer)
+
+
+def test_the_pointer_example_draws_views_trains_and_adds_the_pointer_to_a_system(pointer_system, tmp_path):
+    base = pointer_system.save(tmp_path / "base")
+    path = Path(__file__).resolve().parents[1] / "examples" / "train_goal_pointer.py"
+    spec = importlib.util.spec_from_file_location("train_goal_pointer", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    report = example.main(["--views", str(tmp_path / "v"), "--val-views", str(tmp_path / "vv"), "--scenes", "2",
+                           "--val-scenes", "1", "--steps", "3", "--batch-size", "8", "--channels", "8",
+                           "--out", str(tmp_path / "out"), "--system", str(base)])
+    assert report["train_views"] == 32 and report["held_out"]["views"] == 16
+    assert json.loads((tmp_path / "out" / "pointer_report.json").read_text())["train_scenes"] == 2
+    assert PhysiFlowSystem.load(tmp_path / "out" / "system").pointer.config.channels == 8
+    with pytest.raises(ValueError, match="not held out"):
+        example.main(["--views", str(tmp_path / "v"), "--val-views", str(tmp_path / "v"), "--steps", "1",
+                      "--out", str(tmp_path / "out2")])
