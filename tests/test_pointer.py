@@ -188,3 +188,31 @@ def test_the_pointer_example_draws_views_trains_and_adds_the_pointer_to_a_system
     with pytest.raises(ValueError, match="not held out"):
         example.main(["--views", str(tmp_path / "v"), "--val-views", str(tmp_path / "v"), "--steps", "1",
                       "--out", str(tmp_path / "out2")])
+
+
+def test_the_last_seen_place_is_carried_by_the_odometry_while_the_object_is_out_of_view():
+    from physiflow.modules.readout import POINTER_MEMORY_DIM, carry_pointed
+
+    memory = torch.zeros(1, POINTER_MEMORY_DIM)
+    seen = {"place": torch.tensor([[2.0, 0.0]]), "visible": torch.tensor([True])}
+    pointed, memory = carry_pointed(seen, memory, torch.zeros(1, 4))
+    torch.testing.assert_close(pointed["place"], seen["place"])
+    torch.testing.assert_close(memory, torch.tensor([[2.0, 0.0, 1.0]]))
+    # 1 m on and a quarter turn left later the object is out of view: it is 1 m ahead-right, i.e. at (0, -1)
+    lost = {"place": torch.tensor([[9.0, 9.0]]), "visible": torch.tensor([False])}
+    odometry = torch.tensor([[1.0, 0.0, math.pi / 2, 1.0]])
+    pointed, kept = carry_pointed(lost, memory, odometry)
+    assert bool(pointed["visible"][0]) and torch.equal(kept, memory)
+    torch.testing.assert_close(pointed["place"], torch.tensor([[0.0, -1.0]]), atol=1e-6, rtol=0)
+    # never seen: not visible, and the readout keeps its own estimate
+    pointed, kept = carry_pointed(lost, torch.zeros(1, POINTER_MEMORY_DIM), odometry)
+    assert not bool(pointed["visible"][0]) and torch.all(kept == 0)
+
+
+def test_a_hierarchy_refuses_an_intent_whose_memory_it_does_not_hold(pointer_system):
+    from physiflow.modules.hierarchy import HierarchicalPolicy, HierarchyConfig, KinematicController, ReferencePlanner
+
+    intent = pointer_system.readout.inference_module(pointer_system.intent, pointer=pointer_system.pointer)
+    with pytest.raises(ValueError, match="memory_dim"):
+        HierarchicalPolicy(intent=intent, planner=ReferencePlanner(), controller=KinematicController(),
+                           config=HierarchyConfig(latent_dim=ORACLE_DIM))

@@ -24,9 +24,11 @@ and every step the policy hands out the chunk's next frame, and the **controller
 
 Recurrent state per env: ``step [1]`` (control steps since reset), ``cursor [1]`` (frames of the chunk
 executed), ``z_vl [D]``, ``chunk [H, 38]`` (world frame), ``previous_reference``/``reference [38]`` (the
-reference frames of the last two steps) and ``action_history [history, 29]`` (the controller's raw outputs,
+reference frames of the last two steps), ``action_history [history, 29]`` (the controller's raw outputs,
 newest first: the tracker's residual actions, which its proprioception expects in place of the
-environment's absolute targets).
+environment's absolute targets) and, for an intent that keeps one (``HierarchyConfig.memory_dim > 0``),
+``intent_memory [memory_dim]``: what it wrote under :data:`INTENT_MEMORY` at its last plan, handed back at the
+next (zeros at an episode's start).
 """
 
 from __future__ import annotations
@@ -100,6 +102,7 @@ class HierarchyConfig:
     history: int = 5  # proprioception frames in the observation
     state_key: tuple[str, ...] = ("observation", "state")
     state_root: str = STATE  # where the recurrent state lives (two hierarchies in one TensorDict need two)
+    memory_dim: int = 0  # what the intent keeps from one plan to the next (INTENT_MEMORY; 0: an intent without)
 
     def __post_init__(self):
         if self.condition_on not in PLANNING_ANCHORS:
@@ -107,6 +110,8 @@ class HierarchyConfig:
                              f"{self.condition_on!r}")
         if not 1 <= self.execute <= self.horizon - 1:
             raise ValueError(f"execute must be in [1, horizon - 1] = [1, {self.horizon - 1}], got {self.execute}")
+        if self.memory_dim < 0:
+            raise ValueError(f"memory_dim must be >= 0, got {self.memory_dim}")
 
 
 # ----------------------------------------------------------------------------------------------- brain keys
@@ -123,7 +128,8 @@ TARGET = (PLAN, "target")  # [B, 38] reference frame of the next step (what the 
 HISTORY = (PLAN, "action_history")  # [B, history, 29] raw controller outputs, newest first
 RAW_ACTION = (PLAN, "raw_action")  # [B, 29] a controller's raw output (the tracker's residual), if it has one
 ACTION = "action"  # [B, A] a controller's action
-HIERARCHY_KEYS = (Z_VL, ANCHOR, ANCHOR_PREVIOUS, CHUNK, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY)
+INTENT_MEMORY = (PLAN, "intent_memory")  # [b, memory_dim] what the intent kept at its last plan (in), to keep (out)
+HIERARCHY_KEYS = (Z_VL, ANCHOR, ANCHOR_PREVIOUS, CHUNK, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY, INTENT_MEMORY)
 
 
 def _environment_keys(*brains: TensorDictModuleBase) -> list:
@@ -294,6 +300,7 @@ def recurrent_state_spec(config: HierarchyConfig) -> Composite:
         z_vl=Unbounded((c.latent_dim,)), chunk=Unbounded((c.horizon, STATE_DIM)),
         previous_reference=Unbounded((STATE_DIM,)), reference=Unbounded((STATE_DIM,)),
         action_history=Unbounded((c.history, NUM_JOINTS)),
+        **({"intent_memory": Unbounded((c.memory_dim,))} if c.memory_dim else {}),
     )})  # fmt: skip
 
 
@@ -328,7 +335,13 @@ class HierarchicalPolicy(TensorDictModuleBase):
         self.action_key, self.profile = action_key, profile
         self.timings: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
-        names = ("step", "cursor", "z_vl", "chunk", "previous_reference", "reference", "action_history")
+        remembers = INTENT_MEMORY in intent.in_keys
+        if remembers != (self.config.memory_dim > 0) or remembers != (INTENT_MEMORY in intent.out_keys):
+            raise ValueError(f"an intent that keeps a memory reads and writes {INTENT_MEMORY} and needs "
+                             f"HierarchyConfig.memory_dim > 0 (got memory_dim={self.config.memory_dim}, in_keys "
+                             f"{intent.in_keys}, out_keys {intent.out_keys})")
+        names = ("step", "cursor", "z_vl", "chunk", "previous_reference", "reference", "action_history",
+                 *(("intent_memory",) if remembers else ()))
         self.state_keys = [(self.config.state_root, n) for n in names]
         planning = [b for b in (intent, planner) if b is not None]
         self._plan_keys, self._control_keys = _environment_keys(*planning), _environment_keys(controller)
@@ -374,8 +387,9 @@ class HierarchicalPolicy(TensorDictModuleBase):
             init = td.get("is_init", torch.zeros(batch, 1, dtype=torch.bool, device=robot.device)).reshape(-1)
         state = {k[1]: td.get(k).reshape(batch, *td.get(k).shape[td.batch_dims:]).clone() for k in self.state_keys}
         if init.any():
-            for name in ("step", "action_history", "z_vl"):
-                state[name][init] = 0
+            for name in ("step", "action_history", "z_vl", "intent_memory"):
+                if name in state:
+                    state[name][init] = 0
             state["cursor"][init] = self.config.execute  # plan now
             state["previous_reference"][init] = robot[init]
             state["reference"][init] = robot[init]
@@ -389,8 +403,12 @@ class HierarchicalPolicy(TensorDictModuleBase):
             return
         brains = [b for b in (self.intent, self.planner) if b is not None]
         sub = self._inputs(flat, self._plan_keys, *brains)[rows]
-        z = self._run("intent", self.intent, sub).get(Z_VL)
-        state["z_vl"][rows] = z.to(state["z_vl"].dtype)
+        if "intent_memory" in state:
+            sub.set(INTENT_MEMORY, state["intent_memory"][rows])
+        sub = self._run("intent", self.intent, sub)
+        state["z_vl"][rows] = sub.get(Z_VL).to(state["z_vl"].dtype)
+        if "intent_memory" in state:
+            state["intent_memory"][rows] = sub.get(INTENT_MEMORY).to(state["intent_memory"].dtype)
         if self.planner is not None:
             reference = state["reference"][rows]
             anchor = planning_anchor(self.config.condition_on, robot[rows], reference)
@@ -427,6 +445,8 @@ class HierarchicalPolicy(TensorDictModuleBase):
         nxt = {"step": state["step"] + 1, "cursor": state["cursor"] + 1, "z_vl": state["z_vl"],
                "chunk": state["chunk"], "previous_reference": state["reference"], "reference": target,
                "action_history": torch.cat([raw[:, None], state["action_history"][:, :-1]], dim=1)}
+        if "intent_memory" in state:
+            nxt["intent_memory"] = state["intent_memory"]
         tensordict.set(self.action_key, action.reshape(*batch_shape, -1))
         for key in self.state_keys:
             value = nxt[key[1]]

@@ -40,6 +40,7 @@ from torch import nn
 
 from physiflow.modules.checkpoint import config_from_dict, load_weights, read_checkpoint_config, save_checkpoint
 from physiflow.modules.chunking import ODOMETRY_DIM
+from physiflow.modules.hierarchy import INTENT_MEMORY
 from physiflow.modules.intent import INTENT_OUTPUTS
 from physiflow.modules.pointer import GoalPointer
 from physiflow.motion.synth import STOP_DISTANCE_RANGE_M, STOPS_SHORT_OF_ITEM, navigation_target
@@ -174,14 +175,20 @@ class TaskReadout(nn.Module):
                          state_key=("observation", "state")) -> TensorDictModule:
         """The intent's 10 Hz path followed by the readout as a ``TensorDictModule`` (the keys of
         ``intent.inference_module``) writing the planner's latent ``[B, ORACLE_DIM]``. With a ``pointer``
-        (:class:`~physiflow.modules.pointer.GoalPointer`) it also reads the robot's state at ``state_key``, and
-        the goals of the walks to an object come from the pointer where it sees the object (:meth:`features`)."""
+        (:class:`~physiflow.modules.pointer.GoalPointer`) it also reads the robot's state at ``state_key`` and
+        keeps a memory (:data:`~physiflow.modules.hierarchy.INTENT_MEMORY`, :data:`POINTER_MEMORY_DIM` wide: a
+        hierarchy with ``memory_dim`` set to it): the goals of the walks to an object come from where the pointer
+        sees the object, or last saw it, carried by the odometry (:func:`carry_pointed`, :meth:`features`)."""
         if not intent.config.odometry:
             raise ValueError("the readout carries its estimates with the robot's odometry: the intent must read it "
                              "(IntentCVAEConfig.odometry=True)")
         prior = intent.inference_module(tokenizer=tokenizer)
-        in_keys = list(prior.in_keys) + ([state_key] if pointer is not None else [])
-        return TensorDictModule(_ReadPrior(prior.module, self, pointer), in_keys=in_keys, out_keys=list(out_keys))
+        if pointer is None:
+            return TensorDictModule(_ReadPrior(prior.module, self), in_keys=list(prior.in_keys),
+                                    out_keys=list(out_keys))
+        return TensorDictModule(_ReadPrior(prior.module, self, pointer),
+                                in_keys=[*prior.in_keys, state_key, INTENT_MEMORY],
+                                out_keys=[*out_keys, INTENT_MEMORY])
 
     def save(self, path: str | Path) -> Path:
         return save_checkpoint(self, path, kind="TaskReadout", config=dataclasses.asdict(self.config))
@@ -198,14 +205,41 @@ class _ReadPrior(nn.Module):
         super().__init__()
         self.prior, self.readout, self.pointer = prior, readout, pointer
 
-    def forward(self, ego, exo, texts, odometry, state=None) -> torch.Tensor:
+    def forward(self, ego, exo, texts, odometry, state=None, memory=None):
         outputs = self.prior.outputs(ego, exo, texts, odometry)
         z = torch.cat([outputs[n] for n in self.readout.config.inputs], -1)
-        pointed = None
-        if self.pointer is not None:
-            task = self.readout(z)["task_logits"].argmax(dim=-1)
-            pointed = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
-        return self.readout.features(z, odometry, pointed)
+        if self.pointer is None:
+            return self.readout.features(z, odometry)
+        task = self.readout(z)["task_logits"].argmax(dim=-1)
+        seen = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
+        pointed, memory = carry_pointed(seen, memory.to(z.dtype), odometry.to(z.dtype))
+        return self.readout.features(z, odometry, pointed), memory
+
+
+POINTER_MEMORY_DIM = 3
+"""What a readout with a pointer keeps between plans: the named object's last seen place in the start frame (x, y)
+and whether it has been seen (1) or not (0)."""
+
+
+def current_to_start(point: torch.Tensor, odometry: torch.Tensor) -> torch.Tensor:
+    """``point [B, 2]`` in the current heading frame moved into the start's, by ``odometry [B, 4]`` (the inverse of
+    :func:`start_to_current`)."""
+    c, s = torch.cos(odometry[:, 2]), torch.sin(odometry[:, 2])
+    return odometry[:, :2] + torch.stack([c * point[:, 0] - s * point[:, 1], s * point[:, 0] + c * point[:, 1]], -1)
+
+
+def carry_pointed(seen: dict[str, torch.Tensor], memory: torch.Tensor, odometry: torch.Tensor
+                  ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """What the pointer ``seen`` now (``"place" [B, 2]``, ``"visible" [B]``) with what it saw before (``memory
+    [B, POINTER_MEMORY_DIM]``): ``(pointed, memory)``, the place now where it sees the object, else the last seen
+    place carried into the current heading frame by ``odometry [B, 4]`` (``"visible"``: seen now or before), and
+    the memory to keep (the place now, in the start frame, where it sees the object)."""
+    visible = seen["visible"].to(torch.bool)
+    before = memory[:, 2] > 0.5
+    remembered = start_to_current({"goal": memory[:, :2], "facing": torch.zeros_like(memory[:, :2])}, odometry)
+    place = torch.where(visible[:, None], seen["place"], remembered["goal"])
+    now = torch.cat([current_to_start(seen["place"], odometry), torch.ones_like(memory[:, 2:])], dim=-1)
+    return {"place": place, "visible": visible | before}, torch.where(visible[:, None], now, memory)
 
 
 def goal_from_place(task: torch.Tensor, place: torch.Tensor, odometry: torch.Tensor) -> torch.Tensor:
@@ -214,8 +248,7 @@ def goal_from_place(task: torch.Tensor, place: torch.Tensor, odometry: torch.Ten
     stops short of its item (:data:`~physiflow.motion.synth.STOPS_SHORT_OF_ITEM`) the point the middle of the
     stop distances short of it on the line from the start (:func:`~physiflow.motion.synth.navigation_target`),
     found through the ``odometry [B, 4]``."""
-    c, s = torch.cos(odometry[:, 2]), torch.sin(odometry[:, 2])
-    item = odometry[:, :2] + torch.stack([c * place[:, 0] - s * place[:, 1], s * place[:, 0] + c * place[:, 1]], -1)
+    item = current_to_start(place, odometry)
     stop = float(sum(STOP_DISTANCE_RANGE_M)) / 2
     target = torch.as_tensor(navigation_target(item.detach().cpu().numpy(), stop), dtype=place.dtype,
                              device=place.device)

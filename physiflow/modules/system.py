@@ -47,7 +47,7 @@ from physiflow.modules.hierarchy import (
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbPolicy
 from physiflow.modules.pointer import GoalPointer
-from physiflow.modules.readout import TaskReadout
+from physiflow.modules.readout import POINTER_MEMORY_DIM, TaskReadout
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
 
@@ -167,6 +167,8 @@ class PhysiFlowSystem:
         intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
                   else self.readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
                                                      state_key=hierarchy.state_key))
+        if self.pointer is not None:  # the readout remembers where the pointer last saw the object
+            hierarchy = dataclasses.replace(hierarchy, memory_dim=POINTER_MEMORY_DIM)
         planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
                    "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
