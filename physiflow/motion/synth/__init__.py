@@ -43,9 +43,10 @@ it: the chair's seat, the item to circle)."""
 
 
 def navigation_target(item: np.ndarray, stop_distance: float) -> np.ndarray:
-    """Where a walk from the origin to ``item [..., 2]`` ends: ``stop_distance`` (m) short of it, on the line."""
+    """Where a walk from the origin to ``item [..., 2]`` ends: ``stop_distance`` (m) short of it, on the line (an
+    item at the origin itself stays there)."""
     item = np.asarray(item, dtype=float)
-    return item - stop_distance * item / np.linalg.norm(item, axis=-1, keepdims=True)
+    return item - stop_distance * item / np.maximum(np.linalg.norm(item, axis=-1, keepdims=True), 1e-9)
 
 
 @dataclass
