@@ -159,15 +159,26 @@ def pointer_system(make_tiny_brains) -> PhysiFlowSystem:
 
 
 def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, tmp_path):
+    import dataclasses
+
+    from physiflow.modules.hierarchy import INTENT_MEMORY
+    from physiflow.modules.readout import POINTER_MEMORY_DIM
+
     loaded = PhysiFlowSystem.load(pointer_system.save(tmp_path / "system"))
     assert (tmp_path / "system" / "goal_pointer.safetensors").is_file() and loaded.pointer is not None
-    policy = loaded.policy("physiflow", "kinematic")
-    assert ("observation", "state") in policy.intent.in_keys
-    env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
-                                                  scene_task="navigation_short", seed=1).base_env, policy)
-    td = env.rollout(6, policy)
-    env.close()
-    assert td["next", "hierarchy", "z_vl"].shape[-1] == ORACLE_DIM
+    remembering = dataclasses.replace(loaded.hierarchy, memory_dim=POINTER_MEMORY_DIM)
+    for hierarchy in (loaded.hierarchy, remembering):
+        policy = loaded.policy("physiflow", "kinematic", hierarchy=hierarchy)
+        assert ("observation", "state") in policy.intent.in_keys
+        assert (INTENT_MEMORY in policy.intent.in_keys) == (hierarchy.memory_dim > 0)
+        env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
+                                                      scene_task="navigation_short", seed=1).base_env, policy)
+        td = env.rollout(6, policy)
+        env.close()
+        assert td["next", "hierarchy", "z_vl"].shape[-1] == ORACLE_DIM
+    assert td["next", "hierarchy", "intent_memory"].shape[-1] == POINTER_MEMORY_DIM
+    with pytest.raises(ValueError, match="keeps 3 numbers"):
+        loaded.policy("physiflow", "kinematic", hierarchy=dataclasses.replace(loaded.hierarchy, memory_dim=2))
     with pytest.raises(ValueError, match="needs a readout"):
         PhysiFlowSystem(intent=pointer_system.intent, tracker=pointer_system.tracker, flow=pointer_system.flow,
                         pointer=pointer_system.pointer)
@@ -212,7 +223,8 @@ def test_the_last_seen_place_is_carried_by_the_odometry_while_the_object_is_out_
 def test_a_hierarchy_refuses_an_intent_whose_memory_it_does_not_hold(pointer_system):
     from physiflow.modules.hierarchy import HierarchicalPolicy, HierarchyConfig, KinematicController, ReferencePlanner
 
-    intent = pointer_system.readout.inference_module(pointer_system.intent, pointer=pointer_system.pointer)
+    intent = pointer_system.readout.inference_module(pointer_system.intent, pointer=pointer_system.pointer,
+                                                     remember=True)
     with pytest.raises(ValueError, match="memory_dim"):
         HierarchicalPolicy(intent=intent, planner=ReferencePlanner(), controller=KinematicController(),
                            config=HierarchyConfig(latent_dim=ORACLE_DIM))

@@ -171,24 +171,25 @@ class TaskReadout(nn.Module):
         features[:, ORACLE_FACING] = F.normalize(out["facing"], dim=-1) * seated[:, None]
         return features
 
-    def inference_module(self, intent, *, tokenizer=None, out_keys=("z_vl",), pointer=None,
+    def inference_module(self, intent, *, tokenizer=None, out_keys=("z_vl",), pointer=None, remember: bool = False,
                          state_key=("observation", "state")) -> TensorDictModule:
         """The intent's 10 Hz path followed by the readout as a ``TensorDictModule`` (the keys of
         ``intent.inference_module``) writing the planner's latent ``[B, ORACLE_DIM]``. With a ``pointer``
-        (:class:`~physiflow.modules.pointer.GoalPointer`) it also reads the robot's state at ``state_key`` and
-        keeps a memory (:data:`~physiflow.modules.hierarchy.INTENT_MEMORY`, :data:`POINTER_MEMORY_DIM` wide: a
-        hierarchy with ``memory_dim`` set to it): the goals of the walks to an object come from where the pointer
-        sees the object, or last saw it, carried by the odometry (:func:`carry_pointed`, :meth:`features`)."""
+        (:class:`~physiflow.modules.pointer.GoalPointer`) it also reads the robot's state at ``state_key``, and the
+        goals of the walks to an object come from where the pointer sees the object (:meth:`features`); with
+        ``remember`` also from where it last saw it, carried by the odometry (:func:`carry_pointed`): the module
+        then keeps a memory (:data:`~physiflow.modules.hierarchy.INTENT_MEMORY`, :data:`POINTER_MEMORY_DIM` wide,
+        for a hierarchy whose ``memory_dim`` is that)."""
         if not intent.config.odometry:
             raise ValueError("the readout carries its estimates with the robot's odometry: the intent must read it "
                              "(IntentCVAEConfig.odometry=True)")
+        if remember and pointer is None:
+            raise ValueError("remember=True keeps where the pointer last saw the object: it needs a pointer")
         prior = intent.inference_module(tokenizer=tokenizer)
-        if pointer is None:
-            return TensorDictModule(_ReadPrior(prior.module, self), in_keys=list(prior.in_keys),
-                                    out_keys=list(out_keys))
-        return TensorDictModule(_ReadPrior(prior.module, self, pointer),
-                                in_keys=[*prior.in_keys, state_key, INTENT_MEMORY],
-                                out_keys=[*out_keys, INTENT_MEMORY])
+        memory = [INTENT_MEMORY] if remember else []
+        in_keys = [*prior.in_keys, *([state_key] if pointer is not None else []), *memory]
+        return TensorDictModule(_ReadPrior(prior.module, self, pointer), in_keys=in_keys,
+                                out_keys=[*out_keys, *memory])
 
     def save(self, path: str | Path) -> Path:
         return save_checkpoint(self, path, kind="TaskReadout", config=dataclasses.asdict(self.config))
@@ -211,8 +212,10 @@ class _ReadPrior(nn.Module):
         if self.pointer is None:
             return self.readout.features(z, odometry)
         task = self.readout(z)["task_logits"].argmax(dim=-1)
-        seen = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
-        pointed, memory = carry_pointed(seen, memory.to(z.dtype), odometry.to(z.dtype))
+        pointed = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
+        if memory is None:
+            return self.readout.features(z, odometry, pointed)
+        pointed, memory = carry_pointed(pointed, memory.to(z.dtype), odometry.to(z.dtype))
         return self.readout.features(z, odometry, pointed), memory
 
 

@@ -14,7 +14,8 @@ in the task oracle's layout instead of ``z_vl`` itself: its flow models are trai
 (:func:`~physiflow.trainers.readout.oracle_flow_stage`) and its hierarchy's ``latent_dim`` is theirs; its
 LeVERB-style baseline still reads ``z_vl`` (its policy's hierarchy takes the intent's width). A system with a readout
 may also have a ``pointer`` (:class:`~physiflow.modules.pointer.GoalPointer`): the goals of the walks to an object
-then come from where it sees the object
+then come from where it sees the object (and with ``HierarchyConfig.memory_dim =``
+:data:`~physiflow.modules.readout.POINTER_MEMORY_DIM` where it last saw it)
 (:meth:`TaskReadout.features <physiflow.modules.readout.TaskReadout.features>`).
 
 Modes (how the motion reaches the robot): ``"kinematic"`` (played back, no dynamics: tests semantics),
@@ -164,11 +165,13 @@ class PhysiFlowSystem:
                                       controller=LatentVerbController(self.leverb), profile=profile,
                                       config=dataclasses.replace(hierarchy, latent_dim=cvae.config.latent_dim),
                                       action_key=action_key)
+        remember = self.pointer is not None and hierarchy.memory_dim > 0
+        if remember and hierarchy.memory_dim != POINTER_MEMORY_DIM:
+            raise ValueError(f"HierarchyConfig.memory_dim={hierarchy.memory_dim}: a readout with a pointer keeps "
+                             f"{POINTER_MEMORY_DIM} numbers (or 0: no memory)")
         intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
                   else self.readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
-                                                     state_key=hierarchy.state_key))
-        if self.pointer is not None:  # the readout remembers where the pointer last saw the object
-            hierarchy = dataclasses.replace(hierarchy, memory_dim=POINTER_MEMORY_DIM)
+                                                     remember=remember, state_key=hierarchy.state_key))
         planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
                    "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
