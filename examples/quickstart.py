@@ -6,7 +6,7 @@
 # 1. physiflow's own Unitree G1 stands under the default PD servos (physics and PD at 1 kHz);
 # 2. a task motion is synthesized ("walk to the chair and sit down"), laid out in a randomised VLA scene and
 #    replayed kinematically with the ego and exo cameras;
-# 3. the shipped system (`PhysiFlowSystem.load()`: intent CVAE, task readout, flow model, tracker and the
+# 3. the shipped system (`PhysiFlowSystem.load()`: intent CVAE, task readout, goal pointer, flow model, tracker and the
 #    LeVERB-style baseline, trained as `physiflow/checkpoints/system/README.md` records) does the nine tasks in seeded
 #    scenes: PhysiFlow in physics and kinematically, the tracker on the ground-truth motion, and the baseline;
 # 4. a report folder: `table2.md`/`.csv`/`.json`, `table2.png`, ego | exo | tracking videos, pictures and
