@@ -47,6 +47,7 @@ from physiflow.envs.scene_layout import (
     image_coordinates,
     sample_layout,
 )
+from physiflow.modules.checkpoint import config_from_dict
 from physiflow.motion.synth import plan_motion
 from physiflow.motion.tasks import TASKS, goal_in_heading_frame, task_id, task_spec
 from physiflow.robot.g1 import EGO_CAMERA, stand_qpos
@@ -186,7 +187,7 @@ class PointerViews:
         if not (self.root / VIEWS_FILE).is_file():
             raise FileNotFoundError(f"no pointer views at {self.root} (missing {VIEWS_FILE})")
         summary = json.loads((self.root / VIEWS_FILE).read_text())
-        self.config = PointerViewsConfig(**{**summary["config"], "tasks": tuple(summary["config"]["tasks"])})
+        self.config = config_from_dict(PointerViewsConfig, summary["config"], source=self.root / VIEWS_FILE)
         self.data = TensorDict.load_memmap(self.root)
         by_scene = summary["instructions"]
         self.instructions = [by_scene[int(s)] for s in self.data["scene"]]

@@ -224,11 +224,21 @@ POINTER_MEMORY_DIM = 3
 and whether it has been seen (1) or not (0)."""
 
 
+def _rotate(v: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """``v [B, 2]`` turned by ``angle [B]`` (rad, counter-clockwise)."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], dim=-1)
+
+
 def current_to_start(point: torch.Tensor, odometry: torch.Tensor) -> torch.Tensor:
     """``point [B, 2]`` in the current heading frame moved into the start's, by ``odometry [B, 4]`` (the inverse of
-    :func:`start_to_current`)."""
-    c, s = torch.cos(odometry[:, 2]), torch.sin(odometry[:, 2])
-    return odometry[:, :2] + torch.stack([c * point[:, 0] - s * point[:, 1], s * point[:, 0] + c * point[:, 1]], -1)
+    :func:`start_to_current_point`)."""
+    return odometry[:, :2] + _rotate(point, odometry[:, 2])
+
+
+def start_to_current_point(point: torch.Tensor, odometry: torch.Tensor) -> torch.Tensor:
+    """``point [B, 2]`` in the start's heading frame moved into the current one, by ``odometry [B, 4]``."""
+    return _rotate(point - odometry[:, :2], -odometry[:, 2])
 
 
 def carry_pointed(seen: dict[str, torch.Tensor], memory: torch.Tensor, odometry: torch.Tensor
@@ -239,8 +249,7 @@ def carry_pointed(seen: dict[str, torch.Tensor], memory: torch.Tensor, odometry:
     the memory to keep (the place now, in the start frame, where it sees the object)."""
     visible = seen["visible"].to(torch.bool)
     before = memory[:, 2] > 0.5
-    remembered = start_to_current({"goal": memory[:, :2], "facing": torch.zeros_like(memory[:, :2])}, odometry)
-    place = torch.where(visible[:, None], seen["place"], remembered["goal"])
+    place = torch.where(visible[:, None], seen["place"], start_to_current_point(memory[:, :2], odometry))
     now = torch.cat([current_to_start(seen["place"], odometry), torch.ones_like(memory[:, 2:])], dim=-1)
     return {"place": place, "visible": visible | before}, torch.where(visible[:, None], now, memory)
 
@@ -255,17 +264,15 @@ def goal_from_place(task: torch.Tensor, place: torch.Tensor, odometry: torch.Ten
     stop = float(sum(STOP_DISTANCE_RANGE_M)) / 2
     target = torch.as_tensor(navigation_target(item.detach().cpu().numpy(), stop), dtype=place.dtype,
                              device=place.device)
-    moved = start_to_current({"goal": target, "facing": torch.zeros_like(target)}, odometry)["goal"]
-    short = torch.tensor([TASKS[int(t)] in STOPS_SHORT_OF_ITEM for t in task], device=place.device)
-    return torch.where(short[:, None], moved, place)
+    short = _STOPS_SHORT[task.cpu()].to(place.device)
+    return torch.where(short[:, None], start_to_current_point(target, odometry), place)
+
+
+_STOPS_SHORT = torch.tensor([t in STOPS_SHORT_OF_ITEM for t in TASKS])  # [NUM_TASKS], by task id
 
 
 def start_to_current(estimates: dict[str, torch.Tensor], odometry: torch.Tensor) -> dict[str, torch.Tensor]:
     """``estimates``' goal ``[B, 2]`` and facing ``[B, 2]`` moved from the start's heading frame into the current
     one, by ``odometry [B, 4]`` (x, y since the start in its heading frame, heading turned, time)."""
-    c, s = torch.cos(odometry[:, 2]), torch.sin(odometry[:, 2])
-
-    def rotate(v: torch.Tensor) -> torch.Tensor:  # into a frame turned by the odometry's heading
-        return torch.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], dim=-1)
-
-    return estimates | {"goal": rotate(estimates["goal"] - odometry[:, :2]), "facing": rotate(estimates["facing"])}
+    return estimates | {"goal": start_to_current_point(estimates["goal"], odometry),
+                        "facing": _rotate(estimates["facing"], -odometry[:, 2])}

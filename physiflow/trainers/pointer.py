@@ -9,6 +9,7 @@ position and the robot's pose, against the true one, by task and by range.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -73,8 +74,8 @@ def train_goal_pointer(views: PointerViews, *, config: PointerTrainingConfig | N
         raise ValueError(f"views: {len(views)} views, fewer than one batch of {config.batch_size}")
     vc = views.config
     pointer_config = pointer_config or GoalPointerConfig()
-    pointer_config = GoalPointerConfig(**{**pointer_config.__dict__, "image_size": vc.image_size,
-                                          "ego_pitch_deg": vc.ego_pitch_deg, "ego_fovy_deg": vc.ego_fovy_deg})
+    pointer_config = dataclasses.replace(pointer_config, image_size=vc.image_size, ego_pitch_deg=vc.ego_pitch_deg,
+                                         ego_fovy_deg=vc.ego_fovy_deg)
     torch.manual_seed(config.seed)
     pointer = GoalPointer(pointer_config).to(device).train()
     optimiser = torch.optim.AdamW(pointer.parameters(), lr=config.lr, weight_decay=config.weight_decay)
