@@ -45,7 +45,7 @@ from physiflow.eval.tasks import wilson_interval
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.motion import TASKS, evaluate_task, synthesize
-from physiflow.motion.tasks import task_oracle
+from physiflow.motion.tasks import PROGRESS_ORACLE_DIM, task_oracle
 from physiflow.robot.conventions import quat_yaw, unpack_state
 from physiflow.trainers.readout import oracle_flow_stage, synthesized_task_motions
 from physiflow.trainers.system import SystemTrainingConfig
@@ -55,17 +55,22 @@ EXECUTE = 5
 
 
 # %%
-def oracle_of(motions, *, goal_error: float = 0.0, seed: int = 0):
-    """``latent_of(state_world [B, 38], chunk) -> [B, ORACLE_DIM]`` for the episodes of ``motions``, each goal
-    placed ``goal_error`` (m) off in a direction drawn per episode (an intent that mislocates it by that much)."""
+def oracle_of(motions, *, goal_error: float = 0.0, seed: int = 0, progress: bool = False):
+    """``latent_of(state_world [B, 38], chunk) -> [B, D]`` for the episodes of ``motions``, each goal placed
+    ``goal_error`` (m) off in a direction drawn per episode (an intent that mislocates it by that much); with
+    ``progress`` the task's progress since chunk 0 follows, from the chunks' start states (as odometry has it)."""
     bearing = np.random.default_rng(seed).uniform(0.0, 2 * np.pi, len(motions))
     offsets = goal_error * np.stack([np.cos(bearing), np.sin(bearing)], axis=1)
+    history = []  # (root positions [B, 3], headings [B]) at each chunk's start since chunk 0
 
     def latent_of(state: torch.Tensor, chunk: int) -> torch.Tensor:
         s = unpack_state(state.double())
-        heading = quat_yaw(s.root_quat).numpy()
-        rows = [task_oracle(m.metadata["task"], m.metadata, s.root_pos[i : i + 1].numpy(), heading[i : i + 1],
-                            goal_offset=offsets[i])
+        if chunk == 0:
+            history.clear()
+        history.append((s.root_pos.numpy(), quat_yaw(s.root_quat).numpy()))
+        roots, headings = (np.stack(part, axis=1) for part in zip(*history, strict=True))
+        rows = [task_oracle(m.metadata["task"], m.metadata, roots[i], headings[i], goal_offset=offsets[i],
+                            progress=progress)[-1:]
                 for i, m in enumerate(motions)]
         return torch.as_tensor(np.concatenate(rows), dtype=state.dtype)
     return latent_of
@@ -104,15 +109,17 @@ def evaluate(flow, held_out, *, seed: int, guidance: list[float], goal_errors: l
     lengths = [SceneConfig().episode_steps(m.clip.num_frames) for m in held_out]
     chunks = math.ceil(max(lengths) / EXECUTE)
     start = torch.as_tensor(np.stack([m.clip.state[0] for m in held_out]), dtype=torch.float32)
-    latent_of = oracle_of(held_out)
-    chunk_data = motion_chunk_dataset(held_out, stride=10, oracle=True, frame_stride=flow.config.frame_stride)
+    progress = flow.config.latent_dim == PROGRESS_ORACLE_DIM
+    latent_of = oracle_of(held_out, progress=progress)
+    chunk_data = motion_chunk_dataset(held_out, stride=10, oracle=True, progress=progress,
+                                      frame_stride=flow.config.frame_stride)
     report = {"ground_truth": summarize(judge(held_out, None))}
     for w in guidance:
         flow.config = dataclasses.replace(flow.config, guidance_scale=w)
         sensitivity = z_sensitivity(flow, chunk_data["state"], chunk_data["motion"], chunk_data["motion_mask"],
                                     chunk_data["z_vl"], seed=seed)
         rows = [("oracle_feedback", latent_of), ("oracle_frozen", frozen(latent_of, start))]
-        rows += [(f"oracle_feedback_goal{e:g}m", oracle_of(held_out, goal_error=e, seed=seed))
+        rows += [(f"oracle_feedback_goal{e:g}m", oracle_of(held_out, goal_error=e, seed=seed, progress=progress))
                  for e in goal_errors if e > 0]
         for name, z in rows:
             torch.manual_seed(seed)
@@ -150,6 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frame-stride", type=int, default=1, help="MotionGeneratorConfig.frame_stride")
     parser.add_argument("--latent-dropout", type=float, default=0.0, help="FlowMatchingLoss.latent_dropout")
     parser.add_argument("--guidance", type=float, nargs="+", default=[1.0], help="guidance scales to evaluate")
+    parser.add_argument("--progress", action="store_true",
+                        help="condition on the task's progress too (task_oracle(progress=True): heading turned, "
+                             "angle swept around a circled goal)")
+    parser.add_argument("--context-frames", type=int, default=0, help="MotionGeneratorConfig.context_frames")
     parser.add_argument("--flow", type=Path, help="evaluate this oracle flow instead of training one")
     parser.add_argument("--goal-error", type=float, nargs="*", default=[],
                         help="also run oracle_feedback with each goal this far off (m), in a direction per episode")
@@ -165,9 +176,10 @@ def main(argv: list[str] | None = None) -> int:
         logger = CSVLogger(exp_name="oracle_flow", log_dir=str(args.out / "logs"))
         config = SystemTrainingConfig(flow_steps=args.steps, batch_size=args.batch_size,
                                       flow_frame_stride=args.frame_stride, flow_latent_dropout=args.latent_dropout,
+                                      flow_context_frames=args.context_frames,
                                       finetune_steps=0)
         motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg)
-        flow, _ = oracle_flow_stage(motions, config, logger)
+        flow, _ = oracle_flow_stage(motions, config, logger, progress=args.progress)
         flow.save(args.out / "oracle_flow.safetensors")
     else:
         flow = MotionFlowMatcher.load(args.flow)

@@ -1,6 +1,7 @@
 """The goal pointer: views of many scenes with the named object's image position, the geometry from an image
 position to a place in the room, the pointer's training, and a readout system whose walks take their goal from it."""
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -14,10 +15,16 @@ from physiflow.data.pointer_views import POINTED_TASKS, PointerViews, PointerVie
 from physiflow.envs.scene_layout import EGO_FOVY_DEG, EGO_PITCH_DEG, image_coordinates, image_point_on_plane
 from physiflow.modules.hierarchy import hierarchical_env, hierarchical_scene_env
 from physiflow.modules.pointer import GoalPointer, GoalPointerConfig
-from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, goal_from_place
+from physiflow.modules.readout import (
+    POINTER_MEMORY_DIM,
+    PROGRESS_MEMORY_DIM,
+    TaskReadout,
+    TaskReadoutConfig,
+    goal_from_place,
+)
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.motion.synth import navigation_target, plan_motion, synthesize
-from physiflow.motion.tasks import ORACLE_DIM, ORACLE_GOAL, TASKS, task_id, task_oracle
+from physiflow.motion.tasks import ORACLE_DIM, ORACLE_GOAL, PROGRESS_ORACLE_DIM, TASKS, task_id, task_oracle
 from physiflow.trainers.pointer import evaluate_goal_pointer, pointer_loss, train_goal_pointer, view_states
 
 SIZE = 32
@@ -158,11 +165,20 @@ def pointer_system(make_tiny_brains) -> PhysiFlowSystem:
     return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, pointer=pointer)
 
 
-def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, tmp_path):
-    import dataclasses
+def _with_progress(system: PhysiFlowSystem) -> PhysiFlowSystem:
+    """``system`` with its readout giving the task's progress too, and a flow model that reads it."""
+    from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 
+    readout = TaskReadout(dataclasses.replace(system.readout.config, progress=True))
+    readout.load_state_dict(system.readout.state_dict())
+    flow = MotionFlowMatcher(MotionGeneratorConfig(**{**system.flow.config.__dict__,
+                                                      "latent_dim": PROGRESS_ORACLE_DIM}))
+    return PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=flow, readout=readout,
+                           pointer=system.pointer)
+
+
+def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, tmp_path):
     from physiflow.modules.hierarchy import INTENT_MEMORY
-    from physiflow.modules.readout import POINTER_MEMORY_DIM
 
     loaded = PhysiFlowSystem.load(pointer_system.save(tmp_path / "system"))
     assert (tmp_path / "system" / "goal_pointer.safetensors").is_file() and loaded.pointer is not None
@@ -177,8 +193,19 @@ def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, t
         env.close()
         assert td["next", "hierarchy", "z_vl"].shape[-1] == ORACLE_DIM
     assert td["next", "hierarchy", "intent_memory"].shape[-1] == POINTER_MEMORY_DIM
-    with pytest.raises(ValueError, match="keeps 3 numbers"):
+    with pytest.raises(ValueError, match="keeps one of \\[0, 3\\]"):
         loaded.policy("physiflow", "kinematic", hierarchy=dataclasses.replace(loaded.hierarchy, memory_dim=2))
+    progress = _with_progress(pointer_system)
+    assert progress.hierarchy.memory_dim == PROGRESS_MEMORY_DIM
+    for memory in (PROGRESS_MEMORY_DIM, PROGRESS_MEMORY_DIM + POINTER_MEMORY_DIM):
+        policy = progress.policy("physiflow", "kinematic", hierarchy=dataclasses.replace(progress.hierarchy,
+                                                                                          memory_dim=memory))
+        env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
+                                                      scene_task="navigate_circle", seed=1).base_env, policy)
+        td = env.rollout(6, policy)
+        env.close()
+        assert td["next", "hierarchy", "z_vl"].shape[-1] == PROGRESS_ORACLE_DIM
+        assert torch.all(td["next", "hierarchy", "intent_memory"][:, :, 2] == 1)  # the sweep has started
     with pytest.raises(ValueError, match="needs a readout"):
         PhysiFlowSystem(intent=pointer_system.intent, tracker=pointer_system.tracker, flow=pointer_system.flow,
                         pointer=pointer_system.pointer)

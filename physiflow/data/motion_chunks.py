@@ -24,15 +24,18 @@ def task_latents(dim: int = 256, *, seed: int = 0) -> torch.Tensor:
 
 def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int = 10, stride: int = 5,
                          frame_stride: int = 1, latents: torch.Tensor | None = None,
-                         oracle: bool = False) -> TensorDict:
+                         oracle: bool = False, progress: bool = False) -> TensorDict:
     """Windows every ``stride`` frames of each motion: keys ``z_vl`` (``latents [NUM_TASKS, D]`` by task, by
     default :func:`task_latents`; with ``oracle`` the :func:`~physiflow.motion.tasks.task_oracle` features of
-    each window's frame instead, ``[ORACLE_DIM]``), ``state`` (heading frame),
-    ``state_world``, ``motion`` ``[H, 38]`` (heading frame of s_t: the frames ``frame_stride, 2 * frame_stride,
-    ...`` after it, a generator's tokens for its ``frame_stride``), ``motion_mask``, ``task_id``, ``episode``
-    and ``previous`` ``[1, 38]`` (the frame before s_t, same frame: a motion-context generator's input)."""
+    each window's frame instead, ``[ORACLE_DIM]``, or with ``progress`` ``[PROGRESS_ORACLE_DIM]``), ``state``
+    (heading frame), ``state_world``, ``motion`` ``[H, 38]`` (heading frame of s_t: the frames ``frame_stride,
+    2 * frame_stride, ...`` after it, a generator's tokens for its ``frame_stride``), ``motion_mask``,
+    ``task_id``, ``episode`` and ``previous`` ``[1, 38]`` (the frame before s_t, same frame: a motion-context
+    generator's input)."""
     if oracle and latents is not None:
         raise ValueError("latents: oracle features replace the per-task latents; pass one or the other")
+    if progress and not oracle:
+        raise ValueError("progress: the progress features extend the oracle's; it needs oracle=True")
     latents = task_latents() if latents is None else latents
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("state", "state_world", "motion", "mask", "task", "episode",
                                                     "previous", "oracle")}
@@ -50,7 +53,7 @@ def motion_chunk_dataset(motions: Sequence[SynthesizedMotion], *, horizon: int =
         parts["previous"].append(frames_before(states, torch.as_tensor(frames), 1).numpy())
         if oracle:
             parts["oracle"].append(task_oracle(motion.metadata["task"], motion.metadata, clip.root_pos[frames],
-                                               clip.heading[frames]))
+                                               clip.heading[frames], progress=progress))
     task = torch.as_tensor(np.concatenate(parts["task"]))
     data = {
         "state": torch.as_tensor(np.concatenate(parts["state"]), dtype=torch.float32),

@@ -46,12 +46,15 @@ from physiflow.modules.pointer import GoalPointer
 from physiflow.motion.synth import STOP_DISTANCE_RANGE_M, STOPS_SHORT_OF_ITEM, navigation_target
 from physiflow.motion.tasks import (
     NUM_TASKS,
+    ORACLE_CIRCLING,
     ORACLE_DIM,
     ORACLE_FACING,
     ORACLE_GOAL,
     ORACLE_HAS_GOAL,
+    ORACLE_PROGRESS,
     ORACLE_SIDE,
     ORACLE_SIDED,
+    PROGRESS_ORACLE_DIM,
     TASKS,
     task_spec,
 )
@@ -74,13 +77,17 @@ class TaskReadoutConfig:
     :data:`~physiflow.modules.intent.INTENT_OUTPUTS`: its prior mean ``"z_vl"``, the fused ``"feature"`` the prior is
     computed from, the ego ``"keypoints"`` of the keypoint tower, the ``"odometry"``) and their total width
     (``intent_dim``, :meth:`width_of`), the hidden width of the shared trunk, and the frame of the goal and facing
-    estimates (``goal_frame``, :data:`GOAL_FRAMES`; see the module docstring)."""
-
+    estimates (``goal_frame``, :data:`GOAL_FRAMES`; see the module docstring). With ``progress`` the features end
+    with the task's progress (:data:`~physiflow.motion.tasks.PROGRESS_ORACLE_DIM`, for a planner trained with
+    it): the heading turned from the odometry and, for a circling task, the angle swept around the estimated goal,
+    integrated from one plan to the next (:func:`sweep_around`; the readout then keeps a memory). It adds no
+    weights: a readout fitted without it can be given it."""
 
     intent_dim: int = 164
     hidden_dim: int = 128
     inputs: tuple[str, ...] = ("feature", "keypoints", "odometry")
     goal_frame: str = "seen"
+    progress: bool = False
 
     def __post_init__(self):
         if self.goal_frame not in GOAL_FRAMES:
@@ -130,11 +137,19 @@ class TaskReadout(nn.Module):
         self.register_buffer("current_frame_mask", current_frame_tasks(c.goal_frame), persistent=False)
         self.register_buffer("pointed_mask", torch.tensor([task_spec(t).walks_to_object for t in TASKS]),
                              persistent=False)
+        self.register_buffer("circling_mask", torch.tensor([float(t in ORACLE_CIRCLING) for t in TASKS]),
+                             persistent=False)
 
     @property
     def out_dim(self) -> int:
         """Width of :meth:`features` (the planner's latent)."""
-        return ORACLE_DIM
+        return PROGRESS_ORACLE_DIM if self.config.progress else ORACLE_DIM
+
+    def memory_width(self, *, remember: bool = False) -> int:
+        """What :meth:`inference_module` keeps between plans (``HierarchyConfig.memory_dim``): the sweep's
+        :data:`PROGRESS_MEMORY_DIM` with ``config.progress``, then with ``remember`` the pointer's
+        :data:`POINTER_MEMORY_DIM`."""
+        return PROGRESS_MEMORY_DIM * self.config.progress + POINTER_MEMORY_DIM * remember
 
     def forward(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
         if z.ndim != 2 or z.shape[1] != self.config.intent_dim:
@@ -144,15 +159,22 @@ class TaskReadout(nn.Module):
         return {"task_logits": out[:, :NUM_TASKS], "goal": out[:, NUM_TASKS : NUM_TASKS + 2],
                 "side": out[:, NUM_TASKS + 2], "facing": out[:, NUM_TASKS + 3 :]}
 
-    def features(self, z: torch.Tensor, odometry: torch.Tensor, pointed: dict[str, torch.Tensor] | None = None
-                 ) -> torch.Tensor:
-        """The estimates in :func:`~physiflow.motion.tasks.task_oracle`'s layout ``[B, ORACLE_DIM]``, seen from
+    def features(self, z: torch.Tensor, odometry: torch.Tensor, pointed: dict[str, torch.Tensor] | None = None,
+                 sweep: torch.Tensor | None = None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """The estimates in :func:`~physiflow.motion.tasks.task_oracle`'s layout ``[B, out_dim]``, seen from
         where ``odometry [B, 4]`` says the robot is (see the module docstring). ``pointed``: a
         :class:`~physiflow.modules.pointer.GoalPointer`'s ``"place" [B, 2]`` of the named object in the current
         heading frame and ``"visible" [B]``: where it sees the object, the goal of a walk to an object comes from
-        it (:func:`goal_from_place`) instead of the readout's estimate."""
+        it (:func:`goal_from_place`) instead of the readout's estimate.
+
+        With ``config.progress``, ``sweep [B, PROGRESS_MEMORY_DIM]`` (:func:`sweep_around`'s memory, zeros at an
+        episode's start) is required and ``(features, sweep)`` is returned, the sweep to hand back at the next
+        plan."""
         if odometry.shape != (len(z), ODOMETRY_DIM):
             raise ValueError(f"odometry: expected [{len(z)}, {ODOMETRY_DIM}], got {tuple(odometry.shape)}")
+        if self.config.progress and (sweep is None or sweep.shape != (len(z), PROGRESS_MEMORY_DIM)):
+            raise ValueError(f"sweep: a readout with progress needs its memory [{len(z)}, {PROGRESS_MEMORY_DIM}], "
+                             f"got {None if sweep is None else tuple(sweep.shape)}")
         raw = self(z)
         task = raw["task_logits"].argmax(dim=-1)
         moved = start_to_current(raw, odometry.to(z.dtype))
@@ -162,33 +184,39 @@ class TaskReadout(nn.Module):
             use = (self.pointed_mask[task] & pointed["visible"].to(torch.bool))[:, None]
             out["goal"] = torch.where(use, goal_from_place(task, pointed["place"].to(z.dtype), odometry.to(z.dtype)),
                                       out["goal"])
-        features = torch.zeros(len(z), ORACLE_DIM, dtype=z.dtype, device=z.device)
+        features = torch.zeros(len(z), self.out_dim, dtype=z.dtype, device=z.device)
         features[:, :NUM_TASKS] = F.one_hot(task, NUM_TASKS).to(z.dtype)
         has_goal, sided, seated = (getattr(self, f"{n}_mask")[task].to(z.dtype) for n in ("goal", "side", "facing"))
         features[:, ORACLE_GOAL] = out["goal"] * has_goal[:, None]
         features[:, ORACLE_HAS_GOAL] = has_goal
         features[:, ORACLE_SIDE] = torch.sign(out["side"]) * sided
         features[:, ORACLE_FACING] = F.normalize(out["facing"], dim=-1) * seated[:, None]
-        return features
+        if not self.config.progress:
+            return features
+        swept, sweep = sweep_around(out["goal"], odometry.to(z.dtype), sweep.to(z.dtype))
+        features[:, ORACLE_PROGRESS] = torch.stack(
+            [odometry[:, 2].to(z.dtype) / torch.pi, swept * self.circling_mask[task] / (2 * torch.pi)], dim=-1)
+        return features, sweep
 
     def inference_module(self, intent, *, tokenizer=None, out_keys=("z_vl",), pointer=None, remember: bool = False,
                          state_key=("observation", "state")) -> TensorDictModule:
         """The intent's 10 Hz path followed by the readout as a ``TensorDictModule`` (the keys of
-        ``intent.inference_module``) writing the planner's latent ``[B, ORACLE_DIM]``. With a ``pointer``
+        ``intent.inference_module``) writing the planner's latent ``[B, out_dim]``. With a ``pointer``
         (:class:`~physiflow.modules.pointer.GoalPointer`) it also reads the robot's state at ``state_key``, and the
         goals of the walks to an object come from where the pointer sees the object (:meth:`features`); with
-        ``remember`` also from where it last saw it, carried by the odometry (:func:`carry_pointed`): the module
-        then keeps a memory (:data:`~physiflow.modules.hierarchy.INTENT_MEMORY`, :data:`POINTER_MEMORY_DIM` wide,
-        for a hierarchy whose ``memory_dim`` is that)."""
+        ``remember`` also from where it last saw it, carried by the odometry (:func:`carry_pointed`). With
+        ``remember`` or ``config.progress`` the module keeps a memory
+        (:data:`~physiflow.modules.hierarchy.INTENT_MEMORY`, :meth:`memory_width` wide, for a hierarchy whose
+        ``memory_dim`` is that)."""
         if not intent.config.odometry:
             raise ValueError("the readout carries its estimates with the robot's odometry: the intent must read it "
                              "(IntentCVAEConfig.odometry=True)")
         if remember and pointer is None:
             raise ValueError("remember=True keeps where the pointer last saw the object: it needs a pointer")
         prior = intent.inference_module(tokenizer=tokenizer)
-        memory = [INTENT_MEMORY] if remember else []
+        memory = [INTENT_MEMORY] if self.memory_width(remember=remember) else []
         in_keys = [*prior.in_keys, *([state_key] if pointer is not None else []), *memory]
-        return TensorDictModule(_ReadPrior(prior.module, self, pointer), in_keys=in_keys,
+        return TensorDictModule(_ReadPrior(prior.module, self, pointer, remember=remember), in_keys=in_keys,
                                 out_keys=[*out_keys, *memory])
 
     def save(self, path: str | Path) -> Path:
@@ -202,21 +230,51 @@ class TaskReadout(nn.Module):
 
 
 class _ReadPrior(nn.Module):
-    def __init__(self, prior: nn.Module, readout: TaskReadout, pointer: GoalPointer | None = None):
+    def __init__(self, prior: nn.Module, readout: TaskReadout, pointer: GoalPointer | None = None, *,
+                 remember: bool = False):
         super().__init__()
-        self.prior, self.readout, self.pointer = prior, readout, pointer
+        self.prior, self.readout, self.pointer, self.remember = prior, readout, pointer, remember
 
-    def forward(self, ego, exo, texts, odometry, state=None, memory=None):
+    def forward(self, ego, exo, texts, odometry, *rest):
         outputs = self.prior.outputs(ego, exo, texts, odometry)
         z = torch.cat([outputs[n] for n in self.readout.config.inputs], -1)
-        if self.pointer is None:
-            return self.readout.features(z, odometry)
-        task = self.readout(z)["task_logits"].argmax(dim=-1)
-        pointed = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
-        if memory is None:
-            return self.readout.features(z, odometry, pointed)
-        pointed, memory = carry_pointed(pointed, memory.to(z.dtype), odometry.to(z.dtype))
-        return self.readout.features(z, odometry, pointed), memory
+        state = rest[0] if self.pointer is not None else None
+        memory = rest[-1].to(z.dtype) if self.readout.memory_width(remember=self.remember) else None
+        sweep_width = self.readout.memory_width()
+        pointed = None
+        if self.pointer is not None:
+            task = self.readout(z)["task_logits"].argmax(dim=-1)
+            pointed = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
+        kept = []
+        if self.remember:
+            pointed, remembered = carry_pointed(pointed, memory[:, sweep_width:], odometry.to(z.dtype))
+            kept.append(remembered)
+        if not self.readout.config.progress:
+            features = self.readout.features(z, odometry, pointed)
+        else:
+            features, sweep = self.readout.features(z, odometry, pointed, memory[:, :sweep_width])
+            kept.insert(0, sweep)
+        return (features, torch.cat(kept, dim=-1)) if kept else features
+
+
+PROGRESS_MEMORY_DIM = 3
+"""What a readout with progress keeps between plans (:func:`sweep_around`): the robot's bearing around the goal at
+the last plan (rad, in the start frame), the angle swept so far (rad) and whether it has planned before (1) or
+not (0, an episode's start)."""
+
+
+def sweep_around(goal: torch.Tensor, odometry: torch.Tensor, memory: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The angle the robot has swept around ``goal [B, 2]`` (in the current heading frame) since the episode's
+    start, integrated plan by plan: ``(swept [B] rad, memory [B, PROGRESS_MEMORY_DIM])`` from the robot's
+    ``odometry [B, 4]`` and the ``memory`` of the last plan (zeros at the start: nothing swept). Each plan adds the
+    change of the robot's bearing around the goal (wrapped to [-pi, pi)), so the bearing's turns add up."""
+    around = odometry[:, :2] - current_to_start(goal, odometry)
+    bearing = torch.atan2(around[:, 1], around[:, 0])
+    started = memory[:, 2] > 0.5
+    step = torch.remainder(bearing - memory[:, 0] + torch.pi, 2 * torch.pi) - torch.pi
+    swept = torch.where(started, memory[:, 1] + step, torch.zeros_like(bearing))
+    return swept, torch.stack([bearing, swept, torch.ones_like(bearing)], dim=-1)
 
 
 POINTER_MEMORY_DIM = 3

@@ -48,7 +48,7 @@ from physiflow.modules.hierarchy import (
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbPolicy
 from physiflow.modules.pointer import GoalPointer
-from physiflow.modules.readout import POINTER_MEMORY_DIM, TaskReadout
+from physiflow.modules.readout import TaskReadout
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
 
@@ -124,7 +124,8 @@ class PhysiFlowSystem:
         self.flow_no_stage4, self.leverb = flow_no_stage4, leverb
         self.intent_no_curriculum, self.flow_no_curriculum = intent_no_curriculum, flow_no_curriculum
         chunk = {} if flow is None else {"horizon": flow.config.chunk_frames}  # the 50 Hz frames a plan holds
-        self.hierarchy = hierarchy or HierarchyConfig(latent_dim=self.planning_latent_dim, **chunk)
+        memory = 0 if readout is None else readout.memory_width()  # a readout with progress integrates a sweep
+        self.hierarchy = hierarchy or HierarchyConfig(latent_dim=self.planning_latent_dim, memory_dim=memory, **chunk)
         self.siglip = siglip
         self.tokenizer = load_tokenizer(siglip)
 
@@ -165,10 +166,7 @@ class PhysiFlowSystem:
                                       controller=LatentVerbController(self.leverb), profile=profile,
                                       config=dataclasses.replace(hierarchy, latent_dim=cvae.config.latent_dim),
                                       action_key=action_key)
-        remember = self.pointer is not None and hierarchy.memory_dim > 0
-        if remember and hierarchy.memory_dim != POINTER_MEMORY_DIM:
-            raise ValueError(f"HierarchyConfig.memory_dim={hierarchy.memory_dim}: a readout with a pointer keeps "
-                             f"{POINTER_MEMORY_DIM} numbers (or 0: no memory)")
+        remember = self._remembers(hierarchy)
         intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
                   else self.readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
                                                      remember=remember, state_key=hierarchy.state_key))
@@ -179,6 +177,17 @@ class PhysiFlowSystem:
                       "physics": lambda: TrackerController(self.tracker)}[mode]()
         return HierarchicalPolicy(intent=intent, planner=planner, controller=controller, config=hierarchy,
                                   profile=profile, action_key=action_key)
+
+    def _remembers(self, hierarchy: HierarchyConfig) -> bool:
+        """Whether the readout keeps where the pointer last saw the object, from ``hierarchy.memory_dim`` (a
+        ``ValueError`` for a width the readout cannot keep)."""
+        if self.readout is None:
+            return False
+        widths = {self.readout.memory_width(remember=r): r for r in (False, True)[: 1 + (self.pointer is not None)]}
+        if hierarchy.memory_dim not in widths:
+            raise ValueError(f"HierarchyConfig.memory_dim={hierarchy.memory_dim}: this system's readout keeps one of "
+                             f"{sorted(widths)} numbers (with a pointer, also where it last saw the object)")
+        return widths[hierarchy.memory_dim]
 
     # ----------------------------------------------------------------- folder
     def save(self, root: str | Path) -> Path:

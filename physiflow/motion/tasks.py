@@ -270,15 +270,45 @@ def _oracle_sign(task: str, metadata: Mapping[str, Any]) -> float:
     return float(metadata["direction"]) if task == "navigate_circle" else 0.0
 
 
+ORACLE_PROGRESS = slice(ORACLE_DIM, ORACLE_DIM + 2)
+PROGRESS_ORACLE_DIM = ORACLE_DIM + 2
+"""With ``progress`` (:func:`task_oracle`), the features end with the task's progress since the instruction:
+the heading turned (unwrapped, in half turns: rad / pi) and, for a task that circles its goal
+(:data:`ORACLE_CIRCLING`), the angle swept around the goal (unwrapped, in turns: rad / 2 pi). A real robot knows
+both from its odometry (:func:`~physiflow.modules.chunking.odometry`) and the goal: they tell a planner how much of
+a turn or a loop is done, where its pose and the goal in its heading frame look the same at every phase."""
+ORACLE_CIRCLING = ("navigate_circle",)
+"""The tasks whose progress features hold the angle swept around the goal."""
+
+
+def _unwrapped_change(angles: np.ndarray) -> np.ndarray:
+    """``[T]`` each angle's change since the first, unwrapped (consecutive angles less than pi apart)."""
+    steps = np.remainder(np.diff(angles) + math.pi, 2 * math.pi) - math.pi
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def progress_oracle(task: str, goal: np.ndarray | None, root_pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """``[T, 2]``: the task's progress since the first of root positions ``[T, >=2]`` and headings ``[T]`` (rad),
+    where the instruction was given (:data:`PROGRESS_ORACLE_DIM`): the heading turned / pi and, for a circling
+    task, the angle swept around ``goal [2]`` (world) / 2 pi (0 for the others)."""
+    progress = np.zeros((len(heading), 2))
+    progress[:, 0] = _unwrapped_change(np.asarray(heading, dtype=float)) / math.pi
+    if task in ORACLE_CIRCLING:
+        around = np.asarray(root_pos, dtype=float)[:, :2] - goal
+        progress[:, 1] = _unwrapped_change(np.arctan2(around[:, 1], around[:, 0])) / (2 * math.pi)
+    return progress
+
+
 def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, heading: np.ndarray, *,
-                goal_offset: np.ndarray | None = None) -> np.ndarray:
+                goal_offset: np.ndarray | None = None, progress: bool = False) -> np.ndarray:
     """What a perfect intent knows at each frame, ``[T, ORACLE_DIM]`` from root positions ``[T, >=2]`` and
     headings ``[T]`` (rad): the task (one-hot, :data:`TASKS` order), its goal point in the robot's heading frame
     (:func:`task_goal`, :func:`goal_in_heading_frame`; zeros for a task without one) and whether it has one,
     the side the instruction names (raise arm: +1 left, -1 right; circling: its direction; otherwise 0), and
     the chair's facing in the heading frame (cos, sin; zeros without a chair).
 
-    ``goal_offset [2]`` (m, world) moves the goal: an intent that places it that far off.
+    ``goal_offset [2]`` (m, world) moves the goal: an intent that places it that far off. With ``progress``,
+    ``[T, PROGRESS_ORACLE_DIM]``: the task's progress since the first frame follows (:func:`progress_oracle`).
 
     A planner conditioned on these features, recomputed from where the robot is, shows what the planner can do
     when the intent holds the goal exactly (``examples/planner_oracle.py``)."""
@@ -294,4 +324,6 @@ def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, he
     if task_spec(task).seated:
         relative = float(metadata["chair_yaw"]) - heading
         features[:, ORACLE_FACING] = np.stack([np.cos(relative), np.sin(relative)], axis=1)
+    if progress:
+        features = np.concatenate([features, progress_oracle(task, goal, root_pos, heading)], axis=1)
     return features

@@ -37,10 +37,13 @@ def synthesized_task_motions(seeds: int, *, wander_deg: float = 40.0, first_seed
             for task in tqdm(TASKS, desc="synthesize") for s in range(first_seed, first_seed + seeds)]
 
 
-def oracle_flow_stage(motions, config: SystemTrainingConfig, logger) -> tuple[MotionFlowMatcher, list]:
-    """Stage 3 (``config``'s flow fields) on the oracle features of ``motions`` (windows every 2 frames): the flow
-    model and its loss curve."""
-    data = motion_chunk_dataset(motions, stride=2, oracle=True, frame_stride=config.flow_frame_stride)
+def oracle_flow_stage(motions, config: SystemTrainingConfig, logger, *, progress: bool = False
+                      ) -> tuple[MotionFlowMatcher, list]:
+    """Stage 3 (``config``'s flow fields) on the oracle features of ``motions`` (windows every 2 frames; with
+    ``progress`` the task's progress too, :data:`~physiflow.motion.tasks.PROGRESS_ORACLE_DIM`): the flow model and
+    its loss curve."""
+    data = motion_chunk_dataset(motions, stride=2, oracle=True, progress=progress,
+                                frame_stride=config.flow_frame_stride)
     return train_flow_stage(data, config, logger)
 
 
