@@ -165,16 +165,23 @@ def pointer_system(make_tiny_brains) -> PhysiFlowSystem:
     return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, pointer=pointer)
 
 
+def _example(name: str):
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    return example
+
+
 def _with_progress(system: PhysiFlowSystem) -> PhysiFlowSystem:
-    """``system`` with its readout giving the task's progress too, and a flow model that reads it."""
+    """``system`` planning with a flow model that reads the task's progress (``examples/swap_planner.py``)."""
     from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 
-    readout = TaskReadout(dataclasses.replace(system.readout.config, progress=True))
-    readout.load_state_dict(system.readout.state_dict())
     flow = MotionFlowMatcher(MotionGeneratorConfig(**{**system.flow.config.__dict__,
                                                       "latent_dim": PROGRESS_ORACLE_DIM}))
-    return PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=flow, readout=readout,
-                           pointer=system.pointer)
+    with pytest.raises(ValueError, match="progress"):  # the readout as it is writes no progress
+        PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=flow, readout=system.readout)
+    return _example("swap_planner").with_planner(system, flow)
 
 
 def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, tmp_path):
@@ -213,10 +220,7 @@ def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, t
 
 def test_the_pointer_example_draws_views_trains_and_adds_the_pointer_to_a_system(pointer_system, tmp_path):
     base = pointer_system.save(tmp_path / "base")
-    path = Path(__file__).resolve().parents[1] / "examples" / "train_goal_pointer.py"
-    spec = importlib.util.spec_from_file_location("train_goal_pointer", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = _example("train_goal_pointer")
     report = example.main(["--views", str(tmp_path / "v"), "--val-views", str(tmp_path / "vv"), "--scenes", "2",
                            "--val-scenes", "1", "--steps", "3", "--batch-size", "8", "--channels", "8",
                            "--out", str(tmp_path / "out"), "--system", str(base)])

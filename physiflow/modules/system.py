@@ -116,6 +116,10 @@ class PhysiFlowSystem:
         if readout is not None and readout.config.intent_dim != readout.config.width_of(intent):
             raise ValueError(f"readout reads {readout.config.intent_dim} numbers of the intent's "
                              f"{list(readout.config.inputs)}, which are {readout.config.width_of(intent)}")
+        if readout is not None and flow is not None and flow.config.latent_dim != readout.out_dim:
+            raise ValueError(f"flow reads a latent of {flow.config.latent_dim}; the readout writes {readout.out_dim} "
+                             f"(TaskReadoutConfig.progress={readout.config.progress}: a flow trained on the task's "
+                             "progress reads the features with it)")
         self.intent, self.tracker, self.flow = intent.eval(), tracker, flow
         if pointer is not None and readout is None:
             raise ValueError("a pointer gives the readout's goals: a system with a pointer needs a readout")

@@ -1,0 +1,55 @@
+# %% [markdown]
+# # Put another flow model into a trained system
+#
+# Swaps one brain: the planner of a system with a readout (`PhysiFlowSystem`, `physiflow.modules.readout`) for a
+# flow model trained on the task oracle's features (`examples/planner_oracle.py`), keeping every other brain. A
+# flow trained with `--progress` reads the task's progress as well: the readout is then given it
+# (`TaskReadoutConfig.progress`, no new weights), and the hierarchy keeps the readout's memory
+# (`TaskReadout.memory_width`). The result is a system folder that `python -m physiflow.eval tasks --system OUT`
+# evaluates.
+#
+#     python examples/swap_planner.py --flow outputs/oracle_progress/oracle_flow.safetensors --out outputs/sys_progress
+
+# %%
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from physiflow.modules.flow import MotionFlowMatcher
+from physiflow.modules.readout import TaskReadout
+from physiflow.modules.system import PhysiFlowSystem
+from physiflow.motion.tasks import ORACLE_DIM, PROGRESS_ORACLE_DIM
+
+
+def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher) -> PhysiFlowSystem:
+    """``system`` planning with ``flow`` (its readout given the task's progress where ``flow`` reads it)."""
+    if system.readout is None:
+        raise ValueError("the system has no readout: its planner reads z_vl, not the oracle's features")
+    widths = {ORACLE_DIM: False, PROGRESS_ORACLE_DIM: True}
+    if flow.config.latent_dim not in widths:
+        raise ValueError(f"flow reads a latent of {flow.config.latent_dim}; an oracle flow reads {sorted(widths)}")
+    readout = TaskReadout(dataclasses.replace(system.readout.config, progress=widths[flow.config.latent_dim]))
+    readout.load_state_dict(system.readout.state_dict())
+    remember = system.hierarchy.memory_dim == system.readout.memory_width(remember=True) > 0
+    hierarchy = dataclasses.replace(system.hierarchy, latent_dim=readout.out_dim, horizon=flow.config.chunk_frames,
+                                    memory_dim=readout.memory_width(remember=remember))
+    return PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=flow, leverb=system.leverb,
+                           readout=readout.eval(), pointer=system.pointer, hierarchy=hierarchy, siglip=system.siglip)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--system", type=Path, help="the system to change (default: the shipped one)")
+    parser.add_argument("--flow", type=Path, required=True, help="the flow model's safetensors")
+    parser.add_argument("--out", type=Path, required=True, help="where to write the new system folder")
+    args = parser.parse_args(argv)
+    system = with_planner(PhysiFlowSystem.load(args.system), MotionFlowMatcher.load(args.flow))
+    print(f"wrote {system.save(args.out)} (latent {system.hierarchy.latent_dim}, memory "
+          f"{system.hierarchy.memory_dim})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
