@@ -116,8 +116,9 @@ def evaluate(flow, held_out, *, seed: int, guidance: list[float], goal_errors: l
     report = {"ground_truth": summarize(judge(held_out, None))}
     for w in guidance:
         flow.config = dataclasses.replace(flow.config, guidance_scale=w)
+        previous = chunk_data["previous"] if flow.config.context_frames else None
         sensitivity = z_sensitivity(flow, chunk_data["state"], chunk_data["motion"], chunk_data["motion_mask"],
-                                    chunk_data["z_vl"], seed=seed)
+                                    chunk_data["z_vl"], previous=previous, seed=seed)
         rows = [("oracle_feedback", latent_of), ("oracle_frozen", frozen(latent_of, start))]
         rows += [(f"oracle_feedback_goal{e:g}m", oracle_of(held_out, goal_error=e, seed=seed, progress=progress))
                  for e in goal_errors if e > 0]
