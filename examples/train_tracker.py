@@ -64,6 +64,12 @@ def shipped_tracker(config: TrackerTrainConfig) -> MotionTracker:
     return tracker
 
 
+def motion_family(name: str) -> str:
+    """The family of a library clip by its name: the task of a synthesized motion (``<task>_<seed>``, mirrored or
+    not), else ``"real"``."""
+    return next((task for task in TASKS if name.startswith(f"{task}_")), "real")
+
+
 def task_motions(synth_seeds: int, offset: int = 100):
     clips = [synthesize(task, seed=offset + s).clip for task in TASKS for s in range(synth_seeds)]
     return MotionLibrary(clips, with_bodies=False)
@@ -176,6 +182,9 @@ if __name__ == "__main__":
     parser.add_argument("--minutes", type=float, default=30.0, help="the peers' recipe: minutes of training")
     parser.add_argument("--no-mirror", dest="mirror", action="store_false",
                         help="the peers' recipe without the motions' mirror images (left and right swapped)")
+    parser.add_argument("--family-share", action="store_true",
+                        help="the peers' recipe: each task's synthesized motions and the real clips an equal share of "
+                             "the samples (adaptive sampling within each family; MotionLibrary.set_clip_groups)")
     parser.add_argument("--world-every", type=float, default=10.0,
                         help="minutes between nine-task ground-truth-motion evaluations in physics (0: off)")
     args = parser.parse_args()
@@ -185,6 +194,10 @@ if __name__ == "__main__":
         if args.ship_checkpoint is None:
             clips = library.clips + task_motions(args.synth_seeds).clips
             both = MotionLibrary(clips + ([c.mirrored() for c in clips] if args.mirror else []), with_bodies=False)
+            if args.family_share:
+                families = [motion_family(name) for name in both.names]
+                both.set_clip_groups(families)
+                print("samples per family:", {k: round(v, 3) for k, v in both.group_shares(families).items()})
             run_phase("ppo", both, val, args.out, args.minutes, args)
         if args.ship or args.ship_checkpoint is not None:
             ship_peers(args.ship_checkpoint or args.out / "ppo" / "checkpoints" / "best_ppo.safetensors", val,

@@ -94,3 +94,35 @@ def test_lookup_of_selected_keys(library, clips):
     np.testing.assert_allclose(out["state"][0, 1].numpy(), clips[0].state[1], atol=1e-9)
     with pytest.raises(KeyError, match="unknown lookup keys"):
         library.lookup(torch.tensor([0]), torch.tensor([0.0]), keys=("wings",))
+
+
+def test_groups_share_the_samples_equally_and_failures_weigh_only_within_a_group(clips):
+    library = MotionLibrary(clips, with_bodies=False)
+    groups = ["walk", "walk", "arm"]
+    ids = torch.zeros(200, dtype=torch.long)
+    for _ in range(20):  # clip 0 fails everywhere: without groups it takes nearly all the samples
+        library.record_outcomes(ids, torch.rand(200) * clips[0].duration, torch.ones(200, dtype=torch.bool))
+    assert library.group_shares(groups)["walk"] > 0.8
+    library.set_clip_groups(groups)
+    shares = library.group_shares(groups)
+    assert shares == pytest.approx({"arm": 0.5, "walk": 0.5})
+    drawn, _ = library.sample(6000, generator=torch.Generator().manual_seed(2))
+    assert (drawn == 2).float().mean().item() == pytest.approx(0.5, abs=0.03)
+    assert (drawn == 0).sum() > 5 * (drawn == 1).sum()  # within its group the failing clip still leads
+    with pytest.raises(ValueError, match="one name per clip"):
+        library.set_clip_groups(["walk"])
+    library.set_clip_groups(None)
+    assert library.group_shares(groups)["walk"] > 0.8
+
+
+def test_the_tracker_example_names_each_clip_family():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "train_tracker.py"
+    spec = importlib.util.spec_from_file_location("train_tracker", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    clip = synthesize("turn_left", seed=3).clip
+    assert [example.motion_family(n) for n in (clip.name, clip.mirrored().name, "B_Fence1")] == \
+        ["turn_left", "turn_left", "real"]

@@ -56,6 +56,7 @@ class MotionLibrary:
         self.failure_floor = 0.1
         self.bin_failure = torch.zeros(len(self.bin_clip), dtype=torch.float64, device=self.device)
         self.clip_weights = torch.ones(len(clips), dtype=torch.float64, device=self.device)
+        self.clip_group: torch.Tensor | None = None  # set_clip_groups: each group's share of the samples
 
     def _stack_frames(self) -> dict[str, torch.Tensor]:
         fields = {
@@ -134,17 +135,28 @@ class MotionLibrary:
         """``(clip_ids [n], times [n])``: a time bin drawn by weight, then a uniform time inside it.
 
         A bin's weight is its clip's weight shared among the clip's bins, times
-        ``failure_floor + failure rate`` of the bin with ``adaptive`` (uniform until outcomes are recorded).
+        ``failure_floor + failure rate`` of the bin with ``adaptive`` (uniform until outcomes are recorded); with
+        groups (:meth:`set_clip_groups`) each group's bins then share an equal part (:meth:`bin_weights`).
         """
-        weights = self.clip_weights[self.bin_clip] / self.bins_per_clip[self.bin_clip]
-        if adaptive:
-            weights = weights * (self.failure_floor + self.bin_failure)
-        picks = torch.multinomial(weights.cpu(), n, replacement=True, generator=generator).to(self.device)
+        weights = self.bin_weights(adaptive=adaptive).cpu()
+        picks = torch.multinomial(weights, n, replacement=True, generator=generator).to(self.device)
         clip_ids = self.bin_clip[picks]
         u = torch.rand(n, generator=generator, dtype=torch.float64).to(self.device)
         start = self.bin_index[picks] * self.bin_seconds
         stop = torch.minimum(start + self.bin_seconds, self.clip_duration[clip_ids])
         return clip_ids, start + u * (stop - start)
+
+    def bin_weights(self, *, adaptive: bool = True) -> torch.Tensor:
+        """``[bins]`` the relative weight :meth:`sample` draws each time bin with (see there and
+        :meth:`set_clip_groups`)."""
+        weights = self.clip_weights[self.bin_clip] / self.bins_per_clip[self.bin_clip]
+        if adaptive:
+            weights = weights * (self.failure_floor + self.bin_failure)
+        if self.clip_group is not None:  # each group its equal share; adaptive only within a group
+            group = self.clip_group[self.bin_clip]
+            totals = torch.zeros(int(group.max()) + 1, dtype=weights.dtype, device=weights.device)
+            weights = weights / totals.index_add_(0, group, weights)[group]
+        return weights
 
     def set_clip_weights(self, weights: Sequence[float] | torch.Tensor) -> None:
         """Relative sampling weight of each clip (non-negative, not all zero)."""
@@ -152,6 +164,25 @@ class MotionLibrary:
         if weights.shape != (len(self.clips),) or (weights < 0).any() or weights.sum() <= 0:
             raise ValueError(f"clip weights must be {len(self.clips)} non-negative numbers, not all zero")
         self.clip_weights = weights
+
+    def set_clip_groups(self, groups: Sequence[str] | None) -> None:
+        """Give each group of clips (one name per clip, e.g. its task) an equal share of :meth:`sample`'s draws,
+        however many clips and bins it has; the clip weights and the failure rates then weigh bins within a
+        group only. ``None``: no groups (every bin weighed against every other)."""
+        if groups is None:
+            self.clip_group = None
+            return
+        if len(groups) != len(self.clips):
+            raise ValueError(f"groups: one name per clip ({len(self.clips)}), got {len(groups)}")
+        names = sorted(set(groups))
+        self.clip_group = torch.tensor([names.index(g) for g in groups], device=self.device)
+
+    def group_shares(self, groups: Sequence[str], *, adaptive: bool = True) -> dict[str, float]:
+        """The share of :meth:`sample`'s draws that falls on each group of ``groups`` (one name per clip)."""
+        weights = self.bin_weights(adaptive=adaptive).cpu()
+        per_clip = torch.zeros(len(self.clips), dtype=weights.dtype).index_add_(0, self.bin_clip.cpu(), weights)
+        per_clip = per_clip / per_clip.sum()
+        return {g: float(sum(per_clip[i] for i, name in enumerate(groups) if name == g)) for g in sorted(set(groups))}
 
     def record_outcomes(self, clip_ids: torch.Tensor, times: torch.Tensor, failed: torch.Tensor, *,
                         rate: float = 0.2) -> None:
