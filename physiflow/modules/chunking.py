@@ -18,6 +18,7 @@ from physiflow.robot.conventions import (
     quat_yaw,
     rot6d_to_matrix,
     rot6d_to_quat,
+    wrap_angle,
     yaw_to_matrix,
     yaw_to_quat,
 )
@@ -99,7 +100,7 @@ def odometry(states_world: torch.Tensor, times_s: torch.Tensor) -> torch.Tensor:
     start = states_world[:1]
     xy = world_to_frame(states_world[None], start)[0, :, :2]
     yaw = quat_yaw(rot6d_to_quat(states_world[:, 3:9]))
-    turned = torch.cat([yaw.new_zeros(1), torch.remainder(yaw.diff() + torch.pi, 2 * torch.pi) - torch.pi]).cumsum(0)
+    turned = torch.cat([yaw.new_zeros(1), wrap_angle(yaw.diff())]).cumsum(0)
     return torch.cat([xy, turned[:, None], (times_s - times_s[0])[:, None].to(xy.dtype)], dim=-1)
 
 

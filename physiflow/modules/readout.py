@@ -58,6 +58,7 @@ from physiflow.motion.tasks import (
     TASKS,
     task_spec,
 )
+from physiflow.robot.conventions import wrap_angle
 
 GOAL_FRAMES = ("seen", "current", "start")  # TaskReadoutConfig.goal_frame (module docstring)
 
@@ -272,7 +273,7 @@ def sweep_around(goal: torch.Tensor, odometry: torch.Tensor, memory: torch.Tenso
     around = odometry[:, :2] - current_to_start(goal, odometry)
     bearing = torch.atan2(around[:, 1], around[:, 0])
     started = memory[:, 2] > 0.5
-    step = torch.remainder(bearing - memory[:, 0] + torch.pi, 2 * torch.pi) - torch.pi
+    step = wrap_angle(bearing - memory[:, 0])
     swept = torch.where(started, memory[:, 1] + step, torch.zeros_like(bearing))
     return swept, torch.stack([bearing, swept, torch.ones_like(bearing)], dim=-1)
 

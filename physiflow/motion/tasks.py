@@ -18,6 +18,7 @@ import numpy as np
 
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET
+from physiflow.robot.conventions import wrap_angle
 from physiflow.robot.g1 import G1_BODY_NAMES
 
 TOLERANCES = {"position_m": 0.3, "angle_deg": 10.0, "seat_height_m": 0.04, "seat_xy_m": 0.15, "circle_deg": 330.0}
@@ -283,8 +284,7 @@ ORACLE_CIRCLING = ("navigate_circle",)
 
 def _unwrapped_change(angles: np.ndarray) -> np.ndarray:
     """``[T]`` each angle's change since the first, unwrapped (consecutive angles less than pi apart)."""
-    steps = np.remainder(np.diff(angles) + math.pi, 2 * math.pi) - math.pi
-    return np.concatenate([[0.0], np.cumsum(steps)])
+    return np.concatenate([[0.0], np.cumsum(wrap_angle(np.diff(angles)))])
 
 
 def progress_oracle(task: str, goal: np.ndarray | None, root_pos: np.ndarray, heading: np.ndarray) -> np.ndarray:

@@ -16,6 +16,7 @@ All functions take batched torch tensors with arbitrary leading dimensions ``[..
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -193,6 +194,11 @@ def quat_to_rot6d(q: torch.Tensor) -> torch.Tensor:
 def rot6d_to_quat(r: torch.Tensor) -> torch.Tensor:
     """wxyz quaternions ``[..., 4]`` (``w >= 0``) of 6D rotations ``[..., 6]``."""
     return matrix_to_quat(rot6d_to_matrix(r))
+
+
+def wrap_angle(angle):
+    """``angle`` (rad; a float, numpy array or tensor) wrapped into [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 def quat_yaw(q: torch.Tensor) -> torch.Tensor:
