@@ -9,6 +9,9 @@
 # evaluates.
 #
 #     python examples/swap_planner.py --flow outputs/oracle_progress/oracle_flow.safetensors --out outputs/sys_progress
+#
+# `--odometry anchor` makes the intent read the progress of the planning anchor (the motion the planner plans, which
+# the tracker follows with a lag) in place of the measured robot's (`HierarchyConfig.odometry`).
 
 # %%
 from __future__ import annotations
@@ -18,13 +21,16 @@ import dataclasses
 from pathlib import Path
 
 from physiflow.modules.flow import MotionFlowMatcher
+from physiflow.modules.hierarchy import ODOMETRY_SOURCES
 from physiflow.modules.readout import TaskReadout
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.motion.tasks import ORACLE_DIM, PROGRESS_ORACLE_DIM
 
 
-def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher) -> PhysiFlowSystem:
-    """``system`` planning with ``flow`` (its readout given the task's progress where ``flow`` reads it)."""
+def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher, *, odometry: str | None = None
+                 ) -> PhysiFlowSystem:
+    """``system`` planning with ``flow`` (its readout given the task's progress where ``flow`` reads it); with
+    ``odometry`` (``HierarchyConfig.odometry``) the intent reads that source's progress."""
     if system.readout is None:
         raise ValueError("the system has no readout: its planner reads z_vl, not the oracle's features")
     widths = {ORACLE_DIM: False, PROGRESS_ORACLE_DIM: True}
@@ -34,7 +40,8 @@ def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher) -> PhysiFlowS
     readout.load_state_dict(system.readout.state_dict())
     remember = system.hierarchy.memory_dim == system.readout.memory_width(remember=True) > 0
     hierarchy = dataclasses.replace(system.hierarchy, latent_dim=readout.out_dim, horizon=flow.config.chunk_frames,
-                                    memory_dim=readout.memory_width(remember=remember))
+                                    memory_dim=readout.memory_width(remember=remember),
+                                    odometry=odometry or system.hierarchy.odometry)
     return PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=flow, leverb=system.leverb,
                            readout=readout.eval(), pointer=system.pointer, hierarchy=hierarchy, siglip=system.siglip)
 
@@ -44,10 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--system", type=Path, help="the system to change (default: the shipped one)")
     parser.add_argument("--flow", type=Path, required=True, help="the flow model's safetensors")
     parser.add_argument("--out", type=Path, required=True, help="where to write the new system folder")
+    parser.add_argument("--odometry", choices=ODOMETRY_SOURCES, default=None,
+                        help="whose progress the intent reads (HierarchyConfig.odometry; default: the system's)")
     args = parser.parse_args(argv)
-    system = with_planner(PhysiFlowSystem.load(args.system), MotionFlowMatcher.load(args.flow))
+    system = with_planner(PhysiFlowSystem.load(args.system), MotionFlowMatcher.load(args.flow),
+                          odometry=args.odometry)
     print(f"wrote {system.save(args.out)} (latent {system.hierarchy.latent_dim}, memory "
-          f"{system.hierarchy.memory_dim})")
+          f"{system.hierarchy.memory_dim}, odometry {system.hierarchy.odometry})")
     return 0
 
 

@@ -250,3 +250,80 @@ def test_the_oracle_example_trains_and_judges_the_planner_with_a_perfect_intent(
         assert 0.0 <= rows[name]["success"] <= 1.0 and rows[name]["z_sensitivity"] > 0
         assert len(rows[name]["records"]) == 9
     assert (tmp_path / "oracle_flow.safetensors").is_file() and (tmp_path / "planner_oracle.md").is_file()
+
+
+def test_the_odometry_one_state_at_a_time_is_the_trajectorys_and_counts_whole_turns():
+    from physiflow.modules.chunking import odometry, odometry_step
+
+    yaw = torch.linspace(0.0, 7.0, 30)  # more than a whole turn, in steps less than pi
+    states = torch.cat([_state([0.5 * math.cos(float(y)), 0.3 * float(y), 0.7], float(y), 0.0, torch.zeros(29))
+                        for y in yaw])
+    times = torch.arange(30, dtype=torch.float32) * 0.1
+    whole = odometry(states, times)
+    turned = torch.zeros(1)
+    for t in range(30):
+        step = odometry_step(states[:1], turned, states[t : t + 1], times[t : t + 1])
+        torch.testing.assert_close(step[0], whole[t], atol=1e-5, rtol=0)
+        turned = step[:, 2]
+    assert float(turned) == pytest.approx(7.0, abs=1e-5)
+    with pytest.raises(ValueError, match=r"odometry_step: expected origin and state \[B, 38\]"):
+        odometry_step(states[:1], torch.zeros(2), states[:1], times[:1])
+
+
+def _anchor_odometry_policy(source: str, seen: list):
+    """A hierarchy whose intent records the odometry it reads and whose planner turns in place, 0.05 rad a frame."""
+    from tensordict.nn import TensorDictModule
+
+    from physiflow.modules.chunking import heading_to_world
+    from physiflow.modules.hierarchy import ANCHOR, CHUNK, TARGET, Z_VL, HierarchicalPolicy
+
+    def intent(odometry):
+        seen.append(odometry.clone())
+        return torch.zeros(len(odometry), 8)
+
+    def turn_in_place(z, anchor):
+        frames = torch.cat([_state([0.0, 0.0, 0.7], 0.05 * (k + 1), 0.0, anchor[0, 9:]) for k in range(10)])
+        return heading_to_world(frames[None].expand(len(anchor), -1, -1), anchor)
+
+    config = HierarchyConfig(latent_dim=8, odometry=source)
+    return HierarchicalPolicy(
+        intent=TensorDictModule(intent, in_keys=[config.odometry_key], out_keys=[Z_VL]),
+        planner=TensorDictModule(turn_in_place, in_keys=[Z_VL, ANCHOR], out_keys=[CHUNK]),
+        controller=TensorDictModule(lambda target: torch.zeros(len(target), 29), in_keys=[TARGET],
+                                    out_keys=["action"]), config=config)
+
+
+def test_with_the_anchors_odometry_the_intent_reads_the_turn_its_plans_made_while_the_robot_lags():
+    from tensordict import TensorDict
+
+    robot = _state([0.2, -0.1, 0.7], 0.4, 0.0, torch.zeros(29))  # a tracker that does not follow at all
+    for source in ("anchor", "robot"):
+        seen: list = []
+        policy = _anchor_odometry_policy(source, seen)
+        td = TensorDict({"is_init": torch.ones(1, 1, dtype=torch.bool)}, batch_size=[1])
+        for step in range(80):
+            measured = torch.tensor([[0.0, 0.0, 0.0, 0.02 * step]])  # the env's odometry: the robot stays put
+            td.update({("observation", "state"): robot, ("observation", "odometry"): measured})
+            policy(td)
+            td = td["next"].select("hierarchy").update({"is_init": torch.zeros(1, 1, dtype=torch.bool)})
+        turned = torch.cat(seen)[:, 2]
+        if source == "anchor":  # each plan starts from the reference, 5 frames of 0.05 rad past the last
+            assert turned.tolist() == pytest.approx([0.25 * k for k in range(16)], abs=1e-4)  # past pi, unwrapped
+            torch.testing.assert_close(torch.cat(seen)[:, :2], torch.zeros(16, 2), atol=1e-5, rtol=0)
+        else:
+            assert turned.abs().max() == 0
+        assert torch.cat(seen)[:, 3].tolist() == pytest.approx([0.1 * k for k in range(16)])  # the env's time
+
+
+def test_the_anchors_odometry_needs_a_planner_and_an_intent_that_reads_it():
+    from tensordict.nn import TensorDictModule
+
+    from physiflow.data.motion_chunks import task_latents
+    from physiflow.modules.hierarchy import TARGET, HierarchicalPolicy, TaskIntent
+
+    with pytest.raises(ValueError, match=r"odometry sources.*'imu'"):
+        HierarchyConfig(odometry="imu")
+    controller = TensorDictModule(lambda t: t, in_keys=[TARGET], out_keys=["action"])
+    with pytest.raises(ValueError, match=r"odometry='anchor'.*needs a planner and an intent that reads"):
+        HierarchicalPolicy(intent=TaskIntent(task_latents()), planner=None, controller=controller,
+                           config=HierarchyConfig(odometry="anchor"))

@@ -213,6 +213,17 @@ def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, t
         env.close()
         assert td["next", "hierarchy", "z_vl"].shape[-1] == PROGRESS_ORACLE_DIM
         assert torch.all(td["next", "hierarchy", "intent_memory"][:, :, 2] == 1)  # the sweep has started
+    anchored = _example("swap_planner").with_planner(pointer_system, progress.flow, odometry="anchor")
+    anchored = PhysiFlowSystem.load(anchored.save(tmp_path / "anchored"))
+    assert anchored.hierarchy.odometry == "anchor"
+    policy = anchored.policy("physiflow", "kinematic")
+    env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
+                                                  scene_task="turn_around", seed=1).base_env, policy)
+    td = env.rollout(12, policy)
+    env.close()  # kinematically the anchor is the robot: the intent reads the odometry the env measures
+    torch.testing.assert_close(td["next", "hierarchy", "origin"][:, -1], td["observation", "state"][:, 0])
+    torch.testing.assert_close(td["next", "hierarchy", "turned"][:, 10, 0], td["observation", "odometry"][:, 10, 2],
+                               atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="needs a readout"):
         PhysiFlowSystem(intent=pointer_system.intent, tracker=pointer_system.tracker, flow=pointer_system.flow,
                         pointer=pointer_system.pointer)

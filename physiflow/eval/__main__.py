@@ -69,6 +69,8 @@ def _tasks(args: argparse.Namespace) -> dict:
         system = PhysiFlowSystem.load(args.system)
     if args.planning_anchor is not None:
         system.hierarchy = dataclasses.replace(system.hierarchy, condition_on=args.planning_anchor)
+    if args.odometry is not None:
+        system.hierarchy = dataclasses.replace(system.hierarchy, odometry=args.odometry)
     rows = evaluate_tasks(system, args.out, variants=args.variants, modes=args.modes, tasks=args.tasks,
                           episodes=args.episodes, seed=args.seed, pushes=args.pushes, videos=args.videos,
                           workers=args.workers)
@@ -77,7 +79,7 @@ def _tasks(args: argparse.Namespace) -> dict:
     return {"system": _shown(args.system) if args.system else None,
             "tracker": str(args.tracker) if args.tracker else None,
             "episodes": args.episodes, "seed": args.seed, "pushes": args.pushes,
-            "planning_anchor": system.hierarchy.condition_on, "rows": rows,
+            "planning_anchor": system.hierarchy.condition_on, "odometry": system.hierarchy.odometry, "rows": rows,
             "episode_records": episodes}
 
 
@@ -100,6 +102,9 @@ def _add_tasks_parser(sub) -> None:
     tasks.add_argument("--planning-anchor", default=None,
                        help="where each chunk is planned from: robot, reference or reanchored "
                             "(HierarchyConfig.condition_on; default: the system's)")
+    tasks.add_argument("--odometry", default=None,
+                       help="whose progress the intent reads: robot (measured) or anchor (the planning anchor's; "
+                            "HierarchyConfig.odometry; default: the system's)")
     tasks.add_argument("--videos", nargs="*", default=["navigate_sit", "raise_arm"],
                        help="tasks whose first physics episode is filmed (PhysiFlow and the ground-truth motion) into "
                             "OUT/videos; 'all' for the nine, none to film nothing (default: navigate_sit raise_arm)")
@@ -111,12 +116,14 @@ def _add_tasks_parser(sub) -> None:
 
 def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Names checked against the package's lists (imported only now), defaults filled in; exit 2 on a bad one."""
-    from physiflow.modules.hierarchy import PLANNING_ANCHORS
+    from physiflow.modules.hierarchy import ODOMETRY_SOURCES, PLANNING_ANCHORS
     from physiflow.modules.system import MODES, VARIANTS
     from physiflow.motion import TASKS
 
     if args.planning_anchor is not None and args.planning_anchor not in PLANNING_ANCHORS:
         parser.error(f"--planning-anchor: unknown {args.planning_anchor!r}; expected one of {list(PLANNING_ANCHORS)}")
+    if args.odometry is not None and args.odometry not in ODOMETRY_SOURCES:
+        parser.error(f"--odometry: unknown {args.odometry!r}; expected one of {list(ODOMETRY_SOURCES)}")
 
     if args.videos == ["all"]:
         args.videos = list(TASKS)
@@ -222,7 +229,7 @@ def _table(args: argparse.Namespace) -> dict:
     write_table(rows, args.out)
     plot_table(rows, args.out / "table2.png")
     print((args.out / "table2.md").read_text())
-    keys = ("system", "tracker", "episodes", "seed", "pushes", "planning_anchor")
+    keys = ("system", "tracker", "episodes", "seed", "pushes", "planning_anchor", "odometry")
     return {"sources": [{"path": str(p), **{k: r.get(k) for k in keys}} for p, r in zip(args.results, results,
                                                                                            strict=True)],
             "rows": rows}

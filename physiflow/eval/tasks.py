@@ -149,13 +149,14 @@ def write_table(rows: Sequence[dict], out: Path) -> None:
 
 def merge_results(results: Sequence[dict], names: Sequence[str]) -> list[dict]:
     """The Table II rows (:func:`summarize`) of the episode records of several ``eval tasks`` JSON results
-    (``names``: where each came from, for errors), in order; refused when they differ in episodes, seed, pushes
-    or planning anchor, or repeat a (variant, mode)."""
-    keys = ("episodes", "seed", "pushes", "planning_anchor")
-    first = {k: results[0].get(k) for k in keys}
+    (``names``: where each came from, for errors), in order; refused when they differ in episodes, seed, pushes,
+    planning anchor or odometry source (``"robot"`` where a result predates it), or repeat a (variant, mode)."""
+    keys = ("episodes", "seed", "pushes", "planning_anchor", "odometry")
+    settings = [{"odometry": "robot"} | {k: r[k] for k in keys if k in r} for r in results]
+    first = {k: settings[0].get(k) for k in keys}
     records, seen = [], set()
-    for result, name in zip(results, names, strict=True):
-        differ = {k: result.get(k) for k in keys if result.get(k) != first[k]}
+    for result, setting, name in zip(results, settings, names, strict=True):
+        differ = {k: setting.get(k) for k in keys if setting.get(k) != first[k]}
         if differ:
             expected = {k: first[k] for k in differ}
             raise ValueError(f"{name}: {differ} differs from {names[0]}'s {expected}")

@@ -104,6 +104,23 @@ def odometry(states_world: torch.Tensor, times_s: torch.Tensor) -> torch.Tensor:
     return torch.cat([xy, turned[:, None], (times_s - times_s[0])[:, None].to(xy.dtype)], dim=-1)
 
 
+def odometry_step(origin_world: torch.Tensor, turned: torch.Tensor, state_world: torch.Tensor,
+                  elapsed_s: torch.Tensor) -> torch.Tensor:
+    """:func:`odometry` one state at a time: ``[B, 4]`` for ``state_world [B, 38]`` since ``origin_world [B, 38]``
+    (the first state), from the heading ``turned [B]`` (rad, unwrapped) at the previous state, which must be less
+    than pi from this one, and the time since the origin ``elapsed_s [B]`` (s)."""
+    batch = origin_world.shape[:1]
+    if origin_world.dim() != 2 or state_world.shape != origin_world.shape or not (
+            turned.shape == elapsed_s.shape == batch):
+        raise ValueError(f"odometry_step: expected origin and state [B, 38], turned and elapsed [B], got "
+                         f"{tuple(origin_world.shape)}, {tuple(state_world.shape)}, {tuple(turned.shape)} and "
+                         f"{tuple(elapsed_s.shape)}")
+    xy = world_to_frame(state_world[:, None], origin_world)[:, 0, :2]
+    yaw, start = (quat_yaw(rot6d_to_quat(s[:, 3:9])) for s in (state_world, origin_world))
+    turned = turned.to(xy.dtype) + wrap_angle(yaw - start - turned.to(xy.dtype))
+    return torch.cat([xy, turned[:, None], elapsed_s[:, None].to(xy.dtype)], dim=-1)
+
+
 def fuse_chunks(leftover: torch.Tensor, chunk: torch.Tensor, fuse: float) -> torch.Tensor:
     """Blend the previous chunk's not-yet-executed frames ``leftover [B, L, 38]`` into the first frames of
     ``chunk [B, H, 38]``; the old frames' weight falls linearly from ``fuse`` to 0 over the overlap."""

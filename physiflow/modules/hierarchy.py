@@ -28,7 +28,9 @@ reference frames of the last two steps), ``action_history [history, 29]`` (the c
 newest first: the tracker's residual actions, which its proprioception expects in place of the
 environment's absolute targets) and, for an intent that keeps one (``HierarchyConfig.memory_dim > 0``),
 ``intent_memory [memory_dim]``: what it wrote under :data:`INTENT_MEMORY` at its last plan, handed back at the
-next (zeros at an episode's start).
+next (zeros at an episode's start). With ``HierarchyConfig.odometry="anchor"`` also ``origin [38]`` (the state
+at the episode's start) and ``turned [1]`` (the anchor's heading change since, unwrapped): the intent then reads the
+planning anchor's odometry (:data:`ODOMETRY_SOURCES`) in place of the environment's.
 """
 
 from __future__ import annotations
@@ -47,7 +49,13 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from physiflow.envs.config import PROPRIO_DIM
 from physiflow.envs.tracking import reference_features, state_anchor_error
-from physiflow.modules.chunking import fuse_chunks, heading_to_world, world_to_frame, world_to_heading_state
+from physiflow.modules.chunking import (
+    fuse_chunks,
+    heading_to_world,
+    odometry_step,
+    world_to_frame,
+    world_to_heading_state,
+)
 from physiflow.robot.conventions import (
     NUM_JOINTS,
     STATE_DIM,
@@ -88,6 +96,13 @@ def anchor_previous(previous: torch.Tensor, reference: torch.Tensor, anchor: tor
     return heading_to_world(world_to_frame(previous[:, None], reference), anchor)[:, 0]
 
 
+ODOMETRY_SOURCES = ("robot", "anchor")
+"""Whose progress since the episode's start the intent reads as its odometry (``HierarchyConfig.odometry``):
+``"robot"``: the environment's, of the measured robot; ``"anchor"``: the planning anchor's
+(:func:`~physiflow.modules.chunking.odometry_step` of the state each chunk is planned from), so that what the
+intent reads of its progress is the progress of the motion the planner plans, which the tracker follows with a lag."""
+
+
 @dataclass(frozen=True)
 class HierarchyConfig:
     """Rates and sizes of the hierarchy."""
@@ -103,8 +118,13 @@ class HierarchyConfig:
     state_key: tuple[str, ...] = ("observation", "state")
     state_root: str = STATE  # where the recurrent state lives (two hierarchies in one TensorDict need two)
     memory_dim: int = 0  # what the intent keeps from one plan to the next (INTENT_MEMORY; 0: an intent without)
+    odometry: str = "robot"  # one of ODOMETRY_SOURCES: whose progress the intent reads at odometry_key
+    odometry_key: tuple[str, ...] = ("observation", "odometry")  # the environment's (chunking.odometry) [4]
 
     def __post_init__(self):
+        if self.odometry not in ODOMETRY_SOURCES:
+            raise ValueError(f"odometry must be one of {list(ODOMETRY_SOURCES)} (the odometry sources), got "
+                             f"{self.odometry!r}")
         if self.condition_on not in PLANNING_ANCHORS:
             raise ValueError(f"condition_on must be one of {list(PLANNING_ANCHORS)} (the planning anchors), got "
                              f"{self.condition_on!r}")
@@ -301,6 +321,7 @@ def recurrent_state_spec(config: HierarchyConfig) -> Composite:
         previous_reference=Unbounded((STATE_DIM,)), reference=Unbounded((STATE_DIM,)),
         action_history=Unbounded((c.history, NUM_JOINTS)),
         **({"intent_memory": Unbounded((c.memory_dim,))} if c.memory_dim else {}),
+        **({"origin": Unbounded((STATE_DIM,)), "turned": Unbounded((1,))} if c.odometry == "anchor" else {}),
     )})  # fmt: skip
 
 
@@ -340,8 +361,13 @@ class HierarchicalPolicy(TensorDictModuleBase):
             raise ValueError(f"an intent that keeps a memory reads and writes {INTENT_MEMORY} and needs "
                              f"HierarchyConfig.memory_dim > 0 (got memory_dim={self.config.memory_dim}, in_keys "
                              f"{intent.in_keys}, out_keys {intent.out_keys})")
+        if self.config.odometry == "anchor" and (planner is None or self.config.odometry_key not in intent.in_keys):
+            raise ValueError(f"HierarchyConfig.odometry='anchor' hands the intent the planning anchor's odometry at "
+                             f"{self.config.odometry_key}: it needs a planner and an intent that reads that key "
+                             f"(planner {type(planner).__name__}, intent in_keys {intent.in_keys})")
         names = ("step", "cursor", "z_vl", "chunk", "previous_reference", "reference", "action_history",
-                 *(("intent_memory",) if remembers else ()))
+                 *(("intent_memory",) if remembers else ()),
+                 *(("origin", "turned") if self.config.odometry == "anchor" else ()))
         self.state_keys = [(self.config.state_root, n) for n in names]
         planning = [b for b in (intent, planner) if b is not None]
         self._plan_keys, self._control_keys = _environment_keys(*planning), _environment_keys(controller)
@@ -387,10 +413,12 @@ class HierarchicalPolicy(TensorDictModuleBase):
             init = td.get("is_init", torch.zeros(batch, 1, dtype=torch.bool, device=robot.device)).reshape(-1)
         state = {k[1]: td.get(k).reshape(batch, *td.get(k).shape[td.batch_dims:]).clone() for k in self.state_keys}
         if init.any():
-            for name in ("step", "action_history", "z_vl", "intent_memory"):
+            for name in ("step", "action_history", "z_vl", "intent_memory", "turned"):
                 if name in state:
                     state[name][init] = 0
             state["cursor"][init] = self.config.execute  # plan now
+            if "origin" in state:
+                state["origin"][init] = robot[init]
             state["previous_reference"][init] = robot[init]
             state["reference"][init] = robot[init]
             state["chunk"][init] = robot[init, None].expand(-1, self.config.horizon, -1)
@@ -403,15 +431,20 @@ class HierarchicalPolicy(TensorDictModuleBase):
             return
         brains = [b for b in (self.intent, self.planner) if b is not None]
         sub = self._inputs(flat, self._plan_keys, *brains)[rows]
+        reference = state["reference"][rows]
+        anchor = planning_anchor(self.config.condition_on, robot[rows], reference)
         if "intent_memory" in state:
             sub.set(INTENT_MEMORY, state["intent_memory"][rows])
+        if "origin" in state:  # the intent reads the anchor's odometry in place of the robot's
+            measured = sub.get(self.config.odometry_key)
+            moved = odometry_step(state["origin"][rows], state["turned"][rows, 0], anchor, measured[:, 3])
+            state["turned"][rows] = moved[:, 2:3].to(state["turned"].dtype)
+            sub.set(self.config.odometry_key, moved.to(measured.dtype))
         sub = self._run("intent", self.intent, sub)
         state["z_vl"][rows] = sub.get(Z_VL).to(state["z_vl"].dtype)
         if "intent_memory" in state:
             state["intent_memory"][rows] = sub.get(INTENT_MEMORY).to(state["intent_memory"].dtype)
         if self.planner is not None:
-            reference = state["reference"][rows]
-            anchor = planning_anchor(self.config.condition_on, robot[rows], reference)
             sub.set(ANCHOR, anchor)
             if self._planner_reads_previous:  # a motion-context planner
                 sub.set(ANCHOR_PREVIOUS, anchor_previous(state["previous_reference"][rows], reference, anchor))
@@ -445,8 +478,9 @@ class HierarchicalPolicy(TensorDictModuleBase):
         nxt = {"step": state["step"] + 1, "cursor": state["cursor"] + 1, "z_vl": state["z_vl"],
                "chunk": state["chunk"], "previous_reference": state["reference"], "reference": target,
                "action_history": torch.cat([raw[:, None], state["action_history"][:, :-1]], dim=1)}
-        if "intent_memory" in state:
-            nxt["intent_memory"] = state["intent_memory"]
+        for name in ("intent_memory", "origin", "turned"):
+            if name in state:
+                nxt[name] = state[name]
         tensordict.set(self.action_key, action.reshape(*batch_shape, -1))
         for key in self.state_keys:
             value = nxt[key[1]]
