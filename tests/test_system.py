@@ -1,5 +1,7 @@
 """The whole system on tiny brains: folder round trip, policy variants, DAgger, export, nine-task evaluation."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -56,6 +58,9 @@ def test_folder_round_trip_gives_the_same_actions(system, tmp_path):
         torch.manual_seed(0)
         torch.testing.assert_close(_first_actions(loaded, variant, mode), ours)
     assert not system.available("leverb", "kinematic")
+    anchored = dataclasses.replace(system.hierarchy, odometry="anchor")
+    assert system.policy("physiflow", "physics", hierarchy=anchored).config.odometry == "anchor"
+    assert system.policy("leverb", "physics", hierarchy=anchored).config.odometry == "robot"  # no planner, no anchor
     with pytest.raises(ValueError, match="cannot run"):
         system.policy("leverb", "open_loop")
     with pytest.raises(FileNotFoundError, match=r"system\.json"):
