@@ -155,6 +155,7 @@ def test_the_readout_takes_the_pointed_goal_only_for_a_walk_to_an_object_it_sees
 @pytest.fixture(scope="module")
 def pointer_system(make_tiny_brains) -> PhysiFlowSystem:
     from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+    from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
 
     intent, flow, tracker = make_tiny_brains(16, odometry=True, ego_pitch_deg=EGO_PITCH_DEG, ego_fovy_deg=EGO_FOVY_DEG)
     torch.manual_seed(0)
@@ -162,7 +163,8 @@ def pointer_system(make_tiny_brains) -> PhysiFlowSystem:
     readout = TaskReadout(TaskReadoutConfig(intent_dim=intent.config.fusion_dim + 4, hidden_dim=8,
                                             inputs=("feature", "odometry")))
     pointer = GoalPointer(GoalPointerConfig(channels=8, embed_dim=8, image_size=SIZE))
-    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, pointer=pointer)
+    leverb = LatentVerbPolicy(LatentVerbConfig(latent_dim=16, hidden=(8,)))
+    return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, pointer=pointer, leverb=leverb)
 
 
 def _example(name: str):
@@ -216,6 +218,7 @@ def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, t
     anchored = _example("swap_planner").with_planner(pointer_system, progress.flow, odometry="anchor")
     anchored = PhysiFlowSystem.load(anchored.save(tmp_path / "anchored"))
     assert anchored.hierarchy.odometry == "anchor"
+    assert progress.policy("leverb", "physics").config.memory_dim == 0  # the baseline keeps no readout memory
     policy = anchored.policy("physiflow", "kinematic")
     env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
                                                   scene_task="turn_around", seed=1).base_env, policy)

@@ -165,9 +165,9 @@ class PhysiFlowSystem:
             raise ValueError(f"variant {variant!r} cannot run in mode {mode!r} with this system")
         hierarchy = hierarchy or self.hierarchy
         cvae = self.intent_no_curriculum if variant == "no_curriculum" else self.intent
-        if variant == "leverb":  # reads z_vl itself, with or without a readout; without a planner there is no
-            # planning anchor, so it reads the robot's odometry whatever the system's hierarchy.odometry
-            config = dataclasses.replace(hierarchy, latent_dim=cvae.config.latent_dim, odometry="robot")
+        if variant == "leverb":  # reads z_vl itself, with or without a readout (so it keeps no readout memory);
+            # without a planner there is no planning anchor: it reads the robot's odometry whatever hierarchy.odometry
+            config = dataclasses.replace(hierarchy, latent_dim=cvae.config.latent_dim, memory_dim=0, odometry="robot")
             return HierarchicalPolicy(intent=cvae.inference_module(tokenizer=self.tokenizer), planner=None,
                                       controller=LatentVerbController(self.leverb), profile=profile, config=config,
                                       action_key=action_key)
