@@ -137,9 +137,10 @@ def test_eval_table_merges_task_results_and_refuses_ones_that_do_not_match(tmp_p
         return {"episodes": episodes, "seed": 0, "pushes": 0.0, "planning_anchor": "reference",
                 "rows": summarize(records), "episode_records": records}
 
-    paths = {name: tmp_path / f"{name}.json" for name in ("a", "b", "other")}
+    paths = {name: tmp_path / f"{name}.json" for name in ("a", "b", "other", "anchored")}
     for name, value in (("a", result("physiflow", True, False)), ("b", result("leverb", False, True)),
-                        ("other", result("no_stage4", True, False, episodes=3))):
+                        ("other", result("no_stage4", True, False, episodes=3)),
+                        ("anchored", {**result("no_stage4", True, False), "odometry": "anchor"})):
         paths[name].write_text(json.dumps(value))
     out = tmp_path / "merged.json"
     assert main(["table", str(paths["a"]), str(paths["b"]), "--out", str(tmp_path / "t"), "--json", str(out)]) == 0
@@ -147,7 +148,8 @@ def test_eval_table_merges_task_results_and_refuses_ones_that_do_not_match(tmp_p
     assert "| physiflow (physics) | 100 [34, 100] | 100.0 | 0 / 2 |" in table
     assert "| leverb (physics) | 0 [0, 66] | 0.0 | 2 / 2 |" in table
     assert [r["method"] for r in json.loads(out.read_text())["rows"]] == ["physiflow (physics)", "leverb (physics)"]
-    for bad, message in (([paths["a"], paths["other"]], "'episodes': 3"), ([paths["a"], paths["a"]], "already in")):
+    for bad, message in (([paths["a"], paths["other"]], "'episodes': 3"), ([paths["a"], paths["a"]], "already in"),
+                         ([paths["a"], paths["anchored"]], "'odometry': 'anchor'.*'odometry': 'robot'")):
         with pytest.raises(SystemExit, match=message):
             main(["table", *map(str, bad), "--out", str(tmp_path / "t"), "--json", str(out)])
 
