@@ -117,7 +117,8 @@ def odometry_step(origin_world: torch.Tensor, turned: torch.Tensor, state_world:
                          f"{tuple(elapsed_s.shape)}")
     xy = world_to_frame(state_world[:, None], origin_world)[:, 0, :2]
     yaw, start = (quat_yaw(rot6d_to_quat(s[:, 3:9])) for s in (state_world, origin_world))
-    turned = turned.to(xy.dtype) + wrap_angle(yaw - start - turned.to(xy.dtype))
+    turned = turned.to(xy.dtype)
+    turned = turned + wrap_angle(yaw - start - turned)
     return torch.cat([xy, turned[:, None], elapsed_s[:, None].to(xy.dtype)], dim=-1)
 
 

@@ -432,7 +432,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         brains = [b for b in (self.intent, self.planner) if b is not None]
         sub = self._inputs(flat, self._plan_keys, *brains)[rows]
         reference = state["reference"][rows]
-        anchor = planning_anchor(self.config.condition_on, robot[rows], reference)
+        anchor = None if self.planner is None else planning_anchor(self.config.condition_on, robot[rows], reference)
         if "intent_memory" in state:
             sub.set(INTENT_MEMORY, state["intent_memory"][rows])
         if "origin" in state:  # the intent reads the anchor's odometry in place of the robot's
