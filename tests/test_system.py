@@ -398,3 +398,19 @@ def test_eval_tasks_plans_from_the_anchor_asked_for(system, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["tasks", "--system", str(folder), "--planning-anchor", "nowhere", "--json", str(out)])
     assert exit_info.value.code == 2 and "--planning-anchor: unknown 'nowhere'" in capsys.readouterr().err
+
+
+def test_eval_tasks_reads_the_odometry_source_asked_for(system, tmp_path, capsys):
+    import json
+
+    from physiflow.eval.__main__ import main
+
+    folder = system.save(tmp_path / "system")
+    out = tmp_path / "result.json"
+    assert main(["tasks", "--system", str(folder), "--variants", "physiflow", "--modes", "kinematic", "--tasks",
+                 "turn_left", "--episodes", "1", "--odometry", "anchor", "--out", str(tmp_path / "eval"),
+                 "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["odometry"] == "anchor"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["tasks", "--system", str(folder), "--odometry", "imu", "--json", str(out)])
+    assert exit_info.value.code == 2 and "--odometry: unknown 'imu'" in capsys.readouterr().err
