@@ -154,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=6000)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--wander-deg", type=float, default=40.0)
+    parser.add_argument("--circle-wobble", type=float, default=0.0,
+                        help="every other training loop swells and shrinks by up to this fraction of its radius")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frame-stride", type=int, default=1, help="MotionGeneratorConfig.frame_stride")
     parser.add_argument("--latent-dropout", type=float, default=0.0, help="FlowMatchingLoss.latent_dropout")
@@ -162,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="condition on the task's progress too (task_oracle(progress=True): heading turned, "
                              "angle swept around a circled goal)")
     parser.add_argument("--context-frames", type=int, default=0, help="MotionGeneratorConfig.context_frames")
+    parser.add_argument("--latent-on-motion", action="store_true",
+                        help="MotionGeneratorConfig.latent_on_motion: the latent added to every motion token too")
     parser.add_argument("--flow", type=Path, help="evaluate this oracle flow instead of training one")
     parser.add_argument("--goal-error", type=float, nargs="*", default=[],
                         help="also run oracle_feedback with each goal this far off (m), in a direction per episode")
@@ -178,8 +182,10 @@ def main(argv: list[str] | None = None) -> int:
         config = SystemTrainingConfig(flow_steps=args.steps, batch_size=args.batch_size,
                                       flow_frame_stride=args.frame_stride, flow_latent_dropout=args.latent_dropout,
                                       flow_context_frames=args.context_frames,
+                                      flow_latent_on_motion=args.latent_on_motion,
                                       finetune_steps=0)
-        motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg)
+        motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg,
+                                           circle_wobble=args.circle_wobble)
         flow, _ = oracle_flow_stage(motions, config, logger, progress=args.progress)
         flow.save(args.out / "oracle_flow.safetensors")
     else:

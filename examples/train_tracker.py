@@ -83,6 +83,7 @@ def train_config(phase: str, args) -> TrackerTrainConfig:
                 total_frames=args.max_frames, seed=args.seed, collector=args.collector,
                 anchor_observation=args.anchor_observation, bc_start=args.bc_start, bc_end=args.bc_end,
                 backend=args.backend, device=args.device, world_every_minutes=args.world_every,
+                assist_frames=None if args.assist_frames is None else tuple(args.assist_frames),
                 **({"contacts": "full"} if args.backend == "warp" else {}))  # warp: the full contact model only
 
 
@@ -152,6 +153,10 @@ if __name__ == "__main__":
     parser.add_argument("--envs", type=int, default=TrackerTrainConfig.num_envs)
     parser.add_argument("--steps", type=int, default=TrackerTrainConfig.steps_per_env)
     parser.add_argument("--max-frames", type=int, default=50_000_000)
+    parser.add_argument("--assist-frames", type=int, nargs=2, metavar=("FIRST", "LAST"),
+                        help="an assistive pelvis wrench toward the reference on the clips with a seat, at full "
+                             "strength until frame FIRST, then falling linearly to none at frame LAST "
+                             "(TrackerTrainConfig.assist_frames, PelvisAssist)")
     parser.add_argument("--teacher-minutes", type=float, default=20.0)
     parser.add_argument("--student-minutes", type=float, default=10.0)
     parser.add_argument("--finetune-minutes", type=float, default=5.0)

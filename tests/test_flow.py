@@ -140,8 +140,9 @@ def test_ddpm_posterior_step_matches_the_closed_form_and_clamps_x0():
             assert sample.abs().max() <= 2.0 + 1e-5, sampler
 
 
-def test_ar_kv_cache_matches_uncached_generation():
-    ar = MotionAutoregressive(TINY).eval()
+@pytest.mark.parametrize("latent_on_motion", [False, True])
+def test_ar_kv_cache_matches_uncached_generation(latent_on_motion):
+    ar = MotionAutoregressive(dataclasses.replace(TINY, latent_on_motion=latent_on_motion)).eval()
     z, s = torch.randn(2, 256), torch.randn(2, 38)
     cached = ar.normalizer.motion(ar.sample(z, s), s)
     with torch.no_grad():
@@ -150,7 +151,7 @@ def test_ar_kv_cache_matches_uncached_generation():
         for _ in range(10):
             frame = ar.head(ar.run(tokens).last_hidden_state[:, -1:])
             frames.append(frame)
-            tokens = torch.cat([tokens, ar.motion_tokens(frame)], dim=1)
+            tokens = torch.cat([tokens, ar.motion_tokens(frame, z)], dim=1)
     torch.testing.assert_close(cached, torch.cat(frames, dim=1), atol=1e-5, rtol=1e-4)
 
 
@@ -571,3 +572,24 @@ def test_latent_dropout_trains_on_the_null_latent_and_guidance_extrapolates_from
         dataclasses.replace(TINY, guidance_scale=-1.0)
     with pytest.raises(ValueError, match="latent_dropout"):
         FlowMatchingLoss(flow, latent_dropout=1.5)
+
+
+@pytest.mark.parametrize("cls", [MotionFlowMatcher, MotionDDPM, MotionAutoregressive])
+def test_latent_on_motion_adds_the_latent_to_every_motion_token_and_keeps_it_through_a_checkpoint(cls, data,
+                                                                                                 tmp_path):
+    model = cls(dataclasses.replace(TINY, latent_on_motion=True)).eval()
+    model.fit_normalizer(data)
+    x, z = torch.randn(3, TINY.horizon, 38), torch.randn(3, TINY.latent_dim)
+    t = torch.full((3,), 0.5) if model.time_mlp is not None else None
+    with torch.no_grad():
+        tokens, other = model.motion_tokens(x, z, t), model.motion_tokens(x, z.flip(0), t)
+        plain = model.motion_proj(x) + model.latent_mlp(z)[:, None]
+    assert not torch.allclose(tokens, other)  # every motion token reads the latent, not only the latent's token
+    if t is None:
+        torch.testing.assert_close(tokens, plain)
+    loaded = cls.load(model.save(tmp_path / "lom.safetensors"))
+    assert loaded.config.latent_on_motion and loaded.latent_mlp is not None
+    torch.testing.assert_close(loaded.motion_tokens(x, z, t), tokens)
+    paper = cls(TINY)  # the paper's conditioning: motion tokens that do not read the latent themselves
+    assert paper.latent_mlp is None
+    torch.testing.assert_close(paper.motion_tokens(x, z, t), paper.motion_tokens(x, z.flip(0), t))

@@ -189,6 +189,37 @@ def test_path_wander_starts_walks_off_straight_ahead_and_still_reaches_the_goal(
             synthesize(task, seed=0, path_wander_deg=bad)
 
 
+def test_circle_wobble_swells_and_shrinks_the_loop_and_still_goes_round():
+    """``circle_wobble`` varies the loop's radius within that fraction of it, back to the radius at the loop's end
+    (0 reproduces the default motion exactly); the item is then off square to the side while the loop goes on,
+    the motion stays plausible and the predicate passes; every task accepts it, out of range it is refused."""
+    import math
+
+    np.testing.assert_array_equal(synthesize("navigate_circle", seed=3, circle_wobble=0.0).clip.qpos,
+                                  synthesize("navigate_circle", seed=3).clip.qpos)
+    spreads = []
+    for seed in SEEDS[:3]:
+        motion = synthesize("navigate_circle", seed=seed, circle_wobble=0.25)
+        assert check_motion(motion.clip, motion.metadata).passed, seed
+        assert evaluate_task("navigate_circle", motion.clip, motion.metadata)["success"], seed
+        rel = motion.clip.root_pos[:, :2] - np.asarray(motion.metadata["item_position"])
+        radius, nominal = np.linalg.norm(rel, axis=1), motion.metadata["radius"]
+        swept = np.abs(np.unwrap(np.arctan2(rel[:, 1], rel[:, 0])))
+        swept = np.abs(swept - swept[np.argmin(np.abs(radius - nominal))])  # from where the approach meets the loop
+        on_loop = (swept > math.radians(10)) & (swept < math.radians(350))
+        assert 0.75 * nominal - 0.05 <= radius[on_loop].min() and radius[on_loop].max() <= 1.25 * nominal + 0.05
+        # the item's bearing from the robot's heading while on the loop: square to the side without the wobble
+        bearing = np.degrees(np.arctan2(-rel[:, 1], -rel[:, 0]) - motion.clip.heading)
+        spreads.append(np.ptp((bearing[on_loop] + 180) % 360 - 180))
+    assert max(spreads) > 20.0
+    synthesize("turn_left", seed=0, circle_wobble=0.2)  # no loop: accepted, nothing to wobble
+    for bad in (-0.1, 0.5):
+        with pytest.raises(ValueError, match="circle_wobble"):
+            synthesize("navigate_circle", seed=0, circle_wobble=bad)
+    assert math.isclose(synthesize("navigate_circle", seed=3).metadata["radius"],
+                        synthesize("navigate_circle", seed=3, circle_wobble=0.25).metadata["radius"])
+
+
 @pytest.mark.parametrize("seat_height", [0.3, 0.4])
 def test_sitting_down_and_standing_up_keep_the_centre_of_mass_over_the_feet_off_the_seat(seat_height):
     """A pelvis off the seat is carried by the feet alone: its centre of mass has to be above the soles, 2 cm

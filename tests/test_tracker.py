@@ -405,3 +405,29 @@ def test_a_tracker_is_refused_by_an_env_of_another_contract_naming_both():
         tracker.make_env(num_envs=1, anchor_observation="pose")
     td = tracker.make_env(num_envs=2).rollout(2, tracker.deterministic_student())
     assert td.shape == (2, 2)
+
+
+def test_the_pelvis_assist_falls_linearly_to_zero_over_its_frames_and_reaches_the_collectors_envs(tmp_path):
+    """``assist_frames=(first, last)``: scale 1 until ``first``, linear to 0 at ``last``; the trainer writes it into
+    a shared 0-d tensor that its envs read (here the sync collector's own env), logged per batch; bad schedules
+    are refused by name."""
+    from physiflow.motion import synthesize
+    from physiflow.motion.library import MotionLibrary
+    from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
+
+    config = TrackerTrainConfig(num_envs=2, steps_per_env=4, total_frames=16, collector="sync",
+                                world_every_minutes=0.0, assist_frames=(8, 24))
+    assert [config.assist_scale_at(f) for f in (0, 8, 16, 24, 40)] == [1.0, 1.0, 0.5, 0.0, 0.0]
+    assert TrackerTrainConfig().assist_scale_at(0) == 0.0  # no assist by default
+    library = MotionLibrary([synthesize("stand_up", seed=0).clip], with_bodies=False)
+    trainer = TrackerTrainer(library, config, tmp_path)
+    assert trainer.assist_scale.is_shared()  # an async collector's process reads the same memory
+    trainer.train()
+    assert trainer.frames == 16 and trainer.env.base_env.assist_scale == 0.5
+    logged = (tmp_path / "logs" / "ppo" / "scalars" / "assist_scale.csv").read_text().split()
+    assert [float(row.split(",")[1]) for row in logged] == [1.0, 1.0]  # each batch's scale, collected before
+    for bad in ((10, 10), (-1, 5)):
+        with pytest.raises(ValueError, match="assist_frames"):
+            TrackerTrainConfig(assist_frames=bad)
+    with pytest.raises(ValueError, match="assist_frames needs backend='mujoco'"):
+        TrackerTrainConfig(assist_frames=(0, 10), backend="warp", contacts="full", collector="sync")

@@ -221,3 +221,52 @@ def test_chosen_clips_and_partial_steps(clips):
     assert out["reward"][1] == 0 and out["reward"][0] != 0
     with pytest.raises(ValueError, match="clip_id must index the library's 2 clips"):
         env.reset(TensorDict({"clip_id": torch.tensor([[5], [0]])}, batch_size=[2]))
+
+
+def test_the_pelvis_assist_pulls_a_seated_clip_toward_its_reference_and_is_off_by_default():
+    """The assist's wrench in closed form (spring-dampers toward the next reference frame, on the clip with a seat
+    only); scale 0 applies nothing and clears what a previous step held; it lifts a seated robot that would not rise
+    by itself; out-of-range scales are refused."""
+    from tensordict import TensorDict
+
+    from physiflow.envs.tracking import PelvisAssist
+
+    stand_up = synthesize("stand_up", seed=0).clip
+    walk = synthesize("locomotion", seed=0).clip
+    quiet = DomainRandomization(push_velocity=0.0, observation_noise=0.0)
+    env = make_env("tracking", motions=[stand_up, walk], num_envs=2, random_start=False, randomization=quiet)
+    assert env.assist_scale == 0.0
+    td = env.reset(TensorDict({"clip_id": torch.tensor([[0], [1]])}, batch_size=[2]))
+    pelvis = env.physics.index.pelvis
+    env.step(td.set("action", torch.zeros(2, 29)))
+    assert not env.physics.datas[0].xfrc_applied[pelvis].any()  # off by default
+    env.assist_scale = 0.5
+    state = env._state()
+    a, t = PelvisAssist(), env.tracking
+    nxt = int(t.table.offset[0] + t.frame[0] + 1)
+    ref_q, ref_v = t.table.qpos[nxt], t.table.qvel[nxt]
+    force = a.stiffness * (ref_q[:3] - state["qpos"][0, :3]) + a.damping * (ref_v[:3] - state["qvel"][0, :3])
+    force = force * min(1.0, a.max_force / float(force.norm()))
+    wrench = t.assist_wrench(state, 0.5)
+    torch.testing.assert_close(wrench[0, :3], 0.5 * force)
+    assert (wrench[1] == 0).all()  # the walk has no seat
+    env.step(td.set("action", torch.zeros(2, 29)))
+    np.testing.assert_allclose(env.physics.datas[0].xfrc_applied[pelvis], wrench[0].numpy())
+    env.assist_scale = 0.0
+    env.step(td.set("action", torch.zeros(2, 29)))
+    assert not env.physics.datas[0].xfrc_applied[pelvis].any()  # cleared once the scale is back at 0
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="assist_scale must lie in"):
+            env.assist_scale = bad
+    with pytest.raises(ValueError, match=r"PelvisAssist\.stiffness"):
+        PelvisAssist(stiffness=-1.0)
+    errors = {}
+    for scale in (0.0, 1.0):  # zero residuals on the stand-up, with and without the assist
+        env = make_env("tracking", motions=[stand_up], num_envs=1, random_start=False, randomization=quiet)
+        env.assist_scale = scale
+        td, error = env.reset(), []
+        for _ in range(stand_up.num_frames - 1):
+            td = env.step(td.set("action", torch.zeros(1, 29)))["next"]
+            error.append(float(td["metrics", "body_pos_error_world_m"]))
+        errors[scale] = (float(np.mean(error)), float(np.max(error)))
+    assert errors[1.0][0] < 0.8 * errors[0.0][0] and errors[1.0][1] < errors[0.0][1], errors

@@ -142,6 +142,15 @@ class PhysicsBatch:
         for i, dv in zip(rows, velocity, strict=True):
             self.datas[i].qvel[0:2] += dv
 
+    def apply_pelvis_wrench(self, wrench) -> None:
+        """Hold the world force and torque ``[N, 6]`` (a tensor or an array) on every env's pelvis until the next
+        call (MuJoCo's ``xfrc_applied``; a reset clears it)."""
+        wrench = np.asarray(torch.as_tensor(wrench).cpu())
+        if wrench.shape != (len(self), 6):
+            raise ValueError(f"wrench must have shape [{len(self)}, 6], got {tuple(wrench.shape)}")
+        for d, w in zip(self.datas, wrench, strict=True):
+            d.xfrc_applied[self.index.pelvis] = w
+
     def set_targets(self, rows: np.ndarray, targets: np.ndarray) -> None:
         """PD targets ``[len(rows), 29]`` of the envs ``rows`` at the start of an episode; then, as dm_control's
         ``reset_context`` ends, the forward dynamics without actuation (the first step starts from its

@@ -67,9 +67,10 @@ def tracking_env(*, seed: int = 0, motions=None, **cfg) -> G1Environment:
 
 
 def batched_tracking_env(*, num_envs: int, seed: int = 0, motions=None, device: str | torch.device = "cpu",
-                         num_threads: int | None = None, backend: str = "mujoco", **cfg) -> TrackingEnv:
+                         num_threads: int | None = None, backend: str = "mujoco",
+                         assist_scale: torch.Tensor | None = None, **cfg) -> TrackingEnv:
     """The motion-tracking task for ``num_envs`` G1s as one TorchRL env (:class:`TrackingEnv`) on ``backend``
-    (``"mujoco"`` or ``"warp"``)."""
+    (``"mujoco"`` or ``"warp"``); ``assist_scale``: see :class:`TrackingEnv`."""
     config = _split_config(TrackingConfig, cfg)
     if backend == "warp" and config.contacts != "full":
         raise ValueError(f"contacts={config.contacts!r}: the warp backend randomises geom friction only, not the "
@@ -78,7 +79,7 @@ def batched_tracking_env(*, num_envs: int, seed: int = 0, motions=None, device: 
     # C MuJoCo: one model per env (randomisation writes per-env fields); Warp: one model, per-world fields
     models = [spec.compile() for _ in range(num_envs)] if backend == "mujoco" else [spec.compile()] * num_envs
     return TrackingEnv(models, _library(motions), config, seed=seed, device=device, num_threads=num_threads,
-                       backend=backend)
+                       backend=backend, assist_scale=assist_scale)
 
 
 def scene_env(*, seed: int = 0, motion_source=None, **cfg) -> G1Environment:

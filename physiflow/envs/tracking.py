@@ -58,8 +58,10 @@ from physiflow.motion.clip import MotionClip
 from physiflow.motion.library import MotionLibrary
 from physiflow.robot.conventions import (
     axis_angle_to_quat,
+    matrix_to_quat,
     matrix_yaw,
     quat_mul,
+    quat_to_axis_angle,
     quat_to_matrix,
     rot6d_to_matrix,
     yaw_to_matrix,
@@ -126,6 +128,31 @@ BEYONDMIMIC_START_NOISE = StartNoise(position=(0.05, 0.05, 0.01), orientation=(0
 
 
 @dataclass(frozen=True)
+class PelvisAssist:
+    """Gains of an assistive wrench on the pelvis toward the reference's pelvis, on clips with a seat only (the
+    transfers onto and off it): a training aid in the manner of assistive-force curricula. A spring-damper on the
+    position and one on the orientation (axis-angle), each saturated at its maximum norm; :class:`TrackingEnv`
+    applies it times its ``assist_scale``, which is 0 unless a trainer sets it (never at deployment)."""
+
+    stiffness: float = 600.0  # N/m on the pelvis position error
+    damping: float = 60.0  # N s/m on its velocity error
+    rotational_stiffness: float = 80.0  # N m/rad on the pelvis orientation error
+    rotational_damping: float = 8.0  # N m s/rad on its angular velocity error
+    max_force: float = 200.0  # N
+    max_torque: float = 60.0  # N m
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            if not getattr(self, f.name) >= 0:
+                raise ValueError(f"PelvisAssist.{f.name} must be >= 0, got {getattr(self, f.name)!r}")
+
+
+def _saturated(v: torch.Tensor, limit: float) -> torch.Tensor:
+    """``v [N, 3]`` scaled down where its norm exceeds ``limit``."""
+    return v * (limit / v.norm(dim=1, keepdim=True).clamp_min(limit))
+
+
+@dataclass(frozen=True)
 class TrackingConfig(ControlConfig):
     """Tracking task configuration (see the module docstring for observations)."""
 
@@ -147,6 +174,7 @@ class TrackingConfig(ControlConfig):
     hold_seconds: float = 0.0  # the episode runs this long past the clip's end, on its last frame held still
     start_noise: StartNoise = field(default_factory=StartNoise)
     rewards: TrackingRewards = field(default_factory=TrackingRewards)
+    assist: PelvisAssist = field(default_factory=PelvisAssist)  # its gains; applied only at TrackingEnv.assist_scale
 
     def __post_init__(self):
         super().__post_init__()
@@ -387,6 +415,7 @@ class TrackingBatch:
         self.action_scale = torch.as_tensor(joint_action_scale(
             action_scaling=config.action_scaling, action_scale=config.action_scale, pd_gains=config.pd_gains),
             device=self.device)  # [29]
+        self.seated_clip = torch.tensor([clip.seat is not None for clip in library.clips], device=self.device)
 
     def __len__(self) -> int:
         return len(self.randoms)
@@ -453,6 +482,22 @@ class TrackingBatch:
         next_frame = torch.minimum(self.frame + 1, self.table.length[self.clip_id] - 1)  # held at the end
         next_frame = self.table.offset[self.clip_id] + next_frame
         return self.table.qpos[next_frame, 7:] + self.action_scale.to(action.dtype) * action
+
+    def assist_wrench(self, state: dict[str, torch.Tensor], scale: float) -> torch.Tensor:
+        """``[N, 6]`` world force (N) and torque (N m) on the pelvis: :class:`PelvisAssist`'s spring-dampers toward
+        the reference's next frame times ``scale``, on the envs whose clip has a seat (zero on the others)."""
+        a, n = self.config.assist, len(self)
+        index = self.table.offset[self.clip_id] + torch.minimum(self.frame + 1, self.table.length[self.clip_id] - 1)
+        ref_qpos, ref_qvel = self.table.qpos[index], self.table.qvel[index]
+        qpos, qvel, rotation = state["qpos"], state["qvel"], state["pelvis_rotation"]
+        ref_rotation = quat_to_matrix(ref_qpos[:, 3:7])
+        force = a.stiffness * (ref_qpos[:, :3] - qpos[:, :3]) + a.damping * (ref_qvel[:, :3] - qvel[:, :3])
+        error = quat_to_axis_angle(matrix_to_quat(ref_rotation @ rotation.transpose(1, 2)))  # world frame
+        spin = (rotation @ qvel[:, 3:6, None])[..., 0]  # the free joint's angular velocity is in the body frame
+        ref_spin = (ref_rotation @ ref_qvel[:, 3:6, None])[..., 0]
+        torque = a.rotational_stiffness * error + a.rotational_damping * (ref_spin - spin)
+        wrench = torch.cat([_saturated(force, a.max_force), _saturated(torque, a.max_torque)], dim=1)
+        return scale * self.seated_clip[self.clip_id].reshape(n, 1).to(wrench.dtype) * wrench
 
     def advance(self, rows: torch.Tensor | None = None) -> None:
         """Move the envs ``rows`` (default: all) to their next reference frame."""

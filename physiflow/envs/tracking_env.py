@@ -51,11 +51,13 @@ class TrackingEnv(EnvBase):
         backend: ``"mujoco"`` (a :class:`~physiflow.envs.batch.PhysicsBatch`: one C MuJoCo model and data per
             env, stepped on threads) or ``"warp"`` (a :class:`~physiflow.envs.warp_batch.WarpPhysicsBatch`: one
             MuJoCo Warp model and data with ``nworld = N`` on ``device``; the ``warp`` extra).
+        assist_scale: a 0-d tensor that holds :attr:`assist_scale` (default: a new one at 0); a trainer whose
+            collector runs the env in another process passes one in shared memory and sets it from its own.
     """
 
     def __init__(self, models: Sequence[mujoco.MjModel], library: MotionLibrary, config: TrackingConfig, *,
                  seed: int = 0, device: str | torch.device = "cpu", num_threads: int | None = None,
-                 backend: str = "mujoco"):
+                 backend: str = "mujoco", assist_scale: torch.Tensor | None = None):
         super().__init__(device=device, batch_size=torch.Size([len(models)]))
         self.config = config
         self.randoms = [np.random.RandomState(seed + i) for i in range(len(models))]
@@ -77,11 +79,29 @@ class TrackingEnv(EnvBase):
         self._make_specs()
         self._last: TensorDict | None = None
         self._flags = torch.zeros(len(models), 2, 1, dtype=torch.bool, device=self.device)  # terminated, truncated
+        self._assist = torch.zeros((), dtype=torch.float64) if assist_scale is None else assist_scale
+        self._assisted = False
+        self.assist_scale = float(self._assist)  # checked
         self.last_outputs = None  # the TrackingStep (float64) of the last step or reset, before divergence handling
 
     @property
     def library(self) -> MotionLibrary:
         return self.tracking.library
+
+    @property
+    def assist_scale(self) -> float:
+        """How much of :class:`~physiflow.envs.tracking.PelvisAssist`'s wrench pulls the pelvis toward the
+        reference on clips with a seat, in [0, 1]: 0 (the default, and the deployed task) applies none. A
+        training aid that a trainer anneals to 0 (``TrackerTrainConfig.assist_frames``); C MuJoCo only."""
+        return float(self._assist)
+
+    @assist_scale.setter
+    def assist_scale(self, scale: float) -> None:
+        if not 0.0 <= scale <= 1.0:
+            raise ValueError(f"assist_scale must lie in [0, 1], got {scale!r}")
+        if scale > 0 and self.backend != "mujoco":
+            raise ValueError(f"assist_scale > 0 needs the 'mujoco' backend, this env runs on {self.backend!r}")
+        self._assist.fill_(float(scale))
 
     def _make_specs(self) -> None:
         n, sizes = self.batch_size, observation_sizes(self.config)
@@ -172,6 +192,12 @@ class TrackingEnv(EnvBase):
         targets = self.tracking.targets(action)
         applied, pushed, kicks = self.control.act(targets, action, self._times(), rows=rows_np)
         self.physics.kick(pushed, kicks)
+        scale = float(self._assist)
+        if scale > 0 or self._assisted:
+            if self.backend != "mujoco":
+                raise ValueError(f"assist_scale > 0 needs the 'mujoco' backend, this env runs on {self.backend!r}")
+            self.physics.apply_pelvis_wrench(self.tracking.assist_wrench(self._state(), scale))
+            self._assisted = scale > 0  # once more after it ends: that clears the last wrench
         self.tracking.advance(rows)
         diverged = self.physics.step(applied, rows_np)
         diverged &= stepping.cpu().numpy()

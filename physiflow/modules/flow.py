@@ -71,6 +71,9 @@ class MotionGeneratorConfig:
     # (1 s planned), so that where the motion goes within a chunk depends on the intent and not on the pose alone.
     # ``forward`` returns the 50 Hz chunk [H * frame_stride, 38] (interpolate_tokens); ``sample`` the tokens
     frame_stride: int = 1
+    # False: the paper's conditioning, the latent as one token that the motion tokens may attend to; True: an MLP of
+    # the latent is also added to every motion token (as the time embedding is), so no chunk can leave it out
+    latent_on_motion: bool = False
 
     def __post_init__(self):
         if self.frame_stride < 1:
@@ -288,6 +291,8 @@ class _GemmaMotionBackbone(nn.Module):
         self.state_proj = nn.Linear(config.state_dim, d)
         self.context_proj = nn.Linear(config.state_dim, d) if config.context_frames else None
         self.motion_proj = nn.Linear(config.state_dim, d)
+        self.latent_mlp = (nn.Sequential(nn.Linear(config.latent_dim, d), nn.SiLU(), nn.Linear(d, d))
+                           if config.latent_on_motion else None)
         time_dim = config.time_embed_dim
         self.time_mlp = nn.Sequential(nn.Linear(time_dim, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
         self.token_mix = nn.Sequential(nn.Linear(2 * d, d), nn.SiLU(), nn.Linear(d, d)) if timed else None
@@ -317,8 +322,12 @@ class _GemmaMotionBackbone(nn.Module):
             return tokens
         return torch.cat([tokens, self.context_proj(self.normalizer.context(previous, state))], dim=1)
 
-    def motion_tokens(self, x: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
+    def motion_tokens(self, x: torch.Tensor, z: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
+        """``[B, K, D]`` tokens of normalised motion frames ``x [B, K, 38]`` under latent ``z [B, latent_dim]`` (added
+        to each with ``latent_on_motion``) at flow or diffusion times ``t [B]`` (timed generators only)."""
         tokens = self.motion_proj(x)
+        if self.latent_mlp is not None:
+            tokens = tokens + self.latent_mlp(z)[:, None]
         if self.time_mlp is None:
             return tokens
         time = self.time_mlp(sinusoidal_embedding(t, self.config.time_embed_dim))[:, None].expand_as(tokens)
@@ -338,6 +347,7 @@ class _GemmaMotionBackbone(nn.Module):
         raw.setdefault("context_frames", 0)  # and those from before motion context, the paper's tokens
         raw.setdefault("frame_stride", 1)  # and those from before strided tokens, consecutive frames
         raw.setdefault("guidance_scale", 1.0)  # and those from before guidance, the conditional model alone
+        raw.setdefault("latent_on_motion", False)  # and those from before it, the latent as one token only
         return load_weights(cls(config_from_dict(MotionGeneratorConfig, raw, source=path)), path).to(device).eval()
 
     def as_module(self, *, in_keys=None, out_keys=("motion_chunk",)) -> TensorDictModule:
@@ -414,7 +424,7 @@ class MotionFlowMatcher(_GemmaMotionBackbone):
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, z: torch.Tensor, state: torch.Tensor,
                  previous: torch.Tensor | None = None) -> torch.Tensor:
         """Velocity field ``[B, H, 38]`` at normalised noisy motion ``x_t [B, H, 38]`` and times ``t [B]``."""
-        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(x_t, t)], dim=1)
+        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(x_t, z, t)], dim=1)
         v = self.head(self.encode(embeds)[:, self.config.prefix_length :])
         return self.normalizer.project_frames(v) if self.config.noise_prior_rank is not None else v
 
@@ -502,7 +512,7 @@ class MotionDDPM(_GemmaMotionBackbone):
                 previous: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted noise ``[B, H, 38]`` at step ``k [B]`` (integer, 0 = least noisy)."""
         t = (k.float() + 1) / self.diffusion_steps
-        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(x_k, t)], dim=1)
+        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(x_k, z, t)], dim=1)
         return self.head(self.encode(embeds)[:, self.config.prefix_length :])
 
     def sample(self, z: torch.Tensor, state: torch.Tensor, previous: torch.Tensor | None = None, *,
@@ -567,7 +577,7 @@ class MotionAutoregressive(_GemmaMotionBackbone):
                                previous: torch.Tensor | None = None) -> torch.Tensor:
         """Normalised predictions ``[B, H, 38]`` of every frame from the true previous frames (training)."""
         target = self.normalizer.motion(motion, state)
-        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(target[:, :-1])], dim=1)
+        embeds = torch.cat([self.prefix(z, state, previous), self.motion_tokens(target[:, :-1], z)], dim=1)
         return self.head(self.run(embeds).last_hidden_state[:, self.config.prefix_length - 1 :])
 
     @torch.no_grad()
@@ -579,7 +589,7 @@ class MotionAutoregressive(_GemmaMotionBackbone):
         frame = self.head(out.last_hidden_state[:, -1:])
         frames = [frame]
         for _ in range(self.config.horizon - 1):
-            out = self.run(self.motion_tokens(frame), cache=out.cache, use_cache=True)
+            out = self.run(self.motion_tokens(frame, z), cache=out.cache, use_cache=True)
             frame = self.head(out.last_hidden_state[:, -1:])
             frames.append(frame)
         return self.normalizer.motion_inverse(torch.cat(frames, dim=1), state)

@@ -30,10 +30,14 @@ from physiflow.trainers.intent import encode_samples
 from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
 
 
-def synthesized_task_motions(seeds: int, *, wander_deg: float = 40.0, first_seed: int = 0) -> list:
+def synthesized_task_motions(seeds: int, *, wander_deg: float = 40.0, circle_wobble: float = 0.0,
+                             first_seed: int = 0) -> list:
     """``seeds`` motions per task (synthesizer seeds ``first_seed ...``); every other walk starts off the goal's
-    direction (within ``wander_deg``), so that turning toward a goal that is not ahead is in the data."""
-    return [synthesize(task, seed=s, path_wander_deg=wander_deg if s % 2 else 0.0)
+    direction (within ``wander_deg``), so that turning toward a goal that is not ahead is in the data, and every
+    other loop around an item swells and shrinks by up to ``circle_wobble`` of its radius, so that going on round
+    with the item off square is too."""
+    odd = {"path_wander_deg": wander_deg, "circle_wobble": circle_wobble}
+    return [synthesize(task, seed=s, **(odd if s % 2 else {}))
             for task in tqdm(TASKS, desc="synthesize") for s in range(first_seed, first_seed + seeds)]
 
 

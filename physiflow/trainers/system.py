@@ -80,6 +80,7 @@ class SystemTrainingConfig:
     flow_frame_stride: int = 1  # MotionGeneratorConfig.frame_stride (1: the paper's consecutive frames; 5: 1 s planned)
     flow_latent_dropout: float = 0.0  # MotionChunkLoss.latent_dropout of stage 3 (the null latent guidance uses)
     flow_guidance: float = 1.0  # MotionGeneratorConfig.guidance_scale (1: the conditional model alone)
+    flow_latent_on_motion: bool = False  # MotionGeneratorConfig.latent_on_motion (False: the paper's latent token only)
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
     flow_noise_joints: float = 0.02  # StateNoise of stages 3 and 4 (rad, m, rad; all 0 = off, the paper's)
     flow_noise_height: float = 0.01
@@ -199,7 +200,8 @@ def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tupl
     flow = MotionFlowMatcher(dataclasses.replace(sizes, latent_dim=data["z_vl"].shape[-1],
                                                  context_frames=config.flow_context_frames,
                                                  frame_stride=config.flow_frame_stride,
-                                                 guidance_scale=config.flow_guidance))
+                                                 guidance_scale=config.flow_guidance,
+                                                 latent_on_motion=config.flow_latent_on_motion))
     noise = config.state_noise()
     flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
     loss = FlowMatchingLoss(flow, state_noise=noise, context_dropout=config.flow_context_dropout,

@@ -31,7 +31,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tqdm import tqdm
 
 from physiflow.envs import DomainRandomization, TrackingConfig, make_env
-from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE, StartNoise, TrackingRewards
+from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE, PelvisAssist, StartNoise, TrackingRewards
 from physiflow.losses.common import total_loss
 from physiflow.losses.tracking import LinearSchedule, TrackingPPOBCLoss, asymmetric_ppo_loss, teacher_ppo_loss
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
@@ -95,6 +95,10 @@ class TrackerTrainConfig:
     contacts: str = "pairs"  # training physics: explicit contact pairs (physiflow.envs.contacts); evaluation: full
     solver: str = "fast"  # training physics: few solver iterations; evaluation: the model's
     init_log_std: float = -2.3  # initial exploration std exp(-2.3) = 0.1 of each joint's action range
+    # an assistive wrench on the pelvis toward the reference on clips with a seat (PelvisAssist, a training aid):
+    # (first, last) frames; its scale is 1 until `first` and falls linearly to 0 at `last`. None: no assist
+    assist_frames: tuple[int, int] | None = None
+    assist: PelvisAssist = field(default_factory=PelvisAssist)
     world_every_minutes: float = 10.0  # a nine-task ground-truth-motion evaluation in physics this often (0: off)
     world_episodes: int = 1  # episodes per task of that evaluation (fixed seeds)
     world_seed: int = 1000
@@ -110,6 +114,20 @@ class TrackerTrainConfig:
             raise ValueError(f"contacts={self.contacts!r} with backend='warp': the warp backend randomises geom "
                              "friction only, not the explicit pairs'; use contacts='full'")
         self.task_config()  # an unknown gain scheme or action scaling is named here, before any env is built
+        if self.assist_frames is not None:
+            first, last = self.assist_frames
+            if not 0 <= first < last:
+                raise ValueError(f"assist_frames must be (first, last) frames with 0 <= first < last, got "
+                                 f"{self.assist_frames!r}")
+            if self.backend != "mujoco":
+                raise ValueError(f"assist_frames needs backend='mujoco', got {self.backend!r}")
+
+    def assist_scale_at(self, frames: int) -> float:
+        """The pelvis assist's scale after ``frames`` training frames (:attr:`assist_frames`)."""
+        if self.assist_frames is None:
+            return 0.0
+        first, last = self.assist_frames
+        return min(1.0, max(0.0, (last - frames) / (last - first)))
 
     @classmethod
     def paper(cls, **overrides) -> TrackerTrainConfig:
@@ -129,7 +147,8 @@ class TrackerTrainConfig:
         return {"timestep": self.timestep, "randomization": self.randomization, "hold_seconds": self.hold_seconds,
                 "anchor_observation": self.anchor_observation, "start_noise": self.start_noise,
                 "pd_gains": self.pd_gains, "action_scaling": self.action_scaling, "rewards": self.rewards,
-                "max_anchor_drift": self.max_anchor_drift, "contacts": self.contacts, "solver": self.solver}
+                "max_anchor_drift": self.max_anchor_drift, "contacts": self.contacts, "solver": self.solver,
+                "assist": self.assist}
 
     def task_config(self) -> TrackingConfig:
         """The tracking task trained on."""
@@ -156,7 +175,9 @@ class TrackerTrainer:
         self.config, self.library, self.eval_library = config, library, eval_library
         self.out_dir = Path(out_dir)
         torch.manual_seed(config.seed)
-        self.env = training_env(library, config, config.seed)
+        # the pelvis assist's scale, in shared memory: the collector's envs read it in their process
+        self.assist_scale = torch.zeros((), dtype=torch.float64).share_memory_()
+        self.env = training_env(library, config, config.seed, assist_scale=self.assist_scale)
         fresh = TrackerConfig.for_task(config.task_config(), init_log_std=config.init_log_std)
         self.tracker = (tracker or MotionTracker(fresh)).to(config.device)
         self.tracker.check_task(config.task_config())
@@ -179,7 +200,8 @@ class TrackerTrainer:
         seed = c.seed + self.iteration
         self._weight_sync = SharedMemWeightSyncScheme(atomic=True)
         return AsyncCollector(training_env, self.actor, frames_per_batch=c.frames_per_batch, total_frames=total_frames,
-                              create_env_kwargs={"library": self.library, "config": c, "seed": seed},
+                              create_env_kwargs={"library": self.library, "config": c, "seed": seed,
+                                                 "assist_scale": self.assist_scale},
                               weight_sync_schemes={"policy": self._weight_sync})
 
     def _shutdown(self, collector) -> None:
@@ -276,6 +298,7 @@ class TrackerTrainer:
         """Train until ``total_frames`` (or ``max_minutes`` of wall time); returns the last log row."""
         c = self.config
         remaining = max(c.total_frames - self.frames, c.frames_per_batch)
+        self.assist_scale.fill_(c.assist_scale_at(self.frames))
         collector = self._make_collector(remaining)
         start, self.iteration_ends = time.perf_counter(), []
         self._last_world = start
@@ -301,6 +324,9 @@ class TrackerTrainer:
             collector.update_policy_weights_()
             self.iteration += 1
             self.frames += batch.numel()
+            if c.assist_frames is not None:
+                row["assist_scale"] = float(self.assist_scale)  # the scale this batch was collected under
+                self.assist_scale.fill_(c.assist_scale_at(self.frames))
             now = time.perf_counter()
             self.iteration_ends.append(now)
             row.update(episode, frames=self.frames, lr=self.optimizer.param_groups[0]["lr"],
@@ -459,12 +485,14 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, str])
     return {"state": dict(sorted(state.items())), "param_groups": json.loads(meta["param_groups"])}
 
 
-def training_env(library: MotionLibrary, config: TrackerTrainConfig, seed: int) -> TransformedEnv:
+def training_env(library: MotionLibrary, config: TrackerTrainConfig, seed: int,
+                 assist_scale: torch.Tensor | None = None) -> TransformedEnv:
     """The batched tracking env of stage 1 (``config.num_envs`` envs, training physics, domain randomisation),
-    with the episode return (``"episode_reward"``) and ``"step_count"``. A module-level function, so that a
-    collector process can build it."""
+    with the episode return (``"episode_reward"``) and ``"step_count"``; ``assist_scale``: the 0-d tensor its
+    pelvis assist reads (:class:`~physiflow.envs.TrackingEnv`). A module-level function, so that a collector
+    process can build it."""
     env = make_env("tracking", num_envs=config.num_envs, seed=seed, motions=library, backend=config.backend,
-                   device=config.device, **config.task_kwargs())
+                   device=config.device, assist_scale=assist_scale, **config.task_kwargs())
     return TransformedEnv(env, RewardSum(in_keys=["reward"], out_keys=["episode_reward"])).append_transform(
         StepCounter())
 

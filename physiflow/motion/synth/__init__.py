@@ -110,6 +110,26 @@ def _path_heading(rng, p) -> float:
     return math.radians(rng.uniform(-wander, wander)) if wander > 0 else 0.0
 
 
+def check_circle_wobble(wobble: float, *, name: str = "circle_wobble") -> float:
+    """``wobble`` if it is a valid ``circle_wobble`` (in [0, 0.5)), else a ``ValueError`` naming ``name``."""
+    if not 0.0 <= wobble < 0.5:
+        raise ValueError(f"{name} must lie in [0, 0.5) (a fraction of the radius), got {wobble!r}")
+    return wobble
+
+
+def _circle_path(rng, p, item: np.ndarray, radius: float, start_angle: float, direction: int) -> np.ndarray:
+    """``[73, 2]``: one loop around ``item`` from ``start_angle`` (rad) in ``direction`` (+1 counter-clockwise),
+    at ``radius``; with ``circle_wobble`` the radius swells and shrinks ``k`` times (1-3) along the loop by up to
+    that fraction, coming back to ``radius`` at its end, so that the item is not always square to the side."""
+    wobble = check_circle_wobble(float(p.pop("circle_wobble", 0.0)))
+    swept = np.linspace(0.0, 2 * math.pi, 73)
+    radii = np.full_like(swept, radius)
+    if wobble > 0:
+        radii *= 1.0 + rng.uniform(-wobble, wobble) * np.sin(int(rng.integers(1, 4)) * swept)
+    angles = start_angle + direction * swept
+    return item + radii[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+
+
 def _face(builder: MotionBuilder, point: np.ndarray) -> None:
     c = builder.center
     builder.turn_in_place(_wrap(math.atan2(point[1] - c[1], point[0] - c[0]) - c[2]))
@@ -176,8 +196,7 @@ def _navigate_circle(rng, p):
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), approach), face_path=False)
     b.turn_in_place(_wrap(start_angle + direction * math.pi / 2 - b.center[2]))
-    angles = start_angle + direction * np.linspace(0.0, 2 * math.pi, 73)
-    b.walk_path(item + radius * np.stack([np.cos(angles), np.sin(angles)], axis=1), face_path=False)
+    b.walk_path(_circle_path(rng, p, item, radius, start_angle, direction), face_path=False)
     _face(b, item)
     b.idle(rng.uniform(0.4, 0.8))
     meta = {"item_position": item.tolist(), "radius": radius, "direction": direction,
@@ -264,6 +283,7 @@ def plan_motion(task: str, *, seed: int, **params: Any) -> PlannedMotion:
     words = {"color": str(p.pop("color", rng.choice(COLORS))), "item": str(p.pop("item", rng.choice(ITEMS)))}
     builder, meta = SYNTHESIZERS[task](rng, p)
     p.pop("path_wander_deg", None)  # a task without a walk to a goal has no path to wander
+    check_circle_wobble(float(p.pop("circle_wobble", 0.0)))  # nor one without a circle a loop to wobble
     if p:
         raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
     words["side"] = meta.get("side", "")
@@ -281,7 +301,9 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     ``seat_height``, ``radius``, ``direction``, ``distance``, ``turn_angle``, ``side``, ``color``, ``item``;
     ``path_wander_deg`` (every task; default 0) lets the walks to a goal (the four navigation tasks) start along a
     heading drawn within that many degrees of straight ahead (a training-data option: mid-walk the goal is then
-    not always ahead, so only the views can say where it is).
+    not always ahead, so only the views can say where it is); ``circle_wobble`` (every task; default 0) lets the loop
+    of ``navigate_circle`` swell and shrink by up to that fraction of its radius (a training-data option: the
+    item is then not always square to the side while the loop goes on).
     Unknown parameters raise a ``ValueError``.
     """
     planned = plan_motion(task, seed=seed, **params)
@@ -295,5 +317,5 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
 
 
 __all__ = ["COLORS", "ITEMS", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "PlannedMotion", "SynthesisError",
-           "SynthesizedMotion", "check_path_wander", "navigation_target", "plan_motion", "synthesize",
-           "synthesizer"]
+           "SynthesizedMotion", "check_circle_wobble", "check_path_wander", "navigation_target", "plan_motion",
+           "synthesize", "synthesizer"]
