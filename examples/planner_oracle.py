@@ -159,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frame-stride", type=int, default=1, help="MotionGeneratorConfig.frame_stride")
     parser.add_argument("--latent-dropout", type=float, default=0.0, help="FlowMatchingLoss.latent_dropout")
+    parser.add_argument("--latent-noise", type=float, default=0.0, help="FlowMatchingLoss.latent_noise (std)")
     parser.add_argument("--guidance", type=float, nargs="+", default=[1.0], help="guidance scales to evaluate")
     parser.add_argument("--progress", action="store_true",
                         help="condition on the task's progress too (task_oracle(progress=True): heading turned, "
@@ -183,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
                                       flow_frame_stride=args.frame_stride, flow_latent_dropout=args.latent_dropout,
                                       flow_context_frames=args.context_frames,
                                       flow_latent_on_motion=args.latent_on_motion,
+                                      flow_latent_noise=args.latent_noise,
                                       finetune_steps=0)
         motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg,
                                            circle_wobble=args.circle_wobble)

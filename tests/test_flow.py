@@ -593,3 +593,28 @@ def test_latent_on_motion_adds_the_latent_to_every_motion_token_and_keeps_it_thr
     paper = cls(TINY)  # the paper's conditioning: motion tokens that do not read the latent themselves
     assert paper.latent_mlp is None
     torch.testing.assert_close(paper.motion_tokens(x, z, t), paper.motion_tokens(x, z.flip(0), t))
+
+
+def test_latent_noise_perturbs_the_training_latents_only(data):
+    """``latent_noise``: Gaussian noise of that std on every latent in training, none in evaluation; negative
+    values are refused by name."""
+    flow = MotionFlowMatcher(TINY)
+    flow.fit_normalizer(data)
+    seen = []
+    velocity = flow.velocity
+
+    def spy(x_t, t, z, state, previous=None):
+        seen.append(z.clone())
+        return velocity(x_t, t, z, state, previous)
+
+    flow.velocity = spy
+    loss = FlowMatchingLoss(flow, latent_noise=0.5)
+    batch = _batch(data, 64)
+    loss(batch)
+    offset = seen[-1] - batch["z_vl"]
+    assert abs(float(offset.std()) - 0.5) < 0.05 and abs(float(offset.mean())) < 0.05
+    loss.eval()
+    loss(batch)
+    torch.testing.assert_close(seen[-1], batch["z_vl"])
+    with pytest.raises(ValueError, match="latent_noise"):
+        FlowMatchingLoss(flow, latent_noise=-0.1)

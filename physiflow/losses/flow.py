@@ -87,7 +87,9 @@ class MotionChunkLoss(LossModule):
     share of training samples whose frame before the state is replaced by the state itself (at rest, as at an
     episode's start), so that a motion-context model cannot rely on copying the velocity alone.
     ``latent_dropout``: the share of training samples whose latent is replaced by zeros, the null latent that
-    classifier-free guidance contrasts with (``MotionGeneratorConfig.guidance_scale``)."""
+    classifier-free guidance contrasts with (``MotionGeneratorConfig.guidance_scale``). ``latent_noise``: the
+    standard deviation of Gaussian noise added to every training latent (its own units; before the dropout), so
+    that the motion a latent decides does not hang on its exact value, as an intent's estimate will not have it."""
 
     @dataclass
     class _AcceptedKeys:
@@ -105,15 +107,18 @@ class MotionChunkLoss(LossModule):
     out_keys: tuple[str, ...] = ()  # what forward returns (each subclass)
 
     def __init__(self, model, *, state_noise: StateNoise | None = None, context_dropout: float = 0.0,
-                 latent_dropout: float = 0.0):
+                 latent_dropout: float = 0.0, latent_noise: float = 0.0):
         super().__init__()
         for name, share in (("context_dropout", context_dropout), ("latent_dropout", latent_dropout)):
             if not 0.0 <= share <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {share}")
+        if not latent_noise >= 0.0:
+            raise ValueError(f"latent_noise must be >= 0, got {latent_noise}")
         if context_dropout and not model.config.context_frames:
             raise ValueError("context_dropout needs a model with motion context (context_frames > 0)")
         self.model = model
         self.state_noise, self.context_dropout, self.latent_dropout = state_noise, context_dropout, latent_dropout
+        self.latent_noise = latent_noise
 
     @property
     def in_keys(self) -> list:
@@ -138,6 +143,8 @@ class MotionChunkLoss(LossModule):
         if self.training and self.state_noise is not None and self.state_noise.enabled:
             state, motion, previous = perturb_state(state, motion, self.state_noise, previous=previous)
         z = td.get(k.z_vl)
+        if self.training and self.latent_noise > 0:
+            z = z + self.latent_noise * torch.randn_like(z)
         if self.training and self.latent_dropout > 0:
             dropped = torch.rand(z.shape[0], device=z.device) < self.latent_dropout
             z = torch.where(dropped[:, None], torch.zeros_like(z), z)
@@ -155,9 +162,9 @@ class FlowMatchingLoss(MotionChunkLoss):
     out_keys = ("loss_flow", "t_mean", "target_rms")
 
     def __init__(self, model, *, alpha: float = 1.5, beta: float = 1.0, state_noise: StateNoise | None = None,
-                 context_dropout: float = 0.0, latent_dropout: float = 0.0):
+                 context_dropout: float = 0.0, latent_dropout: float = 0.0, latent_noise: float = 0.0):
         super().__init__(model, state_noise=state_noise, context_dropout=context_dropout,
-                         latent_dropout=latent_dropout)
+                         latent_dropout=latent_dropout, latent_noise=latent_noise)
         self.time_distribution = torch.distributions.Beta(torch.tensor(alpha), torch.tensor(beta))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

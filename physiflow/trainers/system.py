@@ -80,6 +80,7 @@ class SystemTrainingConfig:
     flow_frame_stride: int = 1  # MotionGeneratorConfig.frame_stride (1: the paper's consecutive frames; 5: 1 s planned)
     flow_latent_dropout: float = 0.0  # MotionChunkLoss.latent_dropout of stage 3 (the null latent guidance uses)
     flow_guidance: float = 1.0  # MotionGeneratorConfig.guidance_scale (1: the conditional model alone)
+    flow_latent_noise: float = 0.0  # MotionChunkLoss.latent_noise of stage 3 (std, the latent's units; 0: off)
     flow_latent_on_motion: bool = False  # MotionGeneratorConfig.latent_on_motion (False: the paper's latent token only)
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
     flow_noise_joints: float = 0.02  # StateNoise of stages 3 and 4 (rad, m, rad; all 0 = off, the paper's)
@@ -205,7 +206,7 @@ def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tupl
     noise = config.state_noise()
     flow.fit_normalizer(perturbed_samples(data, noise, seed=config.seed) if noise.enabled else data)
     loss = FlowMatchingLoss(flow, state_noise=noise, context_dropout=config.flow_context_dropout,
-                            latent_dropout=config.flow_latent_dropout)
+                            latent_dropout=config.flow_latent_dropout, latent_noise=config.flow_latent_noise)
     curve = train_generator(loss, data, steps=config.flow_steps, batch_size=config.batch_size, seed=config.seed,
                             logger=logger, desc=f"flow{suffix}")
     return flow, curve
