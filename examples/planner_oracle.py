@@ -156,6 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wander-deg", type=float, default=40.0)
     parser.add_argument("--circle-wobble", type=float, default=0.0,
                         help="every other training loop swells and shrinks by up to this fraction of its radius")
+    parser.add_argument("--approach-miss", type=float, default=0.0,
+                        help="every other training walk to a chair or a circled item ends up to this far (m) off "
+                             "its spot and shuffles onto it")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frame-stride", type=int, default=1, help="MotionGeneratorConfig.frame_stride")
     parser.add_argument("--latent-dropout", type=float, default=0.0, help="FlowMatchingLoss.latent_dropout")
@@ -187,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                                       flow_latent_noise=args.latent_noise,
                                       finetune_steps=0)
         motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg,
-                                           circle_wobble=args.circle_wobble)
+                                           circle_wobble=args.circle_wobble, approach_miss_m=args.approach_miss)
         flow, _ = oracle_flow_stage(motions, config, logger, progress=args.progress)
         flow.save(args.out / "oracle_flow.safetensors")
     else:

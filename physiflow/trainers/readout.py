@@ -31,12 +31,13 @@ from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
 
 
 def synthesized_task_motions(seeds: int, *, wander_deg: float = 40.0, circle_wobble: float = 0.0,
-                             first_seed: int = 0) -> list:
+                             approach_miss_m: float = 0.0, first_seed: int = 0) -> list:
     """``seeds`` motions per task (synthesizer seeds ``first_seed ...``); every other walk starts off the goal's
-    direction (within ``wander_deg``), so that turning toward a goal that is not ahead is in the data, and every
-    other loop around an item swells and shrinks by up to ``circle_wobble`` of its radius, so that going on round
-    with the item off square is too."""
-    odd = {"path_wander_deg": wander_deg, "circle_wobble": circle_wobble}
+    direction (within ``wander_deg``), so that turning toward a goal that is not ahead is in the data, every other
+    loop around an item swells and shrinks by up to ``circle_wobble`` of its radius, so that going on round with
+    the item off square is too, and every other walk to a chair or a circled item ends up to ``approach_miss_m``
+    off its spot and shuffles onto it."""
+    odd = {"path_wander_deg": wander_deg, "circle_wobble": circle_wobble, "approach_miss_m": approach_miss_m}
     return [synthesize(task, seed=s, **(odd if s % 2 else {}))
             for task in tqdm(TASKS, desc="synthesize") for s in range(first_seed, first_seed + seeds)]
 

@@ -117,6 +117,26 @@ def check_circle_wobble(wobble: float, *, name: str = "circle_wobble") -> float:
     return wobble
 
 
+def check_approach_miss(metres: float, *, name: str = "approach_miss_m") -> float:
+    """``metres`` if it is a valid ``approach_miss_m`` (in [0, 0.5)), else a ``ValueError`` naming ``name``."""
+    if not 0.0 <= metres < 0.5:
+        raise ValueError(f"{name} must lie in [0, 0.5) metres, got {metres!r}")
+    return metres
+
+
+def _walk_to(b: MotionBuilder, rng, p, end: np.ndarray) -> None:
+    """Walk from the origin to ``end [2]`` (:func:`_path_heading`'s start); with ``approach_miss_m`` the walk ends
+    up to that far off it (uniform in the disc) and a shuffle (:meth:`MotionBuilder.step_to`) corrects it."""
+    miss = check_approach_miss(float(p.pop("approach_miss_m", 0.0)))
+    offset = np.zeros(2)
+    if miss > 0:
+        angle, radius = rng.uniform(0.0, 2 * math.pi), miss * math.sqrt(rng.uniform())
+        offset = radius * np.array([math.cos(angle), math.sin(angle)])
+    b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), end + offset), face_path=False)
+    if miss > 0:
+        b.step_to(end)
+
+
 def _circle_path(rng, p, item: np.ndarray, radius: float, start_angle: float, direction: int) -> np.ndarray:
     """``[73, 2]``: one loop around ``item`` from ``start_angle`` (rad) in ``direction`` (+1 counter-clockwise),
     at ``radius``; with ``circle_wobble`` the radius swells and shrinks ``k`` times (1-3) along the loop by up to
@@ -177,7 +197,7 @@ def _navigate_sit(rng, p):
     seat_xy = np.asarray(p.pop("seat_position", chair_center), dtype=float)
     stand_xy = seat_xy + SEAT_TRANSFER_BACK * np.array([math.cos(chair_yaw), math.sin(chair_yaw)])
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
-    b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), stand_xy), face_path=False)
+    _walk_to(b, rng, p, stand_xy)
     b.turn_in_place(_wrap(chair_yaw - b.center[2]))
     b.sit_down(seat, seconds=rng.uniform(1.6, 2.4)).idle(rng.uniform(0.5, 1.0))
     meta = {"seat_position": seat_xy.tolist(), "seat_height": seat, "chair_yaw": chair_yaw,
@@ -194,7 +214,7 @@ def _navigate_circle(rng, p):
     start_angle = math.atan2(-item[1], -item[0])
     approach = item + radius * np.array([math.cos(start_angle), math.sin(start_angle)])
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
-    b.walk_path(_bezier(np.zeros(2), _path_heading(rng, p), approach), face_path=False)
+    _walk_to(b, rng, p, approach)
     b.turn_in_place(_wrap(start_angle + direction * math.pi / 2 - b.center[2]))
     b.walk_path(_circle_path(rng, p, item, radius, start_angle, direction), face_path=False)
     _face(b, item)
@@ -284,6 +304,7 @@ def plan_motion(task: str, *, seed: int, **params: Any) -> PlannedMotion:
     builder, meta = SYNTHESIZERS[task](rng, p)
     p.pop("path_wander_deg", None)  # a task without a walk to a goal has no path to wander
     check_circle_wobble(float(p.pop("circle_wobble", 0.0)))  # nor one without a circle a loop to wobble
+    check_approach_miss(float(p.pop("approach_miss_m", 0.0)))  # nor one without an object to walk to a miss
     if p:
         raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
     words["side"] = meta.get("side", "")
@@ -303,7 +324,9 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     heading drawn within that many degrees of straight ahead (a training-data option: mid-walk the goal is then
     not always ahead, so only the views can say where it is); ``circle_wobble`` (every task; default 0) lets the loop
     of ``navigate_circle`` swell and shrink by up to that fraction of its radius (a training-data option: the
-    item is then not always square to the side while the loop goes on).
+    item is then not always square to the side while the loop goes on); ``approach_miss_m`` (every task; default 0)
+    ends the walks of ``navigate_sit`` and ``navigate_circle`` up to that far off the spot they walk to, and a
+    shuffle corrects it (a training-data option: a planner that stops short has seen how to finish).
     Unknown parameters raise a ``ValueError``.
     """
     planned = plan_motion(task, seed=seed, **params)
@@ -317,5 +340,5 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
 
 
 __all__ = ["COLORS", "ITEMS", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "PlannedMotion", "SynthesisError",
-           "SynthesizedMotion", "check_circle_wobble", "check_path_wander", "navigation_target", "plan_motion",
-           "synthesize", "synthesizer"]
+           "SynthesizedMotion", "check_approach_miss", "check_circle_wobble", "check_path_wander", "navigation_target",
+           "plan_motion", "synthesize", "synthesizer"]

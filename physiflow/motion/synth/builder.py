@@ -164,6 +164,19 @@ class MotionBuilder:
         centers = [np.array([c0[0], c0[1], c0[2] + angle * k / steps]) for k in range(1, steps + 1)]
         return self._footsteps(centers, first_side="left" if angle > 0 else "right")
 
+    def step_to(self, point: np.ndarray) -> MotionBuilder:
+        """Shuffle to ``point [2]`` keeping the heading: short steps (half a stride at most) in whatever direction
+        it lies, as a robot corrects where a walk ended. The foot on the side the point lies to steps first."""
+        c0 = self.center
+        delta = np.asarray(point, dtype=np.float64) - c0[:2]
+        distance = float(np.linalg.norm(delta))
+        if distance < 1e-6:
+            return self
+        steps = max(1, math.ceil(distance / (0.5 * self.gait.step_length)))
+        centers = [np.array([*(c0[:2] + delta * k / steps), c0[2]]) for k in range(1, steps + 1)]
+        lateral = -math.sin(c0[2]) * delta[0] + math.cos(c0[2]) * delta[1]  # + = to the robot's left
+        return self._footsteps(centers, first_side="left" if lateral >= 0 else "right")
+
     def walk_path(self, points: np.ndarray, *, face_path: bool = True) -> MotionBuilder:
         """Walk along the polyline ``points [P, 2]`` (starting near the current centre), ending at its end.
 
