@@ -220,6 +220,30 @@ def test_circle_wobble_swells_and_shrinks_the_loop_and_still_goes_round():
                         synthesize("navigate_circle", seed=3, circle_wobble=0.25).metadata["radius"])
 
 
+@pytest.mark.parametrize("task", ["navigate_sit", "navigate_circle"])
+def test_approach_miss_ends_the_walk_off_its_spot_and_a_shuffle_corrects_it(task):
+    """``approach_miss_m`` ends the walk within that distance of its spot, off it, and short steps keeping the
+    heading bring the robot onto it (0 reproduces the default motion exactly); the motion stays plausible and the
+    predicate passes; every task accepts it, out of range it is refused."""
+    from physiflow.motion.synth import plan_motion
+
+    np.testing.assert_array_equal(synthesize(task, seed=3, approach_miss_m=0.0).clip.qpos,
+                                  synthesize(task, seed=3).clip.qpos)
+    for seed in SEEDS[:3]:
+        motion = synthesize(task, seed=seed, approach_miss_m=0.3)
+        assert check_motion(motion.clip, motion.metadata).passed, seed
+        assert evaluate_task(task, motion.clip, motion.metadata)["success"], seed
+        assert motion.clip.num_frames > synthesize(task, seed=seed).clip.num_frames  # the shuffle takes time
+    builder = plan_motion("raise_arm", seed=0).builder  # a shuffle keeps the heading, whichever way it goes
+    start = builder.center.copy()
+    builder.step_to(start[:2] + np.array([-0.1, 0.15]))
+    np.testing.assert_allclose(builder.center, [start[0] - 0.1, start[1] + 0.15, start[2]], atol=1e-9)
+    synthesize("turn_left", seed=0, approach_miss_m=0.2)  # nothing to walk to: accepted
+    for bad in (-0.1, 0.5):
+        with pytest.raises(ValueError, match="approach_miss_m"):
+            synthesize(task, seed=0, approach_miss_m=bad)
+
+
 @pytest.mark.parametrize("seat_height", [0.3, 0.4])
 def test_sitting_down_and_standing_up_keep_the_centre_of_mass_over_the_feet_off_the_seat(seat_height):
     """A pelvis off the seat is carried by the feet alone: its centre of mass has to be above the soles, 2 cm
