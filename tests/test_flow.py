@@ -535,7 +535,9 @@ def test_a_strided_flow_plans_a_longer_chunk_from_as_many_tokens_and_fills_in_th
         PhysicsAwareFinetuneLoss(flow, tracker)
 
 
-def test_latent_dropout_trains_on_the_null_latent_and_guidance_extrapolates_from_it(data, tmp_path):
+def _latent_spy(data):
+    """A fitted tiny flow whose velocity calls record the latents they get: ``(flow, seen)``; ``del
+    flow.velocity`` restores the method."""
     flow = MotionFlowMatcher(TINY)
     flow.fit_normalizer(data)
     seen = []
@@ -546,6 +548,11 @@ def test_latent_dropout_trains_on_the_null_latent_and_guidance_extrapolates_from
         return velocity(x_t, t, z, state, previous)
 
     flow.velocity = spy
+    return flow, seen
+
+
+def test_latent_dropout_trains_on_the_null_latent_and_guidance_extrapolates_from_it(data, tmp_path):
+    flow, seen = _latent_spy(data)
     loss = FlowMatchingLoss(flow, latent_dropout=1.0)
     loss(_batch(data))
     assert (seen[-1] == 0).all()  # training: every latent dropped
@@ -598,16 +605,7 @@ def test_latent_on_motion_adds_the_latent_to_every_motion_token_and_keeps_it_thr
 def test_latent_noise_perturbs_the_training_latents_only(data):
     """``latent_noise``: Gaussian noise of that std on every latent in training, none in evaluation; negative
     values are refused by name."""
-    flow = MotionFlowMatcher(TINY)
-    flow.fit_normalizer(data)
-    seen = []
-    velocity = flow.velocity
-
-    def spy(x_t, t, z, state, previous=None):
-        seen.append(z.clone())
-        return velocity(x_t, t, z, state, previous)
-
-    flow.velocity = spy
+    flow, seen = _latent_spy(data)
     loss = FlowMatchingLoss(flow, latent_noise=0.5)
     batch = _batch(data, 64)
     loss(batch)
