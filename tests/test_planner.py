@@ -252,6 +252,27 @@ def test_the_oracle_example_trains_and_judges_the_planner_with_a_perfect_intent(
     assert (tmp_path / "oracle_flow.safetensors").is_file() and (tmp_path / "planner_oracle.md").is_file()
 
 
+def test_the_oracle_example_takes_the_session_23_levers(tmp_path):
+    """``--latent-on-motion --latent-noise --circle-wobble --approach-miss`` at a tiny size: the flow is built
+    with the latent on its motion tokens and the run is judged (seed 1 of 2 gets the synthesizer options)."""
+    import importlib.util
+    from pathlib import Path
+
+    from physiflow.modules.flow import MotionFlowMatcher
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "planner_oracle.py"
+    spec = importlib.util.spec_from_file_location("planner_oracle", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    assert example.main(["--out", str(tmp_path), "--seeds", "2", "--held-out", "1", "--steps", "2",
+                         "--latent-on-motion", "--latent-noise", "0.05", "--circle-wobble", "0.25",
+                         "--approach-miss", "0.3"]) == 0
+    assert MotionFlowMatcher.load(tmp_path / "oracle_flow.safetensors").config.latent_on_motion
+    report = json.loads((tmp_path / "planner_oracle.json").read_text())
+    assert report["command"]["approach_miss"] == 0.3 and report["command"]["circle_wobble"] == 0.25
+    assert len(report["rows"]["oracle_feedback_w1"]["records"]) == 9
+
+
 def test_the_odometry_one_state_at_a_time_is_the_trajectorys_and_counts_whole_turns():
     from physiflow.modules.chunking import odometry, odometry_step
 
