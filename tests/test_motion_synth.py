@@ -6,7 +6,8 @@ import pytest
 from physiflow.motion import TASKS, MotionClip, check_motion, evaluate_task, synthesize
 from physiflow.motion.kinematics import PELVIS_SEAT_OFFSET, center_of_mass
 from physiflow.motion.quality import QualityLimits
-from physiflow.motion.synth.builder import MotionBuilder
+from physiflow.motion.synth.builder import SEAT_TRANSFER_BACK, MotionBuilder
+from physiflow.robot.g1 import G1_BODY_NAMES
 
 SEEDS = range(6)
 
@@ -263,3 +264,18 @@ def test_sitting_down_and_standing_up_keep_the_centre_of_mass_over_the_feet_off_
     # the relaxed seated pose has the centre of mass behind the heels: rising from it straight would fall back
     seated = standing.build()[0]
     assert center_of_mass(seated.root_pos[:1], seated.root_quat[:1], seated.joint_pos[:1])[0, 0] < heel[0]
+
+
+def test_the_stand_up_task_starts_seated_with_the_feet_back_and_rises_without_a_seated_step():
+    """The tracker never learned to step its feet back while seated, so the task's motion starts where rising
+    needs no step: the pelvis SEAT_TRANSFER_BACK behind the feet, the feet still until the robot stands."""
+    motion = synthesize("stand_up", seed=0)
+    clip = motion.clip
+    feet = clip.body_pos[:, [G1_BODY_NAMES.index(f"{s}_ankle_roll_link") for s in ("left", "right")]]
+    center = feet[0, :, :2].mean(axis=0)
+    assert np.linalg.norm(clip.root_pos[0, :2] - center) == pytest.approx(SEAT_TRANSFER_BACK, abs=0.01)
+    np.testing.assert_allclose(feet, np.repeat(feet[:1], clip.num_frames, 0), atol=2e-3)
+    assert evaluate_task("stand_up", clip, motion.metadata)["success"]
+    relaxed = MotionBuilder(seated_height=0.35).idle(0.2).stand_up().build()[0]  # the relaxed pose still steps
+    assert relaxed.num_frames > MotionBuilder(seated_height=0.35, seated_back=SEAT_TRANSFER_BACK).idle(0.2) \
+        .stand_up().build()[0].num_frames

@@ -227,7 +227,8 @@ def _navigate_circle(rng, p):
 @synthesizer("stand_up")
 def _stand_up(rng, p):
     seat = float(p.pop("seat_height", rng.uniform(*SEAT_HEIGHT_RANGE_M)))
-    b = MotionBuilder(seated_height=seat, gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.5, 1.0))
+    b = MotionBuilder(seated_height=seat, seated_back=SEAT_TRANSFER_BACK, gait=_gait(rng, p), rng=rng)
+    b.idle(rng.uniform(0.5, 1.0))
     seat_xy = b.pelvis[:2].copy()
     b.stand_up(seconds=rng.uniform(1.6, 2.4)).idle(rng.uniform(0.5, 1.0))
     meta = {"seat_position": seat_xy.tolist(), "seat_height": seat, "chair_yaw": 0.0,

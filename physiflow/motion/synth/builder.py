@@ -85,10 +85,15 @@ def _offset(center: np.ndarray, side: str, half_width: float) -> np.ndarray:
 
 
 class MotionBuilder:
-    """Compose a G1 motion from segments; see the module docstring."""
+    """Compose a G1 motion from segments; see the module docstring.
+
+    Starts standing at ``(x, y, yaw)``, or seated on a seat of ``seated_height`` (m) with the pelvis
+    ``seated_back`` (m) behind the feet centre (default: the relaxed pose, :func:`seat_back_offset`;
+    :data:`SEAT_TRANSFER_BACK`: feet drawn back, ready to rise without a seated step)."""
 
     def __init__(self, *, x: float = 0.0, y: float = 0.0, yaw: float = 0.0, seated_height: float | None = None,
-                 gait: GaitParams | None = None, rng: np.random.Generator | None = None):
+                 seated_back: float | None = None, gait: GaitParams | None = None,
+                 rng: np.random.Generator | None = None):
         self.gait = gait or GaitParams()
         self.rng = rng or np.random.default_rng(0)
         stand = stand_qpos(shared_model())
@@ -104,7 +109,8 @@ class MotionBuilder:
         if seated_height is None:
             pelvis = np.array([x, y, self.stand_height, 0.0, yaw])
         else:
-            pelvis = self._seated_pelvis(center, seated_height, seat_back_offset(seated_height))
+            back = seat_back_offset(seated_height) if seated_back is None else seated_back
+            pelvis = self._seated_pelvis(center, seated_height, back)
         self._append(pelvis[None], feet[None], self.upper_rest[None])
 
     # ----------------------------------------------------------------- state
@@ -316,7 +322,9 @@ class MotionBuilder:
         pelvis, lean over them (a third of ``seconds``), then rise with the centre of mass above the feet."""
         x, y, yaw = self.center
         pelvis = self.pelvis
-        self._step_feet_seated(SEAT_TRANSFER_BACK - math.hypot(pelvis[0] - x, pelvis[1] - y))
+        step = SEAT_TRANSFER_BACK - math.hypot(pelvis[0] - x, pelvis[1] - y)
+        if abs(step) > 1e-3:
+            self._step_feet_seated(step)
         self._pelvis_transition(np.append(pelvis[:3], [SEAT_TRANSFER_LEAN, pelvis[4]]), seconds / 3)
         x, y, yaw = self.center
         return self._pelvis_transition(np.array([x, y, self.stand_height, 0.0, yaw]), seconds * 2 / 3)
