@@ -367,6 +367,31 @@ def test_the_pairs_contact_preset_keeps_the_feet_on_the_floor():
     assert 0.7 < data.qpos[2] < 0.85 and np.isfinite(data.qpos).all()
 
 
+def test_the_pairs_contact_preset_sees_every_chair_contact_of_the_full_model_in_the_seated_pose():
+    """Seated, the hands rest on the seat's edge: a preset that lets them through trains a policy that the
+    evaluation's chair pushes over as it rises."""
+    import mujoco
+
+    from physiflow.envs import TrackingConfig
+    from physiflow.envs.scene_layout import SEAT_BODY, place_seat
+    from physiflow.envs.suite import tracking_spec
+    from physiflow.motion import synthesize
+    from physiflow.motion.clip import Seat
+
+    motion = synthesize("stand_up", seed=0)
+    touching = {}
+    for contacts in ("full", "pairs"):
+        model = tracking_spec(TrackingConfig(contacts=contacts)).compile()
+        place_seat(model, Seat.of_metadata(motion.metadata))
+        data = mujoco.MjData(model)
+        data.qpos[:] = motion.clip.qpos[0]
+        mujoco.mj_forward(model, data)
+        names = (tuple(sorted((model.geom(c.geom1).name, model.geom(c.geom2).name))) for c in data.contact[:data.ncon])
+        touching[contacts] = {pair for pair in names if any(n.startswith(SEAT_BODY) for n in pair)}
+    assert any("hand" in " ".join(pair) for pair in touching["full"])  # the case this preset exists for
+    assert touching["full"] <= touching["pairs"], touching["full"] - touching["pairs"]
+
+
 def test_the_asymmetric_stage_trains_the_student_with_a_privileged_critic_and_resumes(tmp_path):
     from physiflow.envs.tracking import default_tracking_clips
     from physiflow.losses import asymmetric_ppo_loss

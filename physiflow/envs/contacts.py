@@ -6,7 +6,10 @@ Contact presets:
 * ``"full"`` — the model as built: every robot geom touches the floor and the chair, plus the robot's own
   self-collision pairs (feet, shins, thighs, hands against the body).
 * ``"pairs"`` — explicit pairs only, as MuJoCo Playground's feet-only G1 does: feet–floor, the seat against the
-  pelvis and thighs, and hand–thigh. Nothing else collides (a fall ends the episode before it would).
+  pelvis, hips and thighs, hand–thigh, and the rest of the chair against the limbs that meet it while seated (hands and
+  shins against the seat, hands and torso against the back, feet and shins against the legs): a policy trained
+  without them puts its hands through the chair, and the evaluation's chair then pushes it over as it rises.
+  Nothing else collides (a fall ends the episode before it would).
 
 Solver presets (``opt.iterations``, ``opt.ls_iterations``, ``opt.tolerance``):
 
@@ -25,11 +28,16 @@ from physiflow.envs.scene_layout import SEAT_BODY
 
 FLOOR = "floor"
 _SEAT = f"{SEAT_BODY}_seat"
+_CHAIR_LEGS = tuple(f"{SEAT_BODY}_leg{i}" for i in range(4))
+_BOTH = ("left", "right")
 CONTACT_PAIRS: tuple[tuple[str, str], ...] = (
     (FLOOR, "left_foot"), (FLOOR, "right_foot"),
     (_SEAT, "pelvis"), (_SEAT, "left_thigh"), (_SEAT, "right_thigh"),
     ("left_hand", "left_thigh"), ("left_hand", "right_thigh"), ("right_hand", "left_thigh"),
     ("right_hand", "right_thigh"),
+    *((_SEAT, f"{side}_{part}") for side in _BOTH for part in ("hip_pitch", "hand", "shin")),
+    *((f"{SEAT_BODY}_back", part) for part in ("left_hand", "right_hand", "torso")),
+    *((leg, f"{side}_{part}") for leg in _CHAIR_LEGS for side in _BOTH for part in ("foot", "shin")),
 )  # fmt: skip
 """The geom pairs that collide under the ``"pairs"`` preset (the floor and the seat come first)."""
 
@@ -61,5 +69,5 @@ def apply_physics_presets(spec: mujoco.MjSpec, *, contacts: str = "full", solver
     names = {geom.name for geom in spec.geoms}
     for first, second in CONTACT_PAIRS:
         if first in names and second in names:
-            condim = 3 if FLOOR in (first, second) or _SEAT in (first, second) else 1
+            condim = 3 if FLOOR in (first, second) or first.startswith(SEAT_BODY) else 1
             spec.add_pair(geomname1=first, geomname2=second, condim=condim)
