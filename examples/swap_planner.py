@@ -11,7 +11,9 @@
 #     python examples/swap_planner.py --flow outputs/oracle_progress/oracle_flow.safetensors --out outputs/sys_progress
 #
 # `--odometry anchor` makes the intent read the progress of the planning anchor (the motion the planner plans, which
-# the tracker follows with a lag) in place of the measured robot's (`HierarchyConfig.odometry`).
+# the tracker follows with a lag) in place of the measured robot's (`HierarchyConfig.odometry`). `--pointer-memory
+# on` makes a system with a goal pointer keep where it last saw the object, carried by the odometry, and ignore its
+# sightings from nearer than `physiflow.modules.readout.POINTER_NEAR_M` (`carry_pointed`).
 
 # %%
 from __future__ import annotations
@@ -27,10 +29,11 @@ from physiflow.modules.system import PhysiFlowSystem
 from physiflow.motion.tasks import ORACLE_DIM, PROGRESS_ORACLE_DIM
 
 
-def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher, *, odometry: str | None = None
-                 ) -> PhysiFlowSystem:
+def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher, *, odometry: str | None = None,
+                 pointer_memory: bool | None = None) -> PhysiFlowSystem:
     """``system`` planning with ``flow`` (its readout given the task's progress where ``flow`` reads it); with
-    ``odometry`` (``HierarchyConfig.odometry``) the intent reads that source's progress."""
+    ``odometry`` (``HierarchyConfig.odometry``) the intent reads that source's progress; ``pointer_memory``
+    (default: as ``system``) keeps the pointer's last sighting (:func:`~physiflow.modules.readout.carry_pointed`)."""
     if system.readout is None:
         raise ValueError("the system has no readout: its planner reads z_vl, not the oracle's features")
     widths = {ORACLE_DIM: False, PROGRESS_ORACLE_DIM: True}
@@ -39,6 +42,10 @@ def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher, *, odometry: 
     readout = TaskReadout(dataclasses.replace(system.readout.config, progress=widths[flow.config.latent_dim]))
     readout.load_state_dict(system.readout.state_dict())
     remember = system.hierarchy.memory_dim == system.readout.memory_width(remember=True) > 0
+    if pointer_memory is not None:
+        if pointer_memory and system.pointer is None:
+            raise ValueError("pointer_memory keeps where the goal pointer saw the object: the system has no pointer")
+        remember = pointer_memory
     hierarchy = dataclasses.replace(system.hierarchy, latent_dim=readout.out_dim, horizon=flow.config.chunk_frames,
                                     memory_dim=readout.memory_width(remember=remember),
                                     odometry=odometry or system.hierarchy.odometry)
@@ -53,9 +60,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="where to write the new system folder")
     parser.add_argument("--odometry", choices=ODOMETRY_SOURCES, default=None,
                         help="whose progress the intent reads (HierarchyConfig.odometry; default: the system's)")
+    parser.add_argument("--pointer-memory", choices=("on", "off"), default=None,
+                        help="keep where the goal pointer last saw the object (default: as the system does)")
     args = parser.parse_args(argv)
+    memory = None if args.pointer_memory is None else args.pointer_memory == "on"
     system = with_planner(PhysiFlowSystem.load(args.system), MotionFlowMatcher.load(args.flow),
-                          odometry=args.odometry)
+                          odometry=args.odometry, pointer_memory=memory)
     print(f"wrote {system.save(args.out)} (latent {system.hierarchy.latent_dim}, memory "
           f"{system.hierarchy.memory_dim}, odometry {system.hierarchy.odometry})")
     return 0

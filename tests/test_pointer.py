@@ -218,6 +218,14 @@ def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, t
     anchored = _example("swap_planner").with_planner(pointer_system, progress.flow, odometry="anchor")
     anchored = PhysiFlowSystem.load(anchored.save(tmp_path / "anchored"))
     assert anchored.hierarchy.odometry == "anchor"
+    remembering = _example("swap_planner").with_planner(anchored, progress.flow, pointer_memory=True)
+    assert remembering.hierarchy.memory_dim == PROGRESS_MEMORY_DIM + POINTER_MEMORY_DIM
+    assert _example("swap_planner").with_planner(remembering, progress.flow).hierarchy.memory_dim == \
+        PROGRESS_MEMORY_DIM + POINTER_MEMORY_DIM  # kept as the system has it
+    without_pointer = PhysiFlowSystem(intent=progress.intent, tracker=progress.tracker, flow=progress.flow,
+                                      readout=progress.readout, hierarchy=progress.hierarchy)
+    with pytest.raises(ValueError, match="no pointer"):
+        _example("swap_planner").with_planner(without_pointer, progress.flow, pointer_memory=True)
     assert progress.policy("leverb", "physics").config.memory_dim == 0  # the baseline keeps no readout memory
     policy = anchored.policy("physiflow", "kinematic")
     env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
@@ -263,6 +271,31 @@ def test_the_last_seen_place_is_carried_by_the_odometry_while_the_object_is_out_
     # never seen: not visible, and the readout keeps its own estimate
     pointed, kept = carry_pointed(lost, torch.zeros(1, POINTER_MEMORY_DIM), odometry)
     assert not bool(pointed["visible"][0]) and torch.all(kept == 0)
+
+
+def test_once_the_remembered_object_is_near_new_sightings_are_not_taken():
+    from physiflow.modules.readout import POINTER_MEMORY_DIM, POINTER_NEAR_M, carry_pointed
+
+    _, memory = carry_pointed({"place": torch.tensor([[2.0, 0.0]]), "visible": torch.tensor([True])},
+                              torch.zeros(1, POINTER_MEMORY_DIM), torch.zeros(1, 4))
+    odometry = torch.tensor([[1.8, 0.0, 0.0, 2.0]])  # walked on to 0.2 m short of it
+    jumped = {"place": torch.tensor([[0.4, -2 * POINTER_NEAR_M]]), "visible": torch.tensor([True])}  # seen far off
+    pointed, kept = carry_pointed(jumped, memory, odometry)
+    torch.testing.assert_close(pointed["place"], torch.tensor([[0.2, 0.0]]), atol=1e-6, rtol=0)
+    assert bool(pointed["visible"][0]) and torch.equal(kept, memory)
+    pointed, kept = carry_pointed(jumped, memory, odometry, near_m=0.0)  # taking every sighting
+    torch.testing.assert_close(pointed["place"], jumped["place"])
+    # still far from the remembered place: a sighting is taken, however near it says the object is
+    far_odometry = torch.tensor([[2.0 - 2 * POINTER_NEAR_M, 0.0, 0.0, 1.0]])
+    close = {"place": torch.tensor([[0.5 * POINTER_NEAR_M, 0.0]]), "visible": torch.tensor([True])}
+    pointed, kept = carry_pointed(close, memory, far_odometry)
+    torch.testing.assert_close(pointed["place"], close["place"])
+    # a first sighting is taken however near it is: there is nothing better to keep
+    pointed, kept = carry_pointed(close, torch.zeros(1, POINTER_MEMORY_DIM), odometry)
+    torch.testing.assert_close(pointed["place"], close["place"])
+    assert kept[0, 2] == 1.0
+    with pytest.raises(ValueError, match="near_m"):
+        carry_pointed(close, memory, odometry, near_m=-1.0)
 
 
 def test_a_hierarchy_refuses_an_intent_whose_memory_it_does_not_hold(pointer_system):

@@ -282,6 +282,11 @@ POINTER_MEMORY_DIM = 3
 """What a readout with a pointer keeps between plans: the named object's last seen place in the start frame (x, y)
 and whether it has been seen (1) or not (0)."""
 
+POINTER_NEAR_M = 0.6
+"""Once the remembered object is nearer than this (m), the pointer's sightings are no longer taken: close up the
+object slides off the bottom of the ego view, and the place the pointer reads jumps (chosen with
+the sweep in ``runs/system_candidates/session24/README.md``)."""
+
 
 def _rotate(v: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """``v [B, 2]`` turned by ``angle [B]`` (rad, counter-clockwise)."""
@@ -300,15 +305,22 @@ def start_to_current_point(point: torch.Tensor, odometry: torch.Tensor) -> torch
     return _rotate(point - odometry[:, :2], -odometry[:, 2])
 
 
-def carry_pointed(seen: dict[str, torch.Tensor], memory: torch.Tensor, odometry: torch.Tensor
-                  ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+def carry_pointed(seen: dict[str, torch.Tensor], memory: torch.Tensor, odometry: torch.Tensor, *,
+                  near_m: float = POINTER_NEAR_M) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """What the pointer ``seen`` now (``"place" [B, 2]``, ``"visible" [B]``) with what it saw before (``memory
     [B, POINTER_MEMORY_DIM]``): ``(pointed, memory)``, the place now where it sees the object, else the last seen
     place carried into the current heading frame by ``odometry [B, 4]`` (``"visible"``: seen now or before), and
-    the memory to keep (the place now, in the start frame, where it sees the object)."""
-    visible = seen["visible"].to(torch.bool)
+    the memory to keep (the place now, in the start frame, where it sees the object).
+
+    Once the remembered place is nearer than ``near_m`` (m), sightings are no longer taken: the remembered place,
+    carried by the odometry, stands (:data:`POINTER_NEAR_M`)."""
+    if near_m < 0:
+        raise ValueError(f"near_m must be >= 0, got {near_m}")
     before = memory[:, 2] > 0.5
-    place = torch.where(visible[:, None], seen["place"], start_to_current_point(memory[:, :2], odometry))
+    remembered = start_to_current_point(memory[:, :2], odometry)
+    near = before & (torch.linalg.vector_norm(remembered, dim=-1) < near_m)
+    visible = seen["visible"].to(torch.bool) & ~near
+    place = torch.where(visible[:, None], seen["place"], remembered)
     now = torch.cat([current_to_start(seen["place"], odometry), torch.ones_like(memory[:, 2:])], dim=-1)
     return {"place": place, "visible": visible | before}, torch.where(visible[:, None], now, memory)
 
