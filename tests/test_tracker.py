@@ -154,6 +154,9 @@ def test_eval_cli_on_synthesized_motions(tracker, tmp_path):
         assert 0.0 <= summary["success_rate"] <= 1.0 and summary["body_pos_error_mm"] >= 0
         assert 0.0 <= summary["anchor_success_rate"] <= summary["success_rate"]
         assert summary["anchor_pos_error_end_m"] >= 0 and summary["heading_error_end_rad"] >= 0
+    assert main(["tracking", "--checkpoint", str(path), "--synthesized", "1", "--tasks", "stand_up", "--json",
+                 str(out), "--timestep", "0.005", "--contacts", "pairs", "--solver", "fast"]) == 0
+    assert list(json.loads(out.read_text())["synthesized_per_task"]) == ["stand_up"]
 
 
 def test_eval_on_real_clips(tracker, g1_moves_dir, tmp_path):
@@ -300,7 +303,8 @@ def test_eval_tracking_usage_errors_exit_2(tmp_path, capsys):
                           (["--synthesized", "1", "--timestep", "-0.001"], "must be a finite number > 0"),
                           (["--synthesized", "1", "--timestep", "0.003"], "must be a multiple of it"),
                           (["--synthesized", "1", "--contacts", "some"], "unknown contact preset"),
-                          (["--synthesized", "1", "--solver", "slow"], "unknown solver preset")):
+                          (["--synthesized", "1", "--solver", "slow"], "unknown solver preset"),
+                          (["--synthesized", "1", "--tasks", "fly"], "--tasks: unknown ['fly']")):
         with pytest.raises(SystemExit) as exit_info:
             main(["tracking", *args, "--json", str(tmp_path / "x.json")])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err

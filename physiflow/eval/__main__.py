@@ -24,7 +24,7 @@ def _shown(path: Path) -> str:
 def _tracking(args: argparse.Namespace) -> dict:
     from physiflow.eval.tracking import evaluate_tracker
     from physiflow.modules.tracker import MotionTracker
-    from physiflow.motion import TASKS, read_clips, synthesize
+    from physiflow.motion import read_clips, synthesize
 
     tracker = MotionTracker.load(args.checkpoint)
     result = {"checkpoint": str(args.checkpoint), "policy": args.policy, "timestep": args.timestep,
@@ -36,7 +36,7 @@ def _tracking(args: argparse.Namespace) -> dict:
         result.update(evaluate_tracker(tracker, clips, **physics))
     if args.synthesized > 0:
         per_task = {}
-        for task in TASKS:
+        for task in args.tasks:
             motions = [synthesize(task, seed=10_000 + s).clip for s in range(args.synthesized)]
             per_task[task] = evaluate_tracker(tracker, motions, **physics)["summary"]
         result["synthesized_per_task"] = per_task
@@ -192,16 +192,22 @@ def _add_planner_parser(sub) -> None:
     planner.add_argument("--json", type=Path, required=True)
 
 
+def _checked_tasks(parser: argparse.ArgumentParser, given: list[str] | None) -> list[str]:
+    """``--tasks`` checked against :data:`~physiflow.motion.TASKS` (all nine when not given); exit 2 on a bad name."""
+    from physiflow.motion import TASKS
+
+    unknown = [t for t in given or () if t not in TASKS]
+    if unknown:
+        parser.error(f"--tasks: unknown {unknown}; expected some of {list(TASKS)}")
+    return list(given) if given else list(TASKS)
+
+
 def _check_planner_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Unknown tasks and a system folder without a flow model are refused before any work (exit 2)."""
     from physiflow.eval.planner import PLANNER_SEED
     from physiflow.modules.checkpoint import read_json
-    from physiflow.motion import TASKS
 
-    unknown = [t for t in args.tasks or () if t not in TASKS]
-    if unknown:
-        parser.error(f"--tasks: unknown {unknown}; expected some of {list(TASKS)}")
-    args.tasks = list(args.tasks) if args.tasks else list(TASKS)
+    args.tasks = _checked_tasks(parser, args.tasks)
     args.seed = PLANNER_SEED if args.seed is None else args.seed
     try:
         files = read_json(args.system / "system.json", what="the system's index").get("files", {})
@@ -268,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     tracking.add_argument("--timestep", type=positive_float, default=0.001,
                           help="physics/PD period (default 1 kHz); 0.02 s must be a multiple of it")
     tracking.add_argument("--synthesized", type=int, default=0, help="also evaluate N synthesized motions per task")
+    tracking.add_argument("--tasks", nargs="+", default=None,
+                          help="the tasks of --synthesized (names of physiflow.motion.TASKS; default: all nine)")
     tracking.add_argument("--contacts", default="full", help="contact preset: full (the model) or pairs (training's)")
     tracking.add_argument("--solver", default="exact", help="solver preset: exact (the model's) or fast (training's)")
     tracking.add_argument("--json", type=Path, required=True)
@@ -299,6 +307,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--timestep {args.timestep}: the 0.02 s control period must be a multiple of it")
         if args.clips is None and args.synthesized == 0:
             parser.error("tracking needs --clips DIR and/or --synthesized N")
+        args.tasks = _checked_tasks(parser, args.tasks)
         from physiflow.envs.contacts import check_physics_presets
 
         try:
