@@ -12,8 +12,8 @@
 #
 # `--odometry anchor` makes the intent read the progress of the planning anchor (the motion the planner plans, which
 # the tracker follows with a lag) in place of the measured robot's (`HierarchyConfig.odometry`). `--pointer-memory
-# on` makes a system with a goal pointer keep where it last saw the object, carried by the odometry, and ignore its
-# sightings from nearer than `physiflow.modules.readout.POINTER_NEAR_M` (`carry_pointed`).
+# on` makes a system with a goal pointer keep where it last saw the object, carried by the odometry, and take no more
+# sightings once that place is nearer than `physiflow.modules.readout.POINTER_NEAR_M` (`carry_pointed`).
 
 # %%
 from __future__ import annotations

@@ -39,7 +39,7 @@ CONTACT_PAIRS: tuple[tuple[str, str], ...] = (
     *((f"{SEAT_BODY}_back", part) for part in ("left_hand", "right_hand", "torso")),
     *((leg, f"{side}_{part}") for leg in _CHAIR_LEGS for side in _BOTH for part in ("foot", "shin")),
 )  # fmt: skip
-"""The geom pairs that collide under the ``"pairs"`` preset (the floor and the seat come first)."""
+"""The geom pairs that collide under the ``"pairs"`` preset (the floor or the chair's geom comes first)."""
 
 CONTACT_PRESETS = ("full", "pairs")
 SOLVER_PRESETS: Mapping[str, tuple[int, int, float]] = MappingProxyType(

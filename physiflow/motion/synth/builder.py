@@ -294,7 +294,10 @@ class MotionBuilder:
         return self
 
     def _step_feet_seated(self, distance: float, *, seconds_per_foot: float = 0.5) -> MotionBuilder:
-        """Seated, move each foot in turn ``distance`` (m) along the heading (negative: back under the seat)."""
+        """Seated, move each foot in turn ``distance`` (m) along the heading (negative: back under the seat); no
+        step (and no frames) for a distance under a millimetre."""
+        if abs(distance) < 1e-3:
+            return self
         yaw = self.center[2]
         shift = distance * np.array([math.cos(yaw), math.sin(yaw)])
         t = self._frames(seconds_per_foot)
@@ -322,9 +325,7 @@ class MotionBuilder:
         pelvis, lean over them (a third of ``seconds``), then rise with the centre of mass above the feet."""
         x, y, yaw = self.center
         pelvis = self.pelvis
-        step = SEAT_TRANSFER_BACK - math.hypot(pelvis[0] - x, pelvis[1] - y)
-        if abs(step) > 1e-3:
-            self._step_feet_seated(step)
+        self._step_feet_seated(SEAT_TRANSFER_BACK - math.hypot(pelvis[0] - x, pelvis[1] - y))
         self._pelvis_transition(np.append(pelvis[:3], [SEAT_TRANSFER_LEAN, pelvis[4]]), seconds / 3)
         x, y, yaw = self.center
         return self._pelvis_transition(np.array([x, y, self.stand_height, 0.0, yaw]), seconds * 2 / 3)
