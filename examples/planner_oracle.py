@@ -159,6 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--approach-miss", type=float, default=0.0,
                         help="every other training walk to a chair or a circled item ends up to this far (m) off "
                              "its spot and shuffles onto it")
+    parser.add_argument("--circle-resumes", type=int, default=0,
+                        help="this many more training loops resume from a standstill part of the way round "
+                             "(the synthesizer's circle_resume)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frame-stride", type=int, default=1, help="MotionGeneratorConfig.frame_stride")
     parser.add_argument("--latent-dropout", type=float, default=0.0, help="FlowMatchingLoss.latent_dropout")
@@ -177,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("seeds", "held_out", "steps", "batch_size"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.circle_resumes < 0:
+        parser.error(f"--circle-resumes must be >= 0, got {args.circle_resumes}")
     if any(e < 0 for e in args.goal_error):
         parser.error(f"--goal-error must be >= 0, got {args.goal_error}")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -190,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
                                       flow_latent_noise=args.latent_noise,
                                       finetune_steps=0)
         motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg,
-                                           circle_wobble=args.circle_wobble, approach_miss_m=args.approach_miss)
+                                           circle_wobble=args.circle_wobble, approach_miss_m=args.approach_miss,
+                                           circle_resumes=args.circle_resumes)
         flow, _ = oracle_flow_stage(motions, config, logger, progress=args.progress)
         flow.save(args.out / "oracle_flow.safetensors")
     else:

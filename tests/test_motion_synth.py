@@ -279,3 +279,36 @@ def test_the_stand_up_task_starts_seated_with_the_feet_back_and_rises_without_a_
     relaxed = MotionBuilder(seated_height=0.35).idle(0.2).stand_up().build()[0]  # the relaxed pose still steps
     assert relaxed.num_frames > MotionBuilder(seated_height=0.35, seated_back=SEAT_TRANSFER_BACK).idle(0.2) \
         .stand_up().build()[0].num_frames
+
+
+def test_a_resumed_circle_starts_still_part_of_the_way_round_and_finishes_the_loop():
+    """``circle_resume`` starts standing off the loop's radius, part of the way round, and does the rest: the
+    angle swept before (``progress_before``) and the angle swept by the motion add up to one loop in the loop's
+    direction, and the motion ends on the radius; the oracle's progress starts where the loop was left and ends at
+    one turn; the motion stays plausible; False reproduces the default motion exactly, and a task without a loop
+    accepts the option."""
+    import math
+
+    from physiflow.motion.synth import RESUME_RADIUS_RANGE, RESUME_SWEPT_RANGE
+    from physiflow.motion.tasks import ORACLE_PROGRESS, task_oracle
+
+    np.testing.assert_array_equal(synthesize("navigate_circle", seed=3, circle_resume=False).clip.qpos,
+                                  synthesize("navigate_circle", seed=3).clip.qpos)
+    for seed in SEEDS[:4]:
+        motion = synthesize("navigate_circle", seed=seed, circle_resume=True)
+        meta, clip = motion.metadata, motion.clip
+        assert check_motion(clip, meta).passed, seed
+        np.testing.assert_allclose(clip.root_pos[0, :2], 0.0, atol=0.03)  # every motion starts at the origin
+        assert np.ptp(clip.qpos[:15], axis=0).max() < 1e-4  # from a standstill
+        rel = clip.root_pos[:, :2] - np.asarray(meta["item_position"])
+        radius = np.linalg.norm(rel, axis=1)
+        low, high = (meta["radius"] * (1 + f) for f in RESUME_RADIUS_RANGE)
+        assert low - 0.03 <= radius[0] <= high + 0.03 and abs(radius[-1] - meta["radius"]) < 0.03
+        turned_before, swept_before = meta["progress_before"]
+        assert RESUME_SWEPT_RANGE[0] <= meta["direction"] * swept_before / (2 * math.pi) <= RESUME_SWEPT_RANGE[1]
+        swept = np.unwrap(np.arctan2(rel[:, 1], rel[:, 0]))
+        assert swept_before + (swept[-1] - swept[0]) == pytest.approx(meta["direction"] * 2 * math.pi, abs=0.05)
+        progress = task_oracle("navigate_circle", meta, clip.root_pos, clip.heading, progress=True)[:, ORACLE_PROGRESS]
+        assert progress[0] == pytest.approx([turned_before / math.pi, swept_before / (2 * math.pi)])
+        assert progress[-1, 1] == pytest.approx(meta["direction"], abs=0.01)
+    synthesize("turn_left", seed=0, circle_resume=True)  # no loop: accepted, nothing to resume

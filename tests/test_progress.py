@@ -9,7 +9,7 @@ import torch
 
 from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.modules.readout import PROGRESS_MEMORY_DIM, TaskReadout, TaskReadoutConfig, sweep_around
-from physiflow.motion import synthesize
+from physiflow.motion import TASKS, synthesize
 from physiflow.motion.tasks import (
     ORACLE_DIM,
     ORACLE_PROGRESS,
@@ -94,3 +94,21 @@ def test_a_readout_with_progress_writes_it_and_needs_its_memory():
     torch.testing.assert_close(features[:, ORACLE_PROGRESS], torch.tensor([[0.5, 0.0], [-3.0 / math.pi, 0.0]]))
     assert memory.shape == (2, PROGRESS_MEMORY_DIM) and torch.all(memory[:, 2] == 1)
     assert TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8)).memory_width() == 0
+
+
+def test_training_motions_can_add_resumed_loops_whose_progress_starts_part_of_the_way_round():
+    """``synthesized_task_motions(circle_resumes=N)`` adds N loops that resume part of the way round (after one
+    motion per task); their chunks' progress starts where the loop was left, not at 0; a negative count is refused."""
+    from physiflow.trainers.readout import synthesized_task_motions
+
+    motions = synthesized_task_motions(1, circle_resumes=2)
+    assert [m.metadata["task"] for m in motions[:len(TASKS)]] == list(TASKS)
+    resumed = motions[len(TASKS):]
+    assert len(resumed) == 2 and all(m.metadata["task"] == "navigate_circle" for m in resumed)
+    assert "progress_before" not in motions[TASKS.index("navigate_circle")].metadata
+    data = motion_chunk_dataset(resumed, stride=10, oracle=True, progress=True)
+    first = data["z_vl"][data["episode"] == 0][0, ORACLE_PROGRESS].numpy()
+    np.testing.assert_allclose(first, np.asarray(resumed[0].metadata["progress_before"]) / [math.pi, 2 * math.pi],
+                               rtol=1e-5)
+    with pytest.raises(ValueError, match="circle_resumes"):
+        synthesized_task_motions(1, circle_resumes=-1)

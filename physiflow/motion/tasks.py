@@ -77,6 +77,7 @@ def _circled(clip: MotionClip, meta: Mapping[str, Any]) -> dict[str, float]:
     near = radius <= meta["radius"] + TOLERANCES["position_m"]
     angles = np.unwrap(np.arctan2(rel[:, 1], rel[:, 0]))
     swept = math.degrees(float(np.ptp(angles[near]))) if near.any() else 0.0
+    swept += math.degrees(abs(meta.get("progress_before", (0.0, 0.0))[1]))  # a loop resumed part of the way round
     return {"swept_deg": swept, "success": swept >= TOLERANCES["circle_deg"]}
 
 
@@ -287,15 +288,18 @@ def _unwrapped_change(angles: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(wrap_angle(np.diff(angles)))])
 
 
-def progress_oracle(task: str, goal: np.ndarray | None, root_pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+def progress_oracle(task: str, goal: np.ndarray | None, root_pos: np.ndarray, heading: np.ndarray, *,
+                    before: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """``[T, 2]``: the task's progress since the first of root positions ``[T, >=2]`` and headings ``[T]`` (rad),
     where the instruction was given (:data:`PROGRESS_ORACLE_DIM`): the heading turned / pi and, for a circling
-    task, the angle swept around ``goal [2]`` (world) / 2 pi (0 for the others)."""
+    task, the angle swept around ``goal [2]`` (world) / 2 pi (0 for the others). ``before`` (heading turned,
+    angle swept; rad) is the progress at the first frame, for a motion that resumes a task part-way (the
+    synthesizer's ``circle_resume``)."""
     progress = np.zeros((len(heading), 2))
-    progress[:, 0] = _unwrapped_change(np.asarray(heading, dtype=float)) / math.pi
+    progress[:, 0] = (before[0] + _unwrapped_change(np.asarray(heading, dtype=float))) / math.pi
     if task in ORACLE_CIRCLING:
         around = np.asarray(root_pos, dtype=float)[:, :2] - goal
-        progress[:, 1] = _unwrapped_change(np.arctan2(around[:, 1], around[:, 0])) / (2 * math.pi)
+        progress[:, 1] = (before[1] + _unwrapped_change(np.arctan2(around[:, 1], around[:, 0]))) / (2 * math.pi)
     return progress
 
 
@@ -308,7 +312,8 @@ def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, he
     the chair's facing in the heading frame (cos, sin; zeros without a chair).
 
     ``goal_offset [2]`` (m, world) moves the goal: an intent that places it that far off. With ``progress``,
-    ``[T, PROGRESS_ORACLE_DIM]``: the task's progress since the first frame follows (:func:`progress_oracle`).
+    ``[T, PROGRESS_ORACLE_DIM]``: the task's progress since the first frame follows (:func:`progress_oracle`;
+    plus ``metadata["progress_before"]`` where a motion resumes the task part-way).
 
     A planner conditioned on these features, recomputed from where the robot is, shows what the planner can do
     when the intent holds the goal exactly (``examples/planner_oracle.py``)."""
@@ -325,5 +330,6 @@ def task_oracle(task: str, metadata: Mapping[str, Any], root_pos: np.ndarray, he
         relative = float(metadata["chair_yaw"]) - heading
         features[:, ORACLE_FACING] = np.stack([np.cos(relative), np.sin(relative)], axis=1)
     if progress:
-        features = np.concatenate([features, progress_oracle(task, goal, root_pos, heading)], axis=1)
+        before = tuple(metadata.get("progress_before", (0.0, 0.0)))
+        features = np.concatenate([features, progress_oracle(task, goal, root_pos, heading, before=before)], axis=1)
     return features

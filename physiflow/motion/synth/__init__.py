@@ -137,15 +137,23 @@ def _walk_to(b: MotionBuilder, rng, p, end: np.ndarray) -> None:
         b.step_to(end)
 
 
-def _circle_path(rng, p, item: np.ndarray, radius: float, start_angle: float, direction: int) -> np.ndarray:
-    """``[73, 2]``: one loop around ``item`` from ``start_angle`` (rad) in ``direction`` (+1 counter-clockwise),
+def _circle_path(rng, p, item: np.ndarray, radius: float, start_angle: float, direction: int, *,
+                 swept_before: float = 0.0, resume_radius: float | None = None) -> np.ndarray:
+    """``[P, 2]``: one loop around ``item`` from ``start_angle`` (rad) in ``direction`` (+1 counter-clockwise),
     at ``radius``; with ``circle_wobble`` the radius swells and shrinks ``k`` times (1-3) along the loop by up to
-    that fraction, coming back to ``radius`` at its end, so that the item is not always square to the side."""
+    that fraction, coming back to ``radius`` at its end, so that the item is not always square to the side.
+
+    A loop resumed with ``swept_before`` (rad) already swept keeps only the rest of it, and starts at
+    ``resume_radius`` (m) from the item, easing onto the loop's radius within a quarter turn."""
     wobble = check_circle_wobble(float(p.pop("circle_wobble", 0.0)))
-    swept = np.linspace(0.0, 2 * math.pi, 73)
+    count = max(8, math.ceil(73 * (1.0 - swept_before / (2 * math.pi))))
+    swept = np.linspace(swept_before, 2 * math.pi, count)
     radii = np.full_like(swept, radius)
     if wobble > 0:
         radii *= 1.0 + rng.uniform(-wobble, wobble) * np.sin(int(rng.integers(1, 4)) * swept)
+    if resume_radius is not None:
+        ease = np.clip((swept - swept_before) / min(math.pi / 2, 2 * math.pi - swept_before), 0.0, 1.0)
+        radii += (resume_radius - radii[0]) * 0.5 * (1.0 + np.cos(math.pi * ease))
     angles = start_angle + direction * swept
     return item + radii[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
 
@@ -205,6 +213,14 @@ def _navigate_sit(rng, p):
     return b, meta
 
 
+RESUME_SWEPT_RANGE = (0.05, 0.95)
+"""The share of the loop a resumed circle (``circle_resume``) has already swept (drawn uniformly)."""
+RESUME_RADIUS_RANGE = (-0.3, 0.4)
+"""How far off the loop's radius a resumed circle starts, as a fraction of it (drawn uniformly)."""
+RESUME_HEADING_DEG = 40.0
+"""How far a resumed circle's start heading is off the loop's tangent (drawn uniformly either side)."""
+
+
 @synthesizer("navigate_circle")
 def _navigate_circle(rng, p):
     item, _d, _ = _polar(rng, (1.5, 3.5), 45.0)
@@ -213,6 +229,8 @@ def _navigate_circle(rng, p):
     direction = int(p.pop("direction", rng.choice([-1, 1])))
     start_angle = math.atan2(-item[1], -item[0])
     approach = item + radius * np.array([math.cos(start_angle), math.sin(start_angle)])
+    if p.pop("circle_resume", False):
+        return _resumed_circle(rng, p, item, radius, direction, start_angle)
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     _walk_to(b, rng, p, approach)
     b.turn_in_place(_wrap(start_angle + direction * math.pi / 2 - b.center[2]))
@@ -221,6 +239,32 @@ def _navigate_circle(rng, p):
     b.idle(rng.uniform(0.4, 0.8))
     meta = {"item_position": item.tolist(), "radius": radius, "direction": direction,
             "target_position": approach.tolist()}
+    return b, meta
+
+
+def _resumed_circle(rng, p, item: np.ndarray, radius: float, direction: int, start_angle: float):
+    """The loop of the episode laid out by ``item``, ``radius``, ``direction`` and ``start_angle``, resumed from a
+    standstill part of the way round (:data:`RESUME_SWEPT_RANGE`), off the loop's radius and tangent: the states a
+    planner reaches when it stops or drifts mid-loop, with the rest of the loop to do. The motion starts at the
+    origin facing +x as every motion does, so the layout is moved into that frame; ``progress_before`` holds the
+    task's progress at the start (:func:`~physiflow.motion.tasks.task_oracle`: heading turned and angle swept, rad)."""
+    swept = 2 * math.pi * rng.uniform(*RESUME_SWEPT_RANGE)
+    angle = start_angle + direction * swept
+    resume_radius = radius * (1.0 + rng.uniform(*RESUME_RADIUS_RANGE))
+    start = item + resume_radius * np.array([math.cos(angle), math.sin(angle)])
+    turned = _wrap(start_angle + direction * math.pi / 2) + direction * swept
+    turned += math.radians(rng.uniform(-RESUME_HEADING_DEG, RESUME_HEADING_DEG))
+    heading = _wrap(turned)
+    to_start = np.array([[math.cos(heading), math.sin(heading)], [-math.sin(heading), math.cos(heading)]])
+    item_here = to_start @ (item - start)
+    b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
+    b.walk_path(_circle_path(rng, p, item_here, radius, start_angle - heading, direction, swept_before=swept,
+                             resume_radius=resume_radius), face_path=True)
+    _face(b, item_here)
+    b.idle(rng.uniform(0.4, 0.8))
+    loop_end = item_here + radius * np.array([math.cos(start_angle - heading), math.sin(start_angle - heading)])
+    meta = {"item_position": item_here.tolist(), "radius": radius, "direction": direction,
+            "target_position": loop_end.tolist(), "progress_before": [turned, direction * swept]}
     return b, meta
 
 
@@ -306,6 +350,7 @@ def plan_motion(task: str, *, seed: int, **params: Any) -> PlannedMotion:
     p.pop("path_wander_deg", None)  # a task without a walk to a goal has no path to wander
     check_circle_wobble(float(p.pop("circle_wobble", 0.0)))  # nor one without a circle a loop to wobble
     check_approach_miss(float(p.pop("approach_miss_m", 0.0)))  # nor one without an object to walk to a miss
+    p.pop("circle_resume", None)  # nor one without a loop a loop to resume
     if p:
         raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
     words["side"] = meta.get("side", "")
@@ -327,7 +372,10 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     of ``navigate_circle`` swell and shrink by up to that fraction of its radius (a training-data option: the
     item is then not always square to the side while the loop goes on); ``approach_miss_m`` (every task; default 0)
     ends the walks of ``navigate_sit`` and ``navigate_circle`` up to that far off the spot they walk to, and a
-    shuffle corrects it (a training-data option: a planner that stops short has seen how to finish).
+    shuffle corrects it (a training-data option: a planner that stops short has seen how to finish);
+    ``circle_resume`` (every task; default False) starts the loop of ``navigate_circle`` from a standstill part of
+    the way round, off its radius and tangent, with the task's progress so far in ``metadata["progress_before"]``
+    (a training-data option: a planner that stops or drifts mid-loop has seen how to go on).
     Unknown parameters raise a ``ValueError``.
     """
     planned = plan_motion(task, seed=seed, **params)
