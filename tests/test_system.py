@@ -173,6 +173,9 @@ def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
     assert row["variant"] == "ground_truth_motion" and set(row["tasks"]) == {"raise_arm"}
     (episode,) = result["episode_records"]
     assert "hand_above_head_m" in episode["outcome"] and isinstance(episode["outcome"]["success"], bool)
+    assert main(["tasks", "--tracker", str(path), "--tasks", "raise_arm", "--modes", "physics", "--episodes", "1",
+                 "--videos", "none", "--out", str(tmp_path / "quiet"), "--json", str(out)]) == 0
+    assert not (tmp_path / "quiet" / "videos").exists() or not any((tmp_path / "quiet" / "videos").iterdir())
     for bad, message in ((["--episodes", "0"], "must be > 0"), (["--json", str(tmp_path)], "is a folder"),
                          (["--variants", "physiflow"], "need a system"), (["--pushes", "-1"], "--pushes must be"),
                          (["--system", str(tmp_path)], "not both"), (["--videos", "fly"], "--videos: unknown")):

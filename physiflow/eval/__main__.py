@@ -107,7 +107,7 @@ def _add_tasks_parser(sub) -> None:
                             "HierarchyConfig.odometry; default: the system's)")
     tasks.add_argument("--videos", nargs="*", default=["navigate_sit", "raise_arm"],
                        help="tasks whose first physics episode is filmed (PhysiFlow and the ground-truth motion) into "
-                            "OUT/videos; 'all' for the nine, none to film nothing (default: navigate_sit raise_arm)")
+                            "OUT/videos; 'all' for the nine, 'none' (or no name) to film nothing (default: navigate_sit raise_arm)")
     tasks.add_argument("--workers", type=positive_int, default=1,
                        help="processes running the (variant, mode, task) runs side by side (the same records)")
     tasks.add_argument("--out", type=Path, default=Path("outputs/eval_tasks"))
@@ -125,11 +125,10 @@ def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Names
     if args.odometry is not None and args.odometry not in ODOMETRY_SOURCES:
         parser.error(f"--odometry: unknown {args.odometry!r}; expected one of {list(ODOMETRY_SOURCES)}")
 
-    if args.videos == ["all"]:
-        args.videos = list(TASKS)
+    args.videos = {("all",): list(TASKS), ("none",): []}.get(tuple(args.videos), args.videos)
     unknown = [t for t in args.videos if t not in TASKS]
     if unknown:
-        parser.error(f"--videos: unknown {unknown}; expected 'all' or some of {list(TASKS)}")
+        parser.error(f"--videos: unknown {unknown}; expected 'all', 'none' or some of {list(TASKS)}")
     for name, known in (("variants", VARIANTS), ("modes", MODES), ("tasks", TASKS)):
         given = getattr(args, name)
         unknown = [v for v in given or () if v not in known]
