@@ -45,6 +45,7 @@ from physiflow.eval.tasks import wilson_interval
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.motion import TASKS, evaluate_task, synthesize
+from physiflow.motion.synth import RESUMABLE
 from physiflow.motion.tasks import PROGRESS_ORACLE_DIM, task_oracle
 from physiflow.robot.conventions import quat_yaw, unpack_state
 from physiflow.trainers.readout import oracle_flow_stage, synthesized_task_motions
@@ -159,9 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--approach-miss", type=float, default=0.0,
                         help="every other training walk to a chair or a circled item ends up to this far (m) off "
                              "its spot and shuffles onto it")
-    parser.add_argument("--circle-resumes", type=int, default=0,
-                        help="this many more training loops resume from a standstill part of the way round "
-                             "(the synthesizer's circle_resume)")
+    parser.add_argument("--resumes", type=int, default=0,
+                        help="this many more training motions of each --resume-tasks start from a standstill part "
+                             "of the way through (the synthesizer's resume)")
+    parser.add_argument("--resume-tasks", nargs="+", default=list(RESUMABLE), help="the tasks --resumes resumes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frame-stride", type=int, default=1, help="MotionGeneratorConfig.frame_stride")
     parser.add_argument("--latent-dropout", type=float, default=0.0, help="FlowMatchingLoss.latent_dropout")
@@ -180,8 +182,11 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("seeds", "held_out", "steps", "batch_size"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if args.circle_resumes < 0:
-        parser.error(f"--circle-resumes must be >= 0, got {args.circle_resumes}")
+    if args.resumes < 0:
+        parser.error(f"--resumes must be >= 0, got {args.resumes}")
+    unknown = [t for t in args.resume_tasks if t not in RESUMABLE]
+    if unknown:
+        parser.error(f"--resume-tasks: {unknown} cannot be resumed; expected some of {list(RESUMABLE)}")
     if any(e < 0 for e in args.goal_error):
         parser.error(f"--goal-error must be >= 0, got {args.goal_error}")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -196,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                                       finetune_steps=0)
         motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg,
                                            circle_wobble=args.circle_wobble, approach_miss_m=args.approach_miss,
-                                           circle_resumes=args.circle_resumes)
+                                           resumes=args.resumes, resume_tasks=tuple(args.resume_tasks))
         flow, _ = oracle_flow_stage(motions, config, logger, progress=args.progress)
         flow.save(args.out / "oracle_flow.safetensors")
     else:

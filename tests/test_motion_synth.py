@@ -282,7 +282,7 @@ def test_the_stand_up_task_starts_seated_with_the_feet_back_and_rises_without_a_
 
 
 def test_a_resumed_circle_starts_still_part_of_the_way_round_and_finishes_the_loop():
-    """``circle_resume`` starts standing off the loop's radius, part of the way round, and does the rest: the
+    """``resume`` starts a loop standing off the loop's radius, part of the way round, and does the rest: the
     angle swept before (``progress_before``) and the angle swept by the motion add up to one loop in the loop's
     direction, and the motion ends on the radius; the oracle's progress starts where the loop was left and ends at
     one turn; the motion stays plausible; False reproduces the default motion exactly, and a task without a loop
@@ -292,10 +292,10 @@ def test_a_resumed_circle_starts_still_part_of_the_way_round_and_finishes_the_lo
     from physiflow.motion.synth import RESUME_RADIUS_RANGE, RESUME_SWEPT_RANGE
     from physiflow.motion.tasks import ORACLE_PROGRESS, task_oracle
 
-    np.testing.assert_array_equal(synthesize("navigate_circle", seed=3, circle_resume=False).clip.qpos,
+    np.testing.assert_array_equal(synthesize("navigate_circle", seed=3, resume=False).clip.qpos,
                                   synthesize("navigate_circle", seed=3).clip.qpos)
     for seed in SEEDS[:4]:
-        motion = synthesize("navigate_circle", seed=seed, circle_resume=True)
+        motion = synthesize("navigate_circle", seed=seed, resume=True)
         meta, clip = motion.metadata, motion.clip
         assert check_motion(clip, meta).passed, seed
         np.testing.assert_allclose(clip.root_pos[0, :2], 0.0, atol=0.03)  # every motion starts at the origin
@@ -311,4 +311,29 @@ def test_a_resumed_circle_starts_still_part_of_the_way_round_and_finishes_the_lo
         progress = task_oracle("navigate_circle", meta, clip.root_pos, clip.heading, progress=True)[:, ORACLE_PROGRESS]
         assert progress[0] == pytest.approx([turned_before / math.pi, swept_before / (2 * math.pi)])
         assert progress[-1, 1] == pytest.approx(meta["direction"], abs=0.01)
-    synthesize("turn_left", seed=0, circle_resume=True)  # no loop: accepted, nothing to resume
+    synthesize("turn_left", seed=0, resume=True)  # no loop: accepted, nothing to resume
+
+
+def test_a_resumed_sit_starts_still_near_the_chair_and_sits_on_it():
+    """``resume`` starts nav & sit standing near the chair, off the spot in front of it and off its heading: the
+    robot steps onto the spot, turns and sits on the seat (the predicate passes); the chair lies where the layout
+    put it, seen from the start, and the heading turned so far is in ``progress_before``; False reproduces the
+    default motion exactly."""
+    import math
+
+    from physiflow.motion.synth import RESUME_NEAR_CHAIR_M
+
+    np.testing.assert_array_equal(synthesize("navigate_sit", seed=3, resume=False).clip.qpos,
+                                  synthesize("navigate_sit", seed=3).clip.qpos)
+    for seed in SEEDS[:4]:
+        motion = synthesize("navigate_sit", seed=seed, resume=True)
+        meta, clip = motion.metadata, motion.clip
+        assert check_motion(clip, meta).passed, seed
+        assert evaluate_task("navigate_sit", clip, meta)["success"], seed
+        np.testing.assert_allclose(clip.root_pos[0, :2], 0.0, atol=0.03)
+        assert np.ptp(clip.qpos[:15], axis=0).max() < 1e-4  # from a standstill
+        spot = np.asarray(meta["target_position"])
+        assert RESUME_NEAR_CHAIR_M[0] - 0.03 <= np.linalg.norm(spot) <= RESUME_NEAR_CHAIR_M[1] + 0.03
+        assert meta["progress_before"][1] == 0.0 and abs(meta["progress_before"][0]) <= math.pi
+        facing = np.array([math.cos(meta["chair_yaw"]), math.sin(meta["chair_yaw"])])
+        np.testing.assert_allclose(np.asarray(meta["seat_position"]) + SEAT_TRANSFER_BACK * facing, spot, atol=1e-9)

@@ -96,19 +96,25 @@ def test_a_readout_with_progress_writes_it_and_needs_its_memory():
     assert TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8)).memory_width() == 0
 
 
-def test_training_motions_can_add_resumed_loops_whose_progress_starts_part_of_the_way_round():
-    """``synthesized_task_motions(circle_resumes=N)`` adds N loops that resume part of the way round (after one
-    motion per task); their chunks' progress starts where the loop was left, not at 0; a negative count is refused."""
+def test_training_motions_can_add_resumed_tasks_whose_progress_starts_part_of_the_way_through():
+    """``synthesized_task_motions(resumes=N)`` adds N motions of each resumable task that start part of the way
+    through (after the motions per task); a resumed loop's chunks' progress starts where the loop was left, not at
+    0; a negative count and a task that cannot be resumed are refused."""
+    from physiflow.motion.synth import RESUMABLE
     from physiflow.trainers.readout import synthesized_task_motions
 
-    motions = synthesized_task_motions(1, circle_resumes=2)
+    motions = synthesized_task_motions(1, resumes=2)
     assert [m.metadata["task"] for m in motions[:len(TASKS)]] == list(TASKS)
     resumed = motions[len(TASKS):]
-    assert len(resumed) == 2 and all(m.metadata["task"] == "navigate_circle" for m in resumed)
+    assert [m.metadata["task"] for m in resumed] == [t for t in RESUMABLE for _ in range(2)]
+    assert all("progress_before" in m.metadata for m in resumed)
     assert "progress_before" not in motions[TASKS.index("navigate_circle")].metadata
-    data = motion_chunk_dataset(resumed, stride=10, oracle=True, progress=True)
+    loops = [m for m in resumed if m.metadata["task"] == "navigate_circle"]
+    data = motion_chunk_dataset(loops, stride=10, oracle=True, progress=True)
     first = data["z_vl"][data["episode"] == 0][0, ORACLE_PROGRESS].numpy()
-    np.testing.assert_allclose(first, np.asarray(resumed[0].metadata["progress_before"]) / [math.pi, 2 * math.pi],
+    np.testing.assert_allclose(first, np.asarray(loops[0].metadata["progress_before"]) / [math.pi, 2 * math.pi],
                                rtol=1e-5)
-    with pytest.raises(ValueError, match="circle_resumes"):
-        synthesized_task_motions(1, circle_resumes=-1)
+    with pytest.raises(ValueError, match="resumes"):
+        synthesized_task_motions(1, resumes=-1)
+    with pytest.raises(ValueError, match="cannot be resumed"):
+        synthesized_task_motions(1, resumes=1, resume_tasks=("turn_left",))

@@ -107,7 +107,8 @@ def _add_tasks_parser(sub) -> None:
                             "HierarchyConfig.odometry; default: the system's)")
     tasks.add_argument("--videos", nargs="*", default=["navigate_sit", "raise_arm"],
                        help="tasks whose first physics episode is filmed (PhysiFlow and the ground-truth motion) into "
-                            "OUT/videos; 'all' for the nine, 'none' (or no name) to film nothing (default: navigate_sit raise_arm)")
+                            "OUT/videos; 'all' for the nine, 'none' (or no name) to film nothing (default: "
+                            "navigate_sit raise_arm)")
     tasks.add_argument("--workers", type=positive_int, default=1,
                        help="processes running the (variant, mode, task) runs side by side (the same records)")
     tasks.add_argument("--out", type=Path, default=Path("outputs/eval_tasks"))

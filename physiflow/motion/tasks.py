@@ -294,7 +294,7 @@ def progress_oracle(task: str, goal: np.ndarray | None, root_pos: np.ndarray, he
     where the instruction was given (:data:`PROGRESS_ORACLE_DIM`): the heading turned / pi and, for a circling
     task, the angle swept around ``goal [2]`` (world) / 2 pi (0 for the others). ``before`` (heading turned,
     angle swept; rad) is the progress at the first frame, for a motion that resumes a task part-way (the
-    synthesizer's ``circle_resume``)."""
+    synthesizer's ``resume``)."""
     progress = np.zeros((len(heading), 2))
     progress[:, 0] = (before[0] + _unwrapped_change(np.asarray(heading, dtype=float))) / math.pi
     if task in ORACLE_CIRCLING:

@@ -204,17 +204,61 @@ def _navigate_sit(rng, p):
     chair_yaw = float(p.pop("chair_yaw", _wrap(bearing + math.pi + math.radians(rng.uniform(-50, 50)))))
     seat_xy = np.asarray(p.pop("seat_position", chair_center), dtype=float)
     stand_xy = seat_xy + SEAT_TRANSFER_BACK * np.array([math.cos(chair_yaw), math.sin(chair_yaw)])
+    if p.pop("resume", False):
+        return _resumed_sit(rng, p, seat_xy, seat, chair_yaw, stand_xy)
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     _walk_to(b, rng, p, stand_xy)
+    return _sit_at(b, rng, seat, chair_yaw, seat_xy, stand_xy)
+
+
+def _sit_at(b: MotionBuilder, rng, seat: float, chair_yaw: float, seat_xy: np.ndarray, stand_xy: np.ndarray,
+            **meta):
+    """Turn to ``chair_yaw`` and sit on the seat (the end of nav & sit); ``(builder, metadata)``."""
     b.turn_in_place(_wrap(chair_yaw - b.center[2]))
     b.sit_down(seat, seconds=rng.uniform(1.6, 2.4)).idle(rng.uniform(0.5, 1.0))
-    meta = {"seat_position": seat_xy.tolist(), "seat_height": seat, "chair_yaw": chair_yaw,
-            "target_position": stand_xy.tolist()}
-    return b, meta
+    return b, {"seat_position": seat_xy.tolist(), "seat_height": seat, "chair_yaw": chair_yaw,
+               "target_position": stand_xy.tolist(), **meta}
 
 
+RESUME_NEAR_CHAIR_M = (0.1, 0.8)
+"""How far from the spot in front of the chair a resumed nav & sit starts (drawn uniformly)."""
+RESUME_CHAIR_HEADING_DEG = 90.0
+"""How far a resumed nav & sit's start heading is off the direction to its spot (drawn uniformly either side)."""
+
+
+def _into_start_frame(start: np.ndarray, heading: float):
+    """``(to_start, yaw_offset)``: the map of world points ``[..., 2]`` into the frame of a robot at ``start [2]``
+    heading ``heading`` (rad), where every motion starts (the origin, facing +x), and the yaw to subtract."""
+    rotation = np.array([[math.cos(heading), math.sin(heading)], [-math.sin(heading), math.cos(heading)]])
+    return (lambda point: (np.asarray(point, dtype=float) - start) @ rotation.T), heading
+
+
+def _resumed_sit(rng, p, seat_xy: np.ndarray, seat: float, chair_yaw: float, stand_xy: np.ndarray):
+    """The end of the nav & sit episode laid out by ``seat_xy``, ``seat``, ``chair_yaw`` and ``stand_xy``, resumed
+    from a standstill near the chair (:data:`RESUME_NEAR_CHAIR_M` from the spot, on the chair's open side, heading
+    within :data:`RESUME_CHAIR_HEADING_DEG` of the spot): the states a planner reaches when its walk ends off the
+    spot or it stops before turning. It steps onto the spot (a shuffle when near, a walk otherwise), turns and
+    sits. The layout is moved into the motion's start frame; ``progress_before`` holds the heading turned so far
+    (:func:`~physiflow.motion.tasks.task_oracle`)."""
+    side = chair_yaw + math.radians(rng.uniform(-80.0, 80.0))
+    start = stand_xy + rng.uniform(*RESUME_NEAR_CHAIR_M) * np.array([math.cos(side), math.sin(side)])
+    toward = math.atan2(*(stand_xy - start)[::-1])
+    heading = _wrap(toward + math.radians(rng.uniform(-RESUME_CHAIR_HEADING_DEG, RESUME_CHAIR_HEADING_DEG)))
+    to_start, yaw_offset = _into_start_frame(start, heading)
+    b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
+    spot = to_start(stand_xy)
+    if np.linalg.norm(spot) < 2 * b.gait.step_length:
+        b.step_to(spot)
+    else:
+        b.walk_path(np.stack([np.zeros(2), spot]), face_path=True)
+    return _sit_at(b, rng, seat, _wrap(chair_yaw - yaw_offset), to_start(seat_xy), spot,
+                   progress_before=[heading, 0.0])
+
+
+RESUMABLE = ("navigate_sit", "navigate_circle")
+"""The tasks the synthesizer's ``resume`` starts part of the way through."""
 RESUME_SWEPT_RANGE = (0.05, 0.95)
-"""The share of the loop a resumed circle (``circle_resume``) has already swept (drawn uniformly)."""
+"""The share of the loop a resumed circle (``resume``) has already swept (drawn uniformly)."""
 RESUME_RADIUS_RANGE = (-0.3, 0.4)
 """How far off the loop's radius a resumed circle starts, as a fraction of it (drawn uniformly)."""
 RESUME_HEADING_DEG = 40.0
@@ -229,7 +273,7 @@ def _navigate_circle(rng, p):
     direction = int(p.pop("direction", rng.choice([-1, 1])))
     start_angle = math.atan2(-item[1], -item[0])
     approach = item + radius * np.array([math.cos(start_angle), math.sin(start_angle)])
-    if p.pop("circle_resume", False):
+    if p.pop("resume", False):
         return _resumed_circle(rng, p, item, radius, direction, start_angle)
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     _walk_to(b, rng, p, approach)
@@ -255,8 +299,8 @@ def _resumed_circle(rng, p, item: np.ndarray, radius: float, direction: int, sta
     turned = _wrap(start_angle + direction * math.pi / 2) + direction * swept
     turned += math.radians(rng.uniform(-RESUME_HEADING_DEG, RESUME_HEADING_DEG))
     heading = _wrap(turned)
-    to_start = np.array([[math.cos(heading), math.sin(heading)], [-math.sin(heading), math.cos(heading)]])
-    item_here = to_start @ (item - start)
+    to_start, _ = _into_start_frame(start, heading)
+    item_here = to_start(item)
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     b.walk_path(_circle_path(rng, p, item_here, radius, start_angle - heading, direction, swept_before=swept,
                              resume_radius=resume_radius), face_path=True)
@@ -350,7 +394,7 @@ def plan_motion(task: str, *, seed: int, **params: Any) -> PlannedMotion:
     p.pop("path_wander_deg", None)  # a task without a walk to a goal has no path to wander
     check_circle_wobble(float(p.pop("circle_wobble", 0.0)))  # nor one without a circle a loop to wobble
     check_approach_miss(float(p.pop("approach_miss_m", 0.0)))  # nor one without an object to walk to a miss
-    p.pop("circle_resume", None)  # nor one without a loop a loop to resume
+    p.pop("resume", None)  # nor one without a phase to resume from (RESUMABLE) a resume
     if p:
         raise ValueError(f"unknown parameters for task {task!r}: {sorted(p)}")
     words["side"] = meta.get("side", "")
@@ -373,9 +417,10 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     item is then not always square to the side while the loop goes on); ``approach_miss_m`` (every task; default 0)
     ends the walks of ``navigate_sit`` and ``navigate_circle`` up to that far off the spot they walk to, and a
     shuffle corrects it (a training-data option: a planner that stops short has seen how to finish);
-    ``circle_resume`` (every task; default False) starts the loop of ``navigate_circle`` from a standstill part of
-    the way round, off its radius and tangent, with the task's progress so far in ``metadata["progress_before"]``
-    (a training-data option: a planner that stops or drifts mid-loop has seen how to go on).
+    ``resume`` (every task; default False) starts the tasks of :data:`RESUMABLE` from a standstill part of the way
+    through: the loop of ``navigate_circle`` part of the way round, off its radius and tangent, and ``navigate_sit``
+    near the chair, off its spot and heading; the task's progress so far is in ``metadata["progress_before"]`` (a
+    training-data option: a planner that stops or drifts mid-task has seen how to go on).
     Unknown parameters raise a ``ValueError``.
     """
     planned = plan_motion(task, seed=seed, **params)
@@ -388,6 +433,6 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     return SynthesizedMotion(clip, planned.instruction, meta)
 
 
-__all__ = ["COLORS", "ITEMS", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "PlannedMotion", "SynthesisError",
-           "SynthesizedMotion", "check_approach_miss", "check_circle_wobble", "check_path_wander", "navigation_target",
-           "plan_motion", "synthesize", "synthesizer"]
+__all__ = ["COLORS", "ITEMS", "RESUMABLE", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "PlannedMotion",
+           "SynthesisError", "SynthesizedMotion", "check_approach_miss", "check_circle_wobble", "check_path_wander",
+           "navigation_target", "plan_motion", "synthesize", "synthesizer"]
