@@ -306,3 +306,66 @@ def test_a_hierarchy_refuses_an_intent_whose_memory_it_does_not_hold(pointer_sys
     with pytest.raises(ValueError, match="memory_dim"):
         HierarchicalPolicy(intent=intent, planner=ReferencePlanner(), controller=KinematicController(),
                            config=HierarchyConfig(latent_dim=ORACLE_DIM))
+
+
+def test_the_oracle_intent_carries_the_instructions_goal_by_the_odometry_in_closed_form():
+    """``OracleIntent``: the scene's instruction features (start frame) moved into the current heading frame by the
+    odometry, with the heading turned and the sweep around the goal as progress; the task's one-hot and side kept."""
+    from tensordict import TensorDict
+
+    from physiflow.modules.hierarchy import INTENT_MEMORY
+    from physiflow.modules.readout import OracleIntent
+    from physiflow.motion.tasks import ORACLE_PROGRESS, ORACLE_SIDE
+
+    oracle = torch.zeros(1, ORACLE_DIM, dtype=torch.float64)
+    oracle[0, task_id("navigate_circle")] = 1.0
+    oracle[0, ORACLE_GOAL] = torch.tensor([2.0, 0.0])
+    oracle[0, ORACLE_SIDE] = -1.0
+    intent = OracleIntent(progress=True)
+    assert intent.memory_width == PROGRESS_MEMORY_DIM
+    memory = torch.zeros(1, PROGRESS_MEMORY_DIM, dtype=torch.float64)
+    features = []
+    for odometry in ([0.0, 0.0, 0.0, 0.0], [1.0, -1.0, math.pi / 2, 1.0]):  # at the start, then at (1, -1) facing +y
+        td = TensorDict({("oracle", "instruction"): oracle, ("observation", "odometry"): torch.tensor([odometry],
+                         dtype=torch.float64), INTENT_MEMORY: memory}, batch_size=[1])
+        out = intent(td)
+        memory = out[INTENT_MEMORY]
+        features.append(out["z_vl"][0])
+    torch.testing.assert_close(features[0][ORACLE_GOAL], torch.tensor([2.0, 0.0], dtype=torch.float64))
+    # the goal (2, 0) seen from (1, -1) facing +y: (1, 1) in the start's frame, turned by -90 degrees
+    torch.testing.assert_close(features[1][ORACLE_GOAL], torch.tensor([1.0, -1.0], dtype=torch.float64))
+    assert features[1][task_id("navigate_circle")] == 1.0 and features[1][ORACLE_SIDE] == -1.0
+    # heading turned: half of pi; around the goal the robot went from a bearing of 180 to 225 degrees: 1/8 loop
+    torch.testing.assert_close(features[1][ORACLE_PROGRESS], torch.tensor([0.5, 0.125], dtype=torch.float64))
+    without = OracleIntent(progress=False)
+    assert without.memory_width == 0 and INTENT_MEMORY not in without.in_keys
+
+
+def test_a_system_runs_its_flow_with_the_oracle_intent_in_the_scene(pointer_system):
+    """The ``oracle_intent`` variant: the scene's instruction features (``task_oracle`` at the start) drive the flow
+    model in closed loop; a system whose planner reads ``z_vl`` cannot run it, and an unknown variant is named."""
+    from physiflow.envs.suite import scene_env
+    from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
+
+    progress = _with_progress(pointer_system)
+    for system, width in ((pointer_system, ORACLE_DIM), (progress, PROGRESS_ORACLE_DIM)):
+        assert system.available("oracle_intent", "kinematic")
+        policy = system.policy("oracle_intent", "kinematic")
+        env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=False, image_size=SIZE,
+                                                      scene_task="navigate_circle", seed=1).base_env, policy)
+        td = env.rollout(6, policy)
+        env.close()
+        assert td["next", "hierarchy", "z_vl"].shape[-1] == width
+    dm_env = scene_env(mode="kinematic", scene_task="navigate_sit", seed=2, image_size=SIZE)
+    observation = dm_env.reset().observation["oracle/instruction"]
+    task = dm_env.task
+    start = task.reference.root_pos[:1], task.reference.heading[:1]
+    np.testing.assert_allclose(observation, task_oracle("navigate_sit", task.motion.metadata, *start)[0])
+    z_system = PhysiFlowSystem(intent=pointer_system.intent, tracker=pointer_system.tracker,
+                               flow=MotionFlowMatcher(MotionGeneratorConfig(**{**pointer_system.flow.config.__dict__,
+                                                                               "latent_dim": 16})))
+    assert not z_system.available("oracle_intent", "physics")
+    with pytest.raises(ValueError, match="cannot run"):
+        z_system.policy("oracle_intent", "physics")
+    with pytest.raises(ValueError, match="oracle_intent"):
+        z_system.policy("perfect", "physics")

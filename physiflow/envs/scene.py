@@ -11,8 +11,10 @@ frame. Two modes:
 Observations: ``observation/proprio`` (proprioception history), ``observation/state`` (38-d state),
 ``observation/odometry`` (the robot's progress since the start, :meth:`SceneTask.odometry`),
 ``reference/state`` and ``reference/future`` (the episode's motion at this step and the next 10 frames,
-for replay and tracking), ``instruction`` (text), ``task_id``, ``success`` (evaluated at the end of the
-episode, false before), ``fallen``; with pixels ``pixels/ego`` and ``pixels/exo`` (uint8, H x W x 3),
+for replay and tracking), ``instruction`` (text), ``task_id``, ``oracle/instruction`` (what a perfect intent
+knows when the instruction is given: :func:`~physiflow.motion.tasks.task_oracle`'s features at the episode's start,
+in its heading frame; like the reference, for evaluation only), ``success`` (evaluated at the end of the episode,
+false before), ``fallen``; with pixels ``pixels/ego`` and ``pixels/exo`` (uint8, H x W x 3),
 re-rendered every ``render_every`` steps (5 = 10 Hz, the rate of the VLA model).
 """
 
@@ -39,7 +41,7 @@ from physiflow.envs.scene_layout import (
 from physiflow.modules.chunking import ODOMETRY_DIM, odometry
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.synth import SynthesisError, SynthesizedMotion, check_path_wander, synthesize
-from physiflow.motion.tasks import TASKS, evaluate_task, task_id
+from physiflow.motion.tasks import ORACLE_DIM, TASKS, evaluate_task, task_id, task_oracle
 from physiflow.render import fast_renderer
 from physiflow.robot.conventions import STATE_DIM, pack_state, unpack_state
 from physiflow.robot.g1 import EGO_CAMERA
@@ -130,6 +132,7 @@ class SceneTask(G1Task):
         self._qpos = [physics.data.qpos[:36].copy()]
         self.success = False
         self._images = self._odometry = None
+        self._oracle = task_oracle(task, self.motion.metadata, clip.root_pos[:1], clip.heading[:1])[0]
 
     def action_spec(self, physics: G1Physics) -> specs.Array:
         if self.config.mode == "physics":
@@ -166,6 +169,7 @@ class SceneTask(G1Task):
             "reference/future": specs.Array((FUTURE_FRAMES, STATE_DIM), np.float64),
             "instruction": specs.StringArray(()),
             "task_id": specs.Array((1,), np.int64),
+            "oracle/instruction": specs.Array((ORACLE_DIM,), np.float64),
             "success": specs.Array((1,), np.bool_),
             "fallen": specs.Array((1,), np.bool_),
             "action_clipped": specs.Array((1,), np.bool_),
@@ -192,6 +196,7 @@ class SceneTask(G1Task):
             "reference/future": ref.state[future],
             "instruction": np.array(self.motion.instruction, dtype=object),
             "task_id": np.array([task_id(self.motion.metadata["task"])], dtype=np.int64),
+            "oracle/instruction": self._oracle,
             "success": np.array([self.success]),
             "fallen": np.array([self.fallen(physics)]),
             "action_clipped": np.array([self.action_clipped]),

@@ -96,7 +96,8 @@ def _add_tasks_parser(sub) -> None:
     tasks.add_argument("--pushes", type=float, default=0.0,
                        help="push the robot every 2-4 s by up to this horizontal velocity (m/s); default none")
     tasks.add_argument("--variants", nargs="+", default=None,
-                       help="physiflow, no_stage4, no_curriculum, ground_truth_motion, leverb (default: all)")
+                       help="physiflow, no_stage4, no_curriculum, ground_truth_motion, leverb (default: these five), "
+                            "or the diagnostic oracle_intent (the flow model and tracker driven by a perfect intent)")
     tasks.add_argument("--modes", nargs="+", default=None, help="kinematic, open_loop, physics (default: all)")
     tasks.add_argument("--tasks", nargs="+", default=None, help="names of physiflow.motion.TASKS (default: all nine)")
     tasks.add_argument("--planning-anchor", default=None,
@@ -118,7 +119,7 @@ def _add_tasks_parser(sub) -> None:
 def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Names checked against the package's lists (imported only now), defaults filled in; exit 2 on a bad one."""
     from physiflow.modules.hierarchy import ODOMETRY_SOURCES, PLANNING_ANCHORS
-    from physiflow.modules.system import MODES, VARIANTS
+    from physiflow.modules.system import KNOWN_VARIANTS, MODES, VARIANTS
     from physiflow.motion import TASKS
 
     if args.planning_anchor is not None and args.planning_anchor not in PLANNING_ANCHORS:
@@ -130,12 +131,13 @@ def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Names
     unknown = [t for t in args.videos if t not in TASKS]
     if unknown:
         parser.error(f"--videos: unknown {unknown}; expected 'all', 'none' or some of {list(TASKS)}")
-    for name, known in (("variants", VARIANTS), ("modes", MODES), ("tasks", TASKS)):
+    for name, known, default in (("variants", KNOWN_VARIANTS, VARIANTS), ("modes", MODES, MODES),
+                                 ("tasks", TASKS, TASKS)):
         given = getattr(args, name)
         unknown = [v for v in given or () if v not in known]
         if unknown:
             parser.error(f"--{name}: unknown {unknown}; expected some of {list(known)}")
-        setattr(args, name, list(given) if given else list(known))
+        setattr(args, name, list(given) if given else list(default))
     if not args.pushes >= 0:
         parser.error(f"--pushes must be >= 0 m/s, got {args.pushes}")
     if args.system is not None and args.tracker is not None:

@@ -115,10 +115,42 @@ class TaskReadoutConfig:
 
 
 def _task_masks() -> dict[str, torch.Tensor]:
-    """Per task (``[NUM_TASKS]`` floats): whether its oracle holds a goal, a side, a chair's facing."""
+    """Per task (``[NUM_TASKS]`` floats): whether its oracle holds a goal, a side, a chair's facing, and whether
+    its progress holds the angle swept around its goal."""
     return {"goal": torch.tensor([float(task_spec(t).goal is not None) for t in TASKS]),
             "side": torch.tensor([float(t in ORACLE_SIDED) for t in TASKS]),
-            "facing": torch.tensor([float(task_spec(t).seated) for t in TASKS])}
+            "facing": torch.tensor([float(task_spec(t).seated) for t in TASKS]),
+            "circling": torch.tensor([float(t in ORACLE_CIRCLING) for t in TASKS])}
+
+
+_TASK_MASKS = _task_masks()
+
+
+def oracle_layout(task: torch.Tensor, goal: torch.Tensor, side: torch.Tensor, facing: torch.Tensor,
+                  odometry: torch.Tensor, *, sweep: torch.Tensor | None = None
+                  ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Estimates of the task (ids ``[B]``), its goal ``[B, 2]`` and the chair's facing ``[B, 2]`` (both in the
+    current heading frame) and the side ``[B]`` written where :func:`~physiflow.motion.tasks.task_oracle` has them
+    ``[B, ORACLE_DIM]``: the task as a one-hot, its goal only for a task with one (with the flag), the side only
+    for a sided task (its sign) and the facing (a unit vector) only for a seated task, so that a planner meets the
+    layout it was trained on. With ``sweep [B, PROGRESS_MEMORY_DIM]`` (:func:`sweep_around`'s memory) the task's
+    progress follows, from ``odometry [B, 4]`` (``[B, PROGRESS_ORACLE_DIM]``), and ``(features, sweep)`` is
+    returned, the sweep to hand back at the next plan."""
+    dtype = goal.dtype
+    masks = {k: v.to(device=goal.device, dtype=dtype)[task] for k, v in _TASK_MASKS.items()}
+    features = torch.zeros(len(task), ORACLE_DIM if sweep is None else PROGRESS_ORACLE_DIM, dtype=dtype,
+                           device=goal.device)
+    features[:, :NUM_TASKS] = F.one_hot(task, NUM_TASKS).to(dtype)
+    features[:, ORACLE_GOAL] = goal * masks["goal"][:, None]
+    features[:, ORACLE_HAS_GOAL] = masks["goal"]
+    features[:, ORACLE_SIDE] = torch.sign(side) * masks["side"]
+    features[:, ORACLE_FACING] = F.normalize(facing, dim=-1) * masks["facing"][:, None]
+    if sweep is None:
+        return features
+    swept, sweep = sweep_around(goal, odometry, sweep)
+    features[:, ORACLE_PROGRESS] = torch.stack(
+        [odometry[:, 2] / torch.pi, swept * masks["circling"] / (2 * torch.pi)], dim=-1)
+    return features, sweep
 
 
 class TaskReadout(nn.Module):
@@ -133,12 +165,10 @@ class TaskReadout(nn.Module):
         self.trunk = nn.Sequential(nn.Linear(c.intent_dim, c.hidden_dim), nn.SiLU(),
                                    nn.Linear(c.hidden_dim, c.hidden_dim), nn.SiLU())
         self.heads = nn.Linear(c.hidden_dim, NUM_TASKS + 5)  # task logits, goal (2), side, facing (2)
-        for name, mask in _task_masks().items():
-            self.register_buffer(f"{name}_mask", mask, persistent=False)
+        for name, mask in _TASK_MASKS.items():  # which of its heads each task trains (TaskReadoutLoss)
+            self.register_buffer(f"{name}_mask", mask.clone(), persistent=False)
         self.register_buffer("current_frame_mask", current_frame_tasks(c.goal_frame), persistent=False)
         self.register_buffer("pointed_mask", torch.tensor([task_spec(t).walks_to_object for t in TASKS]),
-                             persistent=False)
-        self.register_buffer("circling_mask", torch.tensor([float(t in ORACLE_CIRCLING) for t in TASKS]),
                              persistent=False)
 
     @property
@@ -185,19 +215,8 @@ class TaskReadout(nn.Module):
             use = (self.pointed_mask[task] & pointed["visible"].to(torch.bool))[:, None]
             out["goal"] = torch.where(use, goal_from_place(task, pointed["place"].to(z.dtype), odometry.to(z.dtype)),
                                       out["goal"])
-        features = torch.zeros(len(z), self.out_dim, dtype=z.dtype, device=z.device)
-        features[:, :NUM_TASKS] = F.one_hot(task, NUM_TASKS).to(z.dtype)
-        has_goal, sided, seated = (getattr(self, f"{n}_mask")[task].to(z.dtype) for n in ("goal", "side", "facing"))
-        features[:, ORACLE_GOAL] = out["goal"] * has_goal[:, None]
-        features[:, ORACLE_HAS_GOAL] = has_goal
-        features[:, ORACLE_SIDE] = torch.sign(out["side"]) * sided
-        features[:, ORACLE_FACING] = F.normalize(out["facing"], dim=-1) * seated[:, None]
-        if not self.config.progress:
-            return features
-        swept, sweep = sweep_around(out["goal"], odometry.to(z.dtype), sweep.to(z.dtype))
-        features[:, ORACLE_PROGRESS] = torch.stack(
-            [odometry[:, 2].to(z.dtype) / torch.pi, swept * self.circling_mask[task] / (2 * torch.pi)], dim=-1)
-        return features, sweep
+        return oracle_layout(task, out["goal"], out["side"], out["facing"], odometry.to(z.dtype),
+                             sweep=sweep.to(z.dtype) if self.config.progress else None)
 
     def inference_module(self, intent, *, tokenizer=None, out_keys=("z_vl",), pointer=None, remember: bool = False,
                          state_key=("observation", "state")) -> TensorDictModule:
@@ -347,3 +366,35 @@ def start_to_current(estimates: dict[str, torch.Tensor], odometry: torch.Tensor)
     one, by ``odometry [B, 4]`` (x, y since the start in its heading frame, heading turned, time)."""
     return estimates | {"goal": start_to_current_point(estimates["goal"], odometry),
                         "facing": _rotate(estimates["facing"], -odometry[:, 2])}
+
+
+class _OracleFeatures(nn.Module):
+    def __init__(self, progress: bool):
+        super().__init__()
+        self.progress = progress
+
+    def forward(self, oracle: torch.Tensor, odometry: torch.Tensor, *memory: torch.Tensor):
+        odometry = odometry.to(oracle.dtype)
+        start = {"goal": oracle[:, ORACLE_GOAL], "facing": oracle[:, ORACLE_FACING]}
+        moved = start_to_current(start, odometry)
+        task = oracle[:, :NUM_TASKS].argmax(dim=-1)
+        return oracle_layout(task, moved["goal"], oracle[:, ORACLE_SIDE], moved["facing"], odometry,
+                             sweep=memory[0].to(oracle.dtype) if self.progress else None)
+
+
+class OracleIntent(TensorDictModule):
+    """A perfect intent, for the hierarchy (the ``oracle_intent`` variant of
+    :class:`~physiflow.modules.system.PhysiFlowSystem`): the scene's ``oracle_key`` (``[B, ORACLE_DIM]``, what is
+    known when the instruction is given, in the start's heading frame) carried into the current heading frame by
+    the odometry at ``odometry_key`` ``[B, 4]``, as a readout that estimated it exactly would (:func:`oracle_layout`;
+    with ``progress`` the task's progress too, integrated in a memory at
+    :data:`~physiflow.modules.hierarchy.INTENT_MEMORY` of :data:`PROGRESS_MEMORY_DIM`, for a hierarchy whose
+    ``memory_dim`` is that). Swapped in for the intent, it shows what the planner and the tracker do with the exact
+    goal, in the world."""
+
+    def __init__(self, *, progress: bool, oracle_key=("oracle", "instruction"),
+                 odometry_key=("observation", "odometry"), out_key="z_vl"):
+        memory = [INTENT_MEMORY] if progress else []
+        super().__init__(_OracleFeatures(progress), in_keys=[oracle_key, odometry_key, *memory],
+                         out_keys=[out_key, *memory])
+        self.memory_width = PROGRESS_MEMORY_DIM * progress

@@ -7,7 +7,11 @@ Variants (what the nine-task evaluation compares):
 * ``"no_curriculum"`` — CVAE and flow model of the same stages with the CVAE trained without its
   two-phase curriculum (uniform weights from the start);
 * ``"ground_truth_motion"`` — the scene's own motion instead of the flow model (an upper bound);
-* ``"leverb"`` — the LeVERB-style baseline: ``z_vl`` + proprioception straight to joint targets.
+* ``"leverb"`` — the LeVERB-style baseline: ``z_vl`` + proprioception straight to joint targets;
+* ``"oracle_intent"`` (a diagnostic, :data:`DIAGNOSTIC_VARIANTS`, not in Table II) — the flow model of a system whose
+  planner reads the task oracle's features, driven by a perfect intent
+  (:class:`~physiflow.modules.readout.OracleIntent`) instead of the intent and readout: what the planner and the
+  controller do with the exact goal.
 
 A system with a ``readout`` (:class:`~physiflow.modules.readout.TaskReadout`) plans on the intent's latent read out
 in the task oracle's layout instead of ``z_vl`` itself: its flow models are trained on those features
@@ -48,11 +52,16 @@ from physiflow.modules.hierarchy import (
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbPolicy
 from physiflow.modules.pointer import GoalPointer
-from physiflow.modules.readout import TaskReadout
+from physiflow.modules.readout import OracleIntent, TaskReadout
 from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.modules.tracker import MotionTracker
+from physiflow.motion.tasks import ORACLE_DIM, PROGRESS_ORACLE_DIM
 
 VARIANTS = ("physiflow", "no_stage4", "no_curriculum", "ground_truth_motion", "leverb")
+"""The variants of Table II (what ``eval tasks`` runs by default)."""
+DIAGNOSTIC_VARIANTS = ("oracle_intent",)
+"""Variants that swap a brain for an oracle, to decompose a failure (run when named)."""
+KNOWN_VARIANTS = VARIANTS + DIAGNOSTIC_VARIANTS
 MODES = ("kinematic", "open_loop", "physics")
 SYSTEM_FILE = "system.json"
 BRAIN_FILES = {"intent": "intent_cvae.safetensors", "tracker": "tracker.safetensors", "flow": "flow.safetensors",
@@ -153,13 +162,15 @@ class PhysiFlowSystem:
                  "no_curriculum": self.flow_no_curriculum if self.intent_no_curriculum is not None else None}
         if variant == "leverb" and mode != "physics":
             return False
+        if variant == "oracle_intent":
+            return self.flow is not None and self.flow.config.latent_dim in (ORACLE_DIM, PROGRESS_ORACLE_DIM)
         return variant == "ground_truth_motion" or needs.get(variant) is not None
 
     def policy(self, variant: str = "physiflow", mode: str = "physics", *, profile: bool = False,
                hierarchy: HierarchyConfig | None = None, action_key: str = "action") -> HierarchicalPolicy:
         """The :class:`HierarchicalPolicy` of a variant in a mode (see the module docstring)."""
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}; expected one of {list(VARIANTS)}")
+        if variant not in KNOWN_VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; expected one of {list(KNOWN_VARIANTS)}")
         scene_mode(mode)
         if not self.available(variant, mode):
             raise ValueError(f"variant {variant!r} cannot run in mode {mode!r} with this system")
@@ -171,6 +182,8 @@ class PhysiFlowSystem:
             return HierarchicalPolicy(intent=cvae.inference_module(tokenizer=self.tokenizer), planner=None,
                                       controller=LatentVerbController(self.leverb), profile=profile, config=config,
                                       action_key=action_key)
+        if variant == "oracle_intent":
+            return self._oracle_intent_policy(mode, hierarchy, profile=profile, action_key=action_key)
         remember = self._remembers(hierarchy)
         intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
                   else self.readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
@@ -178,10 +191,21 @@ class PhysiFlowSystem:
         planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
                    "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
-        controller = {"kinematic": KinematicController, "open_loop": OpenLoopController,
-                      "physics": lambda: TrackerController(self.tracker)}[mode]()
-        return HierarchicalPolicy(intent=intent, planner=planner, controller=controller, config=hierarchy,
+        return HierarchicalPolicy(intent=intent, planner=planner, controller=self._controller(mode), config=hierarchy,
                                   profile=profile, action_key=action_key)
+
+    def _oracle_intent_policy(self, mode: str, hierarchy: HierarchyConfig, **kwargs) -> HierarchicalPolicy:
+        """The flow model and the controller of ``mode`` driven by :class:`OracleIntent` (the hierarchy's memory
+        resized to the oracle's)."""
+        intent = OracleIntent(progress=self.flow.config.latent_dim == PROGRESS_ORACLE_DIM,
+                              odometry_key=hierarchy.odometry_key)
+        config = dataclasses.replace(hierarchy, latent_dim=self.flow.config.latent_dim, memory_dim=intent.memory_width)
+        return HierarchicalPolicy(intent=intent, planner=GeneratorPlanner(self.flow), controller=self._controller(mode),
+                                  config=config, **kwargs)
+
+    def _controller(self, mode: str):
+        return {"kinematic": KinematicController, "open_loop": OpenLoopController,
+                "physics": lambda: TrackerController(self.tracker)}[mode]()
 
     def _remembers(self, hierarchy: HierarchyConfig) -> bool:
         """Whether the readout keeps where the pointer last saw the object, from ``hierarchy.memory_dim`` (a

@@ -27,7 +27,7 @@ from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, current_frame_tasks
 from physiflow.motion import TASKS, synthesize
 from physiflow.motion.synth import RESUMABLE, SynthesisError
-from physiflow.motion.tasks import NUM_TASKS, task_oracle
+from physiflow.motion.tasks import NUM_TASKS, task_oracle, task_spec
 from physiflow.robot.conventions import quat_yaw, rot6d_to_quat
 from physiflow.trainers.intent import encode_samples
 from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
@@ -208,7 +208,7 @@ def evaluate_readout(readout: TaskReadout, z: torch.Tensor, oracle: torch.Tensor
         part = data[task == i]
         if len(part):
             figures = loss(part)
-            per_task[name] = {"task_accuracy": float(figures["task_accuracy"]), "samples": len(part),
-                              **({"goal_error_m": float(figures["goal_error_m"])} if readout.goal_mask[i] else {})}
+            goal = {"goal_error_m": float(figures["goal_error_m"])} if task_spec(name).goal is not None else {}
+            per_task[name] = {"task_accuracy": float(figures["task_accuracy"]), "samples": len(part), **goal}
     return {"task_accuracy": float(metrics["task_accuracy"]), "goal_error_m": float(metrics["goal_error_m"]),
             "per_task": per_task}
