@@ -369,3 +369,34 @@ def test_a_system_runs_its_flow_with_the_oracle_intent_in_the_scene(pointer_syst
         z_system.policy("oracle_intent", "physics")
     with pytest.raises(ValueError, match="oracle_intent"):
         z_system.policy("perfect", "physics")
+
+
+def test_what_the_measured_robot_sees_is_reframed_to_the_anchor_in_closed_form(pointer_system, tmp_path):
+    """``reframe``: a point 1 m ahead of a robot at (1, 0) facing +y is (1, 1) in the start frame, which is where an
+    anchor at the start facing +x has it, and a facing along that robot's heading points along +y there; a system
+    with ``sighting_odometry="robot"`` reads the measured robot's odometry beside the anchor's and runs."""
+    from physiflow.modules.hierarchy import SIGHTING_ODOMETRY
+    from physiflow.modules.readout import reframe
+
+    seen_from = torch.tensor([[1.0, 0.0, math.pi / 2, 0.0]], dtype=torch.float64)
+    anchor = torch.tensor([[0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    out = reframe({"goal": torch.tensor([[1.0, 0.0]], dtype=torch.float64),
+                   "facing": torch.tensor([[1.0, 0.0]], dtype=torch.float64)}, seen_from, anchor)
+    torch.testing.assert_close(out["goal"], torch.tensor([[1.0, 1.0]], dtype=torch.float64))
+    torch.testing.assert_close(out["facing"], torch.tensor([[0.0, 1.0]], dtype=torch.float64))
+    same = reframe({"goal": out["goal"]}, anchor, anchor)["goal"]  # seen from the anchor itself: unchanged
+    torch.testing.assert_close(same, out["goal"])
+    anchored = _example("swap_planner").with_planner(pointer_system, pointer_system.flow, odometry="anchor",
+                                                      sighting_odometry="robot")
+    anchored = PhysiFlowSystem.load(anchored.save(tmp_path / "sighting"))
+    assert anchored.hierarchy.sighting_odometry == "robot"
+    policy = anchored.policy("physiflow", "kinematic")
+    assert SIGHTING_ODOMETRY in policy.intent.in_keys
+    env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
+                                                  scene_task="navigate_sit", seed=1).base_env, policy)
+    td = env.rollout(6, policy)
+    env.close()
+    assert td["next", "hierarchy", "z_vl"].shape[-1] == ORACLE_DIM
+    assert SIGHTING_ODOMETRY not in pointer_system.policy("physiflow", "kinematic").intent.in_keys
+    with pytest.raises(ValueError, match="sighting_odometry"):
+        dataclasses.replace(anchored.hierarchy, sighting_odometry="anchor")

@@ -119,12 +119,18 @@ class HierarchyConfig:
     state_root: str = STATE  # where the recurrent state lives (two hierarchies in one TensorDict need two)
     memory_dim: int = 0  # what the intent keeps from one plan to the next (INTENT_MEMORY; 0: an intent without)
     odometry: str = "robot"  # one of ODOMETRY_SOURCES: whose progress the intent reads at odometry_key
+    # whose odometry places what the robot's views see (SIGHTING_ODOMETRY): "robot" (the measured robot, whose camera
+    # saw it) or None (the intent's odometry, as above)
+    sighting_odometry: str | None = None
     odometry_key: tuple[str, ...] = ("observation", "odometry")  # the environment's (chunking.odometry) [4]
 
     def __post_init__(self):
         if self.odometry not in ODOMETRY_SOURCES:
             raise ValueError(f"odometry must be one of {list(ODOMETRY_SOURCES)} (the odometry sources), got "
                              f"{self.odometry!r}")
+        if self.sighting_odometry not in (None, "robot"):
+            raise ValueError(f"sighting_odometry must be None (the intent's odometry) or 'robot', got "
+                             f"{self.sighting_odometry!r}")
         if self.condition_on not in PLANNING_ANCHORS:
             raise ValueError(f"condition_on must be one of {list(PLANNING_ANCHORS)} (the planning anchors), got "
                              f"{self.condition_on!r}")
@@ -149,7 +155,10 @@ HISTORY = (PLAN, "action_history")  # [B, history, 29] raw controller outputs, n
 RAW_ACTION = (PLAN, "raw_action")  # [B, 29] a controller's raw output (the tracker's residual), if it has one
 ACTION = "action"  # [B, A] a controller's action
 INTENT_MEMORY = (PLAN, "intent_memory")  # [b, memory_dim] what the intent kept at its last plan (in), to keep (out)
-HIERARCHY_KEYS = (Z_VL, ANCHOR, ANCHOR_PREVIOUS, CHUNK, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY, INTENT_MEMORY)
+SIGHTING_ODOMETRY = (PLAN, "sighting_odometry")  # [b, 4] the measured robot's odometry, for an intent that reads the
+# anchor's (odometry="anchor") and places what its views see by the robot's (sighting_odometry="robot")
+HIERARCHY_KEYS = (Z_VL, ANCHOR, ANCHOR_PREVIOUS, CHUNK, ROBOT, PREVIOUS, CURRENT, TARGET, HISTORY, INTENT_MEMORY,
+                  SIGHTING_ODOMETRY)
 
 
 def _environment_keys(*brains: TensorDictModuleBase) -> list:
@@ -435,6 +444,8 @@ class HierarchicalPolicy(TensorDictModuleBase):
         anchor = None if self.planner is None else planning_anchor(self.config.condition_on, robot[rows], reference)
         if "intent_memory" in state:
             sub.set(INTENT_MEMORY, state["intent_memory"][rows])
+        if SIGHTING_ODOMETRY in self.intent.in_keys:
+            sub.set(SIGHTING_ODOMETRY, sub.get(self.config.odometry_key))
         if "origin" in state:  # the intent reads the anchor's odometry in place of the robot's
             measured = sub.get(self.config.odometry_key)
             moved = odometry_step(state["origin"][rows], state["turned"][rows, 0], anchor, measured[:, 3])

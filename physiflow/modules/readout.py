@@ -191,7 +191,8 @@ class TaskReadout(nn.Module):
                 "side": out[:, NUM_TASKS + 2], "facing": out[:, NUM_TASKS + 3 :]}
 
     def features(self, z: torch.Tensor, odometry: torch.Tensor, pointed: dict[str, torch.Tensor] | None = None,
-                 sweep: torch.Tensor | None = None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+                 sweep: torch.Tensor | None = None, sighting: torch.Tensor | None = None
+                 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """The estimates in :func:`~physiflow.motion.tasks.task_oracle`'s layout ``[B, out_dim]``, seen from
         where ``odometry [B, 4]`` says the robot is (see the module docstring). ``pointed``: a
         :class:`~physiflow.modules.pointer.GoalPointer`'s ``"place" [B, 2]`` of the named object in the current
@@ -200,7 +201,12 @@ class TaskReadout(nn.Module):
 
         With ``config.progress``, ``sweep [B, PROGRESS_MEMORY_DIM]`` (:func:`sweep_around`'s memory, zeros at an
         episode's start) is required and ``(features, sweep)`` is returned, the sweep to hand back at the next
-        plan."""
+        plan.
+
+        ``sighting [B, 4]``: the odometry of the robot whose views saw what the readout estimates in the current
+        frame (the current-frame tasks' goal and facing), where ``odometry`` is another's (the planning anchor's):
+        those estimates are moved from that robot's heading frame into ``odometry``'s (:func:`reframe`). The
+        ``pointed`` place is in ``odometry``'s current frame."""
         if odometry.shape != (len(z), ODOMETRY_DIM):
             raise ValueError(f"odometry: expected [{len(z)}, {ODOMETRY_DIM}], got {tuple(odometry.shape)}")
         if self.config.progress and (sweep is None or sweep.shape != (len(z), PROGRESS_MEMORY_DIM)):
@@ -209,8 +215,9 @@ class TaskReadout(nn.Module):
         raw = self(z)
         task = raw["task_logits"].argmax(dim=-1)
         moved = start_to_current(raw, odometry.to(z.dtype))
+        seen = raw if sighting is None else reframe(raw, sighting.to(z.dtype), odometry.to(z.dtype))
         current = self.current_frame_mask[task][:, None]
-        out = raw | {k: torch.where(current, raw[k], moved[k]) for k in ("goal", "facing")}
+        out = raw | {k: torch.where(current, seen[k], moved[k]) for k in ("goal", "facing")}
         if pointed is not None:
             use = (self.pointed_mask[task] & pointed["visible"].to(torch.bool))[:, None]
             out["goal"] = torch.where(use, goal_from_place(task, pointed["place"].to(z.dtype), odometry.to(z.dtype)),
@@ -219,7 +226,7 @@ class TaskReadout(nn.Module):
                              sweep=sweep.to(z.dtype) if self.config.progress else None)
 
     def inference_module(self, intent, *, tokenizer=None, out_keys=("z_vl",), pointer=None, remember: bool = False,
-                         state_key=("observation", "state")) -> TensorDictModule:
+                         state_key=("observation", "state"), sighting_key=None) -> TensorDictModule:
         """The intent's 10 Hz path followed by the readout as a ``TensorDictModule`` (the keys of
         ``intent.inference_module``) writing the planner's latent ``[B, out_dim]``. With a ``pointer``
         (:class:`~physiflow.modules.pointer.GoalPointer`) it also reads the robot's state at ``state_key``, and the
@@ -227,7 +234,9 @@ class TaskReadout(nn.Module):
         ``remember`` also from where it last saw it, carried by the odometry (:func:`carry_pointed`). With
         ``remember`` or ``config.progress`` the module keeps a memory
         (:data:`~physiflow.modules.hierarchy.INTENT_MEMORY`, :meth:`memory_width` wide, for a hierarchy whose
-        ``memory_dim`` is that)."""
+        ``memory_dim`` is that). With ``sighting_key`` it also reads the odometry of the robot whose views it sees
+        there (:data:`~physiflow.modules.hierarchy.SIGHTING_ODOMETRY`), for an odometry that is another's
+        (:meth:`features`' ``sighting``)."""
         if not intent.config.odometry:
             raise ValueError("the readout carries its estimates with the robot's odometry: the intent must read it "
                              "(IntentCVAEConfig.odometry=True)")
@@ -235,9 +244,10 @@ class TaskReadout(nn.Module):
             raise ValueError("remember=True keeps where the pointer last saw the object: it needs a pointer")
         prior = intent.inference_module(tokenizer=tokenizer)
         memory = [INTENT_MEMORY] if self.memory_width(remember=remember) else []
-        in_keys = [*prior.in_keys, *([state_key] if pointer is not None else []), *memory]
-        return TensorDictModule(_ReadPrior(prior.module, self, pointer, remember=remember), in_keys=in_keys,
-                                out_keys=[*out_keys, *memory])
+        sighting = [] if sighting_key is None else [sighting_key]
+        in_keys = [*prior.in_keys, *([state_key] if pointer is not None else []), *sighting, *memory]
+        return TensorDictModule(_ReadPrior(prior.module, self, pointer, remember=remember, sighting=bool(sighting)),
+                                in_keys=in_keys, out_keys=[*out_keys, *memory])
 
     def save(self, path: str | Path) -> Path:
         return save_checkpoint(self, path, kind="TaskReadout", config=dataclasses.asdict(self.config))
@@ -251,28 +261,34 @@ class TaskReadout(nn.Module):
 
 class _ReadPrior(nn.Module):
     def __init__(self, prior: nn.Module, readout: TaskReadout, pointer: GoalPointer | None = None, *,
-                 remember: bool = False):
+                 remember: bool = False, sighting: bool = False):
         super().__init__()
-        self.prior, self.readout, self.pointer, self.remember = prior, readout, pointer, remember
+        self.prior, self.readout, self.pointer = prior, readout, pointer
+        self.remember, self.sighting = remember, sighting
 
     def forward(self, ego, exo, texts, odometry, *rest):
         outputs = self.prior.outputs(ego, exo, texts, odometry)
         z = torch.cat([outputs[n] for n in self.readout.config.inputs], -1)
-        state = rest[0] if self.pointer is not None else None
+        rest = list(rest)
+        state = rest.pop(0) if self.pointer is not None else None
+        sighting = rest.pop(0) if self.sighting else None
         memory = rest[-1].to(z.dtype) if self.readout.memory_width(remember=self.remember) else None
         sweep_width = self.readout.memory_width()
         pointed = None
         if self.pointer is not None:
             task = self.readout(z)["task_logits"].argmax(dim=-1)
             pointed = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
+            if sighting is not None:  # seen from the measured robot: into the frame of the odometry the readout reads
+                place = reframe({"goal": pointed["place"].to(z.dtype)}, sighting.to(z.dtype), odometry.to(z.dtype))
+                pointed = pointed | {"place": place["goal"]}
         kept = []
         if self.remember:
             pointed, remembered = carry_pointed(pointed, memory[:, sweep_width:], odometry.to(z.dtype))
             kept.append(remembered)
         if not self.readout.config.progress:
-            features = self.readout.features(z, odometry, pointed)
+            features = self.readout.features(z, odometry, pointed, sighting=sighting)
         else:
-            features, sweep = self.readout.features(z, odometry, pointed, memory[:, :sweep_width])
+            features, sweep = self.readout.features(z, odometry, pointed, memory[:, :sweep_width], sighting=sighting)
             kept.insert(0, sweep)
         return (features, torch.cat(kept, dim=-1)) if kept else features
 
@@ -359,6 +375,17 @@ def goal_from_place(task: torch.Tensor, place: torch.Tensor, odometry: torch.Ten
 
 
 _STOPS_SHORT = torch.tensor([t in STOPS_SHORT_OF_ITEM for t in TASKS])  # [NUM_TASKS], by task id
+
+
+def reframe(estimates: dict[str, torch.Tensor], seen_from: torch.Tensor, odometry: torch.Tensor
+            ) -> dict[str, torch.Tensor]:
+    """``estimates``' goal ``[B, 2]`` (and facing ``[B, 2]``, if there) moved from the current heading frame of the
+    robot at ``seen_from [B, 4]`` (its odometry) into that of ``odometry [B, 4]``: both measured since the same
+    start, e.g. what the measured robot's camera saw, for a planner at the planning anchor."""
+    out = estimates | {"goal": start_to_current_point(current_to_start(estimates["goal"], seen_from), odometry)}
+    if "facing" in estimates:
+        out["facing"] = _rotate(estimates["facing"], seen_from[:, 2] - odometry[:, 2])
+    return out
 
 
 def start_to_current(estimates: dict[str, torch.Tensor], odometry: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -39,6 +39,7 @@ import torch
 from physiflow.modules.checkpoint import config_from_dict, read_json
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import (
+    SIGHTING_ODOMETRY,
     GeneratorPlanner,
     HierarchicalPolicy,
     HierarchyConfig,
@@ -187,7 +188,9 @@ class PhysiFlowSystem:
         remember = self._remembers(hierarchy)
         intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
                   else self.readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
-                                                     remember=remember, state_key=hierarchy.state_key))
+                                                     remember=remember, state_key=hierarchy.state_key,
+                                                     sighting_key=SIGHTING_ODOMETRY if hierarchy.sighting_odometry
+                                                     else None))
         planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
                    "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
