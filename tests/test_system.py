@@ -125,22 +125,23 @@ def test_task_evaluation_in_two_processes_gives_the_records_of_one(system, tmp_p
 
 
 def test_eval_table_merges_task_results_and_refuses_ones_that_do_not_match(tmp_path):
-    """`eval table A.json B.json`: one Table II (with the falls) from runs on the same episodes; a result on other
-    episodes or a row given twice is refused, naming the file."""
+    """`eval table A.json B.json`: one Table II (with the falls) from runs on the same episodes, a row from several
+    files on different tasks; a result on other episodes or a row's task given twice is refused, naming the file."""
     import json
 
     from physiflow.eval.__main__ import main
 
-    def result(variant, success, fell, episodes=2):
-        records = [{"task": "raise_arm", "variant": variant, "mode": "physics", "seed": i, "success": success,
+    def result(variant, success, fell, episodes=2, task="raise_arm"):
+        records = [{"task": task, "variant": variant, "mode": "physics", "seed": i, "success": success,
                     "fell": fell, "steps": 10, "outcome": {}} for i in range(episodes)]
         return {"episodes": episodes, "seed": 0, "pushes": 0.0, "planning_anchor": "reference",
                 "rows": summarize(records), "episode_records": records}
 
-    paths = {name: tmp_path / f"{name}.json" for name in ("a", "b", "other", "anchored")}
+    paths = {name: tmp_path / f"{name}.json" for name in ("a", "b", "other", "anchored", "a_turn")}
     for name, value in (("a", result("physiflow", True, False)), ("b", result("leverb", False, True)),
                         ("other", result("no_stage4", True, False, episodes=3)),
-                        ("anchored", {**result("no_stage4", True, False), "odometry": "anchor"})):
+                        ("anchored", {**result("no_stage4", True, False), "odometry": "anchor"}),
+                        ("a_turn", result("physiflow", False, False, task="turn_left"))):
         paths[name].write_text(json.dumps(value))
     out = tmp_path / "merged.json"
     assert main(["table", str(paths["a"]), str(paths["b"]), "--out", str(tmp_path / "t"), "--json", str(out)]) == 0
@@ -148,6 +149,10 @@ def test_eval_table_merges_task_results_and_refuses_ones_that_do_not_match(tmp_p
     assert "| physiflow (physics) | 100 [34, 100] | 100.0 | 0 / 2 |" in table
     assert "| leverb (physics) | 0 [0, 66] | 0.0 | 2 / 2 |" in table
     assert [r["method"] for r in json.loads(out.read_text())["rows"]] == ["physiflow (physics)", "leverb (physics)"]
+    split = [str(paths["a"]), str(paths["a_turn"])]
+    assert main(["table", *split, "--out", str(tmp_path / "t2"), "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]  # one row from two files, on raise arm and turn left
+    assert set(row["tasks"]) == {"raise_arm", "turn_left"} and row["average"] == 0.5
     for bad, message in (([paths["a"], paths["other"]], "'episodes': 3"), ([paths["a"], paths["a"]], "already in"),
                          ([paths["a"], paths["anchored"]], "'odometry': 'anchor'.*'odometry': 'robot'")):
         with pytest.raises(SystemExit, match=message):

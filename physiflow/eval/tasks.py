@@ -150,7 +150,8 @@ def write_table(rows: Sequence[dict], out: Path) -> None:
 def merge_results(results: Sequence[dict], names: Sequence[str]) -> list[dict]:
     """The Table II rows (:func:`summarize`) of the episode records of several ``eval tasks`` JSON results
     (``names``: where each came from, for errors), in order; refused when they differ in episodes, seed, pushes,
-    planning anchor or odometry source (``"robot"`` where a result predates it), or repeat a (variant, mode)."""
+    planning anchor or odometry source (``"robot"`` where a result predates it), or repeat a (variant, mode, task):
+    one row may come from several files on different tasks."""
     keys = ("episodes", "seed", "pushes", "planning_anchor", "odometry")
     settings = [{"odometry": "robot"} | {k: r[k] for k in keys if k in r} for r in results]
     first = {k: settings[0].get(k) for k in keys}
@@ -160,10 +161,10 @@ def merge_results(results: Sequence[dict], names: Sequence[str]) -> list[dict]:
         if differ:
             expected = {k: first[k] for k in differ}
             raise ValueError(f"{name}: {differ} differs from {names[0]}'s {expected}")
-        pairs = dict.fromkeys((r["variant"], r["mode"]) for r in result["episode_records"])
-        repeated = [f"{v} ({m})" for v, m in pairs if (v, m) in seen]
+        pairs = dict.fromkeys((r["variant"], r["mode"], r["task"]) for r in result["episode_records"])
+        repeated = sorted({f"{v} ({m})" for v, m, t in pairs if (v, m, t) in seen})
         if repeated:
-            raise ValueError(f"{name}: the rows {repeated} are already in an earlier file")
+            raise ValueError(f"{name}: the rows {repeated} are already in an earlier file on the same tasks")
         seen.update(pairs)
         records += result["episode_records"]
     return summarize(records)
