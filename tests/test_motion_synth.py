@@ -281,6 +281,19 @@ def test_the_stand_up_task_starts_seated_with_the_feet_back_and_rises_without_a_
         .stand_up().build()[0].num_frames
 
 
+def _resumed_motions(task: str):
+    """The resumed motions of ``task`` over a few seeds, each checked for what every resumed motion holds: it is
+    plausible, starts at the origin from a standstill; ``resume=False`` reproduces the default motion exactly."""
+    np.testing.assert_array_equal(synthesize(task, seed=3, resume=False).clip.qpos,
+                                  synthesize(task, seed=3).clip.qpos)
+    for seed in SEEDS[:4]:
+        motion = synthesize(task, seed=seed, resume=True)
+        assert check_motion(motion.clip, motion.metadata).passed, seed
+        np.testing.assert_allclose(motion.clip.root_pos[0, :2], 0.0, atol=0.03)  # every motion starts at the origin
+        assert np.ptp(motion.clip.qpos[:15], axis=0).max() < 1e-4  # from a standstill
+        yield motion
+
+
 def test_a_resumed_circle_starts_still_part_of_the_way_round_and_finishes_the_loop():
     """``resume`` starts a loop standing off the loop's radius, part of the way round, and does the rest: the
     angle swept before (``progress_before``) and the angle swept by the motion add up to one loop in the loop's
@@ -292,14 +305,8 @@ def test_a_resumed_circle_starts_still_part_of_the_way_round_and_finishes_the_lo
     from physiflow.motion.synth import RESUME_RADIUS_RANGE, RESUME_SWEPT_RANGE
     from physiflow.motion.tasks import ORACLE_PROGRESS, task_oracle
 
-    np.testing.assert_array_equal(synthesize("navigate_circle", seed=3, resume=False).clip.qpos,
-                                  synthesize("navigate_circle", seed=3).clip.qpos)
-    for seed in SEEDS[:4]:
-        motion = synthesize("navigate_circle", seed=seed, resume=True)
+    for motion in _resumed_motions("navigate_circle"):
         meta, clip = motion.metadata, motion.clip
-        assert check_motion(clip, meta).passed, seed
-        np.testing.assert_allclose(clip.root_pos[0, :2], 0.0, atol=0.03)  # every motion starts at the origin
-        assert np.ptp(clip.qpos[:15], axis=0).max() < 1e-4  # from a standstill
         rel = clip.root_pos[:, :2] - np.asarray(meta["item_position"])
         radius = np.linalg.norm(rel, axis=1)
         low, high = (meta["radius"] * (1 + f) for f in RESUME_RADIUS_RANGE)
@@ -323,15 +330,9 @@ def test_a_resumed_sit_starts_still_near_the_chair_and_sits_on_it():
 
     from physiflow.motion.synth import RESUME_NEAR_CHAIR_M
 
-    np.testing.assert_array_equal(synthesize("navigate_sit", seed=3, resume=False).clip.qpos,
-                                  synthesize("navigate_sit", seed=3).clip.qpos)
-    for seed in SEEDS[:4]:
-        motion = synthesize("navigate_sit", seed=seed, resume=True)
+    for motion in _resumed_motions("navigate_sit"):
         meta, clip = motion.metadata, motion.clip
-        assert check_motion(clip, meta).passed, seed
-        assert evaluate_task("navigate_sit", clip, meta)["success"], seed
-        np.testing.assert_allclose(clip.root_pos[0, :2], 0.0, atol=0.03)
-        assert np.ptp(clip.qpos[:15], axis=0).max() < 1e-4  # from a standstill
+        assert evaluate_task("navigate_sit", clip, meta)["success"], meta["seed"]
         spot = np.asarray(meta["target_position"])
         assert RESUME_NEAR_CHAIR_M[0] - 0.03 <= np.linalg.norm(spot) <= RESUME_NEAR_CHAIR_M[1] + 0.03
         assert meta["progress_before"][1] == 0.0 and abs(meta["progress_before"][0]) <= math.pi

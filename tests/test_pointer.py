@@ -376,7 +376,7 @@ def test_what_the_measured_robot_sees_is_reframed_to_the_anchor_in_closed_form(p
     anchor at the start facing +x has it, and a facing along that robot's heading points along +y there; a system
     with ``sighting_odometry="robot"`` reads the measured robot's odometry beside the anchor's and runs."""
     from physiflow.modules.hierarchy import SIGHTING_ODOMETRY
-    from physiflow.modules.readout import reframe
+    from physiflow.modules.readout import reframe, reframe_point
 
     seen_from = torch.tensor([[1.0, 0.0, math.pi / 2, 0.0]], dtype=torch.float64)
     anchor = torch.tensor([[0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
@@ -384,7 +384,7 @@ def test_what_the_measured_robot_sees_is_reframed_to_the_anchor_in_closed_form(p
                    "facing": torch.tensor([[1.0, 0.0]], dtype=torch.float64)}, seen_from, anchor)
     torch.testing.assert_close(out["goal"], torch.tensor([[1.0, 1.0]], dtype=torch.float64))
     torch.testing.assert_close(out["facing"], torch.tensor([[0.0, 1.0]], dtype=torch.float64))
-    same = reframe({"goal": out["goal"]}, anchor, anchor)["goal"]  # seen from the anchor itself: unchanged
+    same = reframe_point(out["goal"], anchor, anchor)  # seen from the anchor itself: unchanged
     torch.testing.assert_close(same, out["goal"])
     anchored = _example("swap_planner").with_planner(pointer_system, pointer_system.flow, odometry="anchor",
                                                       sighting_odometry="robot")

@@ -279,8 +279,8 @@ class _ReadPrior(nn.Module):
             task = self.readout(z)["task_logits"].argmax(dim=-1)
             pointed = self.pointer.point(ego, texts, state.reshape(len(z), -1), task)
             if sighting is not None:  # seen from the measured robot: into the frame of the odometry the readout reads
-                place = reframe({"goal": pointed["place"].to(z.dtype)}, sighting.to(z.dtype), odometry.to(z.dtype))
-                pointed = pointed | {"place": place["goal"]}
+                place = reframe_point(pointed["place"].to(z.dtype), sighting.to(z.dtype), odometry.to(z.dtype))
+                pointed = pointed | {"place": place}
         kept = []
         if self.remember:
             pointed, remembered = carry_pointed(pointed, memory[:, sweep_width:], odometry.to(z.dtype))
@@ -377,15 +377,19 @@ def goal_from_place(task: torch.Tensor, place: torch.Tensor, odometry: torch.Ten
 _STOPS_SHORT = torch.tensor([t in STOPS_SHORT_OF_ITEM for t in TASKS])  # [NUM_TASKS], by task id
 
 
+def reframe_point(point: torch.Tensor, seen_from: torch.Tensor, odometry: torch.Tensor) -> torch.Tensor:
+    """``point [B, 2]`` moved from the current heading frame of the robot at ``seen_from [B, 4]`` (its odometry)
+    into that of ``odometry [B, 4]``: both measured since the same start, e.g. what the measured robot's camera saw,
+    for a planner at the planning anchor."""
+    return start_to_current_point(current_to_start(point, seen_from), odometry)
+
+
 def reframe(estimates: dict[str, torch.Tensor], seen_from: torch.Tensor, odometry: torch.Tensor
             ) -> dict[str, torch.Tensor]:
-    """``estimates``' goal ``[B, 2]`` (and facing ``[B, 2]``, if there) moved from the current heading frame of the
-    robot at ``seen_from [B, 4]`` (its odometry) into that of ``odometry [B, 4]``: both measured since the same
-    start, e.g. what the measured robot's camera saw, for a planner at the planning anchor."""
-    out = estimates | {"goal": start_to_current_point(current_to_start(estimates["goal"], seen_from), odometry)}
-    if "facing" in estimates:
-        out["facing"] = _rotate(estimates["facing"], seen_from[:, 2] - odometry[:, 2])
-    return out
+    """``estimates``' goal ``[B, 2]`` (:func:`reframe_point`) and facing ``[B, 2]`` moved from the current heading
+    frame of the robot at ``seen_from [B, 4]`` into that of ``odometry [B, 4]``."""
+    return estimates | {"goal": reframe_point(estimates["goal"], seen_from, odometry),
+                        "facing": _rotate(estimates["facing"], seen_from[:, 2] - odometry[:, 2])}
 
 
 def start_to_current(estimates: dict[str, torch.Tensor], odometry: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -227,10 +227,10 @@ RESUME_CHAIR_HEADING_DEG = 90.0
 
 
 def _into_start_frame(start: np.ndarray, heading: float):
-    """``(to_start, yaw_offset)``: the map of world points ``[..., 2]`` into the frame of a robot at ``start [2]``
-    heading ``heading`` (rad), where every motion starts (the origin, facing +x), and the yaw to subtract."""
+    """The map of world points ``[..., 2]`` into the frame of a robot at ``start [2]`` heading ``heading`` (rad),
+    where every motion starts (the origin, facing +x); yaws in that frame are the world's minus ``heading``."""
     rotation = np.array([[math.cos(heading), math.sin(heading)], [-math.sin(heading), math.cos(heading)]])
-    return (lambda point: (np.asarray(point, dtype=float) - start) @ rotation.T), heading
+    return lambda point: (np.asarray(point, dtype=float) - start) @ rotation.T
 
 
 def _resumed_sit(rng, p, seat_xy: np.ndarray, seat: float, chair_yaw: float, stand_xy: np.ndarray):
@@ -244,14 +244,14 @@ def _resumed_sit(rng, p, seat_xy: np.ndarray, seat: float, chair_yaw: float, sta
     start = stand_xy + rng.uniform(*RESUME_NEAR_CHAIR_M) * np.array([math.cos(side), math.sin(side)])
     toward = math.atan2(*(stand_xy - start)[::-1])
     heading = _wrap(toward + math.radians(rng.uniform(-RESUME_CHAIR_HEADING_DEG, RESUME_CHAIR_HEADING_DEG)))
-    to_start, yaw_offset = _into_start_frame(start, heading)
+    to_start = _into_start_frame(start, heading)
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     spot = to_start(stand_xy)
     if np.linalg.norm(spot) < 2 * b.gait.step_length:
         b.step_to(spot)
     else:
         b.walk_path(np.stack([np.zeros(2), spot]), face_path=True)
-    return _sit_at(b, rng, seat, _wrap(chair_yaw - yaw_offset), to_start(seat_xy), spot,
+    return _sit_at(b, rng, seat, _wrap(chair_yaw - heading), to_start(seat_xy), spot,
                    progress_before=[heading, 0.0])
 
 
@@ -279,11 +279,16 @@ def _navigate_circle(rng, p):
     _walk_to(b, rng, p, approach)
     b.turn_in_place(_wrap(start_angle + direction * math.pi / 2 - b.center[2]))
     b.walk_path(_circle_path(rng, p, item, radius, start_angle, direction), face_path=False)
+    return _face_the_circled(b, rng, item, radius, direction, approach)
+
+
+def _face_the_circled(b: MotionBuilder, rng, item: np.ndarray, radius: float, direction: int,
+                      loop_end: np.ndarray, **meta):
+    """Face the circled ``item`` and idle (the end of nav & circle); ``(builder, metadata)``."""
     _face(b, item)
     b.idle(rng.uniform(0.4, 0.8))
-    meta = {"item_position": item.tolist(), "radius": radius, "direction": direction,
-            "target_position": approach.tolist()}
-    return b, meta
+    return b, {"item_position": item.tolist(), "radius": radius, "direction": direction,
+               "target_position": loop_end.tolist(), **meta}
 
 
 def _resumed_circle(rng, p, item: np.ndarray, radius: float, direction: int, start_angle: float):
@@ -299,17 +304,13 @@ def _resumed_circle(rng, p, item: np.ndarray, radius: float, direction: int, sta
     turned = _wrap(start_angle + direction * math.pi / 2) + direction * swept
     turned += math.radians(rng.uniform(-RESUME_HEADING_DEG, RESUME_HEADING_DEG))
     heading = _wrap(turned)
-    to_start, _ = _into_start_frame(start, heading)
-    item_here = to_start(item)
+    item_here = _into_start_frame(start, heading)(item)
     b = MotionBuilder(gait=_gait(rng, p), rng=rng).idle(rng.uniform(0.3, 0.8))
     b.walk_path(_circle_path(rng, p, item_here, radius, start_angle - heading, direction, swept_before=swept,
                              resume_radius=resume_radius), face_path=True)
-    _face(b, item_here)
-    b.idle(rng.uniform(0.4, 0.8))
     loop_end = item_here + radius * np.array([math.cos(start_angle - heading), math.sin(start_angle - heading)])
-    meta = {"item_position": item_here.tolist(), "radius": radius, "direction": direction,
-            "target_position": loop_end.tolist(), "progress_before": [turned, direction * swept]}
-    return b, meta
+    return _face_the_circled(b, rng, item_here, radius, direction, loop_end,
+                             progress_before=[turned, direction * swept])
 
 
 @synthesizer("stand_up")
