@@ -341,6 +341,21 @@ def test_the_oracle_intent_carries_the_instructions_goal_by_the_odometry_in_clos
     assert without.memory_width == 0 and INTENT_MEMORY not in without.in_keys
 
 
+def test_eval_tasks_runs_the_oracle_intent_when_named(pointer_system, tmp_path):
+    """`eval tasks --variants oracle_intent` on a tiny system: its row is written; it is not a default variant."""
+    from physiflow.eval.__main__ import main
+    from physiflow.modules.system import VARIANTS
+
+    folder = pointer_system.save(tmp_path / "system")
+    out = tmp_path / "oracle.json"
+    assert main(["tasks", "--system", str(folder), "--variants", "oracle_intent", "--modes", "kinematic",
+                 "--tasks", "navigation_short", "--episodes", "1", "--videos", "none", "--out", str(tmp_path / "ev"),
+                 "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["variant"] == "oracle_intent" and set(row["tasks"]) == {"navigation_short"}
+    assert "oracle_intent" not in VARIANTS
+
+
 def test_a_system_runs_its_flow_with_the_oracle_intent_in_the_scene(pointer_system):
     """The ``oracle_intent`` variant: the scene's instruction features (``task_oracle`` at the start) drive the flow
     model in closed loop; a system whose planner reads ``z_vl`` cannot run it, and an unknown variant is named."""
