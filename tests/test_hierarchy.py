@@ -83,6 +83,29 @@ def test_tracker_controller_closes_the_loop_in_physics():
         HierarchyConfig(condition_on="nowhere")
 
 
+@pytest.mark.parametrize("action_scaling", ["uniform", "torque"])
+def test_tracker_controller_clips_its_actions_as_the_tracking_env_that_trained_it(action_scaling):
+    from tensordict import TensorDict
+
+    from physiflow.modules.hierarchy import CURRENT, HISTORY, PREVIOUS, RAW_ACTION, ROBOT, TARGET
+
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755, action_scaling=action_scaling,
+                                          pd_gains="armature" if action_scaling == "torque" else "stiff"))
+    env = tracker.make_env(num_envs=1)
+    torch.testing.assert_close(tracker.config.action_bound(), env.action_spec.space.high[0].cpu())
+    env.close()
+    with torch.no_grad():
+        tracker.student_head.net[-1].bias.fill_(50.0)  # a mean far outside the range
+    state = hierarchical_scene_env(mode="physics", scene_task="raise_arm").reset()["reference", "state"].float()
+    td = TensorDict({("observation", "proprio"): torch.zeros(1, 465), HISTORY: torch.zeros(1, 5, 29),
+                     ROBOT: state, PREVIOUS: state, CURRENT: state, TARGET: state}, batch_size=[1])
+    td = TrackerController(tracker)(td)
+    bound = tracker.config.action_bound()
+    torch.testing.assert_close(td[RAW_ACTION][0], bound)  # what the last-action slots will hold
+    scale = tracker.config.joint_action_scale()
+    torch.testing.assert_close(td["action"][0], state[0, 9:] + scale * bound)
+
+
 def test_the_brains_are_tensordict_modules_with_declared_keys_and_bad_ones_are_named():
     from tensordict import TensorDict
     from tensordict.nn import TensorDictModuleBase

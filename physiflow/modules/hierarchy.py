@@ -227,8 +227,10 @@ class ReferencePlanner(TensorDictModuleBase):
 
 # ----------------------------------------------------------------------------------------------- controllers
 class TrackerController(TensorDictModuleBase):
-    """The student tracker in closed loop: ``action = target joints + action_scale * student(observation)``,
-    the student's mean action (torchrl's deterministic interaction, :meth:`MotionTracker.deterministic_student`).
+    """The student tracker in closed loop: ``action = target joints + action_scale * clip(student(observation))``,
+    the student's mean action (torchrl's deterministic interaction, :meth:`MotionTracker.deterministic_student`)
+    clipped into the tracker's action range (:meth:`TrackerConfig.action_bound`), as the tracking env that
+    trained it clips; the clipped action is what the last-action slots hold.
 
     ``action_scale`` is per joint (:meth:`TrackerConfig.joint_action_scale`). The env it drives must run the
     tracker's PD servos (``pd_gains``).
@@ -248,6 +250,7 @@ class TrackerController(TensorDictModuleBase):
         self.student = tracker.deterministic_student()
         self.student_key, self.proprio_key = tracker.student_key, proprio_key
         self.register_buffer("action_scale", tracker.config.joint_action_scale(), persistent=False)  # [29]
+        self.register_buffer("action_bound", tracker.config.action_bound(), persistent=False)  # [29]
         self.dt = contract["control_dt"]
         self.anchor_mode = contract["anchor_observation"]
         self.kinematics = TorchForwardKinematics() if self.anchor_mode != "none" else None
@@ -270,7 +273,9 @@ class TrackerController(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         student = TensorDict({self.student_key: self.observation(td)}, batch_size=td.batch_size)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            raw = self.student(student).get(ACTION)
+            mean = self.student(student).get(ACTION)
+        bound = self.action_bound.to(mean)
+        raw = torch.maximum(torch.minimum(mean, bound), -bound)
         td.set(RAW_ACTION, raw)
         return td.set(ACTION, td.get(TARGET)[:, 9:] + self.action_scale.to(raw) * raw)
 

@@ -57,6 +57,16 @@ class TrackerConfig:
         return torch.as_tensor(joint_action_scale(action_scaling=self.action_scaling, action_scale=self.action_scale,
                                                   pd_gains=self.pd_gains), dtype=torch.float32)
 
+    def action_bound(self) -> torch.Tensor:
+        """The largest magnitude ``[29]`` of an action this tracker was trained with: the tracking env clips its
+        actions into ``±bound`` (:func:`~physiflow.envs.config.action_bounds` of a residual task under this
+        contract) before they move the targets and the last-action observation, so a deployment clips the same."""
+        from physiflow.envs.config import action_bounds
+        from physiflow.envs.tracking import TrackingConfig
+
+        _, high = action_bounds(TrackingConfig(**self.tracking_contract()), None, None)
+        return torch.as_tensor(high, dtype=torch.float32)
+
     @classmethod
     def for_task(cls, task_config, **sizes) -> TrackerConfig:
         """A config with the contract of a :class:`~physiflow.envs.TrackingConfig` and the observation sizes
