@@ -175,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--context-frames", type=int, default=0, help="MotionGeneratorConfig.context_frames")
     parser.add_argument("--latent-on-motion", action="store_true",
                         help="MotionGeneratorConfig.latent_on_motion: the latent added to every motion token too")
+    parser.add_argument("--skip-still-start", action="store_true",
+                        help="train without the motions' opening standstills (motion_chunk_dataset's "
+                             "skip_still_start): a still robot sets off instead of waiting a random while")
     parser.add_argument("--flow", type=Path, help="evaluate this oracle flow instead of training one")
     parser.add_argument("--goal-error", type=float, nargs="*", default=[],
                         help="also run oracle_feedback with each goal this far off (m), in a direction per episode")
@@ -198,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                                       flow_context_frames=args.context_frames,
                                       flow_latent_on_motion=args.latent_on_motion,
                                       flow_latent_noise=args.latent_noise,
+                                      flow_skip_still_start=args.skip_still_start,
                                       finetune_steps=0)
         motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg,
                                            circle_wobble=args.circle_wobble, approach_miss_m=args.approach_miss,

@@ -266,11 +266,31 @@ def test_the_oracle_example_takes_the_session_23_levers(tmp_path):
     spec.loader.exec_module(example)
     assert example.main(["--out", str(tmp_path), "--seeds", "2", "--held-out", "1", "--steps", "2",
                          "--latent-on-motion", "--latent-noise", "0.05", "--circle-wobble", "0.25",
-                         "--approach-miss", "0.3"]) == 0
+                         "--approach-miss", "0.3", "--skip-still-start"]) == 0
     assert MotionFlowMatcher.load(tmp_path / "oracle_flow.safetensors").config.latent_on_motion
     report = json.loads((tmp_path / "planner_oracle.json").read_text())
     assert report["command"]["approach_miss"] == 0.3 and report["command"]["circle_wobble"] == 0.25
+    assert report["command"]["skip_still_start"]
     assert len(report["rows"]["oracle_feedback_w1"]["records"]) == 9
+
+
+def test_the_chunks_without_the_still_start_begin_where_each_motion_sets_off():
+    """``skip_still_start``: no window starts more than ``STILL_START_KEPT`` frames before a motion's first move,
+    and the windows after it are the full dataset's."""
+    from physiflow.data.motion_chunks import STILL_START_KEPT, motion_chunk_dataset, still_start_frames
+    from physiflow.motion import synthesize
+
+    motions = [synthesize("navigate_sit", seed=1), synthesize("navigate_sit", seed=2, resume=True),
+               synthesize("stand_up", seed=1)]
+    full = motion_chunk_dataset(motions, stride=1, oracle=True)
+    kept = motion_chunk_dataset(motions, stride=1, oracle=True, skip_still_start=True)
+    for episode, motion in enumerate(motions):
+        still = still_start_frames(motion.clip.state)
+        assert still > STILL_START_KEPT  # every motion opens with a standstill
+        assert not (abs(motion.clip.state[still] - motion.clip.state[0]) < 1e-4).all()
+        mine, theirs = (d["state_world"][d["episode"] == episode] for d in (kept, full))
+        assert len(theirs) - len(mine) == still - STILL_START_KEPT
+        torch.testing.assert_close(mine, theirs[still - STILL_START_KEPT:])
 
 
 def test_the_odometry_one_state_at_a_time_is_the_trajectorys_and_counts_whole_turns():

@@ -71,9 +71,10 @@ def oracle_flow_stage(motions, config: SystemTrainingConfig, logger, *, progress
                       ) -> tuple[MotionFlowMatcher, list]:
     """Stage 3 (``config``'s flow fields) on the oracle features of ``motions`` (windows every 2 frames; with
     ``progress`` the task's progress too, :data:`~physiflow.motion.tasks.PROGRESS_ORACLE_DIM`): the flow model and
-    its loss curve."""
+    its loss curve; ``config.flow_skip_still_start`` leaves out the motions' opening standstills."""
     data = motion_chunk_dataset(motions, stride=2, oracle=True, progress=progress,
-                                frame_stride=config.flow_frame_stride)
+                                frame_stride=config.flow_frame_stride,
+                                skip_still_start=config.flow_skip_still_start)
     return train_flow_stage(data, config, logger)
 
 

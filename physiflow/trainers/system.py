@@ -82,6 +82,7 @@ class SystemTrainingConfig:
     flow_guidance: float = 1.0  # MotionGeneratorConfig.guidance_scale (1: the conditional model alone)
     flow_latent_noise: float = 0.0  # MotionChunkLoss.latent_noise of stage 3 (std, the latent's units; 0: off)
     flow_latent_on_motion: bool = False  # MotionGeneratorConfig.latent_on_motion (False: the paper's latent token only)
+    flow_skip_still_start: bool = False  # motion_chunk_dataset(skip_still_start=...) of the oracle flow stage
     flow_latents: str = "posterior"  # stage 3's z_vl: "prior", "posterior" (of the true future) or "mix" (FLOW_LATENTS)
     flow_noise_joints: float = 0.02  # StateNoise of stages 3 and 4 (rad, m, rad; all 0 = off, the paper's)
     flow_noise_height: float = 0.01
