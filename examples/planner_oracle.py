@@ -40,7 +40,7 @@ from torchrl.record.loggers.csv import CSVLogger
 
 from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.envs.scene import SceneConfig
-from physiflow.eval.planner import executed_clip, z_sensitivity
+from physiflow.eval.planner import executed_clip, root_pauses, z_sensitivity
 from physiflow.eval.tasks import wilson_interval
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import rollout_chunks
@@ -84,14 +84,14 @@ def frozen(latent_of, start: torch.Tensor):
 
 def judge(motions, states: torch.Tensor | None) -> list[dict]:
     """One record per motion: its task's predicate on the executed world states ``[B, T, 38]`` (``None``: on the
-    motions themselves)."""
+    motions themselves), and where the trajectory stands still (:func:`root_pauses`)."""
     records = []
     for i, motion in enumerate(motions):
         clip = motion.clip if states is None else executed_clip(states[i])
         result = evaluate_task(motion.metadata["task"], clip, motion.metadata)
         records.append({"task": motion.metadata["task"], "seed": motion.metadata["seed"],
                         "success": bool(result["success"]),
-                        **{k: float(v) for k, v in result.items() if k != "success"}})
+                        **{k: float(v) for k, v in result.items() if k != "success"}, **root_pauses(clip)})
     return records
 
 
@@ -102,7 +102,8 @@ def summarize(records: list[dict]) -> dict:
         wins = sum(r["success"] for r in rows)
         errors = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k not in ("task", "seed", "success")}
         per_task[task] = {"success": wins / len(rows), "interval": wilson_interval(wins, len(rows)), **errors}
-    return {"success": float(np.mean([t["success"] for t in per_task.values()])), "per_task": per_task}
+    return {"success": float(np.mean([t["success"] for t in per_task.values()])),
+            "longest_pause_s": float(np.mean([r["longest_pause_s"] for r in records])), "per_task": per_task}
 
 
 def evaluate(flow, held_out, *, seed: int, guidance: list[float], goal_errors: list[float]) -> dict:
@@ -141,6 +142,8 @@ def markdown(report: dict) -> str:
         lines.append(f"| {task} | " + " | ".join(f"{report['rows'][n]['per_task'][task]['success']:.2f}"
                                                  for n in names) + " |")
     lines.append("| **mean** | " + " | ".join(f"**{report['rows'][n]['success']:.3f}**" for n in names) + " |")
+    lines.append("| longest pause (s) | " + " | ".join(f"{report['rows'][n]['longest_pause_s']:.2f}" for n in names)
+                 + " |")
     lines.append("| z_sensitivity | " + " | ".join(f"{report['rows'][n].get('z_sensitivity', float('nan')):.2f}"
                                                   for n in names) + " |")
     return "\n".join(lines) + "\n"

@@ -272,6 +272,9 @@ def test_the_oracle_example_takes_the_session_23_levers(tmp_path):
     assert report["command"]["approach_miss"] == 0.3 and report["command"]["circle_wobble"] == 0.25
     assert report["command"]["skip_still_start"]
     assert len(report["rows"]["oracle_feedback_w1"]["records"]) == 9
+    assert all(r["longest_pause_s"] >= 0 and r["start_delay_s"] >= 0
+               for r in report["rows"]["oracle_feedback_w1"]["records"])
+    assert "longest pause (s)" in (tmp_path / "planner_oracle.md").read_text()
 
 
 def test_the_chunks_without_the_still_start_begin_where_each_motion_sets_off():
@@ -291,6 +294,34 @@ def test_the_chunks_without_the_still_start_begin_where_each_motion_sets_off():
         mine, theirs = (d["state_world"][d["episode"] == episode] for d in (kept, full))
         assert len(theirs) - len(mine) == still - STILL_START_KEPT
         torch.testing.assert_close(mine, theirs[still - STILL_START_KEPT:])
+
+
+def test_the_pauses_of_a_trajectory_in_closed_form():
+    """Still 0.5 s, a 1 s walk, still 1.2 s, a 1 s turn in place, still 0.4 s, sitting down 0.5 s, then seated
+    2 s: it sets off after 0.5 s and its longest pause between moves is the 1.2 s before the turn (the seated end
+    does not count)."""
+    import numpy as np
+
+    from physiflow.eval.planner import root_pauses
+    from physiflow.motion.clip import MotionClip
+
+    fps, parts = 50, [(0.5, 0, 0, 0), (1.0, 1, 0, 0), (1.2, 0, 0, 0), (1.0, 0, 1, 0), (0.4, 0, 0, 0),
+                      (0.5, 0, 0, 1), (2.0, 0, 0, 0)]
+    x, yaw, z = [0.0], [0.0], [0.8]
+    for seconds, walks, turns, sits in parts:
+        for _ in range(round(seconds * fps)):
+            x.append(x[-1] + 0.6 * walks / fps)
+            yaw.append(yaw[-1] + math.pi / 2 * turns / fps)
+            z.append(z[-1] - 0.3 * sits / fps)
+    x, yaw, z = (np.array(v) for v in (x, yaw, z))
+    root_pos = np.stack([x, np.zeros_like(x), z], axis=1)
+    root_quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
+    joints = np.zeros((len(x), 29))
+    pauses = root_pauses(MotionClip(fps, root_pos, root_quat, joints))
+    assert pauses["start_delay_s"] == pytest.approx(0.5)
+    assert pauses["longest_pause_s"] == pytest.approx(1.2)
+    still = MotionClip(fps, root_pos[:10] * 0 + root_pos[:1], root_quat[:10] * 0 + root_quat[:1], joints[:10])
+    assert root_pauses(still) == {"start_delay_s": 9 / fps, "longest_pause_s": 0.0}
 
 
 def test_the_odometry_one_state_at_a_time_is_the_trajectorys_and_counts_whole_turns():

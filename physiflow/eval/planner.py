@@ -36,7 +36,7 @@ from physiflow.modules.tokenizer import load_tokenizer
 from physiflow.motion.clip import MotionClip
 from physiflow.motion.quality import check_motion
 from physiflow.motion.tasks import TASKS, evaluate_task
-from physiflow.robot.conventions import unpack_state
+from physiflow.robot.conventions import quat_yaw, unpack_state
 from physiflow.trainers.intent import encode_samples, posterior_latents, prepare_samples, prior_latents
 
 PLANNER_SEED = 3_004  # a dataset seed no training run of ours uses
@@ -83,6 +83,22 @@ def reference_quality(clip: MotionClip) -> dict[str, float]:
     report = check_motion(clip)
     return {"penetrating_frames": float((clip.sole_points[..., 2].min(axis=(1, 2)) < -0.01).mean()),
             "max_stance_slide_m": report.max_stance_slide_m, "jerk_p99": report.jerk_p99}
+
+
+def root_pauses(clip: MotionClip, *, speed_mps: float = 0.05, yaw_rate_dps: float = 5.0) -> dict[str, float]:
+    """Where a trajectory stands still: ``start_delay_s``, how long the root waits before it first moves, and
+    ``longest_pause_s``, the longest stretch it stands still between its first and its last move (a planner that
+    dwells before the next part of its task). A frame is still when the root moves slower than ``speed_mps``
+    (in 3-D, so that sitting down moves) and turns slower than ``yaw_rate_dps``."""
+    speed = np.linalg.norm(np.diff(clip.root_pos, axis=0), axis=1) * clip.fps
+    yaw = np.unwrap(quat_yaw(torch.tensor(clip.root_quat)).numpy())
+    yaw_rate = np.degrees(np.abs(np.diff(yaw))) * clip.fps
+    moving = np.flatnonzero((speed >= speed_mps) | (yaw_rate >= yaw_rate_dps))
+    if len(moving) == 0:
+        return {"start_delay_s": len(speed) / clip.fps, "longest_pause_s": 0.0}
+    gaps = np.diff(moving) - 1
+    return {"start_delay_s": float(moving[0]) / clip.fps,
+            "longest_pause_s": float(gaps.max(initial=0)) / clip.fps}
 
 
 @torch.no_grad()
