@@ -1,5 +1,7 @@
-"""Shared fixtures: the read-only ../shared folder (reference model, real motion clips)."""
+"""Shared fixtures: the read-only ../shared folder (reference model, real motion clips), tiny brains, the
+examples as modules."""
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -16,6 +18,20 @@ def _require(path: Path, what: str) -> Path:
     if not path.exists():
         pytest.skip(f"{what} absent (expected at ../shared/{path.relative_to(SHARED)})")
     return path
+
+
+@pytest.fixture(scope="session")
+def load_example():
+    """``load(name) -> module``: ``examples/{name}.py`` imported, so that a test calls its ``main`` and helpers."""
+
+    def load(name: str):
+        path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        example = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(example)
+        return example
+
+    return load
 
 
 @pytest.fixture(scope="session")

@@ -115,14 +115,9 @@ def test_groups_share_the_samples_equally_and_failures_weigh_only_within_a_group
     assert library.group_shares(groups)["walk"] > 0.8
 
 
-def test_the_tracker_example_names_each_clip_family():
-    import importlib.util
-    from pathlib import Path
+def test_the_tracker_example_names_each_clip_family(load_example):
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "train_tracker.py"
-    spec = importlib.util.spec_from_file_location("train_tracker", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_example("train_tracker")
     clip = synthesize("turn_left", seed=3).clip
     assert [example.motion_family(n) for n in (clip.name, clip.mirrored().name, "B_Fence1")] == \
         ["turn_left", "turn_left", "real"]

@@ -232,14 +232,9 @@ def test_stage3_trains_a_guided_flow_on_dropped_latents_and_refuses_bad_shares()
         SystemTrainingConfig(flow_guidance=-0.5)
 
 
-def test_the_oracle_example_trains_and_judges_the_planner_with_a_perfect_intent(tmp_path):
-    import importlib.util
-    from pathlib import Path
+def test_the_oracle_example_trains_and_judges_the_planner_with_a_perfect_intent(load_example, tmp_path):
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "planner_oracle.py"
-    spec = importlib.util.spec_from_file_location("planner_oracle", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_example("planner_oracle")
     assert example.main(["--out", str(tmp_path), "--seeds", "1", "--held-out", "1", "--steps", "2",
                          "--guidance", "1", "2", "--goal-error", "0.5"]) == 0
     rows = json.loads((tmp_path / "planner_oracle.json").read_text())["rows"]
@@ -252,18 +247,13 @@ def test_the_oracle_example_trains_and_judges_the_planner_with_a_perfect_intent(
     assert (tmp_path / "oracle_flow.safetensors").is_file() and (tmp_path / "planner_oracle.md").is_file()
 
 
-def test_the_oracle_example_takes_the_session_23_levers(tmp_path):
+def test_the_oracle_example_takes_the_session_23_levers(load_example, tmp_path):
     """``--latent-on-motion --latent-noise --circle-wobble --approach-miss`` at a tiny size: the flow is built
     with the latent on its motion tokens and the run is judged (seed 1 of 2 gets the synthesizer options)."""
-    import importlib.util
-    from pathlib import Path
 
     from physiflow.modules.flow import MotionFlowMatcher
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "planner_oracle.py"
-    spec = importlib.util.spec_from_file_location("planner_oracle", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_example("planner_oracle")
     assert example.main(["--out", str(tmp_path), "--seeds", "2", "--held-out", "1", "--steps", "2",
                          "--latent-on-motion", "--latent-noise", "0.05", "--circle-wobble", "0.25",
                          "--approach-miss", "0.3", "--skip-still-start"]) == 0

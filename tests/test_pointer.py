@@ -2,10 +2,8 @@
 position to a place in the room, the pointer's training, and a readout system whose walks take their goal from it."""
 
 import dataclasses
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,15 +165,12 @@ def pointer_system(make_tiny_brains) -> PhysiFlowSystem:
     return PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow, readout=readout, pointer=pointer, leverb=leverb)
 
 
-def _example(name: str):
-    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
-    return example
+@pytest.fixture(scope="module")
+def swap_planner(load_example):
+    return load_example("swap_planner")
 
 
-def _with_progress(system: PhysiFlowSystem) -> PhysiFlowSystem:
+def _with_progress(system: PhysiFlowSystem, swap_planner) -> PhysiFlowSystem:
     """``system`` planning with a flow model that reads the task's progress (``examples/swap_planner.py``)."""
     from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 
@@ -183,10 +178,10 @@ def _with_progress(system: PhysiFlowSystem) -> PhysiFlowSystem:
                                                       "latent_dim": PROGRESS_ORACLE_DIM}))
     with pytest.raises(ValueError, match="progress"):  # the readout as it is writes no progress
         PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=flow, readout=system.readout)
-    return _example("swap_planner").with_planner(system, flow)
+    return swap_planner.with_planner(system, flow)
 
 
-def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, tmp_path):
+def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, swap_planner, tmp_path):
     from physiflow.modules.hierarchy import INTENT_MEMORY
 
     loaded = PhysiFlowSystem.load(pointer_system.save(tmp_path / "system"))
@@ -204,7 +199,7 @@ def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, t
     assert td["next", "hierarchy", "intent_memory"].shape[-1] == POINTER_MEMORY_DIM
     with pytest.raises(ValueError, match="keeps one of \\[0, 3\\]"):
         loaded.policy("physiflow", "kinematic", hierarchy=dataclasses.replace(loaded.hierarchy, memory_dim=2))
-    progress = _with_progress(pointer_system)
+    progress = _with_progress(pointer_system, swap_planner)
     assert progress.hierarchy.memory_dim == PROGRESS_MEMORY_DIM
     for memory in (PROGRESS_MEMORY_DIM, PROGRESS_MEMORY_DIM + POINTER_MEMORY_DIM):
         policy = progress.policy("physiflow", "kinematic", hierarchy=dataclasses.replace(progress.hierarchy,
@@ -215,17 +210,17 @@ def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, t
         env.close()
         assert td["next", "hierarchy", "z_vl"].shape[-1] == PROGRESS_ORACLE_DIM
         assert torch.all(td["next", "hierarchy", "intent_memory"][:, :, 2] == 1)  # the sweep has started
-    anchored = _example("swap_planner").with_planner(pointer_system, progress.flow, odometry="anchor")
+    anchored = swap_planner.with_planner(pointer_system, progress.flow, odometry="anchor")
     anchored = PhysiFlowSystem.load(anchored.save(tmp_path / "anchored"))
     assert anchored.hierarchy.odometry == "anchor"
-    remembering = _example("swap_planner").with_planner(anchored, progress.flow, pointer_memory=True)
+    remembering = swap_planner.with_planner(anchored, progress.flow, pointer_memory=True)
     assert remembering.hierarchy.memory_dim == PROGRESS_MEMORY_DIM + POINTER_MEMORY_DIM
-    assert _example("swap_planner").with_planner(remembering, progress.flow).hierarchy.memory_dim == \
+    assert swap_planner.with_planner(remembering, progress.flow).hierarchy.memory_dim == \
         PROGRESS_MEMORY_DIM + POINTER_MEMORY_DIM  # kept as the system has it
     without_pointer = PhysiFlowSystem(intent=progress.intent, tracker=progress.tracker, flow=progress.flow,
                                       readout=progress.readout, hierarchy=progress.hierarchy)
     with pytest.raises(ValueError, match="no pointer"):
-        _example("swap_planner").with_planner(without_pointer, progress.flow, pointer_memory=True)
+        swap_planner.with_planner(without_pointer, progress.flow, pointer_memory=True)
     assert progress.policy("leverb", "physics").config.memory_dim == 0  # the baseline keeps no readout memory
     policy = anchored.policy("physiflow", "kinematic")
     env = hierarchical_env(hierarchical_scene_env(mode="kinematic", from_pixels=True, image_size=SIZE,
@@ -240,9 +235,10 @@ def test_a_system_with_a_pointer_plans_with_it_and_round_trips(pointer_system, t
                         pointer=pointer_system.pointer)
 
 
-def test_the_pointer_example_draws_views_trains_and_adds_the_pointer_to_a_system(pointer_system, tmp_path):
+def test_the_pointer_example_draws_views_trains_and_adds_the_pointer_to_a_system(pointer_system, load_example,
+                                                                                  tmp_path):
     base = pointer_system.save(tmp_path / "base")
-    example = _example("train_goal_pointer")
+    example = load_example("train_goal_pointer")
     report = example.main(["--views", str(tmp_path / "v"), "--val-views", str(tmp_path / "vv"), "--scenes", "2",
                            "--val-scenes", "1", "--steps", "3", "--batch-size", "8", "--channels", "8",
                            "--out", str(tmp_path / "out"), "--system", str(base)])
@@ -356,13 +352,13 @@ def test_eval_tasks_runs_the_oracle_intent_when_named(pointer_system, tmp_path):
     assert "oracle_intent" not in VARIANTS
 
 
-def test_a_system_runs_its_flow_with_the_oracle_intent_in_the_scene(pointer_system):
+def test_a_system_runs_its_flow_with_the_oracle_intent_in_the_scene(pointer_system, swap_planner):
     """The ``oracle_intent`` variant: the scene's instruction features (``task_oracle`` at the start) drive the flow
     model in closed loop; a system whose planner reads ``z_vl`` cannot run it, and an unknown variant is named."""
     from physiflow.envs.suite import scene_env
     from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
 
-    progress = _with_progress(pointer_system)
+    progress = _with_progress(pointer_system, swap_planner)
     for system, width in ((pointer_system, ORACLE_DIM), (progress, PROGRESS_ORACLE_DIM)):
         assert system.available("oracle_intent", "kinematic")
         policy = system.policy("oracle_intent", "kinematic")
@@ -386,7 +382,7 @@ def test_a_system_runs_its_flow_with_the_oracle_intent_in_the_scene(pointer_syst
         z_system.policy("perfect", "physics")
 
 
-def test_what_the_measured_robot_sees_is_reframed_to_the_anchor_in_closed_form(pointer_system, tmp_path):
+def test_what_the_measured_robot_sees_is_reframed_to_the_anchor_in_closed_form(pointer_system, swap_planner, tmp_path):
     """``reframe``: a point 1 m ahead of a robot at (1, 0) facing +y is (1, 1) in the start frame, which is where an
     anchor at the start facing +x has it, and a facing along that robot's heading points along +y there; a system
     with ``sighting_odometry="robot"`` reads the measured robot's odometry beside the anchor's and runs."""
@@ -401,7 +397,7 @@ def test_what_the_measured_robot_sees_is_reframed_to_the_anchor_in_closed_form(p
     torch.testing.assert_close(out["facing"], torch.tensor([[0.0, 1.0]], dtype=torch.float64))
     same = reframe_point(out["goal"], anchor, anchor)  # seen from the anchor itself: unchanged
     torch.testing.assert_close(same, out["goal"])
-    anchored = _example("swap_planner").with_planner(pointer_system, pointer_system.flow, odometry="anchor",
+    anchored = swap_planner.with_planner(pointer_system, pointer_system.flow, odometry="anchor",
                                                       sighting_odometry="robot")
     anchored = PhysiFlowSystem.load(anchored.save(tmp_path / "sighting"))
     assert anchored.hierarchy.sighting_odometry == "robot"

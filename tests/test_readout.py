@@ -196,10 +196,9 @@ def test_closed_loop_samples_pair_what_the_intent_saw_with_the_goal_where_the_ro
                                                     flow=readout_system.flow), tasks=("turn_left",), episodes=1, seed=0)
 
 
-def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_oracle_flow(readout_system, tmp_path):
-    import importlib.util
+def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_oracle_flow(readout_system, load_example,
+                                                                                         tmp_path):
     import json
-    from pathlib import Path
 
     from physiflow.data.vla_dataset import VLADatasetConfig, generate_vla_dataset
 
@@ -209,10 +208,7 @@ def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_ora
                                                              ego_pitch_deg=views["ego_pitch_deg"],
                                                              ego_fovy_deg=views["ego_fovy_deg"], extra_time=0.0,
                                                              tasks=("turn_left", "raise_arm")), progress=False)
-    path = Path(__file__).resolve().parents[1] / "examples" / "train_readout_system.py"
-    spec = importlib.util.spec_from_file_location("train_readout_system", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_example("train_readout_system")
     assert example.main(["--dataset", str(tmp_path / "data"), "--out", str(tmp_path / "out"), "--base", str(base),
                          "--flow", str(base / "flow.safetensors"), "--readout-steps", "5", "--inputs", "feature",
                          "odometry", "--intent", str(base / "intent_cvae.safetensors"), "--leverb-iterations", "1",

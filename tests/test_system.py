@@ -422,3 +422,25 @@ def test_eval_tasks_reads_the_odometry_source_asked_for(system, tmp_path, capsys
     with pytest.raises(SystemExit) as exit_info:
         main(["tasks", "--system", str(folder), "--odometry", "imu", "--json", str(out)])
     assert exit_info.value.code == 2 and "--odometry: unknown 'imu'" in capsys.readouterr().err
+
+
+def test_the_leverb_example_retrains_the_baseline_through_the_systems_tracker(make_tiny_brains, load_example,
+                                                                              tmp_path):
+    """``examples/retrain_leverb.py``: a new system folder whose baseline is the one DAgger trained (one
+    iteration), with every other brain kept and the history beside it; bad sizes are refused before any work."""
+    import json
+
+    intent, flow, tracker = make_tiny_brains()
+    base = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow).save(tmp_path / "base")
+    example = load_example("retrain_leverb")
+    with pytest.raises(SystemExit):
+        example.main(["--system", str(base), "--out", str(tmp_path / "bad"), "--frames", "0"])
+    assert not (tmp_path / "bad").exists()
+    assert example.main(["--system", str(base), "--out", str(tmp_path / "out"), "--iterations", "1",
+                         "--frames", "40"]) == 0
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert [h["frames"] for h in report["leverb_dagger"]] == [40]
+    loaded = PhysiFlowSystem.load(tmp_path / "out" / "system")
+    assert loaded.available("leverb", "physics")
+    for name, value in flow.state_dict().items():  # the planner is the base's
+        torch.testing.assert_close(loaded.flow.state_dict()[name], value, msg=name)
