@@ -411,3 +411,14 @@ def test_what_the_measured_robot_sees_is_reframed_to_the_anchor_in_closed_form(p
     assert SIGHTING_ODOMETRY not in pointer_system.policy("physiflow", "kinematic").intent.in_keys
     with pytest.raises(ValueError, match="sighting_odometry"):
         dataclasses.replace(anchored.hierarchy, sighting_odometry="anchor")
+
+
+def test_the_baseline_trains_by_dagger_on_a_system_whose_readout_keeps_a_memory(pointer_system, swap_planner):
+    """The DAgger expert (the ground-truth motion through the system's tracker) is built with the system's own
+    hierarchy, whose memory the readout keeps (a default hierarchy's width 0 was refused)."""
+    from physiflow.trainers.system import SystemTrainingConfig, train_leverb
+
+    progress = _with_progress(pointer_system, swap_planner)
+    assert progress.hierarchy.memory_dim > 0
+    net, history = train_leverb(progress, SystemTrainingConfig(leverb_iterations=1, leverb_frames=20))
+    assert [h["frames"] for h in history] == [20] and not net.training

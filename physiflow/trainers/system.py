@@ -30,7 +30,7 @@ from physiflow.envs import make_env
 from physiflow.losses.flow import FlowMatchingLoss, StateNoise, perturbed_samples
 from physiflow.losses.physics import PhysicsAwareFinetuneLoss
 from physiflow.modules.flow import MotionFlowMatcher, MotionGeneratorConfig
-from physiflow.modules.hierarchy import HierarchyConfig, hierarchical_env
+from physiflow.modules.hierarchy import hierarchical_env
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.leverb import LatentVerbConfig, LatentVerbPolicy
 from physiflow.modules.system import PhysiFlowSystem
@@ -225,7 +225,7 @@ def train_leverb(system: PhysiFlowSystem, config: SystemTrainingConfig) -> tuple
     """The LeVERB-style baseline by DAgger from the ground-truth-motion tracker in the scenes: ``(the trained
     policy, the DAgger history)``; ``system`` is left as it is. The baseline reads the intent's ``z_vl``, also in a
     system whose planner reads a task readout."""
-    expert_cfg = HierarchyConfig(latent_dim=system.hierarchy.latent_dim, state_root="expert")
+    expert_cfg = dataclasses.replace(system.hierarchy, state_root="expert")  # the memory the readout keeps
     expert = system.policy("ground_truth_motion", "physics", hierarchy=expert_cfg, action_key="expert_action")
     net = LatentVerbPolicy(LatentVerbConfig(latent_dim=system.intent.config.latent_dim))
     with_learner = copy.copy(system)  # the same brains plus the learner, to build its policy
