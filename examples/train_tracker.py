@@ -83,6 +83,7 @@ def train_config(phase: str, args) -> TrackerTrainConfig:
                 total_frames=args.max_frames, seed=args.seed, collector=args.collector,
                 anchor_observation=args.anchor_observation, bc_start=args.bc_start, bc_end=args.bc_end,
                 backend=args.backend, device=args.device, world_every_minutes=args.world_every,
+                world_episodes=args.world_episodes,
                 assist_frames=None if args.assist_frames is None else tuple(args.assist_frames),
                 **({"contacts": "full"} if args.backend == "warp" else {}))  # warp: the full contact model only
 
@@ -192,6 +193,9 @@ if __name__ == "__main__":
                              "the samples (adaptive sampling within each family; MotionLibrary.set_clip_groups)")
     parser.add_argument("--world-every", type=float, default=10.0,
                         help="minutes between nine-task ground-truth-motion evaluations in physics (0: off)")
+    parser.add_argument("--world-episodes", type=int, default=TrackerTrainConfig.world_episodes,
+                        help="episodes per task of each of those evaluations (the best checkpoint is kept by their "
+                             "mean; one episode per task selects noisily)")
     args = parser.parse_args()
 
     library, val = general_motions(args.clips, args.synth_seeds, args.val_real, args.seed)

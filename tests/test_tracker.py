@@ -460,3 +460,12 @@ def test_the_pelvis_assist_falls_linearly_to_zero_over_its_frames_and_reaches_th
             TrackerTrainConfig(assist_frames=bad)
     with pytest.raises(ValueError, match="assist_frames needs backend='mujoco'"):
         TrackerTrainConfig(assist_frames=(0, 10), backend="warp", contacts="full", collector="sync")
+
+
+def test_a_world_check_of_no_episodes_is_refused_by_name():
+    from physiflow.trainers.tracker import TrackerTrainConfig
+
+    assert TrackerTrainConfig(world_episodes=3).world_episodes == 3
+    for bad in (0, -1):
+        with pytest.raises(ValueError, match="world_episodes must be >= 1"):
+            TrackerTrainConfig(world_episodes=bad)

@@ -113,6 +113,8 @@ class TrackerTrainConfig:
         if self.backend == "warp" and self.contacts != "full":
             raise ValueError(f"contacts={self.contacts!r} with backend='warp': the warp backend randomises geom "
                              "friction only, not the explicit pairs'; use contacts='full'")
+        if self.world_episodes < 1:
+            raise ValueError(f"world_episodes must be >= 1, got {self.world_episodes}")
         self.task_config()  # an unknown gain scheme or action scaling is named here, before any env is built
         if self.assist_frames is not None:
             first, last = self.assist_frames
