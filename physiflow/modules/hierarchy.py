@@ -275,7 +275,7 @@ class TrackerController(TensorDictModuleBase):
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             mean = self.student(student).get(ACTION)
         bound = self.action_bound.to(mean)
-        raw = torch.maximum(torch.minimum(mean, bound), -bound)
+        raw = mean.clamp(-bound, bound)  # as the tracking env clips its actions
         td.set(RAW_ACTION, raw)
         return td.set(ACTION, td.get(TARGET)[:, 9:] + self.action_scale.to(raw) * raw)
 
