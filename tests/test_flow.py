@@ -198,8 +198,9 @@ def test_a_latent_function_is_read_before_every_chunk_from_the_state_it_starts_a
     fixed = rollout_chunks(step_toward, start, torch.full((1, 4), 0.1), chunks=3)
     torch.testing.assert_close(rollout_chunks(step_toward, start, lambda s, c: torch.full((1, 4), 0.1), chunks=3),
                                fixed)
-    with pytest.raises(ValueError, match="fuse"):
-        rollout_chunks(step_toward, start, latent_of, chunks=2, fuse=0.5)
+    fused_fixed = rollout_chunks(step_toward, start, torch.full((1, 4), 0.1), chunks=3, fuse=0.5)
+    torch.testing.assert_close(rollout_chunks(step_toward, start, lambda s, c: torch.full((1, 4), 0.1), chunks=3,
+                                              fuse=0.5), fused_fixed)  # one hierarchy keeps the chunk to blend
 
 
 def test_oracle_chunks_carry_the_task_oracle_of_each_window_frame():

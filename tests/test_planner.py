@@ -83,6 +83,24 @@ def test_a_motion_context_planner_reads_the_frame_before_its_anchor_through_the_
     assert frames[0, :, 0].tolist() == pytest.approx(expected, abs=1e-5)
 
 
+def test_a_motion_context_planner_keeps_its_velocity_when_the_latent_is_read_before_every_chunk():
+    """A latent function (the oracle harness's intent) runs in the same hierarchy: the frame before each anchor is
+    the last executed one, not the chunk's start state again (which would read as a robot at rest)."""
+    start = torch.cat([torch.zeros(1, 3), torch.tensor([[1.0, 0, 0, 0, 1, 0]]), torch.zeros(1, 29)], -1)
+    start[:, 2] = 0.79
+    chunks = []
+
+    def latent_of(state, chunk):
+        chunks.append(chunk)
+        return torch.full((1, 256), 0.1)
+
+    read = rollout_chunks(_ConstantVelocityPlusLatent(), start, latent_of, chunks=3)
+    fixed = rollout_chunks(_ConstantVelocityPlusLatent(), start, torch.full((1, 256), 0.1), chunks=3)
+    assert chunks == [0, 1, 2]
+    torch.testing.assert_close(read, fixed)
+    assert read[0, -1, 0].item() == pytest.approx(3.0, abs=1e-5)  # 0.1, then 0.2, then 0.3 m per frame
+
+
 def test_the_frame_before_the_anchor_moves_with_the_anchor():
     from physiflow.modules.chunking import world_to_frame
     from physiflow.modules.hierarchy import anchor_previous

@@ -529,7 +529,7 @@ def hierarchical_scene_env(*, config: HierarchyConfig | None = None, num_envs: i
     return hierarchical_env(env, config or HierarchyConfig())
 
 
-def rollout_chunks(generate, start_world: torch.Tensor, z: torch.Tensor, *, chunks: int, execute: int = 5,
+def rollout_chunks(generate, start_world: torch.Tensor, z, *, chunks: int, execute: int = 5,
                    fuse: float = 0.0, horizon: int = 10) -> torch.Tensor:
     """Autonomous generation through the hierarchy the policy runs: ``generate(z, state_heading) ->
     chunk_heading [B, horizon, 38]`` as the planner, each chunk conditioned on the last executed frame, the
@@ -538,36 +538,31 @@ def rollout_chunks(generate, start_world: torch.Tensor, z: torch.Tensor, *, chun
     ``[B, chunks * execute, 38]``.
 
     ``z`` may also be a function ``z(state_world [B, 38], chunk) -> [B, D]``, the latent read afresh before each
-    chunk from the state it starts at (an intent that sees where the robot is; ``fuse`` must then be 0)."""
-    if callable(z):
-        return _rollout_with_feedback(generate, start_world, z, chunks=chunks, execute=execute, fuse=fuse,
-                                      horizon=horizon)
-    batch, rows = start_world.shape[0], torch.arange(start_world.shape[0], device=start_world.device)
-    per_chunk = z if z.dim() == 3 else z[:, None].expand(-1, chunks, -1)
-    if per_chunk.shape[:2] != (batch, chunks):
-        raise ValueError(f"z: expected [{batch}, D] or [{batch}, {chunks}, D], got {tuple(z.shape)}")
-    config = HierarchyConfig(execute=execute, horizon=horizon, latent_dim=z.shape[-1], fuse=fuse,
+    chunk from the state it starts at (an intent that sees where the robot is). One hierarchy runs the whole
+    rollout, so that what it keeps between plans (the previous reference frame a motion-context planner reads, the
+    chunk that ``fuse`` blends with) carries from one chunk to the next."""
+    batch = start_world.shape[0]
+    latent_of = z if callable(z) else _per_chunk_latents(z, batch, chunks)
+    first = latent_of(start_world, 0)
+    config = HierarchyConfig(execute=execute, horizon=horizon, latent_dim=first.shape[-1], fuse=fuse,
                              condition_on="reference")
-    intent = TaskIntent(per_chunk.reshape(batch * chunks, -1), task_key="latent_index")
+    intent = TaskIntent(first.clone(), task_key="latent_index")
     policy = HierarchicalPolicy(intent=intent, planner=GeneratorPlanner(generate), controller=KinematicController(),
                                 config=config)
-    td = TensorDict({config.state_key: start_world, "latent_index": rows * chunks}, batch_size=[batch])
+    rows = torch.arange(batch, device=start_world.device)
+    td = TensorDict({config.state_key: start_world, "latent_index": rows}, batch_size=[batch])
     frames = []
     for step in range(chunks * execute):
+        if step and step % execute == 0:  # the hierarchy plans at this step: the latent read from where it starts
+            intent.latents.copy_(latent_of(td.get(config.state_key), step // execute))
         frames.append(policy(td).get(ACTION))
-        chunk = min((step + 1) // execute, chunks - 1)
-        td = td.get("next").update({config.state_key: frames[-1], "latent_index": rows * chunks + chunk})
+        td = td.get("next").update({config.state_key: frames[-1], "latent_index": rows})
     return torch.stack(frames, dim=1)
 
 
-def _rollout_with_feedback(generate, start_world: torch.Tensor, latent_of, *, chunks: int, execute: int,
-                           fuse: float, horizon: int) -> torch.Tensor:
-    if fuse != 0.0:
-        raise ValueError(f"fuse: a latent function starts every chunk afresh, so it needs fuse=0, got {fuse}")
-    state, executed = start_world, []
-    for chunk in range(chunks):
-        frames = rollout_chunks(generate, state, latent_of(state, chunk), chunks=1, execute=execute,
-                                horizon=horizon)
-        executed.append(frames)
-        state = frames[:, -1]
-    return torch.cat(executed, dim=1)
+def _per_chunk_latents(z: torch.Tensor, batch: int, chunks: int):
+    """``z [B, D]`` or ``[B, chunks, D]`` as a latent function ``(state, chunk) -> [B, D]``."""
+    per_chunk = z if z.dim() == 3 else z[:, None].expand(-1, chunks, -1)
+    if per_chunk.shape[:2] != (batch, chunks):
+        raise ValueError(f"z: expected [{batch}, D] or [{batch}, {chunks}, D], got {tuple(z.shape)}")
+    return lambda state, chunk: per_chunk[:, chunk]
