@@ -25,7 +25,7 @@ def _batch(n=4, images=True):
             "motion_increments": torch.randn(n, 10, 38, generator=gen), "task_id": torch.arange(n) % 9,
             "has_images": torch.tensor([True, True, False, True][:n])}
     if images:
-        pixels = torch.randint(0, 256, (n, 48, 48, 3), dtype=torch.uint8, generator=gen)
+        pixels = torch.randint(0, 256, (n, 32, 32, 3), dtype=torch.uint8, generator=gen)
         data["pixels"] = {"ego": preprocess_images(pixels, size=32), "exo": preprocess_images(pixels.flip(1), size=32)}
     return TensorDict(data, [n])
 
@@ -108,6 +108,8 @@ def test_bad_images_are_named():
         preprocess_images(torch.zeros(2, 32, 32, 3), size=32, key="('pixels', 'ego')")
     with pytest.raises(ValueError, match="exo: expected uint8 images"):
         preprocess_images(torch.zeros(2, 3, 32, 32, dtype=torch.uint8), size=32, key="exo")
+    with pytest.raises(ValueError, match="ego: views of 48x32 pixels; this model was trained on 32x32"):
+        preprocess_images(torch.zeros(2, 48, 32, 3, dtype=torch.uint8), size=32, key="ego")
 
 
 def test_table1_metrics_are_defined_and_bounded():
@@ -150,10 +152,13 @@ def test_checkpoint_round_trip_and_inference_module(tmp_path):
         for p in model.parameters():
             p.add_(0.01 * torch.randn_like(p))
     loaded = IntentCVAE.load(model.save(tmp_path / "cvae.safetensors"))
-    pixels = torch.randint(0, 256, (2, 40, 40, 3), dtype=torch.uint8)
+    pixels = torch.randint(0, 256, (2, 32, 32, 3), dtype=torch.uint8)
     td = TensorDict({"pixels": {"ego": pixels, "exo": pixels.flip(1)}}, [2])
     td["instruction"] = ["turn left", "raise your right arm"]
     module = model.inference_module(tokenizer=tokenizer)
+    larger = td.clone().set(("pixels", "ego"), torch.zeros(2, 40, 40, 3, dtype=torch.uint8))
+    with pytest.raises(ValueError, match=r"pixels/ego: views of 40x40 pixels; this model was trained on 32x32"):
+        module(larger)
     with torch.no_grad():
         z = module(td.clone())["z_vl"]
         z_loaded = loaded.inference_module(tokenizer=tokenizer)(td.clone())["z_vl"]

@@ -111,13 +111,15 @@ class GradientReversal(torch.autograd.Function):
 
 
 def preprocess_images(images: torch.Tensor, *, size: int, key: str = "pixels") -> torch.Tensor:
-    """uint8 ``[B, H, W, 3]`` -> float ``[B, 3, size, size]`` in [-1, 1] (SigLIP's mean 0.5, std 0.5)."""
+    """uint8 ``[B, size, size, 3]`` -> float ``[B, 3, size, size]`` in [-1, 1] (SigLIP's mean 0.5, std 0.5). Views
+    of another size are refused (a ``ValueError`` naming both sizes), not resized: a model reads views of the size
+    it was trained on (render them at that size, ``PhysiFlowSystem.scene_views``)."""
     if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[-1] != 3:
         raise ValueError(f"{key}: expected uint8 images [B, H, W, 3], got {images.dtype} {tuple(images.shape)}")
-    x = images.permute(0, 3, 1, 2).float() / 255.0
-    if x.shape[-1] != size or x.shape[-2] != size:
-        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
-    return x * 2.0 - 1.0
+    if tuple(images.shape[1:3]) != (size, size):
+        raise ValueError(f"{key}: views of {images.shape[1]}x{images.shape[2]} pixels; this model was trained on "
+                         f"{size}x{size}")
+    return images.permute(0, 3, 1, 2).float() / 255.0 * 2.0 - 1.0
 
 
 WORD_TOKEN_IDS = {"pad_token_id": PAD, "bos_token_id": None, "eos_token_id": None}
