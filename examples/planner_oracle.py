@@ -38,18 +38,20 @@ import numpy as np
 import torch
 from torchrl.record.loggers.csv import CSVLogger
 
+from physiflow.checkpoints import SHIPPED_SYSTEM
 from physiflow.data.motion_chunks import motion_chunk_dataset
 from physiflow.envs.scene import SceneConfig
 from physiflow.eval.planner import executed_clip, root_pauses, z_sensitivity
 from physiflow.eval.tasks import wilson_interval
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import rollout_chunks
+from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, evaluate_task, synthesize
 from physiflow.motion.synth import RESUMABLE
 from physiflow.motion.tasks import PROGRESS_ORACLE_DIM, task_oracle
 from physiflow.robot.conventions import quat_yaw, unpack_state
-from physiflow.trainers.readout import oracle_flow_stage, synthesized_task_motions
-from physiflow.trainers.system import SystemTrainingConfig
+from physiflow.trainers.readout import oracle_flow_stage, oracle_stage4_samples, synthesized_task_motions
+from physiflow.trainers.system import SystemTrainingConfig, train_stage4
 
 HELD_OUT_SEED = 5_000  # above every synthesizer seed our training runs use
 EXECUTE = 5
@@ -149,6 +151,19 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def fine_tune_in_physics(flow: MotionFlowMatcher, args) -> MotionFlowMatcher:
+    """Stage 4 on the oracle features: ``flow`` fine-tuned (in place) through the frozen ``--tracker`` on its
+    rollouts of ``--stage4-seeds`` training motions per task, saved as ``OUT/oracle_flow_stage4.safetensors``."""
+    tracker = MotionTracker.load(args.tracker)
+    motions = synthesized_task_motions(args.stage4_seeds, wander_deg=args.wander_deg)
+    samples = oracle_stage4_samples(tracker, motions, progress=args.progress, skip_still_start=args.skip_still_start)
+    config = SystemTrainingConfig(finetune_steps=args.stage4_steps, batch_size=args.batch_size, seed=args.seed)
+    logger = CSVLogger(exp_name="oracle_flow_stage4", log_dir=str(args.out / "logs"))
+    train_stage4(flow.train(), tracker, samples, config, logger)
+    flow.save(args.out / "oracle_flow_stage4.safetensors")
+    return flow
+
+
 # %%
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
@@ -182,14 +197,21 @@ def main(argv: list[str] | None = None) -> int:
                         help="train without the motions' opening standstills (motion_chunk_dataset's "
                              "skip_still_start): a still robot sets off instead of waiting a random while")
     parser.add_argument("--flow", type=Path, help="evaluate this oracle flow instead of training one")
+    parser.add_argument("--stage4-steps", type=int, default=0,
+                        help="then fine-tune the flow this many steps through the frozen tracker (stage 4) on its "
+                             "rollouts of --stage4-seeds training motions per task, and evaluate the result")
+    parser.add_argument("--stage4-seeds", type=int, default=10, help="training motions per task stage 4 rolls out")
+    parser.add_argument("--tracker", type=Path, default=SHIPPED_SYSTEM / "tracker.safetensors",
+                        help="stage 4's frozen tracker (default: the shipped system's)")
     parser.add_argument("--goal-error", type=float, nargs="*", default=[],
                         help="also run oracle_feedback with each goal this far off (m), in a direction per episode")
     args = parser.parse_args(argv)
-    for name in ("seeds", "held_out", "steps", "batch_size"):
+    for name in ("seeds", "held_out", "steps", "batch_size", "stage4_seeds"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if args.resumes < 0:
-        parser.error(f"--resumes must be >= 0, got {args.resumes}")
+    for name in ("resumes", "stage4_steps"):
+        if getattr(args, name) < 0:
+            parser.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     unknown = [t for t in args.resume_tasks if t not in RESUMABLE]
     if unknown:
         parser.error(f"--resume-tasks: {unknown} cannot be resumed; expected some of {list(RESUMABLE)}")
@@ -213,8 +235,10 @@ def main(argv: list[str] | None = None) -> int:
         flow.save(args.out / "oracle_flow.safetensors")
     else:
         flow = MotionFlowMatcher.load(args.flow)
+    if args.stage4_steps:
+        flow = fine_tune_in_physics(flow, args)
     held_out = [synthesize(task, seed=HELD_OUT_SEED + i) for task in TASKS for i in range(args.held_out)]
-    report = {"command": vars(args) | {"out": str(args.out), "flow": str(args.flow)},
+    report = {"command": vars(args) | {"out": str(args.out), "flow": str(args.flow), "tracker": str(args.tracker)},
               "rows": evaluate(flow.eval(), held_out, seed=args.seed, guidance=args.guidance,
                                goal_errors=args.goal_error)}
     (args.out / "planner_oracle.json").write_text(json.dumps(report, indent=2))

@@ -285,6 +285,30 @@ def test_the_oracle_example_takes_the_session_23_levers(load_example, tmp_path):
     assert "longest pause (s)" in (tmp_path / "planner_oracle.md").read_text()
 
 
+def test_the_oracle_experiment_fine_tunes_a_flow_through_the_frozen_tracker_and_judges_the_result(load_example,
+                                                                                                   tmp_path):
+    """``--stage4-steps``: stage 4 on the tracker's rollouts of the training motions, on a saved flow; the
+    fine-tuned flow is saved and evaluated, and its weights moved."""
+    from physiflow.modules.flow import MotionFlowMatcher
+    from physiflow.modules.tracker import MotionTracker, TrackerConfig
+
+    example = load_example("planner_oracle")
+    assert example.main(["--out", str(tmp_path / "s3"), "--seeds", "1", "--held-out", "1", "--steps", "2",
+                         "--context-frames", "1"]) == 0
+    torch.manual_seed(0)
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755)).save(tmp_path / "tracker.safetensors")
+    stage3 = tmp_path / "s3" / "oracle_flow.safetensors"
+    assert example.main(["--out", str(tmp_path / "s4"), "--flow", str(stage3), "--held-out", "1",
+                         "--stage4-steps", "2", "--stage4-seeds", "1", "--tracker", str(tracker),
+                         "--batch-size", "4"]) == 0
+    before, after = MotionFlowMatcher.load(stage3), MotionFlowMatcher.load(tmp_path / "s4" / "oracle_flow_stage4.safetensors")
+    assert after.config.context_frames == 1
+    assert any(not torch.equal(a, b) for a, b in zip(before.parameters(), after.parameters(), strict=True))
+    assert (tmp_path / "s4" / "logs").is_dir() and (tmp_path / "s4" / "planner_oracle.json").is_file()
+    with pytest.raises(SystemExit):
+        example.main(["--out", str(tmp_path / "bad"), "--flow", str(stage3), "--stage4-steps", "-1"])
+
+
 def test_the_chunks_without_the_still_start_begin_where_each_motion_sets_off():
     """``skip_still_start``: no window starts more than ``STILL_START_KEPT`` frames before a motion's first move,
     and the windows after it are the full dataset's."""

@@ -21,6 +21,7 @@ from physiflow.motion.tasks import (
     ORACLE_GOAL,
     ORACLE_HAS_GOAL,
     ORACLE_SIDE,
+    PROGRESS_ORACLE_DIM,
     TASKS,
     task_id,
     task_oracle,
@@ -230,3 +231,28 @@ def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_ora
     with pytest.raises(ValueError, match="views"):
         example.main(["--dataset", str(tmp_path / "wrong"), "--out", str(tmp_path / "out2"), "--base", str(base),
                       "--flow", str(base / "flow.safetensors")])
+
+
+def test_oracle_stage4_samples_carry_the_oracle_features_and_the_frame_before_at_their_motion_and_frame():
+    from physiflow.data.motion_chunks import STILL_START_KEPT, still_start_frames
+    from physiflow.modules.chunking import frames_before
+    from physiflow.modules.tracker import MotionTracker, TrackerConfig
+    from physiflow.motion import synthesize
+    from physiflow.trainers.readout import oracle_stage4_samples
+
+    motions = [synthesize("turn_left", seed=0), synthesize("navigate_circle", seed=1)]
+    torch.manual_seed(0)
+    tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))  # untrained: its episodes end early
+    samples = oracle_stage4_samples(tracker, motions, progress=True)
+    assert len(samples) > 2 and set(samples["motion_index"].tolist()) == {0, 1}
+    assert samples["z_vl"].shape[-1] == PROGRESS_ORACLE_DIM and samples["previous"].shape[1:] == (1, 38)
+    for i in range(len(samples)):
+        m, f = motions[int(samples["motion_index"][i])], int(samples["frame"][i])
+        oracle = task_oracle(m.metadata["task"], m.metadata, m.clip.root_pos, m.clip.heading, progress=True)[f]
+        torch.testing.assert_close(samples["z_vl"][i], torch.as_tensor(oracle, dtype=torch.float32))
+        states = torch.as_tensor(m.clip.state, dtype=torch.float32)
+        torch.testing.assert_close(samples["previous"][i], frames_before(states, torch.tensor([f]), 1)[0])
+    still = oracle_stage4_samples(tracker, motions[:1], skip_still_start=True)
+    first = still_start_frames(motions[0].clip.state) - STILL_START_KEPT
+    assert first > 0 and int(still["frame"].min()) >= first
+    assert still["z_vl"].shape[-1] == ORACLE_DIM

@@ -19,15 +19,17 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
-from physiflow.data.motion_chunks import motion_chunk_dataset
+from physiflow.collectors.tracker_rollouts import collect_tracker_rollouts
+from physiflow.data.motion_chunks import STILL_START_KEPT, motion_chunk_dataset, still_start_frames
 from physiflow.losses.common import total_loss
 from physiflow.losses.readout import TaskReadoutLoss
+from physiflow.modules.chunking import frames_before
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.intent import IntentCVAE
 from physiflow.modules.readout import TaskReadout, TaskReadoutConfig, current_frame_tasks
 from physiflow.motion import TASKS, synthesize
 from physiflow.motion.synth import RESUMABLE, SynthesisError
-from physiflow.motion.tasks import NUM_TASKS, task_oracle, task_spec
+from physiflow.motion.tasks import NUM_TASKS, ORACLE_DIM, PROGRESS_ORACLE_DIM, task_oracle, task_spec
 from physiflow.robot.conventions import quat_yaw, rot6d_to_quat
 from physiflow.trainers.intent import encode_samples
 from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
@@ -76,6 +78,31 @@ def oracle_flow_stage(motions, config: SystemTrainingConfig, logger, *, progress
                                 frame_stride=config.flow_frame_stride,
                                 skip_still_start=config.flow_skip_still_start)
     return train_flow_stage(data, config, logger)
+
+
+def oracle_stage4_samples(tracker, motions, *, progress: bool = False, skip_still_start: bool = False) -> TensorDict:
+    """Stage 4's samples for a flow model trained by :func:`oracle_flow_stage`: the tracker run in physics on each
+    of ``motions`` from its start (:func:`~physiflow.collectors.collect_tracker_rollouts`), every recorded sample
+    with the oracle features at its frame (``z_vl``: :func:`~physiflow.motion.tasks.task_oracle`, with
+    ``progress`` the task's progress since the motion's start) and the frame before its state (``previous``
+    ``[1, 38]``, for a motion-context flow). ``skip_still_start`` leaves out the samples of each motion's opening
+    standstill but its last :data:`~physiflow.data.motion_chunks.STILL_START_KEPT` frames, as stage 3 did."""
+    width = PROGRESS_ORACLE_DIM if progress else ORACLE_DIM
+    rollouts = collect_tracker_rollouts(tracker, motions, latents=torch.zeros(NUM_TASKS, width))
+    index, frame = rollouts["motion_index"], rollouts["frame"]
+    features, previous, first = [], [], []
+    for m in motions:
+        clip = m.clip
+        features.append(torch.as_tensor(task_oracle(m.metadata["task"], m.metadata, clip.root_pos, clip.heading,
+                                                    progress=progress), dtype=torch.float32))
+        states = torch.as_tensor(clip.state, dtype=torch.float32)
+        previous.append(frames_before(states, torch.arange(clip.num_frames), 1))
+        first.append(max(still_start_frames(clip.state) - STILL_START_KEPT, 0) if skip_still_start else 0)
+    rows = list(zip(index.tolist(), frame.tolist(), strict=True))
+    rollouts.set("z_vl", torch.stack([features[i][f] for i, f in rows]))
+    rollouts.set("previous", torch.stack([previous[i][f] for i, f in rows]))
+    keep = frame >= torch.as_tensor([first[i] for i, _ in rows], dtype=frame.dtype)
+    return rollouts[keep]
 
 
 @torch.no_grad()
