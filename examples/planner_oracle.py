@@ -14,6 +14,9 @@
 #   direction drawn per episode: how well the intent has to place the goal;
 # * `ground_truth`: the held-out motions themselves (the predicates' ceiling).
 #
+# `--stage4-steps N` then fine-tunes the flow (trained here or given by `--flow`) through the frozen tracker on its
+# rollouts of the training motions (the paper's stage 4, on the oracle features) and judges the fine-tuned flow.
+#
 # Each oracle row comes per classifier-free guidance scale (`--guidance`, for a flow trained with
 # `--latent-dropout`), with `z_sensitivity` (one chunk's error from true states with the features shuffled across
 # samples, divided by the error with their own: 1 for a planner that ignores them). `--frame-stride 5` plans 1 s.

@@ -301,7 +301,8 @@ def test_the_oracle_experiment_fine_tunes_a_flow_through_the_frozen_tracker_and_
     assert example.main(["--out", str(tmp_path / "s4"), "--flow", str(stage3), "--held-out", "1",
                          "--stage4-steps", "2", "--stage4-seeds", "1", "--tracker", str(tracker),
                          "--batch-size", "4"]) == 0
-    before, after = MotionFlowMatcher.load(stage3), MotionFlowMatcher.load(tmp_path / "s4" / "oracle_flow_stage4.safetensors")
+    before = MotionFlowMatcher.load(stage3)
+    after = MotionFlowMatcher.load(tmp_path / "s4" / "oracle_flow_stage4.safetensors")
     assert after.config.context_frames == 1
     assert any(not torch.equal(a, b) for a, b in zip(before.parameters(), after.parameters(), strict=True))
     assert (tmp_path / "s4" / "logs").is_dir() and (tmp_path / "s4" / "planner_oracle.json").is_file()
