@@ -194,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="condition on the task's progress too (task_oracle(progress=True): heading turned, "
                              "angle swept around a circled goal)")
     parser.add_argument("--context-frames", type=int, default=0, help="MotionGeneratorConfig.context_frames")
+    parser.add_argument("--context-dropout", type=float, default=0.0,
+                        help="FlowMatchingLoss.context_dropout: the share of training chunks whose motion context is "
+                             "replaced by a robot at rest, so that the latent, not the velocity alone, decides")
     parser.add_argument("--latent-on-motion", action="store_true",
                         help="MotionGeneratorConfig.latent_on_motion: the latent added to every motion token too")
     parser.add_argument("--skip-still-start", action="store_true",
@@ -227,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         config = SystemTrainingConfig(flow_steps=args.steps, batch_size=args.batch_size,
                                       flow_frame_stride=args.frame_stride, flow_latent_dropout=args.latent_dropout,
                                       flow_context_frames=args.context_frames,
+                                      flow_context_dropout=args.context_dropout,
                                       flow_latent_on_motion=args.latent_on_motion,
                                       flow_latent_noise=args.latent_noise,
                                       flow_skip_still_start=args.skip_still_start,

@@ -294,7 +294,8 @@ def test_the_oracle_experiment_fine_tunes_a_flow_through_the_frozen_tracker_and_
 
     example = load_example("planner_oracle")
     assert example.main(["--out", str(tmp_path / "s3"), "--seeds", "1", "--held-out", "1", "--steps", "2",
-                         "--context-frames", "1"]) == 0
+                         "--context-frames", "1", "--context-dropout", "0.5"]) == 0
+    assert json.loads((tmp_path / "s3" / "planner_oracle.json").read_text())["command"]["context_dropout"] == 0.5
     torch.manual_seed(0)
     tracker = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755)).save(tmp_path / "tracker.safetensors")
     stage3 = tmp_path / "s3" / "oracle_flow.safetensors"
