@@ -160,7 +160,8 @@ def fine_tune_in_physics(flow: MotionFlowMatcher, args) -> MotionFlowMatcher:
     tracker = MotionTracker.load(args.tracker)
     motions = synthesized_task_motions(args.stage4_seeds, wander_deg=args.wander_deg)
     samples = oracle_stage4_samples(tracker, motions, progress=args.progress, skip_still_start=args.skip_still_start)
-    config = SystemTrainingConfig(finetune_steps=args.stage4_steps, batch_size=args.batch_size, seed=args.seed)
+    config = SystemTrainingConfig(finetune_steps=args.stage4_steps, batch_size=args.batch_size, seed=args.seed,
+                                  finetune_tracking_weight=args.stage4_tracking_weight)
     logger = CSVLogger(exp_name="oracle_flow_stage4", log_dir=str(args.out / "logs"))
     train_stage4(flow.train(), tracker, samples, config, logger)
     flow.save(args.out / "oracle_flow_stage4.safetensors")
@@ -207,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="then fine-tune the flow this many steps through the frozen tracker (stage 4) on its "
                              "rollouts of --stage4-seeds training motions per task, and evaluate the result")
     parser.add_argument("--stage4-seeds", type=int, default=10, help="training motions per task stage 4 rolls out")
+    parser.add_argument("--stage4-tracking-weight", type=float, default=SystemTrainingConfig.finetune_tracking_weight,
+                        help="stage 4's weight on the tracker's action error (the flow-matching term has weight 1)")
     parser.add_argument("--tracker", type=Path, default=SHIPPED_SYSTEM / "tracker.safetensors",
                         help="stage 4's frozen tracker (default: the shipped system's)")
     parser.add_argument("--goal-error", type=float, nargs="*", default=[],

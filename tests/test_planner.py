@@ -291,6 +291,7 @@ def test_the_oracle_experiment_fine_tunes_a_flow_through_the_frozen_tracker_and_
     fine-tuned flow is saved and evaluated, and its weights moved."""
     from physiflow.modules.flow import MotionFlowMatcher
     from physiflow.modules.tracker import MotionTracker, TrackerConfig
+    from physiflow.trainers.system import SystemTrainingConfig
 
     example = load_example("planner_oracle")
     assert example.main(["--out", str(tmp_path / "s3"), "--seeds", "1", "--held-out", "1", "--steps", "2",
@@ -301,6 +302,7 @@ def test_the_oracle_experiment_fine_tunes_a_flow_through_the_frozen_tracker_and_
     stage3 = tmp_path / "s3" / "oracle_flow.safetensors"
     assert example.main(["--out", str(tmp_path / "s4"), "--flow", str(stage3), "--held-out", "1",
                          "--stage4-steps", "2", "--stage4-seeds", "1", "--tracker", str(tracker),
+                         "--stage4-tracking-weight", "300",
                          "--batch-size", "4"]) == 0
     before = MotionFlowMatcher.load(stage3)
     after = MotionFlowMatcher.load(tmp_path / "s4" / "oracle_flow_stage4.safetensors")
@@ -309,6 +311,8 @@ def test_the_oracle_experiment_fine_tunes_a_flow_through_the_frozen_tracker_and_
     assert (tmp_path / "s4" / "logs").is_dir() and (tmp_path / "s4" / "planner_oracle.json").is_file()
     with pytest.raises(SystemExit):
         example.main(["--out", str(tmp_path / "bad"), "--flow", str(stage3), "--stage4-steps", "-1"])
+    with pytest.raises(ValueError, match="finetune_tracking_weight must be >= 0"):
+        SystemTrainingConfig(finetune_tracking_weight=-1.0)
 
 
 def test_the_chunks_without_the_still_start_begin_where_each_motion_sets_off():

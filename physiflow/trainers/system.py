@@ -90,6 +90,8 @@ class SystemTrainingConfig:
     flow_noise_fraction: float = 0.5  # share of samples perturbed
     finetune_steps: int = 40
     finetune_episodes: int = 0  # dataset episodes the tracker runs for stage 4's samples (0 = every one)
+    finetune_tracking_weight: float = 1.0  # PhysicsAwareFinetuneLoss.tracking_weight: the tracker's action error
+    # against the flow-matching term (weight 1)
     leverb_iterations: int = 3
     leverb_frames: int = 600  # frames collected per DAgger iteration
     batch_size: int = 32
@@ -106,6 +108,8 @@ class SystemTrainingConfig:
             raise ValueError(f"flow_latents must be one of {list(FLOW_LATENTS)}, got {self.flow_latents!r}")
         if self.finetune_episodes < 0:
             raise ValueError(f"finetune_episodes must be >= 0 (0 = every episode), got {self.finetune_episodes}")
+        if not self.finetune_tracking_weight >= 0:
+            raise ValueError(f"finetune_tracking_weight must be >= 0, got {self.finetune_tracking_weight}")
         if self.flow_frame_stride > 1 and self.finetune_steps > 0:
             raise ValueError(f"flow_frame_stride={self.flow_frame_stride} needs finetune_steps=0: stage 4's tracking "
                              "loss is built for consecutive frames (flow_frame_stride=1)")
@@ -216,7 +220,8 @@ def train_flow_stage(data: TensorDict, config, logger, suffix: str = "") -> tupl
 def train_stage4(flow: MotionFlowMatcher, tracker: MotionTracker, samples: TensorDict, config, logger):
     """Physics-aware fine-tuning of ``flow`` (in place) through the frozen student tracker on ``samples``
     (:func:`stage4_samples`)."""
-    loss = PhysicsAwareFinetuneLoss(flow, tracker, state_noise=config.state_noise())
+    loss = PhysicsAwareFinetuneLoss(flow, tracker, state_noise=config.state_noise(),
+                                    tracking_weight=config.finetune_tracking_weight)
     return train_generator(loss, samples, steps=config.finetune_steps, batch_size=config.batch_size, lr=1e-4,
                            logger=logger, parameters=list(flow.parameters()), desc="stage4")
 
