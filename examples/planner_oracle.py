@@ -50,7 +50,7 @@ from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import rollout_chunks
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS, evaluate_task, synthesize
-from physiflow.motion.synth import RESUMABLE
+from physiflow.motion.synth import RESUMABLE, check_loop_overshoot
 from physiflow.motion.tasks import PROGRESS_ORACLE_DIM, task_oracle
 from physiflow.robot.conventions import quat_yaw, unpack_state
 from physiflow.trainers.readout import oracle_flow_stage, oracle_stage4_samples, synthesized_task_motions
@@ -182,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--approach-miss", type=float, default=0.0,
                         help="every other training walk to a chair or a circled item ends up to this far (m) off "
                              "its spot and shuffles onto it")
+    parser.add_argument("--loop-overshoot", type=float, default=0.0,
+                        help="every training loop around an item goes on this fraction of a turn past its start")
     parser.add_argument("--resumes", type=int, default=0,
                         help="this many more training motions of each --resume-tasks start from a standstill part "
                              "of the way through (the synthesizer's resume)")
@@ -224,6 +226,10 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [t for t in args.resume_tasks if t not in RESUMABLE]
     if unknown:
         parser.error(f"--resume-tasks: {unknown} cannot be resumed; expected some of {list(RESUMABLE)}")
+    try:
+        check_loop_overshoot(args.loop_overshoot, name="--loop-overshoot")
+    except ValueError as error:
+        parser.error(str(error))
     if any(e < 0 for e in args.goal_error):
         parser.error(f"--goal-error must be >= 0, got {args.goal_error}")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -240,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                                       finetune_steps=0)
         motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg,
                                            circle_wobble=args.circle_wobble, approach_miss_m=args.approach_miss,
+                                           loop_overshoot=args.loop_overshoot,
                                            resumes=args.resumes, resume_tasks=tuple(args.resume_tasks))
         flow, _ = oracle_flow_stage(motions, config, logger, progress=args.progress)
         flow.save(args.out / "oracle_flow.safetensors")

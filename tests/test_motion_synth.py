@@ -221,6 +221,25 @@ def test_circle_wobble_swells_and_shrinks_the_loop_and_still_goes_round():
                         synthesize("navigate_circle", seed=3, circle_wobble=0.25).metadata["radius"])
 
 
+def test_loop_overshoot_goes_on_past_the_loops_start_by_that_share_of_a_turn():
+    """``loop_overshoot`` sweeps that much more of a turn around the item, from the start and when resumed (0
+    reproduces the default motion exactly); every task accepts it, out of range it is refused."""
+    np.testing.assert_array_equal(synthesize("navigate_circle", seed=3, loop_overshoot=0.0).clip.qpos,
+                                  synthesize("navigate_circle", seed=3).clip.qpos)
+    for resume in (False, True):
+        plain = synthesize("navigate_circle", seed=3, resume=resume)
+        longer = synthesize("navigate_circle", seed=3, resume=resume, loop_overshoot=0.2)
+        assert check_motion(longer.clip, longer.metadata).passed
+        extra = (evaluate_task("navigate_circle", longer.clip, longer.metadata)["swept_deg"]
+                 - evaluate_task("navigate_circle", plain.clip, plain.metadata)["swept_deg"])
+        assert abs(extra - 0.2 * 360.0) < 10.0, (resume, extra)
+        assert longer.clip.duration > plain.clip.duration
+    synthesize("raise_arm", seed=0, loop_overshoot=0.2)  # no loop: accepted, nothing to go on with
+    for bad in (-0.1, 0.5):
+        with pytest.raises(ValueError, match="loop_overshoot"):
+            synthesize("navigate_circle", seed=0, loop_overshoot=bad)
+
+
 @pytest.mark.parametrize("task", ["navigate_sit", "navigate_circle"])
 def test_approach_miss_ends_the_walk_off_its_spot_and_a_shuffle_corrects_it(task):
     """``approach_miss_m`` ends the walk within that distance of its spot, off it, and short steps keeping the

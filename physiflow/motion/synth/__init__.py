@@ -117,6 +117,14 @@ def check_circle_wobble(wobble: float, *, name: str = "circle_wobble") -> float:
     return wobble
 
 
+def check_loop_overshoot(turns: float, *, name: str = "loop_overshoot") -> float:
+    """``turns`` if it is a valid ``loop_overshoot`` (in [0, 0.5) of a turn), else a ``ValueError`` naming
+    ``name``."""
+    if not 0.0 <= turns < 0.5:
+        raise ValueError(f"{name} must lie in [0, 0.5) (a fraction of a turn), got {turns!r}")
+    return turns
+
+
 def check_approach_miss(metres: float, *, name: str = "approach_miss_m") -> float:
     """``metres`` if it is a valid ``approach_miss_m`` (in [0, 0.5)), else a ``ValueError`` naming ``name``."""
     if not 0.0 <= metres < 0.5:
@@ -141,13 +149,15 @@ def _circle_path(rng, p, item: np.ndarray, radius: float, start_angle: float, di
                  swept_before: float = 0.0, resume_radius: float | None = None) -> np.ndarray:
     """``[P, 2]``: one loop around ``item`` from ``start_angle`` (rad) in ``direction`` (+1 counter-clockwise),
     at ``radius``; with ``circle_wobble`` the radius swells and shrinks ``k`` times (1-3) along the loop by up to
-    that fraction, coming back to ``radius`` at its end, so that the item is not always square to the side.
+    that fraction, coming back to ``radius`` at its end, so that the item is not always square to the side; with
+    ``loop_overshoot`` the loop goes on that fraction of a turn past where it started.
 
     A loop resumed with ``swept_before`` (rad) already swept keeps only the rest of it, and starts at
     ``resume_radius`` (m) from the item, easing onto the loop's radius within a quarter turn."""
     wobble = check_circle_wobble(float(p.pop("circle_wobble", 0.0)))
-    count = max(8, math.ceil(73 * (1.0 - swept_before / (2 * math.pi))))
-    swept = np.linspace(swept_before, 2 * math.pi, count)
+    end = 2 * math.pi * (1.0 + check_loop_overshoot(float(p.pop("loop_overshoot", 0.0))))
+    count = max(8, math.ceil(73 * (end - swept_before) / (2 * math.pi)))
+    swept = np.linspace(swept_before, end, count)
     radii = np.full_like(swept, radius)
     if wobble > 0:
         radii *= 1.0 + rng.uniform(-wobble, wobble) * np.sin(int(rng.integers(1, 4)) * swept)
@@ -394,6 +404,7 @@ def plan_motion(task: str, *, seed: int, **params: Any) -> PlannedMotion:
     builder, meta = SYNTHESIZERS[task](rng, p)
     p.pop("path_wander_deg", None)  # a task without a walk to a goal has no path to wander
     check_circle_wobble(float(p.pop("circle_wobble", 0.0)))  # nor one without a circle a loop to wobble
+    check_loop_overshoot(float(p.pop("loop_overshoot", 0.0)))  # or to go on past its start
     check_approach_miss(float(p.pop("approach_miss_m", 0.0)))  # nor one without an object to walk to a miss
     p.pop("resume", None)  # nor one without a phase to resume from (RESUMABLE) a resume
     if p:
@@ -415,7 +426,9 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     heading drawn within that many degrees of straight ahead (a training-data option: mid-walk the goal is then
     not always ahead, so only the views can say where it is); ``circle_wobble`` (every task; default 0) lets the loop
     of ``navigate_circle`` swell and shrink by up to that fraction of its radius (a training-data option: the
-    item is then not always square to the side while the loop goes on); ``approach_miss_m`` (every task; default 0)
+    item is then not always square to the side while the loop goes on); ``loop_overshoot`` (every task; default 0)
+    lets that loop go on that fraction of a turn past its start (a training-data option: a planner that stops its
+    loop a little early still goes round); ``approach_miss_m`` (every task; default 0)
     ends the walks of ``navigate_sit`` and ``navigate_circle`` up to that far off the spot they walk to, and a
     shuffle corrects it (a training-data option: a planner that stops short has seen how to finish);
     ``resume`` (every task; default False) starts the tasks of :data:`RESUMABLE` from a standstill part of the way
@@ -435,5 +448,6 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
 
 
 __all__ = ["COLORS", "ITEMS", "RESUMABLE", "SYNTHESIZERS", "TASKS", "GaitParams", "MotionBuilder", "PlannedMotion",
-           "SynthesisError", "SynthesizedMotion", "check_approach_miss", "check_circle_wobble", "check_path_wander",
+           "SynthesisError", "SynthesizedMotion", "check_approach_miss", "check_circle_wobble", "check_loop_overshoot",
+           "check_path_wander",
            "navigation_target", "plan_motion", "synthesize", "synthesizer"]
