@@ -8,11 +8,13 @@ import pytest
 import torch
 
 from physiflow.data.motion_chunks import motion_chunk_dataset
-from physiflow.modules.readout import PROGRESS_MEMORY_DIM, TaskReadout, TaskReadoutConfig, sweep_around
+from physiflow.modules.readout import PROGRESS_MEMORY_DIM, TaskReadout, TaskReadoutConfig, hold_side, sweep_around
 from physiflow.motion import TASKS, synthesize
 from physiflow.motion.tasks import (
+    NUM_TASKS,
     ORACLE_DIM,
     ORACLE_PROGRESS,
+    ORACLE_SIDE,
     PROGRESS_ORACLE_DIM,
     progress_oracle,
     task_id,
@@ -94,6 +96,26 @@ def test_a_readout_with_progress_writes_it_and_needs_its_memory():
     torch.testing.assert_close(features[:, ORACLE_PROGRESS], torch.tensor([[0.5, 0.0], [-3.0 / math.pi, 0.0]]))
     assert memory.shape == (2, PROGRESS_MEMORY_DIM) and torch.all(memory[:, 2] == 1)
     assert TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8)).memory_width() == 0
+
+
+def test_the_side_of_the_first_plan_is_held_for_the_episode_where_the_estimate_flips():
+    """A readout whose side estimate for a circling task flips sign from plan to plan (the instructions name no
+    direction) hands the planner the first plan's side at every plan; the memory carries it; a new episode (zero
+    memory) takes its own first estimate."""
+    readout = TaskReadout(TaskReadoutConfig(intent_dim=4, hidden_dim=8, progress=True)).eval()
+    with torch.no_grad():
+        readout.heads.weight.zero_()
+        readout.heads.bias.zero_()
+        readout.heads.bias[task_id("navigate_circle")] = 5.0
+    side_bias = NUM_TASKS + 2  # the side head, after the task logits and the goal
+    odometry, memory, sides = torch.zeros(1, 4), torch.zeros(1, PROGRESS_MEMORY_DIM), []
+    for estimate in (0.3, -0.2, 0.1, -0.4):
+        with torch.no_grad():
+            readout.heads.bias[side_bias] = estimate
+        features, memory = readout.features(torch.zeros(1, 4), odometry, sweep=memory)
+        sides.append(features[0, ORACLE_SIDE].item())
+    assert sides == [1.0, 1.0, 1.0, 1.0] and memory[0, -1].item() == 1.0
+    assert hold_side(torch.tensor([-0.4]), torch.zeros(1, PROGRESS_MEMORY_DIM)).item() == -1.0
 
 
 def test_training_motions_can_add_resumed_tasks_whose_progress_starts_part_of_the_way_through():

@@ -133,9 +133,10 @@ def oracle_layout(task: torch.Tensor, goal: torch.Tensor, side: torch.Tensor, fa
     current heading frame) and the side ``[B]`` written where :func:`~physiflow.motion.tasks.task_oracle` has them
     ``[B, ORACLE_DIM]``: the task as a one-hot, its goal only for a task with one (with the flag), the side only
     for a sided task (its sign) and the facing (a unit vector) only for a seated task, so that a planner meets the
-    layout it was trained on. With ``sweep [B, PROGRESS_MEMORY_DIM]`` (:func:`sweep_around`'s memory) the task's
-    progress follows, from ``odometry [B, 4]`` (``[B, PROGRESS_ORACLE_DIM]``), and ``(features, sweep)`` is
-    returned, the sweep to hand back at the next plan."""
+    layout it was trained on. With ``sweep [B, PROGRESS_MEMORY_DIM]`` (the memory of the last plan, zeros at an
+    episode's start) the task's progress follows, from ``odometry [B, 4]`` (``[B, PROGRESS_ORACLE_DIM]``), the side
+    is the one held since the episode's first plan (:func:`hold_side`), and ``(features, sweep)`` is returned, the
+    memory to hand back at the next plan."""
     dtype = goal.dtype
     masks = {k: v.to(device=goal.device, dtype=dtype)[task] for k, v in _TASK_MASKS.items()}
     features = torch.zeros(len(task), ORACLE_DIM if sweep is None else PROGRESS_ORACLE_DIM, dtype=dtype,
@@ -143,14 +144,15 @@ def oracle_layout(task: torch.Tensor, goal: torch.Tensor, side: torch.Tensor, fa
     features[:, :NUM_TASKS] = F.one_hot(task, NUM_TASKS).to(dtype)
     features[:, ORACLE_GOAL] = goal * masks["goal"][:, None]
     features[:, ORACLE_HAS_GOAL] = masks["goal"]
-    features[:, ORACLE_SIDE] = torch.sign(side) * masks["side"]
+    side = torch.sign(side) if sweep is None else hold_side(side, sweep)
+    features[:, ORACLE_SIDE] = side * masks["side"]
     features[:, ORACLE_FACING] = F.normalize(facing, dim=-1) * masks["facing"][:, None]
     if sweep is None:
         return features
     swept, sweep = sweep_around(goal, odometry, sweep)
     features[:, ORACLE_PROGRESS] = torch.stack(
         [odometry[:, 2] / torch.pi, swept * masks["circling"] / (2 * torch.pi)], dim=-1)
-    return features, sweep
+    return features, torch.cat([sweep, side[:, None]], dim=-1)
 
 
 class TaskReadout(nn.Module):
@@ -199,7 +201,7 @@ class TaskReadout(nn.Module):
         heading frame and ``"visible" [B]``: where it sees the object, the goal of a walk to an object comes from
         it (:func:`goal_from_place`) instead of the readout's estimate.
 
-        With ``config.progress``, ``sweep [B, PROGRESS_MEMORY_DIM]`` (:func:`sweep_around`'s memory, zeros at an
+        With ``config.progress``, ``sweep [B, PROGRESS_MEMORY_DIM]`` (:func:`oracle_layout`'s memory, zeros at an
         episode's start) is required and ``(features, sweep)`` is returned, the sweep to hand back at the next
         plan.
 
@@ -293,18 +295,30 @@ class _ReadPrior(nn.Module):
         return (features, torch.cat(kept, dim=-1)) if kept else features
 
 
-PROGRESS_MEMORY_DIM = 3
-"""What a readout with progress keeps between plans (:func:`sweep_around`): the robot's bearing around the goal at
-the last plan (rad, in the start frame), the angle swept so far (rad) and whether it has planned before (1) or
-not (0, an episode's start)."""
+SWEEP_MEMORY_DIM = 3
+"""What :func:`sweep_around` keeps between plans: the robot's bearing around the goal at the last plan (rad, in the
+start frame), the angle swept so far (rad) and whether it has planned before (1) or not (0, an episode's start)."""
+
+PROGRESS_MEMORY_DIM = SWEEP_MEMORY_DIM + 1
+"""What a readout with progress keeps between plans (:func:`oracle_layout`): the sweep's
+:data:`SWEEP_MEMORY_DIM`, then the side held since the episode's first plan (:func:`hold_side`)."""
+
+
+def hold_side(side: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    """``[B]`` the side a plan uses (+1, -1; 0 for an estimate of exactly 0): the sign of the estimate ``side [B]``
+    at an episode's first plan, then the one held in ``memory [B, PROGRESS_MEMORY_DIM]`` (its last number, once its
+    sweep has started). An instruction is given once: the arm it names stays the same arm, and a loop whose
+    direction it leaves open goes on the way it was begun, where the estimate would flip from plan to plan."""
+    return torch.where(memory[:, 2] > 0.5, memory[:, SWEEP_MEMORY_DIM], torch.sign(side))
 
 
 def sweep_around(goal: torch.Tensor, odometry: torch.Tensor, memory: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """The angle the robot has swept around ``goal [B, 2]`` (in the current heading frame) since the episode's
-    start, integrated plan by plan: ``(swept [B] rad, memory [B, PROGRESS_MEMORY_DIM])`` from the robot's
-    ``odometry [B, 4]`` and the ``memory`` of the last plan (zeros at the start: nothing swept). Each plan adds the
-    change of the robot's bearing around the goal (wrapped to [-pi, pi)), so the bearing's turns add up."""
+    start, integrated plan by plan: ``(swept [B] rad, memory [B, SWEEP_MEMORY_DIM])`` from the robot's
+    ``odometry [B, 4]`` and the ``memory [B, >= SWEEP_MEMORY_DIM]`` of the last plan (zeros at the start: nothing
+    swept). Each plan adds the change of the robot's bearing around the goal (wrapped to [-pi, pi)), so the
+    bearing's turns add up."""
     around = odometry[:, :2] - current_to_start(goal, odometry)
     bearing = torch.atan2(around[:, 1], around[:, 0])
     started = memory[:, 2] > 0.5
