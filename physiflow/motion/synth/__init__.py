@@ -267,7 +267,7 @@ def _resumed_sit(rng, p, seat_xy: np.ndarray, seat: float, chair_yaw: float, sta
 
 RESUMABLE = ("navigate_sit", "navigate_circle")
 """The tasks the synthesizer's ``resume`` starts part of the way through."""
-RESUME_SWEPT_RANGE = (0.05, 0.95)
+RESUME_SWEPT_RANGE = (0.0, 0.95)
 """The share of the loop a resumed circle (``resume``) has already swept (drawn uniformly)."""
 RESUME_RADIUS_RANGE = (-0.3, 0.4)
 """How far off the loop's radius a resumed circle starts, as a fraction of it (drawn uniformly)."""
