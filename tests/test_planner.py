@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from physiflow.modules.flow import MotionGeneratorConfig
-from physiflow.modules.hierarchy import HierarchyConfig, planning_anchor, rollout_chunks
+from physiflow.modules.hierarchy import PLANNING_LEASH_M, HierarchyConfig, planning_anchor, rollout_chunks
 from physiflow.robot.conventions import matrix_to_rot6d, rot6d_to_matrix
 
 
@@ -39,6 +39,18 @@ def test_the_reanchored_anchor_keeps_the_references_pose_at_the_robots_place_and
         planning_anchor("nowhere", robot, reference)
     with pytest.raises(ValueError, match=r"planning anchors.*'nowhere'"):
         HierarchyConfig(condition_on="nowhere")
+
+
+def test_the_leashed_anchor_is_the_reference_moved_to_within_the_leash_of_the_robot():
+    torch.manual_seed(0)
+    reference = _state([1.0, 2.0, 0.74], 0.3, 0.12, torch.rand(29))
+    far, near = _state([1.4, 1.7, 0.61], -0.9, -0.3, torch.rand(29)), _state([1.05, 2.0, 0.7], 0.0, 0.0, torch.rand(29))
+    anchor = planning_anchor("leashed", torch.cat([far, near]), torch.cat([reference, reference]))
+    # 0.5 m behind: moved 0.35 m along the line toward the robot, to the leash's length from it
+    assert anchor[0, :2].tolist() == pytest.approx([1.4 - 0.4 * 0.3, 1.7 + 0.3 * 0.3], abs=1e-6)
+    assert float(torch.linalg.vector_norm(anchor[0, :2] - far[0, :2])) == pytest.approx(PLANNING_LEASH_M)
+    assert torch.allclose(anchor[1], reference[0])  # within the leash: the reference itself
+    assert torch.equal(anchor[0, 2:], reference[0, 2:])  # its height, orientation and joints throughout
 
 
 def test_each_chunk_is_planned_with_its_own_latent():

@@ -69,19 +69,29 @@ from physiflow.robot.kinematics import TorchForwardKinematics
 STATE = "hierarchy"
 
 
-PLANNING_ANCHORS = ("robot", "reference", "reanchored")
+PLANNING_ANCHORS = ("robot", "reference", "reanchored", "leashed")
 """Where a new chunk is planned from (:func:`planning_anchor`)."""
+
+PLANNING_LEASH_M = 0.15
+"""How far (m) the ``"leashed"`` planning anchor may lead the robot in the plane (:func:`planning_anchor`)."""
 
 
 def planning_anchor(rule: str, robot: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     """The world state ``[B, 38]`` a new chunk starts from, by ``rule``: ``"robot"``: the measured state
     ``robot [B, 38]``; ``"reference"``: the last reference frame ``reference [B, 38]``; ``"reanchored"``: the
     reference's own pose (joints, height, tilt) re-placed at the robot's measured xy and yaw, so that drift
-    is corrected while the tracker's joint error is not fed back into the plan."""
+    is corrected while the tracker's joint error is not fed back into the plan; ``"leashed"``: the reference,
+    moved in the plane toward the robot only as far as it leads it by more than :data:`PLANNING_LEASH_M`, so that
+    a plan goes no further ahead of a lagging tracker than that while a tracker that keeps up is not held back."""
     if rule == "robot":
         return robot
     if rule == "reference":
         return reference
+    if rule == "leashed":
+        lead = reference[:, :2] - robot[:, :2]
+        distance = torch.linalg.vector_norm(lead, dim=-1, keepdim=True)
+        scale = torch.clamp(PLANNING_LEASH_M / distance.clamp_min(1e-9), max=1.0)
+        return torch.cat([robot[:, :2] + lead * scale, reference[:, 2:]], dim=-1)
     if rule != "reanchored":
         raise ValueError(f"unknown planning anchor {rule!r}; known: {list(PLANNING_ANCHORS)}")
     rotation = rot6d_to_matrix(reference[:, 3:9])
