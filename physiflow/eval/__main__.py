@@ -101,7 +101,7 @@ def _add_tasks_parser(sub) -> None:
     tasks.add_argument("--modes", nargs="+", default=None, help="kinematic, open_loop, physics (default: all)")
     tasks.add_argument("--tasks", nargs="+", default=None, help="names of physiflow.motion.TASKS (default: all nine)")
     tasks.add_argument("--planning-anchor", default=None,
-                       help="where each chunk is planned from: robot, reference or reanchored "
+                       help="where each chunk is planned from: robot, reference, reanchored or leashed "
                             "(HierarchyConfig.condition_on; default: the system's)")
     tasks.add_argument("--odometry", default=None,
                        help="whose progress the intent reads: robot (measured) or anchor (the planning anchor's; "
