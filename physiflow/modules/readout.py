@@ -304,12 +304,18 @@ PROGRESS_MEMORY_DIM = SWEEP_MEMORY_DIM + 1
 :data:`SWEEP_MEMORY_DIM`, then the side held since the episode's first plan (:func:`hold_side`)."""
 
 
+def _planned_before(memory: torch.Tensor) -> torch.Tensor:
+    """``[B]`` bool: whether the readout's ``memory [B, >= SWEEP_MEMORY_DIM]`` comes from an earlier plan of the
+    episode (its sweep's flag), not an episode's start (zeros)."""
+    return memory[:, 2] > 0.5
+
+
 def hold_side(side: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
     """``[B]`` the side a plan uses (+1, -1; 0 for an estimate of exactly 0): the sign of the estimate ``side [B]``
     at an episode's first plan, then the one held in ``memory [B, PROGRESS_MEMORY_DIM]`` (its last number, once its
     sweep has started). An instruction is given once: the arm it names stays the same arm, and a loop whose
     direction it leaves open goes on the way it was begun, where the estimate would flip from plan to plan."""
-    return torch.where(memory[:, 2] > 0.5, memory[:, SWEEP_MEMORY_DIM], torch.sign(side))
+    return torch.where(_planned_before(memory), memory[:, SWEEP_MEMORY_DIM], torch.sign(side))
 
 
 def sweep_around(goal: torch.Tensor, odometry: torch.Tensor, memory: torch.Tensor
@@ -321,7 +327,7 @@ def sweep_around(goal: torch.Tensor, odometry: torch.Tensor, memory: torch.Tenso
     bearing's turns add up."""
     around = odometry[:, :2] - current_to_start(goal, odometry)
     bearing = torch.atan2(around[:, 1], around[:, 0])
-    started = memory[:, 2] > 0.5
+    started = _planned_before(memory)
     step = wrap_angle(bearing - memory[:, 0])
     swept = torch.where(started, memory[:, 1] + step, torch.zeros_like(bearing))
     return swept, torch.stack([bearing, swept, torch.ones_like(bearing)], dim=-1)

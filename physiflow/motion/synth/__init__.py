@@ -96,11 +96,17 @@ def _bezier(start: np.ndarray, heading: float, end: np.ndarray, n: int = 64) -> 
     return (1 - s) ** 2 * start + 2 * (1 - s) * s * control + s**2 * end
 
 
+def _check_within(value: float, upper: float, name: str, unit: str) -> float:
+    """``value`` if it lies in [0, ``upper``), else a ``ValueError`` naming ``name`` and saying what it counts
+    (``unit``)."""
+    if not 0.0 <= value < upper:
+        raise ValueError(f"{name} must lie in [0, {upper:g}) {unit}, got {value!r}")
+    return value
+
+
 def check_path_wander(degrees: float, *, name: str = "path_wander_deg") -> float:
     """``degrees`` if it is a valid ``path_wander_deg`` (in [0, 90)), else a ``ValueError`` naming ``name``."""
-    if not 0.0 <= degrees < 90.0:
-        raise ValueError(f"{name} must lie in [0, 90) degrees, got {degrees!r}")
-    return degrees
+    return _check_within(degrees, 90.0, name, "degrees")
 
 
 def _path_heading(rng, p) -> float:
@@ -112,24 +118,18 @@ def _path_heading(rng, p) -> float:
 
 def check_circle_wobble(wobble: float, *, name: str = "circle_wobble") -> float:
     """``wobble`` if it is a valid ``circle_wobble`` (in [0, 0.5)), else a ``ValueError`` naming ``name``."""
-    if not 0.0 <= wobble < 0.5:
-        raise ValueError(f"{name} must lie in [0, 0.5) (a fraction of the radius), got {wobble!r}")
-    return wobble
+    return _check_within(wobble, 0.5, name, "(a fraction of the radius)")
 
 
 def check_loop_overshoot(turns: float, *, name: str = "loop_overshoot") -> float:
     """``turns`` if it is a valid ``loop_overshoot`` (in [0, 0.5) of a turn), else a ``ValueError`` naming
     ``name``."""
-    if not 0.0 <= turns < 0.5:
-        raise ValueError(f"{name} must lie in [0, 0.5) (a fraction of a turn), got {turns!r}")
-    return turns
+    return _check_within(turns, 0.5, name, "(a fraction of a turn)")
 
 
 def check_approach_miss(metres: float, *, name: str = "approach_miss_m") -> float:
     """``metres`` if it is a valid ``approach_miss_m`` (in [0, 0.5)), else a ``ValueError`` naming ``name``."""
-    if not 0.0 <= metres < 0.5:
-        raise ValueError(f"{name} must lie in [0, 0.5) metres, got {metres!r}")
-    return metres
+    return _check_within(metres, 0.5, name, "metres")
 
 
 def _walk_to(b: MotionBuilder, rng, p, end: np.ndarray) -> None:
