@@ -51,6 +51,10 @@ def test_the_leashed_anchor_is_the_reference_moved_to_within_the_leash_of_the_ro
     assert float(torch.linalg.vector_norm(anchor[0, :2] - far[0, :2])) == pytest.approx(PLANNING_LEASH_M)
     assert torch.allclose(anchor[1], reference[0])  # within the leash: the reference itself
     assert torch.equal(anchor[0, 2:], reference[0, 2:])  # its height, orientation and joints throughout
+    longer = planning_anchor("leashed", far, reference, leash_m=0.45)  # a longer leash: moved only 0.05 m
+    assert float(torch.linalg.vector_norm(longer[0, :2] - far[0, :2])) == pytest.approx(0.45)
+    with pytest.raises(ValueError, match="planning_leash_m must be > 0"):
+        HierarchyConfig(planning_leash_m=0.0)
 
 
 def test_each_chunk_is_planned_with_its_own_latent():

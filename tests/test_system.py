@@ -392,7 +392,8 @@ def test_stage4_samples_carry_the_latent_of_the_dataset_sample_at_their_episode_
         torch.testing.assert_close(samples["state"][i], data["state_heading"][row], atol=1e-5, rtol=0)
 
 
-def test_eval_tasks_plans_from_the_anchor_asked_for(system, tmp_path, capsys):
+@pytest.mark.parametrize(("anchor", "leash"), [("robot", []), ("leashed", ["--planning-leash", "0.3"])])
+def test_eval_tasks_plans_from_the_anchor_asked_for(system, tmp_path, capsys, anchor, leash):
     import json
 
     from physiflow.eval.__main__ import main
@@ -400,12 +401,17 @@ def test_eval_tasks_plans_from_the_anchor_asked_for(system, tmp_path, capsys):
     folder = system.save(tmp_path / "system")
     out = tmp_path / "result.json"
     assert main(["tasks", "--system", str(folder), "--variants", "physiflow", "--modes", "kinematic", "--tasks",
-                 "raise_arm", "--episodes", "1", "--planning-anchor", "robot", "--out", str(tmp_path / "eval"),
+                 "raise_arm", "--episodes", "1", "--planning-anchor", anchor, *leash, "--out", str(tmp_path / "eval"),
                  "--json", str(out)]) == 0
-    assert json.loads(out.read_text())["planning_anchor"] == "robot"
-    with pytest.raises(SystemExit) as exit_info:
-        main(["tasks", "--system", str(folder), "--planning-anchor", "nowhere", "--json", str(out)])
-    assert exit_info.value.code == 2 and "--planning-anchor: unknown 'nowhere'" in capsys.readouterr().err
+    result = json.loads(out.read_text())
+    assert result["planning_anchor"] == anchor
+    assert result["planning_leash_m"] == (0.3 if leash else None)
+    for bad, message in ((["--planning-anchor", "nowhere"], "--planning-anchor: unknown 'nowhere'"),
+                         (["--planning-leash", "0.3"], "--planning-leash: only the leashed anchor"),
+                         (["--planning-anchor", "leashed", "--planning-leash", "0"], "--planning-leash")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["tasks", "--system", str(folder), *bad, "--json", str(out)])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_eval_tasks_reads_the_odometry_source_asked_for(system, tmp_path, capsys):

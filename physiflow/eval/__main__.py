@@ -71,6 +71,8 @@ def _tasks(args: argparse.Namespace) -> dict:
         system.hierarchy = dataclasses.replace(system.hierarchy, condition_on=args.planning_anchor)
     if args.odometry is not None:
         system.hierarchy = dataclasses.replace(system.hierarchy, odometry=args.odometry)
+    if args.planning_leash is not None:
+        system.hierarchy = dataclasses.replace(system.hierarchy, planning_leash_m=args.planning_leash)
     rows = evaluate_tasks(system, args.out, variants=args.variants, modes=args.modes, tasks=args.tasks,
                           episodes=args.episodes, seed=args.seed, pushes=args.pushes, videos=args.videos,
                           workers=args.workers)
@@ -79,8 +81,13 @@ def _tasks(args: argparse.Namespace) -> dict:
     return {"system": _shown(args.system) if args.system else None,
             "tracker": str(args.tracker) if args.tracker else None,
             "episodes": args.episodes, "seed": args.seed, "pushes": args.pushes,
-            "planning_anchor": system.hierarchy.condition_on, "odometry": system.hierarchy.odometry, "rows": rows,
-            "episode_records": episodes}
+            "planning_anchor": system.hierarchy.condition_on, "planning_leash_m": _leash(system.hierarchy),
+            "odometry": system.hierarchy.odometry, "rows": rows, "episode_records": episodes}
+
+
+def _leash(hierarchy) -> float | None:
+    """The leash of a ``"leashed"`` planning anchor (m), ``None`` for the other anchors (which have none)."""
+    return hierarchy.planning_leash_m if hierarchy.condition_on == "leashed" else None
 
 
 def _add_tasks_parser(sub) -> None:
@@ -103,6 +110,9 @@ def _add_tasks_parser(sub) -> None:
     tasks.add_argument("--planning-anchor", default=None,
                        help="where each chunk is planned from: robot, reference, reanchored or leashed "
                             "(HierarchyConfig.condition_on; default: the system's)")
+    tasks.add_argument("--planning-leash", type=positive_float, default=None,
+                       help="how far (m) the leashed anchor may lead the robot (HierarchyConfig.planning_leash_m; "
+                            "default: the system's); only with the leashed anchor")
     tasks.add_argument("--odometry", default=None,
                        help="whose progress the intent reads: robot (measured) or anchor (the planning anchor's; "
                             "HierarchyConfig.odometry; default: the system's)")
@@ -124,6 +134,8 @@ def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Names
 
     if args.planning_anchor is not None and args.planning_anchor not in PLANNING_ANCHORS:
         parser.error(f"--planning-anchor: unknown {args.planning_anchor!r}; expected one of {list(PLANNING_ANCHORS)}")
+    if args.planning_leash is not None and args.planning_anchor != "leashed":
+        parser.error("--planning-leash: only the leashed anchor has a leash; add --planning-anchor leashed")
     if args.odometry is not None and args.odometry not in ODOMETRY_SOURCES:
         parser.error(f"--odometry: unknown {args.odometry!r}; expected one of {list(ODOMETRY_SOURCES)}")
 
@@ -237,7 +249,7 @@ def _table(args: argparse.Namespace) -> dict:
     write_table(rows, args.out)
     plot_table(rows, args.out / "table2.png")
     print((args.out / "table2.md").read_text())
-    keys = ("system", "tracker", "episodes", "seed", "pushes", "planning_anchor", "odometry")
+    keys = ("system", "tracker", "episodes", "seed", "pushes", "planning_anchor", "planning_leash_m", "odometry")
     return {"sources": [{"path": str(p), **{k: r.get(k) for k in keys}} for p, r in zip(args.results, results,
                                                                                            strict=True)],
             "rows": rows}

@@ -150,10 +150,10 @@ def write_table(rows: Sequence[dict], out: Path) -> None:
 def merge_results(results: Sequence[dict], names: Sequence[str]) -> list[dict]:
     """The Table II rows (:func:`summarize`) of the episode records of several ``eval tasks`` JSON results
     (``names``: where each came from, for errors), in order; refused when they differ in episodes, seed, pushes,
-    planning anchor or odometry source (``"robot"`` where a result predates it), or repeat a (variant, mode, task):
-    one row may come from several files on different tasks."""
-    keys = ("episodes", "seed", "pushes", "planning_anchor", "odometry")
-    settings = [{"odometry": "robot"} | {k: r[k] for k in keys if k in r} for r in results]
+    planning anchor, its leash (``None`` where a result predates it) or odometry source (``"robot"`` where a result
+    predates it), or repeat a (variant, mode, task): one row may come from several files on different tasks."""
+    keys = ("episodes", "seed", "pushes", "planning_anchor", "planning_leash_m", "odometry")
+    settings = [{"odometry": "robot", "planning_leash_m": None} | {k: r[k] for k in keys if k in r} for r in results]
     first = {k: settings[0].get(k) for k in keys}
     records, seen = [], set()
     for result, setting, name in zip(results, settings, names, strict=True):

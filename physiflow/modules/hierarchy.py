@@ -73,16 +73,18 @@ PLANNING_ANCHORS = ("robot", "reference", "reanchored", "leashed")
 """Where a new chunk is planned from (:func:`planning_anchor`)."""
 
 PLANNING_LEASH_M = 0.15
-"""How far (m) the ``"leashed"`` planning anchor may lead the robot in the plane (:func:`planning_anchor`)."""
+"""How far (m) the ``"leashed"`` planning anchor may lead the robot in the plane by default
+(``HierarchyConfig.planning_leash_m``, :func:`planning_anchor`)."""
 
 
-def planning_anchor(rule: str, robot: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+def planning_anchor(rule: str, robot: torch.Tensor, reference: torch.Tensor, *,
+                    leash_m: float = PLANNING_LEASH_M) -> torch.Tensor:
     """The world state ``[B, 38]`` a new chunk starts from, by ``rule``: ``"robot"``: the measured state
     ``robot [B, 38]``; ``"reference"``: the last reference frame ``reference [B, 38]``; ``"reanchored"``: the
     reference's own pose (joints, height, tilt) re-placed at the robot's measured xy and yaw, so that drift
     is corrected while the tracker's joint error is not fed back into the plan; ``"leashed"``: the reference,
-    moved in the plane toward the robot only as far as it leads it by more than :data:`PLANNING_LEASH_M`, so that
-    a plan goes no further ahead of a lagging tracker than that while a tracker that keeps up is not held back."""
+    moved in the plane toward the robot only as far as it leads it by more than ``leash_m`` (m), so that a plan
+    goes no further ahead of a lagging tracker than that while a tracker that keeps up is not held back."""
     if rule == "robot":
         return robot
     if rule == "reference":
@@ -90,7 +92,7 @@ def planning_anchor(rule: str, robot: torch.Tensor, reference: torch.Tensor) -> 
     if rule == "leashed":
         lead = reference[:, :2] - robot[:, :2]
         distance = torch.linalg.vector_norm(lead, dim=-1, keepdim=True)
-        scale = torch.clamp(PLANNING_LEASH_M / distance.clamp_min(1e-9), max=1.0)
+        scale = torch.clamp(leash_m / distance.clamp_min(1e-9), max=1.0)
         return torch.cat([robot[:, :2] + lead * scale, reference[:, 2:]], dim=-1)
     if rule != "reanchored":
         raise ValueError(f"unknown planning anchor {rule!r}; known: {list(PLANNING_ANCHORS)}")
@@ -124,6 +126,7 @@ class HierarchyConfig:
     # the planning anchor, one of PLANNING_ANCHORS (see planning_anchor): "reference" keeps the plan a world-frame
     # motion that an anchor-tracking tracker pulls the robot back onto, as it does the ground-truth motion
     condition_on: str = "reference"
+    planning_leash_m: float = PLANNING_LEASH_M  # how far (m) the "leashed" anchor may lead the robot in the plane
     history: int = 5  # proprioception frames in the observation
     state_key: tuple[str, ...] = ("observation", "state")
     state_root: str = STATE  # where the recurrent state lives (two hierarchies in one TensorDict need two)
@@ -144,6 +147,8 @@ class HierarchyConfig:
         if self.condition_on not in PLANNING_ANCHORS:
             raise ValueError(f"condition_on must be one of {list(PLANNING_ANCHORS)} (the planning anchors), got "
                              f"{self.condition_on!r}")
+        if not self.planning_leash_m > 0:
+            raise ValueError(f"planning_leash_m must be > 0 (m), got {self.planning_leash_m}")
         if not 1 <= self.execute <= self.horizon - 1:
             raise ValueError(f"execute must be in [1, horizon - 1] = [1, {self.horizon - 1}], got {self.execute}")
         if self.memory_dim < 0:
@@ -456,7 +461,8 @@ class HierarchicalPolicy(TensorDictModuleBase):
         brains = [b for b in (self.intent, self.planner) if b is not None]
         sub = self._inputs(flat, self._plan_keys, *brains)[rows]
         reference = state["reference"][rows]
-        anchor = None if self.planner is None else planning_anchor(self.config.condition_on, robot[rows], reference)
+        anchor = None if self.planner is None else planning_anchor(self.config.condition_on, robot[rows], reference,
+                                                                  leash_m=self.config.planning_leash_m)
         if "intent_memory" in state:
             sub.set(INTENT_MEMORY, state["intent_memory"][rows])
         if SIGHTING_ODOMETRY in self.intent.in_keys:
