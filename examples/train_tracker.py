@@ -25,11 +25,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 from pathlib import Path
 
 from physiflow.checkpoints import SHIPPED_STUDENT, SHIPPED_SYSTEM
+from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE, StartNoise
 from physiflow.eval.tracking import evaluate_tracker
 from physiflow.modules.checkpoint import read_checkpoint_config
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
@@ -83,9 +85,18 @@ def train_config(phase: str, args) -> TrackerTrainConfig:
                 total_frames=args.max_frames, seed=args.seed, collector=args.collector,
                 anchor_observation=args.anchor_observation, bc_start=args.bc_start, bc_end=args.bc_end,
                 backend=args.backend, device=args.device, world_every_minutes=args.world_every,
-                world_episodes=args.world_episodes,
+                world_episodes=args.world_episodes, start_noise=start_noise(args.start_position_noise),
                 assist_frames=None if args.assist_frames is None else tuple(args.assist_frames),
                 **({"contacts": "full"} if args.backend == "warp" else {}))  # warp: the full contact model only
+
+
+def start_noise(position_m: float | None) -> StartNoise:
+    """The peers' start-state noise, with the root's x and y moved by up to ``position_m`` (m) where given, so
+    that episodes also start off the reference's place and the tracker learns to walk back onto it."""
+    if position_m is None:
+        return BEYONDMIMIC_START_NOISE
+    return dataclasses.replace(BEYONDMIMIC_START_NOISE, position=(position_m, position_m,
+                                                                  BEYONDMIMIC_START_NOISE.position[2]))
 
 
 def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker=None) -> MotionTracker:
@@ -193,10 +204,15 @@ if __name__ == "__main__":
                              "the samples (adaptive sampling within each family; MotionLibrary.set_clip_groups)")
     parser.add_argument("--world-every", type=float, default=10.0,
                         help="minutes between nine-task ground-truth-motion evaluations in physics (0: off)")
+    parser.add_argument("--start-position-noise", type=float, default=None, metavar="M",
+                        help="start episodes up to M (m) off the reference in x and y (default: the peers' "
+                             f"{BEYONDMIMIC_START_NOISE.position[0]} m; TrackerTrainConfig.start_noise)")
     parser.add_argument("--world-episodes", type=int, default=TrackerTrainConfig.world_episodes,
                         help="episodes per task of each of those evaluations (the best checkpoint is kept by their "
                              "mean; one episode per task selects noisily)")
     args = parser.parse_args()
+    if args.start_position_noise is not None and args.start_position_noise < 0:
+        parser.error(f"--start-position-noise must be >= 0 (m), got {args.start_position_noise}")
 
     library, val = general_motions(args.clips, args.synth_seeds, args.val_real, args.seed)
     if args.recipe == "peers":  # one asymmetric PPO stage on general and task motions (and their mirror images)

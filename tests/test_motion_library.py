@@ -121,3 +121,13 @@ def test_the_tracker_example_names_each_clip_family(load_example):
     clip = synthesize("turn_left", seed=3).clip
     assert [example.motion_family(n) for n in (clip.name, clip.mirrored().name, "B_Fence1")] == \
         ["turn_left", "turn_left", "real"]
+
+
+def test_the_tracker_example_starts_episodes_off_the_reference_by_the_noise_asked_for(load_example):
+    from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE
+
+    example = load_example("train_tracker")
+    assert example.start_noise(None) == BEYONDMIMIC_START_NOISE
+    wide = example.start_noise(0.2)
+    assert wide.position == (0.2, 0.2, BEYONDMIMIC_START_NOISE.position[2])
+    assert wide.orientation == BEYONDMIMIC_START_NOISE.orientation and wide.joints == BEYONDMIMIC_START_NOISE.joints
