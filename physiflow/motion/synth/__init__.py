@@ -230,8 +230,9 @@ def _sit_at(b: MotionBuilder, rng, seat: float, chair_yaw: float, seat_xy: np.nd
                "target_position": stand_xy.tolist(), **meta}
 
 
-RESUME_NEAR_CHAIR_M = (0.1, 0.8)
-"""How far from the spot in front of the chair a resumed nav & sit starts (drawn uniformly)."""
+RESUME_NEAR_CHAIR_M = (0.0, 0.8)
+"""How far from the spot in front of the chair a resumed nav & sit starts (drawn uniformly): from the spot itself,
+where a planner that walked onto it still has to turn and sit."""
 RESUME_CHAIR_HEADING_DEG = 90.0
 """How far a resumed nav & sit's start heading is off the direction to its spot (drawn uniformly either side)."""
 
