@@ -184,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
                              "its spot and shuffles onto it")
     parser.add_argument("--loop-overshoot", type=float, default=0.0,
                         help="every training loop around an item goes on this fraction of a turn past its start")
+    parser.add_argument("--turn-pause", type=float, default=0.0,
+                        help="every other training motion's turns on the spot stop part of the way round for up to "
+                             "this many seconds (GaitParams.turn_pause)")
     parser.add_argument("--resumes", type=int, default=0,
                         help="this many more training motions of each --resume-tasks start from a standstill part "
                              "of the way through (the synthesizer's resume)")
@@ -220,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("seeds", "held_out", "steps", "batch_size", "stage4_seeds"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("resumes", "stage4_steps"):
+    for name in ("resumes", "stage4_steps", "turn_pause"):
         if getattr(args, name) < 0:
             parser.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     unknown = [t for t in args.resume_tasks if t not in RESUMABLE]
@@ -246,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
                                       finetune_steps=0)
         motions = synthesized_task_motions(args.seeds, wander_deg=args.wander_deg,
                                            circle_wobble=args.circle_wobble, approach_miss_m=args.approach_miss,
-                                           loop_overshoot=args.loop_overshoot,
+                                           loop_overshoot=args.loop_overshoot, turn_pause=args.turn_pause,
                                            resumes=args.resumes, resume_tasks=tuple(args.resume_tasks))
         flow, _ = oracle_flow_stage(motions, config, logger, progress=args.progress)
         flow.save(args.out / "oracle_flow.safetensors")

@@ -240,6 +240,30 @@ def test_loop_overshoot_goes_on_past_the_loops_start_by_that_share_of_a_turn():
             synthesize("navigate_circle", seed=0, loop_overshoot=bad)
 
 
+@pytest.mark.parametrize("task", ["turn_around", "navigate_sit"])
+def test_turn_pause_stops_a_turn_part_of_the_way_round_and_it_goes_on_to_the_same_heading(task):
+    """``turn_pause`` stands the robot still for half to all of that many seconds part of the way through a turn
+    on the spot, and the turn then ends where it would have; the motion stays plausible and the predicate passes
+    (0 reproduces the default motion exactly); below 0 it is refused."""
+    np.testing.assert_array_equal(synthesize(task, seed=2, turn_pause=0.0).clip.qpos,
+                                  synthesize(task, seed=2).clip.qpos)
+    plain, paused = synthesize(task, seed=2), synthesize(task, seed=2, turn_pause=1.5)
+    assert check_motion(paused.clip, paused.metadata).passed
+    assert evaluate_task(task, paused.clip, paused.metadata)["success"]
+    assert abs(float(np.unwrap(paused.clip.heading)[-1] - np.unwrap(plain.clip.heading)[-1])) < 1e-6
+    turning = np.abs(np.diff(np.unwrap(paused.clip.heading))) * 50.0  # rad/s
+    still = np.abs(np.diff(paused.clip.qpos, axis=0)).max(axis=1) < 1e-9
+    heading = np.unwrap(paused.clip.heading)
+    turned_before = np.abs(heading - heading[0])
+    # the robot stands still somewhere strictly inside a turn: part of it done, part of it to come
+    inside = still & (turned_before[1:] > 0.2) & (np.abs(heading[-1] - heading[1:]) > 0.2) & (turning < 1e-6)
+    runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], inside.astype(int), [0]]))))[::2]
+    assert runs.max() >= 0.75 * 50 and runs.max() <= 1.5 * 50 + 1
+    assert paused.clip.duration > plain.clip.duration
+    with pytest.raises(ValueError, match="turn_pause must be >= 0"):
+        synthesize(task, seed=2, turn_pause=-0.5)
+
+
 @pytest.mark.parametrize("task", ["navigate_sit", "navigate_circle"])
 def test_approach_miss_ends_the_walk_off_its_spot_and_a_shuffle_corrects_it(task):
     """``approach_miss_m`` ends the walk within that distance of its spot, off it, and short steps keeping the

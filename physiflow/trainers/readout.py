@@ -36,13 +36,15 @@ from physiflow.trainers.system import SystemTrainingConfig, train_flow_stage
 
 
 def synthesized_task_motions(seeds: int, *, wander_deg: float = 40.0, circle_wobble: float = 0.0,
-                             approach_miss_m: float = 0.0, loop_overshoot: float = 0.0, resumes: int = 0,
-                             resume_tasks: tuple[str, ...] = RESUMABLE, first_seed: int = 0) -> list:
+                             approach_miss_m: float = 0.0, loop_overshoot: float = 0.0, turn_pause: float = 0.0,
+                             resumes: int = 0, resume_tasks: tuple[str, ...] = RESUMABLE, first_seed: int = 0) -> list:
     """``seeds`` motions per task (synthesizer seeds ``first_seed ...``); every other walk starts off the goal's
     direction (within ``wander_deg``), so that turning toward a goal that is not ahead is in the data, every other
     loop around an item swells and shrinks by up to ``circle_wobble`` of its radius, so that going on round with
     the item off square is too, and every other walk to a chair or a circled item ends up to ``approach_miss_m``
-    off its spot and shuffles onto it; every loop goes on ``loop_overshoot`` of a turn past its start. Then
+    off its spot and shuffles onto it, and every other turn on the spot stops part of the way round for up to
+    ``turn_pause`` seconds (:class:`~physiflow.motion.synth.GaitParams`); every loop goes on ``loop_overshoot`` of a
+    turn past its start. Then
     ``resumes`` more motions of each of ``resume_tasks`` (seeds ``first_seed ...``; a seed that cannot be built is
     skipped for the next) start from a standstill part of the way through (the synthesizer's ``resume``), so that
     going on after a stop is in the data too."""
@@ -51,7 +53,8 @@ def synthesized_task_motions(seeds: int, *, wander_deg: float = 40.0, circle_wob
     unknown = [t for t in resume_tasks if t not in RESUMABLE]
     if unknown:
         raise ValueError(f"resume_tasks: {unknown} cannot be resumed; expected some of {list(RESUMABLE)}")
-    odd = {"path_wander_deg": wander_deg, "circle_wobble": circle_wobble, "approach_miss_m": approach_miss_m}
+    odd = {"path_wander_deg": wander_deg, "circle_wobble": circle_wobble, "approach_miss_m": approach_miss_m,
+           "turn_pause": turn_pause}
     every = {"loop_overshoot": loop_overshoot}
     motions = [synthesize(task, seed=s, **every, **(odd if s % 2 else {}))
                for task in tqdm(TASKS, desc="synthesize") for s in range(first_seed, first_seed + seeds)]

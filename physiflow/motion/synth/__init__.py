@@ -86,6 +86,8 @@ def _gait(rng: np.random.Generator, params: dict[str, Any]) -> GaitParams:
     for f in fields(GaitParams):
         if f.name in params:
             setattr(gait, f.name, float(params.pop(f.name)))
+    if gait.turn_pause < 0:
+        raise ValueError(f"turn_pause must be >= 0 (s), got {gait.turn_pause}")
     return gait
 
 
@@ -421,7 +423,8 @@ def synthesize(task: str, *, seed: int, **params: Any) -> SynthesizedMotion:
     """Synthesize one motion of ``task`` (one of :data:`TASKS`) from ``seed``.
 
     ``params`` fix what would otherwise be randomised: gait fields of :class:`GaitParams`
-    (``step_length``, ``pelvis_height``...), and per task e.g. ``item_position``, ``stop_distance``,
+    (``step_length``, ``pelvis_height``..., and ``turn_pause``, a training-data option: turns on the spot that stop
+    part of the way round for up to that many seconds), and per task e.g. ``item_position``, ``stop_distance``,
     ``seat_height``, ``radius``, ``direction``, ``distance``, ``turn_angle``, ``side``, ``color``, ``item``;
     ``path_wander_deg`` (every task; default 0) lets the walks to a goal (the four navigation tasks) start along a
     heading drawn within that many degrees of straight ahead (a training-data option: mid-walk the goal is then

@@ -53,6 +53,9 @@ class GaitParams:
     sway: float = 0.025  # lateral pelvis sway toward the stance foot (m)
     max_turn: float = 0.4  # turn of the centre per footstep (rad)
     arm_swing: float = 0.9  # shoulder pitch per metre of fore-aft foot separation (rad/m)
+    # the longest standstill (s) part of the way through each turn on the spot (0: none; a training-data habit:
+    # a planner that stops mid-turn has seen how to go on); each pause lasts half of it to all of it
+    turn_pause: float = 0.0
 
 
 def min_jerk(s: np.ndarray) -> np.ndarray:
@@ -162,10 +165,20 @@ class MotionBuilder:
         return self
 
     def turn_in_place(self, angle: float) -> MotionBuilder:
-        """Turn by ``angle`` (rad, positive = left) by stepping on the spot."""
+        """Turn by ``angle`` (rad, positive = left) by stepping on the spot; with ``gait.turn_pause`` the turn
+        stops after a random number of its steps, closes the feet and stands still a while before it goes on."""
         if abs(angle) < 1e-6:
             return self
         steps = max(2, math.ceil(abs(angle) / self.gait.max_turn))
+        if self.gait.turn_pause <= 0:
+            return self._turn_steps(angle, steps)
+        before = int(self.rng.integers(1, steps))
+        self._turn_steps(angle * before / steps, before)
+        self.idle(self.rng.uniform(0.5, 1.0) * self.gait.turn_pause)
+        return self._turn_steps(angle * (steps - before) / steps, steps - before)
+
+    def _turn_steps(self, angle: float, steps: int) -> MotionBuilder:
+        """``steps`` footsteps on the spot that turn the centre by ``angle`` (rad)."""
         c0 = self.center
         centers = [np.array([c0[0], c0[1], c0[2] + angle * k / steps]) for k in range(1, steps + 1)]
         return self._footsteps(centers, first_side="left" if angle > 0 else "right")
