@@ -53,7 +53,8 @@ def layout_curve(dataset: VLADataset, layouts: list[int], args) -> list[dict]:
                              model_kw={"fusion_dim": args.fusion_dim, "vision_tower": args.vision_tower,
                                        "odometry": args.odometry,
                                        "ego_ground": args.ego_ground, **camera(dataset)},
-                             loss_kw={"free_bits": 0.02, "goal": 1.0, "pointer": args.pointer_weight}, seed=args.seed,
+                             loss_kw={"free_bits": 0.02, "goal": 1.0, "pointer": args.pointer_weight,
+                                      "curriculum": args.curriculum}, seed=args.seed,
                              augmentation=ViewAugmentation(brightness=0.15),
                              odometry_noise=OdometryNoise(args.odometry_noise_xy, args.odometry_noise_heading,
                                                           args.odometry_noise_time))
@@ -91,6 +92,9 @@ if __name__ == "__main__":
                         help="IntentCVAEConfig.ego_ground: the ego keypoints' floor points through the known camera")
     parser.add_argument("--save", action="store_true", help="write each model to OUT/intent_<N>_layouts.safetensors")
     parser.add_argument("--pointer-weight", type=float, default=0.0, help="CurriculumWeights.pointer (keypoints)")
+    parser.add_argument("--curriculum", action=argparse.BooleanOptionalAction, default=True,
+                        help="CurriculumWeights.curriculum (--no-curriculum: every term from step 0, Table II's "
+                             "ablation)")
     parser.add_argument("--odometry-noise-xy", type=float, default=0.0, help="OdometryNoise.xy (m)")
     parser.add_argument("--odometry-noise-heading", type=float, default=0.0, help="OdometryNoise.heading (rad)")
     parser.add_argument("--odometry-noise-time", type=float, default=0.0, help="OdometryNoise.time_scale")

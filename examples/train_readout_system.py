@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -38,8 +39,8 @@ from physiflow.data.vla_dataset import VLADataset
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import HierarchyConfig
 from physiflow.modules.intent import INTENT_OUTPUTS, IntentCVAE
-from physiflow.modules.readout import GOAL_FRAMES, TaskReadoutConfig
-from physiflow.modules.system import PhysiFlowSystem
+from physiflow.modules.readout import GOAL_FRAMES, TaskReadout, TaskReadoutConfig
+from physiflow.modules.system import BRAIN_FILES, PhysiFlowSystem
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS
 from physiflow.trainers.intent import prepare_samples
@@ -70,8 +71,9 @@ def dataset_readout_samples(intent: IntentCVAE, dataset: VLADataset, tokenizer, 
             "oracle": readout_targets(dataset.oracle(), dataset.oracle(at_start=True), goal_frame)}
 
 
-def fit(data: dict[str, torch.Tensor], args, logger):
-    config = TaskReadoutConfig(intent_dim=data["z"].shape[1], inputs=tuple(args.inputs), goal_frame=args.goal_frame)
+def fit(data: dict[str, torch.Tensor], args, logger, config: TaskReadoutConfig | None = None):
+    config = config or TaskReadoutConfig(intent_dim=data["z"].shape[1], inputs=tuple(args.inputs),
+                                         goal_frame=args.goal_frame)
     torch.manual_seed(0)
     return fit_task_readout(data["z"], data["oracle"], data["episode"], steps=args.readout_steps, config=config,
                             logger=logger)
@@ -91,6 +93,25 @@ def readout_dagger(system: PhysiFlowSystem, data: dict[str, torch.Tensor], args,
         history.append({"round": round_, "samples_met": len(met["z"]), "closed_loop": figures, "refit": fit_report})
         print(json.dumps({"round": round_, "closed_loop_goal_error_m": figures["goal_error_m"]}), flush=True)
     return history
+
+
+def add_no_curriculum(base: PhysiFlowSystem, args, logger) -> dict:
+    """Save ``base`` with ``args.no_curriculum_intent`` (an intent trained without the curriculum) as its
+    ``no_curriculum`` variant: a readout of the base readout's settings fitted on that intent's outputs, planning
+    with the base's flow model (a readout system's flow reads the task's features, not the intent); the report."""
+    if base.readout is None or base.flow is None:
+        raise SystemExit("--no-curriculum-intent: the base system needs a readout and a flow model")
+    intent, config = IntentCVAE.load(args.no_curriculum_intent), base.readout.config
+    data = dataset_readout_samples(intent, VLADataset(args.dataset), base.tokenizer, inputs=config.inputs,
+                                   goal_frame=config.goal_frame)
+    fitted, report = fit(data, args, logger, config=dataclasses.replace(config, progress=False))
+    readout = TaskReadout(config)  # the progress adds no weights (TaskReadoutConfig.progress)
+    readout.load_state_dict(fitted.state_dict())
+    brains = {name: getattr(base, name) for name in BRAIN_FILES}
+    system = PhysiFlowSystem(**{**brains, "intent_no_curriculum": intent, "readout_no_curriculum": readout,
+                                "flow_no_curriculum": base.flow}, hierarchy=base.hierarchy, siglip=base.siglip)
+    system.save(args.out / "system")
+    return {"command": {k: str(v) for k, v in vars(args).items()}, "readout_no_curriculum": report}
 
 
 def planner(args, logger) -> MotionFlowMatcher:
@@ -125,8 +146,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dagger-tasks", nargs="+", default=list(DAGGER_TASKS), choices=TASKS)
     parser.add_argument("--goal-frame", default=TaskReadoutConfig.goal_frame, choices=GOAL_FRAMES,
                         help="where the readout estimates the goal (TaskReadoutConfig.goal_frame)")
+    parser.add_argument("--no-curriculum-intent", type=Path,
+                        help="keep the base system and add this intent (trained with the curriculum off) as its "
+                             "no_curriculum variant, with a readout of the base's settings fitted on it")
     args = parser.parse_args(argv)
     base = PhysiFlowSystem.load(args.base)
+    if args.no_curriculum_intent is not None:
+        start = time.perf_counter()
+        report = add_no_curriculum(base, args, CSVLogger(exp_name="readout_no_curriculum",
+                                                         log_dir=str(args.out / "logs")))
+        report["seconds"] = time.perf_counter() - start
+        (args.out / "report.json").write_text(json.dumps(report, indent=2))
+        return 0
     intent = IntentCVAE.load(args.intent) if args.intent else base.intent
     tracker = MotionTracker.load(args.tracker) if args.tracker else base.tracker
     logger = CSVLogger(exp_name="readout_system", log_dir=str(args.out / "logs"))

@@ -182,6 +182,28 @@ def test_a_system_with_a_readout_plans_on_its_features_and_round_trips(readout_s
         TaskReadoutConfig(inputs=("pixels",))
 
 
+def test_the_no_curriculum_variant_of_a_readout_system_reads_its_intent_through_its_own_readout(readout_system):
+    system = readout_system
+    other = TaskReadout(system.readout.config)
+    ablated = PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=system.flow, readout=system.readout,
+                              intent_no_curriculum=system.intent, readout_no_curriculum=other,
+                              flow_no_curriculum=system.flow)
+    for variant, readout in (("no_curriculum", other), ("physiflow", system.readout)):
+        modules = list(ablated.policy(variant, "kinematic").modules())
+        assert any(m is readout for m in modules)
+        assert not any(m is ({other, system.readout} - {readout}).pop() for m in modules)
+    with pytest.raises(ValueError, match="needs readout_no_curriculum"):
+        PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=system.flow, readout=system.readout,
+                        intent_no_curriculum=system.intent, flow_no_curriculum=system.flow)
+    with pytest.raises(ValueError, match="readout_no_curriculum reads intent_no_curriculum"):
+        PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=system.flow, readout=system.readout,
+                        readout_no_curriculum=other)
+    narrow = TaskReadout(TaskReadoutConfig(intent_dim=8, inputs=("feature", "odometry")))
+    with pytest.raises(ValueError, match="readout_no_curriculum reads 8 numbers"):
+        PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=system.flow, readout=system.readout,
+                        intent_no_curriculum=system.intent, readout_no_curriculum=narrow)
+
+
 def test_closed_loop_samples_pair_what_the_intent_saw_with_the_goal_where_the_robot_was(readout_system):
     met = closed_loop_readout_samples(readout_system, tasks=("navigation_short", "turn_left"), episodes=1, seed=3,
                                       every=25, progress=False)
@@ -226,6 +248,16 @@ def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_ora
     assert dagger["samples_met"] > 0 and 0 <= dagger["closed_loop"]["task_accuracy"] <= 1
     assert dagger["refit"]["train_samples"] + dagger["refit"]["val_samples"] > dagger["samples_met"]
     assert 0 <= report["readout"]["val_task_accuracy"] <= 1 and report["readout"]["val_episodes"] == 1
+    # the no_curriculum ablation: the base kept whole, its readout's settings fitted on the ablated intent
+    assert example.main(["--dataset", str(tmp_path / "data"), "--out", str(tmp_path / "nc"), "--base", str(base),
+                         "--readout-steps", "5", "--no-curriculum-intent", str(base / "intent_cvae.safetensors")]) == 0
+    ablated = PhysiFlowSystem.load(tmp_path / "nc" / "system")
+    assert ablated.available("no_curriculum", "physics") and ablated.flow_no_curriculum is ablated.flow
+    assert ablated.readout_no_curriculum.config == readout_system.readout.config
+    files = json.loads((tmp_path / "nc" / "system" / "system.json").read_text())["files"]
+    assert files["flow_no_curriculum"] == files["flow"] == "flow.safetensors"
+    assert not (tmp_path / "nc" / "system" / "flow_no_curriculum.safetensors").exists()
+    assert json.loads((tmp_path / "nc" / "report.json").read_text())["readout_no_curriculum"]["val_episodes"] == 1
     wrong = VLADatasetConfig(episodes=1, image_size=48, extra_time=0.0, tasks=("turn_left",))
     generate_vla_dataset(tmp_path / "wrong", wrong, progress=False)
     with pytest.raises(ValueError, match="views"):

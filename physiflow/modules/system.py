@@ -5,7 +5,8 @@ Variants (what the nine-task evaluation compares):
 * ``"physiflow"`` — CVAE prior -> flow model (after stage 4) -> chunk execution -> controller;
 * ``"no_stage4"`` — the same with the flow model before physics-aware fine-tuning;
 * ``"no_curriculum"`` — CVAE and flow model of the same stages with the CVAE trained without its
-  two-phase curriculum (uniform weights from the start);
+  two-phase curriculum (uniform weights from the start); a system with a readout reads that CVAE through its own
+  ``readout_no_curriculum``, fitted on it the same way;
 * ``"ground_truth_motion"`` — the scene's own motion instead of the flow model (an upper bound);
 * ``"leverb"`` — the LeVERB-style baseline: ``z_vl`` + proprioception straight to joint targets;
 * ``"oracle_intent"`` (a diagnostic, :data:`DIAGNOSTIC_VARIANTS`, not in Table II) — the flow model of a system whose
@@ -69,7 +70,7 @@ BRAIN_FILES = {"intent": "intent_cvae.safetensors", "tracker": "tracker.safetens
                "flow_no_stage4": "flow_no_stage4.safetensors", "leverb": "leverb.safetensors",
                "intent_no_curriculum": "intent_cvae_no_curriculum.safetensors",
                "flow_no_curriculum": "flow_no_curriculum.safetensors", "readout": "task_readout.safetensors",
-               "pointer": "goal_pointer.safetensors"}
+               "readout_no_curriculum": "task_readout_no_curriculum.safetensors", "pointer": "goal_pointer.safetensors"}
 
 
 def scene_mode(mode: str) -> str:
@@ -118,14 +119,10 @@ class PhysiFlowSystem:
     def __init__(self, *, intent: IntentCVAE, tracker: MotionTracker, flow: MotionFlowMatcher | None = None,
                  flow_no_stage4: MotionFlowMatcher | None = None, leverb: LatentVerbPolicy | None = None,
                  intent_no_curriculum: IntentCVAE | None = None, flow_no_curriculum: MotionFlowMatcher | None = None,
-                 readout: TaskReadout | None = None, pointer: GoalPointer | None = None,
-                 hierarchy: HierarchyConfig | None = None, siglip: str | None = None):
-        if readout is not None and intent_no_curriculum is not None:
-            raise ValueError("a system with a readout takes no intent_no_curriculum (the readout is fitted on one "
-                             "intent)")
-        if readout is not None and readout.config.intent_dim != readout.config.width_of(intent):
-            raise ValueError(f"readout reads {readout.config.intent_dim} numbers of the intent's "
-                             f"{list(readout.config.inputs)}, which are {readout.config.width_of(intent)}")
+                 readout: TaskReadout | None = None, readout_no_curriculum: TaskReadout | None = None,
+                 pointer: GoalPointer | None = None, hierarchy: HierarchyConfig | None = None,
+                 siglip: str | None = None):
+        _check_readouts(intent, readout, intent_no_curriculum, readout_no_curriculum)
         if readout is not None and flow is not None and flow.config.latent_dim != readout.out_dim:
             raise ValueError(f"flow reads a latent of {flow.config.latent_dim}; the readout writes {readout.out_dim} "
                              f"(TaskReadoutConfig.progress={readout.config.progress}: a flow trained on the task's "
@@ -137,6 +134,7 @@ class PhysiFlowSystem:
         self.pointer = None if pointer is None else pointer.eval()
         self.flow_no_stage4, self.leverb = flow_no_stage4, leverb
         self.intent_no_curriculum, self.flow_no_curriculum = intent_no_curriculum, flow_no_curriculum
+        self.readout_no_curriculum = None if readout_no_curriculum is None else readout_no_curriculum.eval()
         chunk = {} if flow is None else {"horizon": flow.config.chunk_frames}  # the 50 Hz frames a plan holds
         memory = 0 if readout is None else readout.memory_width()  # a readout with progress integrates a sweep
         self.hierarchy = hierarchy or HierarchyConfig(latent_dim=self.planning_latent_dim, memory_dim=memory, **chunk)
@@ -177,6 +175,7 @@ class PhysiFlowSystem:
             raise ValueError(f"variant {variant!r} cannot run in mode {mode!r} with this system")
         hierarchy = hierarchy or self.hierarchy
         cvae = self.intent_no_curriculum if variant == "no_curriculum" else self.intent
+        readout = self.readout_no_curriculum if variant == "no_curriculum" else self.readout
         if variant == "leverb":  # reads z_vl itself, with or without a readout (so it keeps no readout memory);
             # without a planner there is no planning anchor: it reads the robot's odometry whatever hierarchy.odometry
             config = dataclasses.replace(hierarchy, latent_dim=cvae.config.latent_dim, memory_dim=0, odometry="robot")
@@ -186,8 +185,8 @@ class PhysiFlowSystem:
         if variant == "oracle_intent":
             return self._oracle_intent_policy(mode, hierarchy, profile=profile, action_key=action_key)
         remember = self._remembers(hierarchy)
-        intent = (cvae.inference_module(tokenizer=self.tokenizer) if self.readout is None
-                  else self.readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
+        intent = (cvae.inference_module(tokenizer=self.tokenizer) if readout is None
+                  else readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
                                                      remember=remember, state_key=hierarchy.state_key,
                                                      sighting_key=SIGHTING_ODOMETRY if hierarchy.sighting_odometry
                                                      else None))
@@ -223,15 +222,19 @@ class PhysiFlowSystem:
 
     # ----------------------------------------------------------------- folder
     def save(self, root: str | Path) -> Path:
-        """Every brain as safetensors plus ``system.json`` (hierarchy config, tokenizer source)."""
+        """Every brain as safetensors plus ``system.json`` (hierarchy config, tokenizer source); a brain that two
+        names share (the ``no_curriculum`` variant's flow model may be the system's own) is written once."""
         root = Path(root)
         root.mkdir(parents=True, exist_ok=True)
-        files = {}
+        files, written = {}, {}
         for name, filename in BRAIN_FILES.items():
             module = getattr(self, name)
-            if module is not None:
+            if module is None:
+                continue
+            if id(module) not in written:
                 module.save(root / filename)
-                files[name] = filename
+                written[id(module)] = filename
+            files[name] = written[id(module)]
         payload = {"files": files, "hierarchy": dataclasses.asdict(self.hierarchy), "siglip": self.siglip}
         tmp = root / (SYSTEM_FILE + ".tmp")
         tmp.write_text(json.dumps(payload, indent=2))
@@ -261,7 +264,11 @@ class PhysiFlowSystem:
         absent = sorted(f"{name}: {filename}" for name, filename in files.items() if not (root / filename).is_file())
         if absent:
             raise ValueError(f"{source}: brain files missing from {root}: {absent}")
-        brains = {name: _LOADERS[name](root / filename) for name, filename in files.items()}
+        loaded, brains = {}, {}  # a file that two names share (a variant's brain that is the system's) loads once
+        for name, filename in files.items():
+            if filename not in loaded:
+                loaded[filename] = _LOADERS[name](root / filename)
+            brains[name] = loaded[filename]
         hierarchy = config_from_dict(HierarchyConfig, payload["hierarchy"], source=source)
         _check_brains_match(brains, hierarchy, source)
         return cls(**brains, hierarchy=hierarchy, siglip=payload.get("siglip"))
@@ -270,8 +277,24 @@ class PhysiFlowSystem:
 _LOADERS = {"intent": IntentCVAE.load, "tracker": MotionTracker.load, "flow": MotionFlowMatcher.load,
             "flow_no_stage4": MotionFlowMatcher.load, "leverb": LatentVerbPolicy.load,
             "intent_no_curriculum": IntentCVAE.load, "flow_no_curriculum": MotionFlowMatcher.load,
-            "readout": TaskReadout.load, "pointer": GoalPointer.load}
+            "readout": TaskReadout.load, "readout_no_curriculum": TaskReadout.load, "pointer": GoalPointer.load}
 """How each brain of a system folder loads (by its ``system.json`` name)."""
+
+
+def _check_readouts(intent: IntentCVAE, readout: TaskReadout | None, intent_no_curriculum: IntentCVAE | None,
+                    readout_no_curriculum: TaskReadout | None) -> None:
+    """Refuse readouts that do not fit their intents: a system with a readout reads the ``no_curriculum`` intent
+    through its own readout (a readout is fitted on one intent), a system without one has none."""
+    if (readout is None) != (readout_no_curriculum is None) and intent_no_curriculum is not None:
+        raise ValueError("a system with a readout and an intent_no_curriculum needs readout_no_curriculum (a readout "
+                         "is fitted on one intent), and one without a readout takes none")
+    if readout_no_curriculum is not None and intent_no_curriculum is None:
+        raise ValueError("readout_no_curriculum reads intent_no_curriculum, which this system does not have")
+    for name, module, cvae in (("readout", readout, intent), ("readout_no_curriculum", readout_no_curriculum,
+                                                               intent_no_curriculum)):
+        if module is not None and module.config.intent_dim != module.config.width_of(cvae):
+            raise ValueError(f"{name} reads {module.config.intent_dim} numbers of the intent's "
+                             f"{list(module.config.inputs)}, which are {module.config.width_of(cvae)}")
 
 
 def _check_brains_match(brains: dict, hierarchy: HierarchyConfig, source: Path) -> None:
@@ -279,7 +302,7 @@ def _check_brains_match(brains: dict, hierarchy: HierarchyConfig, source: Path) 
     wrong = []
     for name, brain in brains.items():
         # the intent and the baseline read z_vl, the planner the readout's features; the pointer has no latent
-        if name == "pointer" or (name in ("intent", "leverb") and "readout" in brains):
+        if name == "pointer" or (name in ("intent", "intent_no_curriculum", "leverb") and "readout" in brains):
             continue
         config = getattr(brain, "config", None)
         # a generator's plan is its 50 Hz chunk (chunk_frames); another brain's horizon is its own window
