@@ -111,7 +111,8 @@ def add_no_curriculum(base: PhysiFlowSystem, args, logger) -> dict:
     system = PhysiFlowSystem(**{**brains, "intent_no_curriculum": intent, "readout_no_curriculum": readout,
                                 "flow_no_curriculum": base.flow}, hierarchy=base.hierarchy, siglip=base.siglip)
     system.save(args.out / "system")
-    return {"command": {k: str(v) for k, v in vars(args).items()}, "readout_no_curriculum": report}
+    return {"command": {k: str(v) for k, v in vars(args).items()}, "readout_config": dataclasses.asdict(config),
+            "readout_no_curriculum": report}
 
 
 def planner(args, logger) -> MotionFlowMatcher:

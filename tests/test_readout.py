@@ -257,7 +257,9 @@ def test_the_readout_example_builds_a_system_from_an_intent_a_dataset_and_an_ora
     files = json.loads((tmp_path / "nc" / "system" / "system.json").read_text())["files"]
     assert files["flow_no_curriculum"] == files["flow"] == "flow.safetensors"
     assert not (tmp_path / "nc" / "system" / "flow_no_curriculum.safetensors").exists()
-    assert json.loads((tmp_path / "nc" / "report.json").read_text())["readout_no_curriculum"]["val_episodes"] == 1
+    nc_report = json.loads((tmp_path / "nc" / "report.json").read_text())
+    assert nc_report["readout_no_curriculum"]["val_episodes"] == 1
+    assert nc_report["readout_config"]["inputs"] == list(readout_system.readout.config.inputs)
     wrong = VLADatasetConfig(episodes=1, image_size=48, extra_time=0.0, tasks=("turn_left",))
     generate_vla_dataset(tmp_path / "wrong", wrong, progress=False)
     with pytest.raises(ValueError, match="views"):
