@@ -219,7 +219,7 @@ def test_the_shipped_system_loads_without_a_folder():
     system = PhysiFlowSystem.load()
     assert system.flow is not None and system.leverb is not None and not system.intent.training
     assert float(system.intent.motion_std.min()) > 0  # the CVAE's fitted statistics travel with it
-    for variant in ("physiflow", "leverb", "ground_truth_motion"):  # every variant's hierarchy builds
+    for variant in ("physiflow", "no_curriculum", "leverb", "ground_truth_motion"):  # every variant's hierarchy builds
         assert system.policy(variant, "physics").config.memory_dim == (0 if variant == "leverb"
                                                                        else system.hierarchy.memory_dim)
 
