@@ -187,9 +187,9 @@ class PhysiFlowSystem:
         remember = self._remembers(hierarchy)
         intent = (cvae.inference_module(tokenizer=self.tokenizer) if readout is None
                   else readout.inference_module(cvae, tokenizer=self.tokenizer, pointer=self.pointer,
-                                                     remember=remember, state_key=hierarchy.state_key,
-                                                     sighting_key=SIGHTING_ODOMETRY if hierarchy.sighting_odometry
-                                                     else None))
+                                                remember=remember, state_key=hierarchy.state_key,
+                                                sighting_key=SIGHTING_ODOMETRY if hierarchy.sighting_odometry
+                                                else None))
         planner = {"physiflow": lambda: GeneratorPlanner(self.flow), "ground_truth_motion": ReferencePlanner,
                    "no_stage4": lambda: GeneratorPlanner(self.flow_no_stage4),
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
