@@ -31,6 +31,14 @@ import shutil
 from pathlib import Path
 
 from physiflow.checkpoints import SHIPPED_STUDENT, SHIPPED_SYSTEM
+from physiflow.data.planned_motions import (
+    PLANNED_PREFIX,
+    is_planned,
+    planned_motions,
+    planned_motions_about,
+    read_planned_motions,
+    write_planned_motions,
+)
 from physiflow.envs.tracking import BEYONDMIMIC_START_NOISE, StartNoise
 from physiflow.eval.tracking import evaluate_tracker
 from physiflow.modules.checkpoint import read_checkpoint_config
@@ -68,8 +76,29 @@ def shipped_tracker(config: TrackerTrainConfig) -> MotionTracker:
 
 def motion_family(name: str) -> str:
     """The family of a library clip by its name: the task of a synthesized motion (``<task>_<seed>``, mirrored or
-    not), else ``"real"``."""
-    return next((task for task in TASKS if name.startswith(f"{task}_")), "real")
+    not), ``planned_<task>`` of a planned one (``planned_<task>_<seed>``), else ``"real"``."""
+    planned = is_planned(name)
+    base = name[len(PLANNED_PREFIX):] if planned else name
+    task = next((task for task in TASKS if base.startswith(f"{task}_")), None)
+    if task is None:
+        return "real"
+    return f"{PLANNED_PREFIX}{task}" if planned else task
+
+
+def system_plans(episodes: int, seed: int, system_dir: Path | None, out: Path) -> list:
+    """The shipped (or ``system_dir``'s) system's planned motion on ``episodes`` kinematic scenes per task (env
+    seeds from ``seed``; :func:`~physiflow.data.planned_motions.planned_motions`), kept in
+    ``OUT/planned_motions.safetensors`` and read from there while the settings are the same."""
+    path = out / "planned_motions.safetensors"
+    about = {"system": "shipped" if system_dir is None else str(system_dir), "episodes": episodes, "seed": seed}
+    if path.is_file() and planned_motions_about(path) == about:
+        return read_planned_motions(path)
+    from physiflow.modules.system import PhysiFlowSystem
+
+    clips = planned_motions(PhysiFlowSystem.load(system_dir), episodes=episodes, seed=seed)
+    write_planned_motions(clips, path, about=about)
+    print(f"planned motions: {len(clips)} clips of the system's kinematic episodes into {path}")
+    return clips
 
 
 def task_motions(synth_seeds: int, offset: int = 100):
@@ -207,17 +236,28 @@ if __name__ == "__main__":
     parser.add_argument("--start-position-noise", type=float, default=None, metavar="M",
                         help="start episodes up to M (m) off the reference in x and y (default: the peers' "
                              f"{BEYONDMIMIC_START_NOISE.position[0]} m; TrackerTrainConfig.start_noise)")
+    parser.add_argument("--planned-episodes", type=int, default=0, metavar="N",
+                        help="the peers' recipe: add the system's planned motion of N kinematic scenes per task "
+                             "(and their mirror images) to the training motions, each task's a family of its own "
+                             "under --family-share (0: none)")
+    parser.add_argument("--planned-seed", type=int, default=5000, help="the first env seed of those scenes")
+    parser.add_argument("--planned-system", type=Path, default=None,
+                        help="the system folder whose planner makes them (default: the shipped system)")
     parser.add_argument("--world-episodes", type=int, default=TrackerTrainConfig.world_episodes,
                         help="episodes per task of each of those evaluations (the best checkpoint is kept by their "
                              "mean; one episode per task selects noisily)")
     args = parser.parse_args()
     if args.start_position_noise is not None and args.start_position_noise < 0:
         parser.error(f"--start-position-noise must be >= 0 (m), got {args.start_position_noise}")
+    if args.planned_episodes < 0:
+        parser.error(f"--planned-episodes must be >= 0, got {args.planned_episodes}")
 
     library, val = general_motions(args.clips, args.synth_seeds, args.val_real, args.seed)
     if args.recipe == "peers":  # one asymmetric PPO stage on general and task motions (and their mirror images)
         if args.ship_checkpoint is None:
             clips = library.clips + task_motions(args.synth_seeds).clips
+            if args.planned_episodes:
+                clips += system_plans(args.planned_episodes, args.planned_seed, args.planned_system, args.out)
             both = MotionLibrary(clips + ([c.mirrored() for c in clips] if args.mirror else []), with_bodies=False)
             if args.family_share:
                 families = [motion_family(name) for name in both.names]

@@ -121,6 +121,9 @@ def test_the_tracker_example_names_each_clip_family(load_example):
     clip = synthesize("turn_left", seed=3).clip
     assert [example.motion_family(n) for n in (clip.name, clip.mirrored().name, "B_Fence1")] == \
         ["turn_left", "turn_left", "real"]
+    planned = "planned_navigate_sit_5003"
+    assert [example.motion_family(n) for n in (planned, planned + "_mirrored", "planned_B_Fence1")] == \
+        ["planned_navigate_sit", "planned_navigate_sit", "real"]
 
 
 def test_the_tracker_example_starts_episodes_off_the_reference_by_the_noise_asked_for(load_example):

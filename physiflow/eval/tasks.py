@@ -59,10 +59,13 @@ class _VideoRecorder:
 
 
 def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode: str, task: str, *, episodes: int,
-                 seed: int = 0, video: Path | None = None, pushes: float = 0.0) -> list[dict]:
+                 seed: int = 0, video: Path | None = None, pushes: float = 0.0,
+                 trajectories: bool = False) -> list[dict]:
     """``episodes`` seeded episodes of ``task``; one record per episode (success, fell, steps, the predicate's
     figures). ``pushes``: the largest horizontal velocity change (m/s) of a push every 2-4 s (0: none). The
-    planner's noise is seeded with ``seed`` too (torch's global generator), so a run is reproducible."""
+    planner's noise is seeded with ``seed`` too (torch's global generator), so a run is reproducible.
+    ``trajectories``: each record also holds the robot's ``"trajectory"`` (``[T, 36]`` qpos per control step, a
+    NumPy array) and the ``"seat"`` of the scene's chair (a :class:`~physiflow.motion.clip.Seat` or ``None``)."""
     policy = system.policy(variant, mode)
     torch.manual_seed(seed)
     randomization = dataclasses.replace(NO_RANDOMIZATION, push_velocity=pushes)
@@ -89,11 +92,14 @@ def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode
             recorder()
         finished |= done
         td = step_mdp(td)
+    extra = [{"trajectory": e.task.trajectory, "seat": e.task.motion.clip.seat} if trajectories else {}
+             for e in dm_envs]
     env.close()
     if recorder is not None:
         write_video(video, recorder.frames, fps=25)
     return [{"task": task, "variant": variant, "mode": mode, "seed": seed + i, "success": bool(success[i]),
-             "fell": bool(fell[i]), "steps": int(steps[i]), "outcome": outcomes[i]} for i in range(episodes)]
+             "fell": bool(fell[i]), "steps": int(steps[i]), "outcome": outcomes[i], **extra[i]}
+            for i in range(episodes)]
 
 
 def _outcome(result: dict) -> dict:
