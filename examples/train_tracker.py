@@ -44,7 +44,7 @@ from physiflow.eval.tracking import evaluate_tracker
 from physiflow.modules.checkpoint import read_checkpoint_config
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import TASKS, MotionLibrary, read_clips, synthesize
-from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
+from physiflow.trainers.tracker import WORLD_VARIANTS, TrackerTrainConfig, TrackerTrainer
 
 DEFAULT_CLIPS = Path("..") / "shared" / "reference" / "motions" / "g1_moves"
 
@@ -114,7 +114,8 @@ def train_config(phase: str, args) -> TrackerTrainConfig:
                 total_frames=args.max_frames, seed=args.seed, collector=args.collector,
                 anchor_observation=args.anchor_observation, bc_start=args.bc_start, bc_end=args.bc_end,
                 backend=args.backend, device=args.device, world_every_minutes=args.world_every,
-                world_episodes=args.world_episodes, start_noise=start_noise(args.start_position_noise),
+                world_episodes=args.world_episodes, world_variant=args.world_variant,
+                start_noise=start_noise(args.start_position_noise),
                 assist_frames=None if args.assist_frames is None else tuple(args.assist_frames),
                 **({"contacts": "full"} if args.backend == "warp" else {}))  # warp: the full contact model only
 
@@ -130,7 +131,8 @@ def start_noise(position_m: float | None) -> StartNoise:
 
 def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker=None) -> MotionTracker:
     config = train_config(phase, args)
-    trainer = TrackerTrainer(library, config, out / phase, tracker=tracker, eval_library=val)
+    trainer = TrackerTrainer(library, config, out / phase, tracker=tracker, eval_library=val,
+                             world_system=world_system(config.world_variant, args.world_system))
     if args.resume and (out / phase / "checkpoints" / f"{config.phase}_state.safetensors").is_file():
         trainer.load_checkpoint(out / phase / "checkpoints")
         print(f"{phase}: resumed at {trainer.frames} frames")
@@ -139,6 +141,15 @@ def run_phase(phase: str, library, val, out: Path, minutes: float, args, tracker
         print(f"{phase}: {json.dumps(row)}")
         plot_world_success(out / phase / "logs" / config.phase, out / phase / "world_success.png")
     return trainer.tracker
+
+
+def world_system(variant: str, folder: Path | None):
+    """The system whose planner the world check runs (``None`` under the ground-truth motion)."""
+    if variant == "ground_truth_motion":
+        return None
+    from physiflow.modules.system import PhysiFlowSystem
+
+    return PhysiFlowSystem.load(folder)
 
 
 def ship_peers(checkpoint: Path, val, out: Path) -> None:
@@ -243,6 +254,12 @@ if __name__ == "__main__":
     parser.add_argument("--planned-seed", type=int, default=5000, help="the first env seed of those scenes")
     parser.add_argument("--planned-system", type=Path, default=None,
                         help="the system folder whose planner makes them (default: the shipped system)")
+    parser.add_argument("--world-variant", choices=WORLD_VARIANTS, default=TrackerTrainConfig.world_variant,
+                        help="what the world check runs: the ground-truth motion, or a planning variant of "
+                             "--world-system with the tracker being trained as its controller (its best policy: "
+                             "best_ppo_<variant>.safetensors)")
+    parser.add_argument("--world-system", type=Path, default=None,
+                        help="the system folder of a planning --world-variant (default: the shipped system)")
     parser.add_argument("--world-episodes", type=int, default=TrackerTrainConfig.world_episodes,
                         help="episodes per task of each of those evaluations (the best checkpoint is kept by their "
                              "mean; one episode per task selects noisily)")

@@ -469,3 +469,49 @@ def test_a_world_check_of_no_episodes_is_refused_by_name():
     for bad in (0, -1):
         with pytest.raises(ValueError, match="world_episodes must be >= 1"):
             TrackerTrainConfig(world_episodes=bad)
+
+
+def test_the_world_check_runs_a_systems_planner_with_the_tracker_being_trained(tmp_path, make_tiny_brains):
+    """``world_variant="physiflow"``: the check runs the given system with the trainer's tracker in place of its
+    own, logs its figures under the variant's name and keeps its best policy apart from the ground truth's."""
+    from safetensors import safe_open
+
+    from physiflow.modules.system import PhysiFlowSystem
+    from physiflow.motion import synthesize
+    from physiflow.motion.library import MotionLibrary
+    from physiflow.trainers.tracker import TrackerTrainConfig, TrackerTrainer
+
+    intent, flow, tracker = make_tiny_brains()
+    system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow)
+    library = MotionLibrary([synthesize("raise_arm", seed=0).clip], with_bodies=False)
+    config = TrackerTrainConfig(num_envs=2, steps_per_env=4, total_frames=8, collector="sync",
+                                world_variant="physiflow", world_tasks=("raise_arm",))
+    trainer = TrackerTrainer(library, config, tmp_path, world_system=system)
+    result = trainer._world_checkpoint()
+    assert set(result) == {"physiflow_world_success", "physiflow_world_falls", "physiflow_world_success_raise_arm"}
+    assert trainer.best_checkpoint.name == "best_ppo_physiflow.safetensors" and trainer.best_checkpoint.is_file()
+    with safe_open(str(trainer.best_checkpoint), framework="pt") as f:
+        assert f.metadata()["world_variant"] == "physiflow"
+    assert system.tracker is tracker  # the system itself keeps its own tracker
+    with pytest.raises(ValueError, match="world_system"):
+        TrackerTrainer(library, config, tmp_path / "b")
+    with pytest.raises(ValueError, match="world_system"):
+        TrackerTrainer(library, TrackerTrainConfig(num_envs=2, collector="sync"), tmp_path / "c", world_system=system)
+    with pytest.raises(ValueError, match="world_variant"):
+        TrackerTrainConfig(world_variant="leverb")
+    with pytest.raises(ValueError, match="world_tasks"):
+        TrackerTrainConfig(world_tasks=("fly",))
+
+
+def test_a_system_takes_another_tracker_and_shares_its_other_brains(make_tiny_brains):
+    from physiflow.modules.system import PhysiFlowSystem
+    from physiflow.modules.tracker import MotionTracker, TrackerConfig
+
+    intent, flow, tracker = make_tiny_brains()
+    system = PhysiFlowSystem(intent=intent, tracker=tracker, flow=flow)
+    other = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755))
+    swapped = system.with_tracker(other)
+    assert swapped.tracker is other and system.tracker is tracker
+    assert swapped.intent is system.intent and swapped.flow is system.flow and swapped.hierarchy == system.hierarchy
+    with pytest.raises(TypeError, match="MotionTracker"):
+        system.with_tracker(flow)

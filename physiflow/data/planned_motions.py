@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
+from tqdm import tqdm
 
 from physiflow.motion.clip import MotionClip, Seat
 from physiflow.motion.tasks import TASKS
@@ -51,7 +52,7 @@ def planned_motions(system, *, episodes: int, seed: int = 0, tasks: Sequence[str
         raise ValueError(f"tasks {unknown} are not among {list(TASKS)}")
     fps = 1.0 / system.tracker.config.control_dt
     clips = []
-    for task in tasks:
+    for task in tqdm(tasks, desc=f"planned motions ({variant}, kinematic)", unit="task"):
         for record in run_episodes(system, variant, "kinematic", task, episodes=episodes, seed=seed,
                                    trajectories=True):
             qpos = record["trajectory"]

@@ -30,6 +30,7 @@ student tracker; the LeVERB baseline always acts itself, so it has only this mod
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import shutil
@@ -195,6 +196,14 @@ class PhysiFlowSystem:
                    "no_curriculum": lambda: GeneratorPlanner(self.flow_no_curriculum)}[variant]()
         return HierarchicalPolicy(intent=intent, planner=planner, controller=self._controller(mode), config=hierarchy,
                                   profile=profile, action_key=action_key)
+
+    def with_tracker(self, tracker: MotionTracker) -> PhysiFlowSystem:
+        """This system with ``tracker`` as its controller (the other brains shared, not copied)."""
+        if not isinstance(tracker, MotionTracker):
+            raise TypeError(f"tracker must be a MotionTracker, got {type(tracker).__name__}")
+        system = copy.copy(self)
+        system.tracker = tracker
+        return system
 
     def _oracle_intent_policy(self, mode: str, hierarchy: HierarchyConfig, **kwargs) -> HierarchicalPolicy:
         """The flow model and the controller of ``mode`` driven by :class:`OracleIntent` (the hierarchy's memory

@@ -36,7 +36,7 @@ from physiflow.losses.common import total_loss
 from physiflow.losses.tracking import LinearSchedule, TrackingPPOBCLoss, asymmetric_ppo_loss, teacher_ppo_loss
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion.library import MotionLibrary
-from physiflow.motion.tasks import TOLERANCES
+from physiflow.motion.tasks import TASKS, TOLERANCES
 from physiflow.trainers import optimisation_step
 
 PEER_REWARDS = TrackingRewards(action_rate=0.01, foot_slip=0.02)
@@ -44,6 +44,8 @@ PEER_REWARDS = TrackingRewards(action_rate=0.01, foot_slip=0.02)
 penalties beside them, so that staying alive pays even under wide exploration (BeyondMimic's ratio)."""
 
 PHASES = ("ppo", "teacher", "student")
+WORLD_VARIANTS = ("ground_truth_motion", "physiflow", "oracle_intent")
+"""What the in-training world check runs (:attr:`TrackerTrainConfig.world_variant`)."""
 
 
 @dataclass
@@ -100,6 +102,10 @@ class TrackerTrainConfig:
     assist_frames: tuple[int, int] | None = None
     assist: PelvisAssist = field(default_factory=PelvisAssist)
     world_every_minutes: float = 10.0  # a nine-task ground-truth-motion evaluation in physics this often (0: off)
+    # what that evaluation runs: the ground-truth motion, or a planning variant ("physiflow") of the system handed
+    # to the trainer (TrackerTrainer(world_system=...)) with the tracker being trained as its controller
+    world_variant: str = "ground_truth_motion"
+    world_tasks: tuple[str, ...] = TASKS  # the tasks it runs
     world_episodes: int = 1  # episodes per task of that evaluation (fixed seeds)
     world_seed: int = 1000
     seed: int = 0
@@ -115,6 +121,11 @@ class TrackerTrainConfig:
                              "friction only, not the explicit pairs'; use contacts='full'")
         if self.world_episodes < 1:
             raise ValueError(f"world_episodes must be >= 1, got {self.world_episodes}")
+        unknown = [t for t in self.world_tasks if t not in TASKS]
+        if unknown or not self.world_tasks:
+            raise ValueError(f"world_tasks must be some of {list(TASKS)}, got {list(self.world_tasks)}")
+        if self.world_variant not in WORLD_VARIANTS:
+            raise ValueError(f"world_variant must be one of {list(WORLD_VARIANTS)}, got {self.world_variant!r}")
         self.task_config()  # an unknown gain scheme or action scaling is named here, before any env is built
         if self.assist_frames is not None:
             first, last = self.assist_frames
@@ -166,10 +177,20 @@ class TrackerTrainer:
         out_dir: where ``logs/`` (CSV) and ``checkpoints/`` go.
         tracker: a tracker to continue from (the student phase needs its trained teacher).
         eval_library: held-out motions for periodic evaluation (optional).
+        world_system: the :class:`~physiflow.modules.system.PhysiFlowSystem` whose ``config.world_variant`` the
+            world check runs, with the tracker being trained in place of its own (needed unless that variant is
+            the ground-truth motion).
     """
 
     def __init__(self, library: MotionLibrary, config: TrackerTrainConfig, out_dir: str | Path, *,
-                 tracker: MotionTracker | None = None, eval_library: MotionLibrary | None = None):
+                 tracker: MotionTracker | None = None, eval_library: MotionLibrary | None = None,
+                 world_system=None):
+        if (config.world_variant == "ground_truth_motion") != (world_system is None):
+            raise ValueError(f"world_system: the world check runs {config.world_variant!r}, which needs a system "
+                             "exactly when it is not the ground-truth motion")
+        if world_system is not None and not world_system.available(config.world_variant, "physics"):
+            raise ValueError(f"world_system cannot run {config.world_variant!r} in physics")
+        self.world_system = world_system
         if config.collector not in ("async", "sync"):
             raise ValueError(f"collector must be 'async' or 'sync', got {config.collector!r}")
         if config.backend == "warp" and config.collector != "sync":
@@ -186,7 +207,7 @@ class TrackerTrainer:
         self.loss = self._make_loss()
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr, fused=True)
         self.iteration, self.frames = 0, 0
-        self.best_world_success = -1.0  # the best world_success so far (its policy: best_<phase>.safetensors)
+        self.best_world_success = -1.0  # the best world_success so far (its policy: best_checkpoint)
         self.iteration_ends: list[float] = []  # perf_counter() at the end of each iteration of the last train()
         self._weight_sync: SharedMemWeightSyncScheme | None = None
         self.logger = CSVLogger(exp_name=config.phase, log_dir=str(self.out_dir / "logs"))
@@ -376,35 +397,44 @@ class TrackerTrainer:
         return evaluate_tracker(self._cpu_tracker(), clips, policy=policy)["summary"]
 
     def world_success(self) -> dict[str, float]:
-        """The deployable student on the nine tasks' ground-truth motion in the scenes, in physics at 1 kHz
-        (``world_episodes`` per task, seeds from ``world_seed``): ``world_success`` (mean over tasks),
-        ``world_falls`` (share of episodes that fell) and ``world_success_<task>``. Training's random state is
-        left as it was."""
+        """The deployable student on the nine tasks (``world_tasks``) in the scenes, in physics at 1 kHz
+        (``world_episodes`` per task, seeds from ``world_seed``), under the ground-truth motion or the
+        ``world_system``'s planner (``world_variant``): ``world_success`` (mean over tasks), ``world_falls``
+        (share of episodes that fell) and ``world_success_<task>``. Training's random state is left as it was."""
         from physiflow.eval.tasks import run_episodes
         from physiflow.modules.system import GroundTruthSystem
-        from physiflow.motion.tasks import TASKS
 
-        c = self.config
-        system = GroundTruthSystem(self._cpu_tracker())
+        c, tracker = self.config, self._cpu_tracker()
+        system = GroundTruthSystem(tracker) if self.world_system is None else self.world_system.with_tracker(tracker)
         with torch.random.fork_rng(), torch.no_grad():
-            records = {task: run_episodes(system, "ground_truth_motion", "physics", task, episodes=c.world_episodes,
-                                          seed=c.world_seed) for task in TASKS}
+            records = {task: run_episodes(system, c.world_variant, "physics", task, episodes=c.world_episodes,
+                                          seed=c.world_seed) for task in c.world_tasks}
         per_task = {task: float(np.mean([r["success"] for r in rs])) for task, rs in records.items()}
         falls = [r["fell"] for rs in records.values() for r in rs]
         return {"world_success": float(np.mean(list(per_task.values()))), "world_falls": float(np.mean(falls)),
                 **{f"world_success_{task}": v for task, v in per_task.items()}}
 
     def _world_checkpoint(self) -> dict[str, float]:
-        """:meth:`world_success`, keeping the best policy by it (``checkpoints/best_<phase>.safetensors``)."""
+        """:meth:`world_success`, keeping the best policy by it (:attr:`best_checkpoint`)."""
         if self.config.phase == "teacher":
             return {}
         result = self.world_success()
         if result["world_success"] > self.best_world_success:
             self.best_world_success = result["world_success"]
-            self.tracker.save(self.out_dir / "checkpoints" / f"best_{self.config.phase}.safetensors",
-                              extra={"phase": self.config.phase, "frames": str(self.frames),
-                                     "world_success": str(self.best_world_success)})
-        return result
+            self.tracker.save(self.best_checkpoint, extra={"phase": self.config.phase, "frames": str(self.frames),
+                                                           "world_success": str(self.best_world_success),
+                                                           "world_variant": self.config.world_variant})
+        if self.config.world_variant == "ground_truth_motion":
+            return result
+        return {f"{self.config.world_variant}_{k}": v for k, v in result.items()}  # a curve of its own
+
+    @property
+    def best_checkpoint(self) -> Path:
+        """The best policy by the world check: ``checkpoints/best_<phase>.safetensors`` under the ground-truth
+        motion, ``best_<phase>_<world_variant>.safetensors`` under a system's planner."""
+        c = self.config
+        suffix = "" if c.world_variant == "ground_truth_motion" else f"_{c.world_variant}"
+        return self.out_dir / "checkpoints" / f"best_{c.phase}{suffix}.safetensors"
 
     # ----------------------------------------------------------------- checkpoints
     def save_checkpoint(self) -> Path:
@@ -418,7 +448,7 @@ class TrackerTrainer:
         tensors["loss_schedule_step"] = self.loss.schedule_step.clone() if hasattr(self.loss, "schedule_step") \
             else torch.zeros((), dtype=torch.long)
         meta.update(iteration=str(self.iteration), frames=str(self.frames),
-                    best_world_success=str(self.best_world_success),
+                    best_world_success=str(self.best_world_success), world_variant=self.config.world_variant,
                     config=json.dumps(dataclasses.asdict(self.config), default=str))
         save_file(tensors, str(folder / f"{self.config.phase}_state.safetensors"), metadata=meta)
         return path
@@ -442,8 +472,10 @@ class TrackerTrainer:
         if hasattr(self.loss, "schedule_step"):
             self.loss.schedule_step.copy_(tensors["loss_schedule_step"])
         self.iteration, self.frames = int(meta["iteration"]), int(meta["frames"])
-        self.best_world_success = max(float(meta.get("best_world_success", -1.0)), _recorded_world_success(
-            folder / f"best_{self.config.phase}.safetensors"))  # a best policy saved after the last state
+        same_check = meta.get("world_variant", "ground_truth_motion") == self.config.world_variant
+        saved_best = float(meta.get("best_world_success", -1.0)) if same_check else -1.0
+        self.best_world_success = max(saved_best, _recorded_world_success(self.best_checkpoint))  # a best policy
+        # saved after the last state; a check of another variant starts its own best
         self.env.set_seed(self.config.seed + self.iteration)  # fresh episodes, a seed that depends on progress
 
     def _restore_sampling_weights(self, saved: torch.Tensor, path: Path) -> None:
