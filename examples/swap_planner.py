@@ -27,7 +27,6 @@ from pathlib import Path
 
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import ODOMETRY_SOURCES
-from physiflow.modules.readout import TaskReadout
 from physiflow.modules.system import PhysiFlowSystem
 from physiflow.motion.tasks import ORACLE_DIM, PROGRESS_ORACLE_DIM
 
@@ -44,8 +43,7 @@ def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher, *, odometry: 
     widths = {ORACLE_DIM: False, PROGRESS_ORACLE_DIM: True}
     if flow.config.latent_dim not in widths:
         raise ValueError(f"flow reads a latent of {flow.config.latent_dim}; an oracle flow reads {sorted(widths)}")
-    readout = TaskReadout(dataclasses.replace(system.readout.config, progress=widths[flow.config.latent_dim]))
-    readout.load_state_dict(system.readout.state_dict())
+    readout = system.readout.with_progress(widths[flow.config.latent_dim])
     remember = system.hierarchy.memory_dim == system.readout.memory_width(remember=True) > 0
     if pointer_memory is not None:
         if pointer_memory and system.pointer is None:
@@ -56,7 +54,7 @@ def with_planner(system: PhysiFlowSystem, flow: MotionFlowMatcher, *, odometry: 
                                     odometry=odometry or system.hierarchy.odometry,
                                     sighting_odometry=sighting_odometry or system.hierarchy.sighting_odometry)
     return PhysiFlowSystem(intent=system.intent, tracker=system.tracker, flow=flow, leverb=system.leverb,
-                           readout=readout.eval(), pointer=system.pointer, hierarchy=hierarchy, siglip=system.siglip)
+                           readout=readout, pointer=system.pointer, hierarchy=hierarchy, siglip=system.siglip)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -39,7 +39,7 @@ from physiflow.data.vla_dataset import VLADataset
 from physiflow.modules.flow import MotionFlowMatcher
 from physiflow.modules.hierarchy import HierarchyConfig
 from physiflow.modules.intent import INTENT_OUTPUTS, IntentCVAE
-from physiflow.modules.readout import GOAL_FRAMES, TaskReadout, TaskReadoutConfig
+from physiflow.modules.readout import GOAL_FRAMES, TaskReadoutConfig
 from physiflow.modules.system import BRAIN_FILES, PhysiFlowSystem
 from physiflow.modules.tracker import MotionTracker
 from physiflow.motion import TASKS
@@ -105,8 +105,7 @@ def add_no_curriculum(base: PhysiFlowSystem, args, logger) -> dict:
     data = dataset_readout_samples(intent, VLADataset(args.dataset), base.tokenizer, inputs=config.inputs,
                                    goal_frame=config.goal_frame)
     fitted, report = fit(data, args, logger, config=dataclasses.replace(config, progress=False))
-    readout = TaskReadout(config)  # the progress adds no weights (TaskReadoutConfig.progress)
-    readout.load_state_dict(fitted.state_dict())
+    readout = fitted.with_progress(config.progress)
     brains = {name: getattr(base, name) for name in BRAIN_FILES}
     system = PhysiFlowSystem(**{**brains, "intent_no_curriculum": intent, "readout_no_curriculum": readout,
                                 "flow_no_curriculum": base.flow}, hierarchy=base.hierarchy, siglip=base.siglip)

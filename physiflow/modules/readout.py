@@ -178,6 +178,13 @@ class TaskReadout(nn.Module):
         """Width of :meth:`features` (the planner's latent)."""
         return PROGRESS_ORACLE_DIM if self.config.progress else ORACLE_DIM
 
+    def with_progress(self, progress: bool) -> TaskReadout:
+        """This readout's weights in a readout that hands the planner the task's progress or not
+        (``TaskReadoutConfig.progress`` adds no weights), in eval mode."""
+        readout = TaskReadout(dataclasses.replace(self.config, progress=progress))
+        readout.load_state_dict(self.state_dict())
+        return readout.eval()
+
     def memory_width(self, *, remember: bool = False) -> int:
         """What :meth:`inference_module` keeps between plans (``HierarchyConfig.memory_dim``): the sweep's
         :data:`PROGRESS_MEMORY_DIM` with ``config.progress``, then with ``remember`` the pointer's
