@@ -183,11 +183,25 @@ def test_ground_truth_task_evaluation_needs_no_system(tmp_path, capsys):
     assert not (tmp_path / "quiet" / "videos").exists() or not any((tmp_path / "quiet" / "videos").iterdir())
     for bad, message in ((["--episodes", "0"], "must be > 0"), (["--json", str(tmp_path)], "is a folder"),
                          (["--variants", "physiflow"], "need a system"), (["--pushes", "-1"], "--pushes must be"),
-                         (["--system", str(tmp_path)], "not both"), (["--videos", "fly"], "--videos: unknown")):
+                         (["--videos", "fly"], "--videos: unknown")):
         args = ["tasks", "--tracker", str(path), "--json", str(out), *bad]
         with pytest.raises(SystemExit) as exit_info:
             main(args)
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_eval_tasks_runs_a_system_with_another_tracker_where_both_are_given(system, tmp_path):
+    from physiflow.eval.__main__ import task_system
+    from physiflow.modules.system import GroundTruthSystem, PhysiFlowSystem
+    from physiflow.modules.tracker import MotionTracker, TrackerConfig
+
+    folder = system.save(tmp_path / "system")
+    other = MotionTracker(TrackerConfig(student_dim=506, teacher_dim=755, hidden=(16,)))
+    path = other.save(tmp_path / "other.safetensors")
+    swapped = task_system(folder, path)
+    assert isinstance(swapped, PhysiFlowSystem) and swapped.tracker.config.hidden == (16,)
+    assert task_system(folder, None).tracker.config.hidden == system.tracker.config.hidden
+    assert isinstance(task_system(None, path), GroundTruthSystem)
 
 
 def test_intent_evaluation_scores_held_out_episodes_with_the_goal_probe(system, tmp_path, capsys):

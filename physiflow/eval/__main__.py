@@ -58,15 +58,22 @@ def _print_tracking(result: dict) -> None:
               f"heading_error_end_rad {s['heading_error_end_rad']:.3f}")
 
 
-def _tasks(args: argparse.Namespace) -> dict:
-    from physiflow.eval.tasks import evaluate_tasks
+def task_system(system: Path | None, tracker: Path | None):
+    """What ``eval tasks`` runs: the system folder, with the ``tracker`` checkpoint as its controller where both
+    are given, or the tracker alone on the ground-truth motion (:class:`GroundTruthSystem`)."""
     from physiflow.modules.system import GroundTruthSystem, PhysiFlowSystem
     from physiflow.modules.tracker import MotionTracker
 
-    if args.system is None:  # a tracker alone, on the ground-truth motion
-        system = GroundTruthSystem(MotionTracker.load(args.tracker))
-    else:
-        system = PhysiFlowSystem.load(args.system)
+    if system is None:
+        return GroundTruthSystem(MotionTracker.load(tracker))
+    loaded = PhysiFlowSystem.load(system)
+    return loaded if tracker is None else loaded.with_tracker(MotionTracker.load(tracker))
+
+
+def _tasks(args: argparse.Namespace) -> dict:
+    from physiflow.eval.tasks import evaluate_tasks
+
+    system = task_system(args.system, args.tracker)
     if args.planning_anchor is not None:
         system.hierarchy = dataclasses.replace(system.hierarchy, condition_on=args.planning_anchor)
     if args.odometry is not None:
@@ -96,8 +103,8 @@ def _add_tasks_parser(sub) -> None:
                        help="folder written by PhysiFlowSystem.save (default: the shipped system, unless --tracker "
                             "is given)")
     tasks.add_argument("--tracker", type=Path, default=None,
-                       help="evaluate this tracker checkpoint alone on the ground-truth motion (the "
-                            "ground_truth_motion variant, no system)")
+                       help="this tracker checkpoint as the controller: alone on the ground-truth motion (the "
+                            "ground_truth_motion variant), or with --system in that system in place of its own")
     tasks.add_argument("--episodes", type=positive_int, default=5, help="seeded episodes per task")
     tasks.add_argument("--seed", type=int, default=0)
     tasks.add_argument("--pushes", type=float, default=0.0,
@@ -152,9 +159,7 @@ def _check_tasks_arguments(parser: argparse.ArgumentParser, args: argparse.Names
         setattr(args, name, list(given) if given else list(default))
     if not args.pushes >= 0:
         parser.error(f"--pushes must be >= 0 m/s, got {args.pushes}")
-    if args.system is not None and args.tracker is not None:
-        parser.error("give --system DIR or --tracker CHECKPOINT, not both")
-    if args.tracker is not None:
+    if args.system is None and args.tracker is not None:
         others = [v for v in args.variants if v != "ground_truth_motion"]
         if others and "--variants" in (sys.argv if args.argv is None else args.argv):
             parser.error(f"variants {others} need a system (with --tracker only ground_truth_motion runs)")
