@@ -50,14 +50,13 @@ def planned_motions(system, *, episodes: int, seed: int = 0, tasks: Sequence[str
     unknown = [t for t in tasks if t not in TASKS]
     if unknown:
         raise ValueError(f"tasks {unknown} are not among {list(TASKS)}")
-    fps = 1.0 / system.tracker.config.control_dt
     clips = []
     for task in tqdm(tasks, desc=f"planned motions ({variant}, kinematic)", unit="task"):
         for record in run_episodes(system, variant, "kinematic", task, episodes=episodes, seed=seed,
                                    trajectories=True):
-            qpos = record["trajectory"]
-            clips.append(MotionClip(fps, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:], name=f"{PLANNED_PREFIX}{task}_"
-                                    f"{record['seed']}", source=f"{variant} plans", seat=record["seat"]))
+            qpos, name = record["trajectory"], f"{PLANNED_PREFIX}{task}_{record['seed']}"
+            clips.append(MotionClip(record["trajectory_fps"], qpos[:, :3], qpos[:, 3:7], qpos[:, 7:], name=name,
+                                    source=f"{variant} plans", seat=record["seat"]))
     return clips
 
 

@@ -65,7 +65,8 @@ def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode
     figures). ``pushes``: the largest horizontal velocity change (m/s) of a push every 2-4 s (0: none). The
     planner's noise is seeded with ``seed`` too (torch's global generator), so a run is reproducible.
     ``trajectories``: each record also holds the robot's ``"trajectory"`` (``[T, 36]`` qpos per control step, a
-    NumPy array) and the ``"seat"`` of the scene's chair (a :class:`~physiflow.motion.clip.Seat` or ``None``)."""
+    NumPy array), its rate ``"trajectory_fps"`` and the ``"seat"`` of the scene's chair (a
+    :class:`~physiflow.motion.clip.Seat` or ``None``)."""
     policy = system.policy(variant, mode)
     torch.manual_seed(seed)
     randomization = dataclasses.replace(NO_RANDOMIZATION, push_velocity=pushes)
@@ -92,8 +93,8 @@ def run_episodes(system: PhysiFlowSystem | GroundTruthSystem, variant: str, mode
             recorder()
         finished |= done
         td = step_mdp(td)
-    extra = [{"trajectory": e.task.trajectory, "seat": e.task.motion.clip.seat} if trajectories else {}
-             for e in dm_envs]
+    extra = [{"trajectory": e.task.trajectory, "trajectory_fps": 1.0 / e.task.config.control_dt,
+              "seat": e.task.motion.clip.seat} if trajectories else {} for e in dm_envs]
     env.close()
     if recorder is not None:
         write_video(video, recorder.frames, fps=25)
