@@ -171,19 +171,23 @@ def ship_peers(checkpoint: Path, val, out: Path) -> None:
 
 
 def plot_world_success(log_dir: Path, path: Path) -> None:
-    """Nine-task success in physics (and the share of falls) against training frames, from the CSV logs."""
+    """Nine-task success in physics (and the share of falls) against training frames, from the CSV logs: the
+    ground-truth motion's checks and those through a system's planner (``physiflow_world_*``) where logged."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = {name: _csv_curve(log_dir / "scalars" / f"{name}.csv") for name in ("world_success", "world_falls")}
-    if not len(curves["world_success"][0]):
+    prefixes = [""] + [f"{v}_" for v in WORLD_VARIANTS if v != "ground_truth_motion"]  # as the trainer logs them
+    names = [f"{prefix}world_{what}" for prefix in prefixes for what in ("success", "falls")]
+    curves = {name: _csv_curve(log_dir / "scalars" / f"{name}.csv") for name in names}
+    curves = {name: curve for name, curve in curves.items() if len(curve[0])}
+    if not curves:
         return
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for name, (frames, values) in curves.items():
         ax.plot(frames, values, marker="o", label=name)
-    ax.set(xlabel="training frames", ylabel="share of episodes", ylim=(0, 1), title="ground-truth task motion, physics")
+    ax.set(xlabel="training frames", ylabel="share of episodes", ylim=(0, 1), title="nine tasks in physics")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
