@@ -23,7 +23,7 @@ from safetensors.torch import save_file
 from tqdm import tqdm
 
 from physiflow.motion.clip import MotionClip, Seat
-from physiflow.motion.tasks import TASKS
+from physiflow.motion.tasks import TASKS, check_task
 
 PLANNED_PREFIX = "planned_"
 """The start of a planned clip's name (``planned_<task>_<seed>``); :func:`is_planned` reads it."""
@@ -47,9 +47,8 @@ def planned_motions(system, *, episodes: int, seed: int = 0, tasks: Sequence[str
     if variant not in KNOWN_VARIANTS or variant in ("ground_truth_motion", "leverb"):
         raise ValueError(f"variant must be a planning variant of {list(KNOWN_VARIANTS)} (not the ground truth or "
                          f"LeVERB, which plan no motion), got {variant!r}")
-    unknown = [t for t in tasks if t not in TASKS]
-    if unknown:
-        raise ValueError(f"tasks {unknown} are not among {list(TASKS)}")
+    for task in tasks:
+        check_task(task)
     clips = []
     for task in tqdm(tasks, desc=f"planned motions ({variant}, kinematic)", unit="task"):
         for record in run_episodes(system, variant, "kinematic", task, episodes=episodes, seed=seed,
