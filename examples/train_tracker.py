@@ -44,7 +44,7 @@ from physiflow.eval.tracking import evaluate_tracker
 from physiflow.modules.checkpoint import read_checkpoint_config
 from physiflow.modules.tracker import MotionTracker, TrackerConfig
 from physiflow.motion import TASKS, MotionLibrary, read_clips, synthesize
-from physiflow.trainers.tracker import WORLD_VARIANTS, TrackerTrainConfig, TrackerTrainer
+from physiflow.trainers.tracker import WORLD_VARIANTS, TrackerTrainConfig, TrackerTrainer, world_log_prefix
 
 DEFAULT_CLIPS = Path("..") / "shared" / "reference" / "motions" / "g1_moves"
 
@@ -178,8 +178,7 @@ def plot_world_success(log_dir: Path, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    prefixes = [""] + [f"{v}_" for v in WORLD_VARIANTS if v != "ground_truth_motion"]  # as the trainer logs them
-    names = [f"{prefix}world_{what}" for prefix in prefixes for what in ("success", "falls")]
+    names = [f"{world_log_prefix(v)}world_{what}" for v in WORLD_VARIANTS for what in ("success", "falls")]
     curves = {name: _csv_curve(log_dir / "scalars" / f"{name}.csv") for name in names}
     curves = {name: curve for name, curve in curves.items() if len(curve[0])}
     if not curves:

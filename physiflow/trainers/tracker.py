@@ -48,6 +48,13 @@ WORLD_VARIANTS = ("ground_truth_motion", "physiflow", "oracle_intent")
 """What the in-training world check runs (:attr:`TrackerTrainConfig.world_variant`)."""
 
 
+def world_log_prefix(variant: str) -> str:
+    """The start of the world check's logged names for ``variant`` (:data:`WORLD_VARIANTS`): none for the
+    ground-truth motion (``world_success``), ``<variant>_`` for a check through a system (``physiflow_world_success``),
+    so that each check has a curve of its own."""
+    return "" if variant == "ground_truth_motion" else f"{variant}_"
+
+
 @dataclass
 class TrackerTrainConfig:
     """Stage-1 hyper-parameters. The defaults are the peers' recipe (BeyondMimic, mjlab) at the CPU scale: one
@@ -424,9 +431,8 @@ class TrackerTrainer:
             self.tracker.save(self.best_checkpoint, extra={"phase": self.config.phase, "frames": str(self.frames),
                                                            "world_success": str(self.best_world_success),
                                                            "world_variant": self.config.world_variant})
-        if self.config.world_variant == "ground_truth_motion":
-            return result
-        return {f"{self.config.world_variant}_{k}": v for k, v in result.items()}  # a curve of its own
+        prefix = world_log_prefix(self.config.world_variant)
+        return {f"{prefix}{k}": v for k, v in result.items()}
 
     @property
     def best_checkpoint(self) -> Path:
